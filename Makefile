@@ -1,0 +1,46 @@
+# One Makefile; every target sets itself up from nothing (a fresh machine has only Python, pip and apt).
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+PROFILE ?= paper
+STUDY  ?= lambda_repr
+export MLFLOW_ENABLE_TELEMETRY ?= false
+export MLFLOW_DISABLE_TELEMETRY ?= true
+export DO_NOT_TRACK ?= 1
+
+.PHONY: setup test reproduce figures study ui bench bench-env bench-train clean
+
+setup: $(VENV)/.setup-stamp
+
+$(VENV)/.setup-stamp: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $@
+
+test: setup
+	$(PY) -m pytest -q tests
+
+reproduce: setup
+	$(PY) -m mask.cli reproduce --profile $(PROFILE)
+	$(MAKE) figures
+
+figures: setup
+	$(PY) -m mask.cli figures
+
+study: setup
+	$(PY) -m mask.cli study studies/study_$(STUDY).toml
+
+ui: setup
+	$(PY) -m mask.cli ui
+
+bench: bench-env bench-train
+
+bench-env: setup
+	$(PY) benchmarks/bench_env.py
+
+bench-train: setup
+	$(PY) benchmarks/bench_train.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache
