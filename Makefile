@@ -4,9 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PROFILE ?= paper
 STUDY  ?= lambda_repr
-export MLFLOW_ENABLE_TELEMETRY ?= false
-export MLFLOW_DISABLE_TELEMETRY ?= true
-export DO_NOT_TRACK ?= 1
+# MLflow usage telemetry is off unless the user opts in (MASK_MLFLOW_TELEMETRY=1, see README).
 
 .PHONY: setup test reproduce figures study ui bench bench-env bench-train clean
 

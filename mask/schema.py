@@ -1,0 +1,63 @@
+"""The tracking schema: every tag and metric name a run writes to MLflow, in one place.
+
+Producers (the trainer) and consumers (sweeps, studies, `make figures`) import these names instead of
+spelling strings, so a rename cannot silently break a figure. Metrics are logged with
+``step = environment steps`` (t_env).
+"""
+
+from __future__ import annotations
+
+# ---- tags (all values are strings in MLflow) ---------------------------------------------------------
+TAG_ALGO = "mask.algo"  # registry name: "mask", "qmix", "riskq", "masia", "random_k"
+TAG_ENV = "mask.env"  # "hallway_group", "hallway", "macf", or a user env name
+TAG_K = "mask.k"  # channel access constraint K (int as string; "n/a" for channels without K)
+TAG_N_AGENTS = "mask.n_agents"
+TAG_SEED = "mask.seed"
+TAG_ERASURE = "mask.erasure_p"  # probability that a score reaches the arbiter (1 = perfect channel)
+TAG_BUDGET = "mask.budget"  # "quick" | "paper" | "custom"
+TAG_PROFILE = TAG_BUDGET  # the declared experiments' profile is the budget name
+TAG_RUN_KEY = "mask.run_key"  # hash of the resolved config: identifies a run across restarts
+TAG_EXPERIMENT = "mask.experiment"  # declared experiment name (e.g. "fig2"), "" for ad-hoc runs
+TAG_GIT_COMMIT = "mask.git_commit"
+TAG_VERSIONS_PREFIX = "mask.version."  # + package name, e.g. "mask.version.torch"
+TAG_FAILURE = "mask.failure_reason"  # set when a run is marked FAILED (e.g. NaN loss)
+TAG_STUDY = "mask.study"  # Optuna study name (parent and child runs)
+TAG_TRIAL = "mask.trial"  # Optuna trial number (child runs)
+TAG_ROLE = "mask.role"  # "run" | "study_parent" | "trial"
+
+# ---- metrics -----------------------------------------------------------------------------------------
+# Greedy evaluation every test_interval environment steps (paper: 10k; 100 episodes on Hallway Group,
+# 10 on MACF). "<name>_mean" and "<name>_std" over the evaluation episodes.
+TEST_PREFIX = "test/"
+M_TEST_WIN_GROUP = "test/win_group_mean"  # groups that succeeded, 0..G (Hallway Group)
+M_TEST_WIN_GROUP_STD = "test/win_group_std"
+M_TEST_BATTLE_WON = "test/battle_won_mean"  # fraction of episodes won outright
+M_TEST_RETURN = "test/return_mean"
+M_TEST_RETURN_STD = "test/return_std"
+M_TEST_CRASHES = "test/crashes_mean"  # MACF crashes per episode
+M_TEST_CRASHES_STD = "test/crashes_std"
+M_TEST_REACHED = "test/reached_mean"  # MACF cars that reached the goal, 0..2
+M_TEST_OVERSPEED = "test/overspeed_mean"
+M_TEST_LENGTH = "test/length_mean"
+M_TEST_SCHEDULED_RATE = "test/scheduled_rate"  # fraction of agent-steps granted by the arbiter
+M_TEST_COMM_RATE = "test/comm_rate"  # fraction of agent-steps that actually transmitted (post-erasure)
+
+# Training-side metrics (logged every log_interval environment steps).
+M_TRAIN_RETURN = "train/return_mean"
+M_SCHEDULED_RATE = "comm/scheduled_rate"
+M_COMM_RATE = "comm/comm_rate"
+M_LOSS = "train/loss"
+M_LOSS_RL = "train/loss_rl"
+M_LOSS_REPR = "train/loss_repr"
+M_LOSS_AE = "train/loss_ae"
+M_LOSS_PRED = "train/loss_pred"
+M_LOSS_REW = "train/loss_rew"
+M_GRAD_NORM = "train/grad_norm"
+M_EPSILON = "train/epsilon"
+M_ENV_STEPS_PER_S = "perf/env_steps_per_s"
+M_UPDATES_PER_S = "perf/updates_per_s"
+M_EPISODES = "train/episodes"
+M_UPDATES = "train/updates"
+
+# Experiment (MLflow experiment name) used by `mask train` when none is given.
+DEFAULT_EXPERIMENT = "adhoc"
