@@ -18,6 +18,7 @@ TAG_BUDGET = "mask.budget"  # "quick" | "paper" | "custom"
 TAG_PROFILE = TAG_BUDGET  # the declared experiments' profile is the budget name
 TAG_RUN_KEY = "mask.run_key"  # hash of the resolved config: identifies a run across restarts
 TAG_EXPERIMENT = "mask.experiment"  # declared experiment name (e.g. "fig2"), "" for ad-hoc runs
+TAG_SERIES = "mask.series"  # the curve a run belongs to in its declared experiment, e.g. "MASK (K=4)"
 TAG_GIT_COMMIT = "mask.git_commit"
 TAG_VERSIONS_PREFIX = "mask.version."  # + package name, e.g. "mask.version.torch"
 TAG_FAILURE = "mask.failure_reason"  # set when a run is marked FAILED (e.g. NaN loss)
