@@ -1,0 +1,30 @@
+"""MASIA (Guan et al., NeurIPS 2022) as released: chenf-ai/MASIA@0106fea `masia.yaml` + `default.yaml`.
+
+Everybody broadcasts its full observation; the ObAttnAE attention aggregator builds z (N x 8), trained with
+L_AE + L_pred (2-step latent prediction against a hard-copied target encoder) + reward prediction, all
+coefficients 1; agents take concat(f_o(o_i), g_i * z, id_i); scalar Q, QMIX mixer, one-step double-Q, MSE,
+one Adam 5e-4 over everything, epsilon 1 -> 0.05 over 50k steps, reward standardisation, target and momentum
+copy every 200 updates. The code behind the reference curve `masia_hallway_group.csv`.
+
+Deliberate deviations: none intended. The target encoder of L_pred is the target controller's encoder (the
+released code keeps a separate momentum copy, hard-copied at the same moments: the same weights).
+"""
+
+from mask.registry import AlgorithmSpec, register
+
+SPEC = register(AlgorithmSpec(
+    name="masia",
+    channel="all",
+    encoder=True,
+    head="q",
+    mixer="qmix",
+    risk="neutral",
+    defaults={
+        "optimizer": "adam", "lr": 5e-4, "td_lambda": 0.0, "standardise_rewards": True,
+        "epsilon_anneal_steps": 50_000, "target_update_interval": 200, "target_update_unit": "updates",
+        "obs_last_action": False, "lambda_repr": 1.0, "lambda_pred": 1.0, "lambda_rew": 1.0,
+    },
+    source="Guan et al. 2022; chenf-ai/MASIA@0106fea masia.yaml",
+    deviations=("the L_pred target encoder is the target controller's encoder (same weights as the released "
+                "momentum copy with momentum_tau 1)",),
+))

@@ -1,0 +1,359 @@
+"""The typed, validated run configuration.
+
+One flat dataclass, `RunConfig`, holds every setting of a run. Its values are resolved in layers, each
+overriding the one before:
+
+1. the field defaults below (the shared EPyMARL/pymarl values of ``../shared/specs/algorithms.md``);
+2. the environment's defaults (test episodes of the paper protocol, paper budget);
+3. the algorithm's declaration (``mask.registry``): which part fills each slot and its own hyperparameters;
+4. the budget profile (``quick`` / ``paper``);
+5. the user's overrides (``--set key=value``, CLI flags, experiment files).
+
+Every key is checked: an unknown key (with the closest known one suggested), a value of the wrong type or an
+impossible value raises `ConfigError` before anything runs. The run key is a hash of the resolved config
+minus the settings that cannot change the numbers (logging and checkpoint cadence, tracking location).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any, get_type_hints
+
+from mask import envs
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot run: the message names the key and the problem."""
+
+
+CHANNELS = ("none", "all", "asig", "random")
+HEADS = ("q", "qr", "iqn")
+MIXERS = ("qmix", "riskq", "mask")
+RISKS = ("neutral", "cvar", "wang", "cpw")
+STE_VARIANTS = ("identity", "sigmoid", "gumbel")
+BUDGETS = ("custom", "quick", "paper")
+OPTIMIZERS = ("adam", "rmsprop")
+
+# Paper budgets (spec: hallway_group.yaml t_max 2.05M, macf.yaml 2.01M) and test protocol of the MASK paper
+# (every 10k steps, 100 episodes on Hallway Group, 10 on MACF).
+PAPER_T_MAX = {"hallway_group": 2_050_000, "hallway": 2_050_000, "macf": 2_010_000}
+DEFAULT_TEST_EPISODES = {"hallway_group": 100, "hallway": 100, "macf": 10}
+# The quick profile of a single run: small enough to finish in a minute or two on one core.
+QUICK_T_MAX = {"hallway_group": 60_000, "hallway": 30_000, "macf": 60_000}
+
+# Keys that do not change a run's numbers: excluded from the run key so that they can be changed on resume.
+NON_RESULT_KEYS = frozenset({"log_interval", "checkpoint_interval", "experiment_tag"})
+
+
+@dataclass
+class RunConfig:
+    """Every setting of one run. Field comments are the documentation `mask train --help` prints."""
+
+    # -- identity ------------------------------------------------------------------------------------
+    algo: str = "mask"  # registered algorithm: mask, qmix, riskq, masia, random_k
+    env: str = "hallway_group"  # hallway_group, hallway, macf
+    env_params: dict = field(default_factory=dict)  # environment parameters (set with env.<name>=value)
+    seed: int = 1  # seeds the environment, the networks, exploration and the channel noise
+    budget: str = "custom"  # custom | quick | paper (paper = the spec's full t_max)
+    experiment_tag: str = ""  # declared experiment this run belongs to (informational)
+    # -- budget and protocol -------------------------------------------------------------------------
+    t_max: int = 2_050_000  # environment steps of training
+    test_interval: int = 10_000  # environment steps between greedy evaluations
+    test_episodes: int = 0  # evaluation episodes (0 = paper protocol: 100 Hallway Group, 10 MACF)
+    log_interval: int = 10_000  # environment steps between training-metric logs
+    checkpoint_interval: int = 50_000  # environment steps between checkpoints (and one at the end)
+    # -- collection ----------------------------------------------------------------------------------
+    num_envs: int = 1  # B parallel environment copies (1 = the original cadence)
+    updates_per_collect: int = 1  # gradient steps each time B episodes have been completed
+    buffer_size: int = 5000  # replay capacity in episodes (FIFO)
+    batch_size: int = 32  # episodes per gradient step
+    # -- exploration ---------------------------------------------------------------------------------
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.05
+    epsilon_anneal_steps: int = 50_000  # linear decay over this many environment steps
+    # -- optimisation --------------------------------------------------------------------------------
+    optimizer: str = "adam"  # adam | rmsprop
+    lr: float = 5e-4
+    rmsprop_alpha: float = 0.99
+    optim_eps: float = 1e-5  # RMSprop eps (pymarl); Adam uses torch's default 1e-8 unless set > 0 here
+    gamma: float = 0.99
+    grad_clip: float = 10.0  # global L2 norm
+    td_lambda: float = 0.0  # 0 = one-step targets; RiskQ uses 0.6 (pymarl2 TD(lambda))
+    double_q: bool = True  # the (risk-sensitive) argmax is taken on the online network
+    target_update_interval: int = 200
+    target_update_unit: str = "updates"  # updates | episodes (pymarl: episodes, EPyMARL: updates)
+    standardise_rewards: bool = False  # EPyMARL running reward standardisation (MASIA, QMIX)
+    bootstrap_on_truncation: bool = False  # the originals treat a time-out as terminal (no bootstrap)
+    # -- agent network -------------------------------------------------------------------------------
+    hidden_dim: int = 64  # GRU hidden size
+    obs_agent_id: bool = True
+    obs_last_action: bool = False
+    # -- channel (who transmits) ---------------------------------------------------------------------
+    channel: str = "asig"  # none | all | asig | random
+    k: int = -1  # channel access constraint K (0..N); -1 = N (everybody may transmit)
+    erasure_p: float = 1.0  # probability that a score reaches the arbiter (1 = perfect channel)
+    ste: str = "sigmoid"  # straight-through variant: identity | sigmoid | gumbel
+    ste_temperature: float = 1.0
+    scorer_hidden: int = 64
+    # -- encoder and representation loss -------------------------------------------------------------
+    encoder: bool = True  # MASIA attention aggregator over the (gated) observations
+    mask_ids: bool = False  # also gate the agent-id one-hot of silent agents
+    key_mask: bool = False  # remove silent agents from the attention keys (MASIA has no key mask)
+    state_repre_dim: int = 8  # per-agent latent size; z has N * state_repre_dim entries
+    lambda_repr: float = 1.0  # weight of L_repr in L_total
+    lambda_pred: float = 1.0  # weight of the multi-step latent prediction in L_repr
+    lambda_rew: float = 1.0  # weight of MASIA's reward prediction in L_repr (0 = paper's L_repr only)
+    pred_len: int = 2  # prediction horizon H
+    # -- per-agent head ------------------------------------------------------------------------------
+    head: str = "iqn"  # q | qr | iqn
+    n_quantiles: int = 32  # quantiles of the online network per sample
+    n_target_quantiles: int = 32
+    n_approx_quantiles: int = 32  # quadrature points of the risk value (action selection)
+    quantile_weight: str = "pred"  # pred (standard QR/IQN) | target (RiskQ as released)
+    sort_quantiles: bool = True  # QR head: sort the quantile outputs (RiskQ)
+    # -- mixer ---------------------------------------------------------------------------------------
+    mixer: str = "mask"  # qmix | riskq | mask
+    mixer_tau_conditioned: bool = False  # MASK mixer: weights k_i(tau, s) instead of k_i(s)
+    mixing_embed_dim: int = 32
+    hypernet_embed: int = 64
+    # -- risk ----------------------------------------------------------------------------------------
+    risk: str = "cvar"  # neutral | cvar | wang | cpw
+    risk_param: float = 0.25  # CVaR alpha in (0, 1], Wang eta (> 0 risk-averse), CPW eta
+    # -- runtime -------------------------------------------------------------------------------------
+    torch_threads: int = 1  # torch intra-op threads (results are reproducible for a fixed value)
+    debug_nan_at_step: int = 0  # fault injection: a NaN loss at this env step (0 = off), for tests
+
+    # ------------------------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @property
+    def n_agents(self) -> int:
+        return envs.spec(self.env, **self.env_params).n_agents
+
+    @property
+    def k_effective(self) -> int:
+        """K with -1 resolved to N."""
+        return self.n_agents if self.k < 0 else self.k
+
+
+_FIELDS = {f.name: f for f in fields(RunConfig)}
+_TYPES = get_type_hints(RunConfig)
+
+
+def field_docs() -> dict[str, str]:
+    """The trailing comment of each field, for `mask train --help`."""
+    import inspect
+
+    docs: dict[str, str] = {}
+    for line in inspect.getsource(RunConfig).splitlines():
+        line = line.strip()
+        if ":" in line and "#" in line and not line.startswith("#"):
+            name = line.split(":", 1)[0].strip()
+            if name in _FIELDS:
+                docs[name] = line.split("#", 1)[1].strip()
+    return docs
+
+
+def _coerce(key: str, value: Any, typ: type) -> Any:
+    """Convert `value` (possibly a CLI string) to `typ`, or raise ConfigError naming the key."""
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
+            return True
+        if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
+            return False
+        if isinstance(value, int) and value in (0, 1):
+            return bool(value)
+        raise ConfigError(f"config key '{key}' expects true/false, got {value!r}")
+    if typ is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"config key '{key}' expects an integer, got {value!r}")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                f = float(value.replace("_", ""))
+            except ValueError:
+                f = math.nan
+            if math.isfinite(f) and f.is_integer():
+                return int(f)
+        raise ConfigError(f"config key '{key}' expects an integer, got {value!r}")
+    if typ is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"config key '{key}' expects a number, got {value!r}")
+        if isinstance(value, (int, float)):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                pass
+        raise ConfigError(f"config key '{key}' expects a number, got {value!r}")
+    if typ is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"config key '{key}' expects a string, got {value!r}")
+    if typ is dict:
+        if isinstance(value, dict):
+            return dict(value)
+        raise ConfigError(f"config key '{key}' expects a table of parameters, got {value!r}")
+    raise AssertionError(typ)
+
+
+def _parse_literal(text: str) -> Any:
+    """A CLI value: JSON if it parses (numbers, lists, true/false), else the string itself."""
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, ValueError):
+        low = text.lower()
+        if low in ("true", "false"):
+            return low == "true"
+        return text
+
+
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """Turn ``["lr=1e-3", "env.lengths=[3,3]"]`` into an overrides dict (values still unvalidated)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got {item!r}")
+        key, text = item.split("=", 1)
+        out[key.strip()] = _parse_literal(text.strip())
+    return out
+
+
+def _unknown_key(key: str) -> ConfigError:
+    close = difflib.get_close_matches(key, list(_FIELDS), n=1)
+    hint = f" (did you mean '{close[0]}'?)" if close else ""
+    return ConfigError(f"unknown config key '{key}'{hint}; `mask train --help` lists every key")
+
+
+def _apply(values: dict[str, Any], overrides: dict[str, Any], source: str) -> None:
+    for key, value in overrides.items():
+        if key.startswith("env."):
+            params = dict(values.get("env_params", {}))
+            params[key[4:]] = value
+            values["env_params"] = params
+            continue
+        if key not in _FIELDS:
+            err = _unknown_key(key)
+            raise ConfigError(f"{err} [{source}]") if source != "overrides" else err
+        if key == "env_params":
+            params = dict(values.get("env_params", {}))
+            params.update(_coerce(key, value, dict))
+            values["env_params"] = params
+            continue
+        values[key] = _coerce(key, value, _TYPES[key])
+
+
+def resolve(overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Resolve the layered config (see module doc) and validate it. Raises ConfigError."""
+    from mask import registry
+
+    overrides = dict(overrides or {})
+    for key in overrides:  # fail on a typo before anything else
+        if not key.startswith("env.") and key not in _FIELDS:
+            raise _unknown_key(key)
+    values: dict[str, Any] = {f.name: getattr(RunConfig(), f.name) for f in fields(RunConfig)}
+    _apply(values, {k: v for k, v in overrides.items() if k in ("algo", "env", "budget")}, "overrides")
+
+    env_name = values["env"]
+    if env_name not in envs.ENV_NAMES:
+        raise ConfigError(f"unknown environment '{env_name}'; known: {', '.join(envs.ENV_NAMES)}")
+    values["t_max"] = PAPER_T_MAX.get(env_name, values["t_max"])
+    try:
+        spec = registry.get(values["algo"])
+    except KeyError as exc:
+        raise ConfigError(str(exc.args[0])) from None
+    _apply(values, spec.slots(), f"algorithm '{spec.name}'")
+    _apply(values, spec.defaults, f"algorithm '{spec.name}' defaults")
+    env_defaults = spec.env_defaults.get(env_name, {})
+    _apply(values, env_defaults, f"algorithm '{spec.name}' defaults for {env_name}")
+    budget = values["budget"]
+    if budget not in BUDGETS:
+        raise ConfigError(f"config key 'budget' must be one of {', '.join(BUDGETS)}, got {budget!r}")
+    if budget == "quick":
+        values["t_max"] = QUICK_T_MAX.get(env_name, 50_000)
+    _apply(values, overrides, "overrides")
+    if values["test_episodes"] == 0:
+        values["test_episodes"] = DEFAULT_TEST_EPISODES.get(env_name, 10)
+    cfg = RunConfig(**values)
+    validate(cfg)
+    return cfg
+
+
+def _choice(cfg: RunConfig, key: str, options: tuple[str, ...]) -> None:
+    value = getattr(cfg, key)
+    if value not in options:
+        raise ConfigError(f"config key '{key}' must be one of {', '.join(options)}, got {value!r}")
+
+
+def validate(cfg: RunConfig) -> None:
+    """Reject impossible settings, naming the key."""
+    from mask import registry
+
+    if cfg.algo not in registry.names():
+        raise ConfigError(f"unknown algorithm '{cfg.algo}'; registered: {', '.join(registry.names())}")
+    try:
+        spec = envs.spec(cfg.env, **cfg.env_params)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"bad environment parameters for '{cfg.env}': {exc}") from None
+    for key, options in (("channel", CHANNELS), ("head", HEADS), ("mixer", MIXERS), ("risk", RISKS),
+                         ("ste", STE_VARIANTS), ("budget", BUDGETS), ("optimizer", OPTIMIZERS),
+                         ("quantile_weight", ("pred", "target")),
+                         ("target_update_unit", ("updates", "episodes"))):
+        _choice(cfg, key, options)
+    n = spec.n_agents
+    if not (cfg.k == -1 or 0 <= cfg.k <= n):
+        raise ConfigError(f"config key 'k' must be in 0..N = 0..{n} for {cfg.env} (or -1 for N), got {cfg.k}")
+    if not 0.0 <= cfg.erasure_p <= 1.0:
+        raise ConfigError(f"config key 'erasure_p' is a probability in [0, 1], got {cfg.erasure_p}")
+    if cfg.risk == "cvar" and not 0.0 < cfg.risk_param <= 1.0:
+        raise ConfigError(f"config key 'risk_param' is the CVaR alpha and must lie in (0, 1], got {cfg.risk_param}")
+    if cfg.head == "q" and cfg.risk != "neutral":
+        raise ConfigError(f"a scalar Q head (head=q) has no distribution: risk must be 'neutral', got '{cfg.risk}'")
+    if cfg.head == "q" and cfg.mixer != "qmix":
+        raise ConfigError(f"head=q needs mixer=qmix (the {cfg.mixer} mixer mixes quantiles)")
+    if cfg.head != "q" and cfg.mixer == "qmix":
+        raise ConfigError(f"mixer=qmix is non-linear per quantile and only takes head=q, got head={cfg.head}")
+    if cfg.channel in ("asig", "random") and not cfg.encoder:
+        raise ConfigError(f"channel={cfg.channel} gates the encoder's input: it needs encoder=true")
+    if cfg.channel == "all" and not cfg.encoder:
+        raise ConfigError("channel=all broadcasts observations to the encoder: it needs encoder=true")
+    positive_ints = ("t_max", "test_interval", "test_episodes", "log_interval", "checkpoint_interval",
+                     "num_envs", "updates_per_collect", "buffer_size", "batch_size", "epsilon_anneal_steps",
+                     "target_update_interval", "hidden_dim", "state_repre_dim", "n_quantiles",
+                     "n_target_quantiles", "n_approx_quantiles", "mixing_embed_dim", "hypernet_embed",
+                     "torch_threads", "scorer_hidden")
+    for key in positive_ints:
+        if getattr(cfg, key) < 1:
+            raise ConfigError(f"config key '{key}' must be >= 1, got {getattr(cfg, key)}")
+    if cfg.batch_size > cfg.buffer_size:
+        raise ConfigError(f"batch_size ({cfg.batch_size}) cannot exceed buffer_size ({cfg.buffer_size})")
+    if cfg.pred_len < 0 or cfg.debug_nan_at_step < 0:
+        raise ConfigError("config keys 'pred_len' and 'debug_nan_at_step' must be >= 0")
+    for key in ("lr", "ste_temperature"):
+        if not getattr(cfg, key) > 0:
+            raise ConfigError(f"config key '{key}' must be > 0, got {getattr(cfg, key)}")
+    for key in ("gamma", "td_lambda", "epsilon_start", "epsilon_end"):
+        if not 0.0 <= getattr(cfg, key) <= 1.0:
+            raise ConfigError(f"config key '{key}' must lie in [0, 1], got {getattr(cfg, key)}")
+    for key in ("lambda_repr", "lambda_pred", "lambda_rew", "grad_clip"):
+        if getattr(cfg, key) < 0 or not math.isfinite(getattr(cfg, key)):
+            raise ConfigError(f"config key '{key}' must be a finite number >= 0, got {getattr(cfg, key)}")
+
+
+def run_key(cfg: RunConfig) -> str:
+    """A stable hash of everything that can change the run's numbers."""
+    payload = {k: v for k, v in cfg.to_dict().items() if k not in NON_RESULT_KEYS}
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
