@@ -1,0 +1,409 @@
+"""MLflow store resolution, run lookup by run key, and robust logging.
+
+Where runs go:
+
+* ``project_home()`` is ``$MASK_HOME`` if set, else the current working directory; ``runs_dir()`` is
+  ``project_home() / "runs"``.
+* ``tracking_uri()`` is ``$MLFLOW_TRACKING_URI`` if set (e.g. an MLflow server on a cluster), else a SQLite
+  database ``sqlite:///<runs_dir>/mlflow.db`` (never a ``./mlruns`` file store, which MLflow 3.x deprecates).
+  Artifacts of experiments created on a SQLite store live beside the database in ``<db dir>/artifacts`` and
+  are set explicitly as the experiment's ``artifact_location``.
+
+Concurrency: SQLite has one writer at a time and MLflow creates its schema (alembic migrations) lazily when
+a store is first opened, which races when several processes start at once. ``ensure_store`` creates the
+database under an exclusive file lock beside it (``<db>.lock``, ``fcntl.flock``), once per process, and every
+call below retries transient SQLite errors ("database is locked", OperationalError) a bounded number of
+times with exponential backoff and jitter. MLflow itself sets ``PRAGMA busy_timeout`` on each session, so
+a retry is only needed when a writer waited longer than that.
+
+Callers never need ``mlflow.set_tracking_uri``: every function works on an explicit ``MlflowClient``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import random
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import mask  # noqa: F401  (keeps MLflow telemetry off unless the user opted in)
+from mask import schema
+
+T = TypeVar("T")
+
+DB_NAME = "mlflow.db"
+ARTIFACTS_DIRNAME = "artifacts"
+
+# MLflow's own limits (mlflow.utils.validation), checked against MLflow 3.18.
+MAX_PARAMS_TAGS_PER_BATCH = 100
+MAX_METRICS_PER_BATCH = 1000
+MAX_PARAM_VAL_LENGTH = 6000
+MAX_TAG_VAL_LENGTH = 8000
+
+RETRY_ATTEMPTS = 8
+RETRY_BASE_S = 0.2
+RETRY_MAX_S = 10.0
+
+_TRUNC_MARK = "...[truncated]"
+
+# Per-process counters, for tests and diagnostics: how often a transient error was retried, and whether
+# this process is the one that created the SQLite schema.
+STATS = {"retries": 0, "created_store": 0}
+
+_lock = threading.Lock()
+_ensured: set[str] = set()
+_clients: dict[str, Any] = {}
+
+
+# ---- where ------------------------------------------------------------------------------------------
+
+
+def project_home() -> Path:
+    """``$MASK_HOME`` if set, else the current working directory (absolute)."""
+    home = os.environ.get("MASK_HOME")
+    return Path(home).expanduser().resolve() if home else Path.cwd().resolve()
+
+
+def runs_dir() -> Path:
+    return project_home() / "runs"
+
+
+def default_tracking_uri() -> str:
+    return f"sqlite:///{(runs_dir() / DB_NAME).as_posix()}"
+
+
+def tracking_uri() -> str:
+    """``$MLFLOW_TRACKING_URI`` if set, else ``sqlite:///<abs runs_dir>/mlflow.db``."""
+    uri = os.environ.get("MLFLOW_TRACKING_URI", "").strip()
+    return uri or default_tracking_uri()
+
+
+def is_remote(uri: str) -> bool:
+    return uri.startswith(("http://", "https://", "databricks"))
+
+
+def sqlite_path(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///`` URI, else None."""
+    if not uri.startswith("sqlite:"):
+        return None
+    from sqlalchemy.engine import make_url
+
+    db = make_url(uri).database
+    if not db or db == ":memory:":
+        return None
+    return Path(db).expanduser().resolve()
+
+
+def artifact_root(uri: str | None = None) -> str | None:
+    """Artifact location for new experiments: ``$MASK_ARTIFACT_ROOT`` if set; beside the database for
+    SQLite; None (the server decides, e.g. ``mlflow-artifacts:/``) for an MLflow server; else
+    ``runs_dir()/artifacts``."""
+    uri = uri or tracking_uri()
+    explicit = os.environ.get("MASK_ARTIFACT_ROOT", "").strip()
+    if explicit:
+        return explicit
+    if is_remote(uri):
+        return None
+    db = sqlite_path(uri)
+    base = db.parent if db is not None else runs_dir()
+    return (base / ARTIFACTS_DIRNAME).as_uri()
+
+
+# ---- retries ----------------------------------------------------------------------------------------
+
+
+def is_transient(exc: BaseException) -> bool:
+    """A SQLite lock / operational error (possibly wrapped by MLflow) that is worth retrying."""
+    import sqlalchemy.exc
+    from mlflow.exceptions import MlflowException
+
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, sqlalchemy.exc.OperationalError):
+            return True
+        if isinstance(e, MlflowException) and e.error_code == "TEMPORARILY_UNAVAILABLE":
+            return True
+        text = str(e).lower()
+        if "database is locked" in text or "database is busy" in text or "operationalerror" in text:
+            return True
+        e = e.__cause__ or e.__context__
+    return False
+
+
+def retry(fn: Callable[..., T], *args: Any, attempts: int = RETRY_ATTEMPTS, **kwargs: Any) -> T:
+    """Call ``fn`` and retry transient store errors with exponential backoff and full jitter."""
+    for i in range(attempts):
+        try:
+            return fn(*args, **kwargs)
+        except Exception as e:  # noqa: BLE001
+            if i == attempts - 1 or not is_transient(e):
+                raise
+            STATS["retries"] += 1
+            time.sleep(random.uniform(0.5, 1.0) * min(RETRY_MAX_S, RETRY_BASE_S * 2**i))
+    raise AssertionError("unreachable")
+
+
+# ---- the store ----------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _file_lock(path: Path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as fh:
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - Windows
+            from filelock import FileLock
+
+            with FileLock(str(path) + ".fl"):
+                yield
+            return
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def _enable_wal(engine) -> None:
+    """Switch the database to write-ahead logging (persistent in the file): readers no longer block the
+    writer and each commit costs one append, which matters when many workers log at once. Local disks
+    only (not NFS); set MASK_SQLITE_WAL=0 to keep SQLite's rollback journal."""
+    import sqlalchemy
+
+    with engine.connect() as conn:
+        mode = conn.execute(sqlalchemy.text("PRAGMA journal_mode")).scalar()
+        if str(mode).lower() != "wal":
+            conn.execute(sqlalchemy.text("PRAGMA journal_mode=WAL"))
+
+
+def ensure_store(uri: str | None = None) -> str:
+    """Create the SQLite database and run MLflow's schema migrations once, under an exclusive file lock
+    (safe when several processes start at once). No-op for an MLflow server. Returns the URI."""
+    uri = uri or tracking_uri()
+    with _lock:
+        if uri in _ensured:
+            return uri
+    db = sqlite_path(uri)
+    if db is not None:
+        from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
+
+        (db.parent / ARTIFACTS_DIRNAME).mkdir(parents=True, exist_ok=True)
+        with _file_lock(db.with_name(db.name + ".lock")):
+            # Opening the store creates the tables and runs the migrations if needed, then verifies the
+            # schema version; under the lock no other process is doing the same at this moment.
+            if not (db.exists() and db.stat().st_size > 0):
+                STATS["created_store"] += 1
+            store = retry(SqlAlchemyStore, uri, artifact_root(uri))
+            if os.environ.get("MASK_SQLITE_WAL", "1") not in ("0", "false", "no"):
+                _enable_wal(store.engine)
+            with contextlib.suppress(Exception):
+                store.engine.dispose()
+    with _lock:
+        _ensured.add(uri)
+    return uri
+
+
+def client(uri: str | None = None):
+    """An ``MlflowClient`` for the resolved URI (the store is created first if it is SQLite)."""
+    from mlflow.tracking import MlflowClient
+
+    uri = ensure_store(uri)
+    with _lock:
+        c = _clients.get(uri)
+        if c is None:
+            c = _clients[uri] = MlflowClient(tracking_uri=uri)
+        return c
+
+
+def _c(c):
+    return c if c is not None else client()
+
+
+# ---- experiments and runs ------------------------------------------------------------------------------
+
+
+class TrackingError(RuntimeError):
+    pass
+
+
+def get_or_create_experiment(name: str, c=None) -> str:
+    """The id of experiment ``name``, created (with the artifact location beside the store) if missing.
+    Race-safe: if another process creates it at the same moment, its id is returned."""
+    from mlflow.exceptions import MlflowException
+
+    c = _c(c)
+    uri = c.tracking_uri
+    for _ in range(RETRY_ATTEMPTS):
+        exp = retry(c.get_experiment_by_name, name)
+        if exp is not None:
+            if exp.lifecycle_stage != "active":
+                raise TrackingError(
+                    f"MLflow experiment {name!r} (id {exp.experiment_id}) is deleted; restore it "
+                    f"(`mlflow experiments restore --experiment-id {exp.experiment_id}`) or pick another name"
+                )
+            return exp.experiment_id
+        try:
+            return retry(c.create_experiment, name, artifact_location=artifact_root(uri))
+        except MlflowException:
+            # Most likely created concurrently (unique name): look it up again.
+            time.sleep(random.uniform(0.05, 0.3))
+    exp = retry(c.get_experiment_by_name, name)
+    if exp is None:
+        raise TrackingError(f"could not create MLflow experiment {name!r} on {uri}")
+    return exp.experiment_id
+
+
+def _q(value: str) -> str:
+    return "'" + str(value).replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def search_runs(experiment_ids: str | Iterable[str], filter_string: str = "", c=None, max_results=None):
+    """All active runs matching ``filter_string`` (paged), newest first."""
+    c = _c(c)
+    ids = [experiment_ids] if isinstance(experiment_ids, str) else list(experiment_ids)
+    out, token = [], None
+    while True:
+        page = retry(
+            c.search_runs,
+            ids,
+            filter_string=filter_string,
+            max_results=min(max_results or 1000, 1000),
+            order_by=["attributes.start_time DESC"],
+            page_token=token,
+        )
+        out.extend(page)
+        token = page.token
+        if not token or (max_results and len(out) >= max_results):
+            return out[:max_results] if max_results else out
+
+
+def find_run(experiment_id: str, run_key: str, c=None):
+    """The (newest) active run tagged ``schema.TAG_RUN_KEY == run_key`` in the experiment, or None."""
+    runs = search_runs(experiment_id, f"tags.`{schema.TAG_RUN_KEY}` = {_q(run_key)}", c=c, max_results=1)
+    return runs[0] if runs else None
+
+
+def _str_val(value: Any, limit: int) -> str:
+    s = value if isinstance(value, str) else str(value)
+    return s if len(s) <= limit else s[: limit - len(_TRUNC_MARK)] + _TRUNC_MARK
+
+
+def create_run(experiment_id: str, run_name: str | None = None, tags: Mapping[str, Any] | None = None, c=None) -> str:
+    """Create a run (status RUNNING) and return its id. Tag values are stringified."""
+    c = _c(c)
+    tags = {k: _str_val(v, MAX_TAG_VAL_LENGTH) for k, v in (tags or {}).items()}
+    run = retry(c.create_run, experiment_id, tags=tags, run_name=run_name)
+    return run.info.run_id
+
+
+def _chunks(items: list, n: int):
+    for i in range(0, len(items), n):
+        yield items[i : i + n]
+
+
+def log_params(run_id: str, params: Mapping[str, Any], c=None) -> None:
+    """Log params in batches of at most 100; values are stringified and cut to MLflow's 6000 characters.
+    Re-logging the same values (after a resume) is allowed by MLflow."""
+    from mlflow.entities import Param
+
+    c = _c(c)
+    items = [Param(str(k), _str_val(v, MAX_PARAM_VAL_LENGTH)) for k, v in params.items()]
+    for chunk in _chunks(items, MAX_PARAMS_TAGS_PER_BATCH):
+        retry(c.log_batch, run_id, params=chunk)
+
+
+def set_tags(run_id: str, tags: Mapping[str, Any], c=None) -> None:
+    from mlflow.entities import RunTag
+
+    c = _c(c)
+    items = [RunTag(str(k), _str_val(v, MAX_TAG_VAL_LENGTH)) for k, v in tags.items()]
+    for chunk in _chunks(items, MAX_PARAMS_TAGS_PER_BATCH):
+        retry(c.log_batch, run_id, tags=chunk)
+
+
+def log_metrics(
+    run_id: str, metrics: Mapping[str, float], step: int, timestamp: int | None = None, c=None
+) -> None:
+    """Log several metrics at one step in one transaction (batches of at most 1000)."""
+    from mlflow.entities import Metric
+
+    c = _c(c)
+    ts = int(time.time() * 1000) if timestamp is None else int(timestamp)
+    items = [Metric(str(k), float(v), ts, int(step)) for k, v in metrics.items()]
+    for chunk in _chunks(items, MAX_METRICS_PER_BATCH):
+        retry(c.log_batch, run_id, metrics=chunk)
+
+
+def metric_history(run_id: str, key: str, c=None) -> list:
+    """The full history of one metric (``mlflow.entities.Metric``), sorted by step then timestamp."""
+    hist = retry(_c(c).get_metric_history, run_id, key)
+    return sorted(hist, key=lambda m: (m.step, m.timestamp))
+
+
+def metric_steps(run_id: str, key: str, c=None) -> set[int]:
+    """The steps at which ``key`` has been logged (to make re-logging after a resume idempotent)."""
+    return {int(m.step) for m in metric_history(run_id, key, c=c)}
+
+
+def set_terminated(run_id: str, status: str = "FINISHED", reason: str | None = None, c=None) -> None:
+    """End a run with ``status`` (FINISHED, FAILED, KILLED); a FAILED run gets ``schema.TAG_FAILURE``."""
+    c = _c(c)
+    if status == "FAILED" or reason:
+        set_tags(run_id, {schema.TAG_FAILURE: reason or "unknown failure"}, c=c)
+    retry(c.set_terminated, run_id, status=status)
+
+
+def log_artifact(run_id: str, path: str | os.PathLike, artifact_path: str | None = None, c=None) -> None:
+    retry(_c(c).log_artifact, run_id, str(path), artifact_path)
+
+
+def get_run(run_id: str, c=None):
+    return retry(_c(c).get_run, run_id)
+
+
+def finite(value: float) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
+
+
+# ---- the UI ---------------------------------------------------------------------------------------------
+
+
+def ui_command(host: str = "127.0.0.1", port: int = 5000, uri: str | None = None) -> list[str]:
+    uri = uri or tracking_uri()
+    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
+    root = artifact_root(uri)
+    if root and not is_remote(uri):
+        cmd += ["--default-artifact-root", root]
+    return cmd
+
+
+def ui(host: str = "127.0.0.1", port: int = 5000) -> int:
+    """Start ``mlflow ui`` over the project's store, bound to ``host`` (loopback by default), print the URL
+    and wait until it is stopped (Ctrl-C). Returns its exit code."""
+    uri = tracking_uri()
+    if is_remote(uri):
+        print(f"MLFLOW_TRACKING_URI points at a server already: open {uri}")
+        return 0
+    ensure_store(uri)
+    cmd = ui_command(host, port, uri)
+    print(f"MLflow UI over {uri}\n  open http://{host}:{port}  (Ctrl-C to stop)", flush=True)
+    proc = subprocess.Popen(cmd)
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        proc.terminate()
+        try:
+            return proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            return proc.wait()

@@ -1,0 +1,157 @@
+"""mask.tracking: store resolution, race-safe store/experiment creation, concurrent logging on SQLite."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from mask import schema, tracking
+
+N_PROCS = 8
+N_STEPS = 300  # log_metrics calls per process (2 metrics each)
+N_PARAMS = 150  # > 100: exercises the log_batch chunking
+
+
+@pytest.fixture()
+def home(tmp_path, monkeypatch):
+    monkeypatch.setenv("MASK_HOME", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.delenv("MASK_ARTIFACT_ROOT", raising=False)
+    return tmp_path
+
+
+def test_resolution(home, monkeypatch):
+    assert tracking.project_home() == home.resolve()
+    assert tracking.runs_dir() == home.resolve() / "runs"
+    uri = tracking.tracking_uri()
+    assert uri == f"sqlite:///{home.resolve()}/runs/mlflow.db"
+    assert tracking.sqlite_path(uri) == home.resolve() / "runs" / "mlflow.db"
+    assert tracking.artifact_root(uri) == (home.resolve() / "runs" / "artifacts").as_uri()
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5999")
+    assert tracking.tracking_uri() == "http://127.0.0.1:5999"
+    assert tracking.artifact_root() is None
+    tracking.ensure_store()  # no-op for a server: nothing is contacted
+    assert os.environ["MLFLOW_DISABLE_TELEMETRY"] == "true"
+
+
+def test_run_lifecycle(home):
+    c = tracking.client()
+    assert not (home / "mlruns").exists()
+    exp = tracking.get_or_create_experiment("life")
+    assert tracking.get_or_create_experiment("life") == exp
+    assert c.get_experiment(exp).artifact_location.startswith((home.resolve() / "runs" / "artifacts").as_uri())
+    assert tracking.find_run(exp, "k1") is None
+    rid = tracking.create_run(exp, "r", {schema.TAG_RUN_KEY: "k1", schema.TAG_SEED: 3})
+    tracking.log_params(rid, {"long": "x" * 7000, **{f"p{i}": i for i in range(120)}})
+    tracking.log_params(rid, {"p1": 1})  # re-logging the same value (a resume) is fine
+    tracking.log_metrics(rid, {"a": 1.0, "b": float("nan")}, step=10)
+    tracking.log_metrics(rid, {"a": 2.0}, step=20)
+    assert tracking.metric_steps(rid, "a") == {10, 20}
+    cfg = home / "cfg.json"
+    cfg.write_text("{}")
+    tracking.log_artifact(rid, cfg, "config")
+    tracking.set_terminated(rid, "FAILED", "loss is NaN at t_env=20")
+    run = tracking.find_run(exp, "k1")
+    assert run.info.run_id == rid and run.info.status == "FAILED"
+    assert run.data.tags[schema.TAG_FAILURE] == "loss is NaN at t_env=20"
+    assert run.data.tags[schema.TAG_SEED] == "3"
+    assert len(run.data.params["long"]) == tracking.MAX_PARAM_VAL_LENGTH
+    assert [a.path for a in c.list_artifacts(rid, "config")] == ["config/cfg.json"]
+    # newest of two runs with the same key
+    time.sleep(0.01)
+    rid2 = tracking.create_run(exp, "r", {schema.TAG_RUN_KEY: "k1"})
+    assert tracking.find_run(exp, "k1").info.run_id == rid2
+
+
+def test_retry_transient_only():
+    import sqlalchemy.exc
+    from mlflow.exceptions import MlflowException
+
+    calls = []
+
+    def flaky():
+        calls.append(1)
+        if len(calls) < 3:
+            raise MlflowException(
+                sqlalchemy.exc.OperationalError("INSERT", {}, Exception("database is locked")),
+                error_code="TEMPORARILY_UNAVAILABLE",
+            )
+        return "ok"
+
+    before = tracking.STATS["retries"]
+    assert tracking.retry(flaky) == "ok" and len(calls) == 3
+    assert tracking.STATS["retries"] - before == 2
+
+    def bad():
+        calls.append(1)
+        raise MlflowException("no such run", error_code="RESOURCE_DOES_NOT_EXIST")
+
+    calls.clear()
+    with pytest.raises(MlflowException):
+        tracking.retry(bad)
+    assert len(calls) == 1  # not transient: no retry
+
+
+WORKER = textwrap.dedent(
+    """
+    import json, sys, time
+    start_at, idx = float(sys.argv[1]), int(sys.argv[2])
+    from mask import schema, tracking
+    while time.time() < start_at:
+        time.sleep(0.002)
+    t0 = time.time()
+    exp = tracking.get_or_create_experiment("concurrent")   # creates the store too (fresh, racing)
+    rid = tracking.create_run(exp, f"w{idx}", {schema.TAG_RUN_KEY: f"key{idx}"})
+    tracking.log_params(rid, {f"p{i}": i for i in range(%(N_PARAMS)d)})
+    for s in range(%(N_STEPS)d):
+        tracking.log_metrics(rid, {"m/a": s * 1.0, "m/b": idx + s}, step=s)
+    tracking.set_terminated(rid, "FINISHED")
+    print(json.dumps({"run_id": rid, "exp": exp, "s": time.time() - t0, **tracking.STATS}))
+    """
+    % {"N_PARAMS": N_PARAMS, "N_STEPS": N_STEPS}
+)
+
+
+def test_concurrent_logging_fresh_store(home):
+    """Eight processes start at the same moment on a store that does not exist yet, each creates/gets the
+    experiment, creates a run and logs N_STEPS x 2 metrics: nothing fails and nothing is lost; exactly
+    one process created the schema (the file lock)."""
+    db = home / "runs" / "mlflow.db"
+    assert not db.exists()
+    env = {**os.environ, "MASK_HOME": str(home), "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    # Python + MLflow imports take a few seconds on 2 shared cores: start everybody at the same instant.
+    start_at = time.time() + 12.0
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", WORKER, str(start_at), str(i)],
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        for i in range(N_PROCS)
+    ]
+    outs = []
+    for p in procs:
+        out, err = p.communicate(timeout=240)
+        assert p.returncode == 0, err[-3000:]
+        outs.append(json.loads(out.strip().splitlines()[-1]))
+    assert time.time() >= start_at
+    assert sum(o["created_store"] for o in outs) == 1, outs
+    assert len({o["exp"] for o in outs}) == 1
+    print("per-process seconds:", [round(o["s"], 1) for o in outs], "retries:", [o["retries"] for o in outs])
+
+    c = tracking.client()
+    runs = tracking.search_runs(outs[0]["exp"])
+    assert len(runs) == N_PROCS
+    for o in outs:
+        run = c.get_run(o["run_id"])
+        assert run.info.status == "FINISHED"
+        assert len(run.data.params) == N_PARAMS
+        for key in ("m/a", "m/b"):
+            hist = tracking.metric_history(o["run_id"], key)
+            assert [m.step for m in hist] == list(range(N_STEPS)), key
