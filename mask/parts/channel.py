@@ -1,0 +1,191 @@
+"""The communication channel: who transmits its observation this step, the erasure model and the accounting.
+
+Spec: /work/shared/specs/algorithms.md §5 (straight-through estimators) and §6 (A-SIG: scorer, central arbiter,
+top-K); paper §"Arbiter-Assisted Semantic Information Gating". New code: no public repository implements A-SIG.
+
+Kinds: "none" (nobody transmits; QMIX, RiskQ), "all" (everybody; MASIA), "asig" (learned scores, central top-K
+arbiter, straight-through gradient; MASK), "random" (K agents drawn uniformly each step; Random-K baseline).
+
+Erasure: each agent's control signal reaches the arbiter with probability ``erasure_p``; an erased score arrives
+as 0 and is ranked as 0 (so it can outrank a negative score), and an erased agent cannot transmit even if it is
+selected. "all" and "random" apply the same rule to their (score-less) control signal.
+
+All channel randomness comes in as ``noise`` [..., N, 2] of U(0, 1): column 0 is the erasure draw (delivered =
+u < p), column 1 the random-K keys ("random") or the Gumbel uniforms ("asig" with ste="gumbel", training mode
+only). The trainer stores the noise in replay, so masks are recomputed exactly from replayed sequences.
+Decision: the Gumbel perturbation is taken from column 1 rather than from a separate generator, so that the
+subset explored while acting is the one the learner recomputes. ``noise`` may be None when nothing random is
+used (p = 1 and no random keys / Gumbel noise needed).
+
+Ties are broken deterministically in favour of the lower agent index (stable descending sort, not torch.topk).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+KINDS = ("none", "all", "asig", "random")
+STE_KINDS = ("identity", "sigmoid", "gumbel")
+_EPS = 1e-6
+
+
+@dataclass
+class ChannelOut:
+    """gate [..., N] float: forward value exactly ``transmit`` (0/1), backward the STE gradient (asig only);
+    transmit = scheduled & delivered; scheduled: granted by the arbiter; scores [..., N] as produced by the
+    scorer (asig) else None; delivered: the control signal survived erasure."""
+
+    gate: torch.Tensor
+    transmit: torch.Tensor
+    scheduled: torch.Tensor
+    scores: torch.Tensor | None
+    delivered: torch.Tensor
+
+
+def top_k_mask(values: torch.Tensor, k: int) -> torch.Tensor:
+    """Bool mask [..., N] of the k largest values along the last axis; ties go to the lower index."""
+    order = torch.sort(values, dim=-1, descending=True, stable=True).indices
+    mask = torch.zeros(values.shape, dtype=torch.bool, device=values.device)
+    return mask.scatter(-1, order[..., :k], True)
+
+
+class Channel(nn.Module):
+    """Base: erasure draw and validation; subclasses decide ``scheduled`` (and asig the gate's gradient)."""
+
+    def __init__(self, n_agents: int, k: int, erasure_p: float = 1.0) -> None:
+        super().__init__()
+        if not 0 <= k <= n_agents:
+            raise ValueError(f"channel access K must be in 0..{n_agents} (n_agents), got {k}")
+        if not 0.0 <= erasure_p <= 1.0:
+            raise ValueError(f"erasure_p is a delivery probability in [0, 1], got {erasure_p}")
+        self.n_agents, self.k, self.erasure_p = n_agents, k, erasure_p
+
+    def delivered(self, obs: torch.Tensor, noise: torch.Tensor | None) -> torch.Tensor:
+        if noise is None:
+            if self.erasure_p < 1.0:
+                raise ValueError("erasure_p < 1 needs the channel noise tensor [..., N, 2]")
+            return torch.ones(obs.shape[:-1], dtype=torch.bool, device=obs.device)
+        if noise.shape != obs.shape[:-1] + (2,):
+            raise ValueError(f"noise must have shape {tuple(obs.shape[:-1]) + (2,)}, got {tuple(noise.shape)}")
+        return noise[..., 0] < self.erasure_p
+
+    def _out(self, scheduled: torch.Tensor, delivered: torch.Tensor) -> ChannelOut:
+        transmit = scheduled & delivered
+        return ChannelOut(transmit.float(), transmit, scheduled, None, delivered)
+
+
+class SilentChannel(Channel):
+    """"none": nobody transmits (QMIX, RiskQ)."""
+
+    def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> ChannelOut:
+        delivered = self.delivered(obs, noise)
+        return self._out(torch.zeros_like(delivered), delivered)
+
+
+class BroadcastChannel(Channel):
+    """"all": every agent is scheduled; an erased agent's control signal is lost and it does not transmit."""
+
+    def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> ChannelOut:
+        delivered = self.delivered(obs, noise)
+        return self._out(torch.ones_like(delivered), delivered)
+
+
+class RandomKChannel(Channel):
+    """"random": the K agents with the largest keys noise[..., 1] are scheduled (a uniform K-subset)."""
+
+    def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> ChannelOut:
+        if noise is None:
+            raise ValueError("the random-K channel needs the noise tensor [..., N, 2] (column 1: keys)")
+        delivered = self.delivered(obs, noise)
+        return self._out(top_k_mask(noise[..., 1], self.k), delivered)
+
+
+class ASIGChannel(Channel):
+    """A-SIG: scorer c_i = MLP(o_i) (Linear(d_o, hidden)-ReLU-Linear(hidden, 1)), central top-K arbiter over the
+    received scores, hard 0/1 gate in the forward pass, straight-through gradient gate = hard + (s - sg(s)):
+
+    * "identity" (Bengio et al. 2013): s = c.
+    * "sigmoid" (default): s = sigmoid((c - t) / T), t = sg(midpoint of the K-th and (K+1)-th largest received
+      scores). Bounded and centred on the decision boundary: agents near the cut get the largest gradient, and
+      the gradient does not grow with the raw score scale (unlike identity), so it is the default.
+    * "gumbel" (ST Gumbel top-K): in training mode c + Gumbel noise (from noise[..., 1]) is ranked and
+      s = sum of K successive softmaxes; in eval mode no noise.
+
+    For K = 0 and K = N the arbiter's decision does not depend on the scores at all, so every variant passes
+    no gradient (s = 0) rather than an arbitrary surrogate. Erased agents' received score is the constant 0.
+    """
+
+    def __init__(self, n_agents: int, obs_dim: int, k: int, erasure_p: float = 1.0, ste: str = "sigmoid",
+                 temperature: float = 1.0, scorer_hidden: int = 64) -> None:
+        super().__init__(n_agents, k, erasure_p)
+        if ste not in STE_KINDS:
+            raise ValueError(f"unknown straight-through estimator {ste!r}; expected one of {STE_KINDS}")
+        if temperature <= 0:
+            raise ValueError(f"STE temperature must be > 0, got {temperature}")
+        self.ste, self.temperature = ste, temperature
+        self.scorer = nn.Sequential(nn.Linear(obs_dim, scorer_hidden), nn.ReLU(), nn.Linear(scorer_hidden, 1))
+
+    def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> ChannelOut:
+        delivered = self.delivered(obs, noise)
+        scores = self.scorer(obs).squeeze(-1)
+        received = torch.where(delivered, scores, torch.zeros_like(scores))
+        ranked = received
+        if self.ste == "gumbel" and self.training:
+            if noise is None:
+                raise ValueError("the Gumbel STE in training mode needs the noise tensor (column 1)")
+            ranked = received - torch.log(-torch.log(noise[..., 1].clamp(_EPS, 1 - _EPS)))
+        scheduled = top_k_mask(ranked.detach(), self.k)
+        transmit = scheduled & delivered
+        hard = transmit.float()
+        if self.k in (0, self.n_agents):
+            gate = hard
+        else:
+            soft = self._surrogate(ranked)
+            gate = hard + (soft - soft.detach())
+        return ChannelOut(gate, transmit, scheduled, scores, delivered)
+
+    def _surrogate(self, c: torch.Tensor) -> torch.Tensor:
+        if self.ste == "identity":
+            return c
+        if self.ste == "sigmoid":
+            top = torch.sort(c.detach(), dim=-1, descending=True).values
+            threshold = 0.5 * (top[..., self.k - 1] + top[..., self.k])
+            return torch.sigmoid((c - threshold.unsqueeze(-1)) / self.temperature)
+        alpha, soft = c, torch.zeros_like(c)
+        for _ in range(self.k):
+            p = torch.softmax(alpha / self.temperature, dim=-1)
+            soft = soft + p
+            alpha = alpha + torch.log((1 - p).clamp_min(_EPS))
+        return soft
+
+
+def make_channel(kind: str, n_agents: int, obs_dim: int, k: int, erasure_p: float = 1.0, ste: str = "sigmoid",
+                 temperature: float = 1.0, scorer_hidden: int = 64) -> Channel:
+    """Build a channel; ``ste``, ``temperature`` and ``scorer_hidden`` only apply to "asig"."""
+    if kind == "asig":
+        return ASIGChannel(n_agents, obs_dim, k, erasure_p, ste, temperature, scorer_hidden)
+    classes = {"none": SilentChannel, "all": BroadcastChannel, "random": RandomKChannel}
+    if kind not in classes:
+        raise ValueError(f"unknown channel kind {kind!r}; expected one of {KINDS}")
+    return classes[kind](n_agents, k, erasure_p)
+
+
+def scheduled_rate(out: ChannelOut, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Fraction of (valid step, agent) pairs granted access by the arbiter; ``valid`` [...] masks steps."""
+    return _rate(out.scheduled, valid)
+
+
+def communication_rate(out: ChannelOut, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Post-erasure communication rate: fraction of (valid step, agent) pairs that actually transmitted."""
+    return _rate(out.transmit, valid)
+
+
+def _rate(flags: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+    f = flags.float()
+    if valid is None:
+        return f.mean()
+    v = valid.float().unsqueeze(-1).expand_as(f)
+    return (f * v).sum() / v.sum().clamp_min(1.0)

@@ -1,0 +1,73 @@
+"""Targets and losses: one-step and TD(lambda) targets, the quantile Huber loss, masked MSE.
+
+Spec: /work/shared/specs/algorithms.md §1.3-1.4 (pymarl ``q_learner.py``, hijkzzz/pymarl2
+``utils/rl_utils.py`` ``build_td_lambda_targets``), §2.5 (RiskQ ``riskq_learner.py``) and §4 (IQN quantile Huber
+loss, google/dopamine). All targets broadcast over an optional trailing quantile axis.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def _trail(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """Append singleton axes to x [B, T] so it broadcasts against like [B, T, ...]."""
+    return x.reshape(x.shape + (1,) * (like.dim() - x.dim()))
+
+
+def one_step_targets(rewards: torch.Tensor, terminated: torch.Tensor, target: torch.Tensor,
+                     gamma: float) -> torch.Tensor:
+    """y_t = r_t + gamma (1 - term_t) target_{t+1}: rewards, terminated [B, T], target [B, T+1, (Nq')]."""
+    nxt = target[:, 1:]
+    return _trail(rewards, nxt) + gamma * (1 - _trail(terminated.float(), nxt)) * nxt
+
+
+def td_lambda_targets(rewards: torch.Tensor, terminated: torch.Tensor, mask: torch.Tensor, target: torch.Tensor,
+                      gamma: float, lam: float) -> torch.Tensor:
+    """pymarl2 ``build_td_lambda_targets``: G_T = target_T (1 - sum_t term_t); for t = T-1..0:
+    G_t = lam gamma G_{t+1} + mask_t [r_t + (1 - lam) gamma (1 - term_t) target_{t+1}]. Returns G_{0..T-1}.
+
+    rewards, terminated, mask [B, T]; target [B, T+1, (Nq')] -> [B, T, (Nq')].
+    """
+    steps = rewards.shape[1]
+    r, term, m = (_trail(x.float(), target) for x in (rewards, terminated, mask))
+    g = target[:, steps] * (1 - term.sum(1))
+    out = []
+    for t in range(steps - 1, -1, -1):
+        g = lam * gamma * g + m[:, t] * (r[:, t] + (1 - lam) * gamma * (1 - term[:, t]) * target[:, t + 1])
+        out.append(g)
+    return torch.stack(out[::-1], dim=1)
+
+
+def quantile_huber_loss(pred: torch.Tensor, pred_taus: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+                        kappa: float = 1.0, weight_on: str = "pred") -> torch.Tensor:
+    """Quantile Huber loss: delta_kj = sg(y_j) - theta_k, rho = |tau - 1[delta < 0]| * L_kappa(delta) / kappa,
+    summed over predicted k, averaged over target j, masked mean over (B, T).
+
+    pred, pred_taus [B, T, N]; target [B, T, N']; mask [B, T]. ``weight_on="pred"`` is the standard (IQN/QR-DQN)
+    weighting by the predicted quantile's fraction tau_k; ``"target"`` reproduces RiskQ-as-released, where the
+    fractions broadcast over the target axis (tau_j; needs N = N'), spec §2.5.6.
+    """
+    delta = target.detach().unsqueeze(-2) - pred.unsqueeze(-1)  # [B, T, N, N']
+    if weight_on == "pred":
+        tau = pred_taus.unsqueeze(-1)
+    elif weight_on == "target":
+        if pred.shape[-1] != target.shape[-1]:
+            raise ValueError("weight_on='target' (RiskQ as released) needs as many target as predicted quantiles")
+        tau = pred_taus.unsqueeze(-2)
+    else:
+        raise ValueError(f"weight_on must be 'pred' or 'target', got {weight_on!r}")
+    huber = F.huber_loss(delta, torch.zeros_like(delta), reduction="none", delta=kappa) / kappa
+    per_step = ((tau - (delta < 0).float()).abs() * huber).mean(-1).sum(-1)  # [B, T]
+    mask = mask.float()
+    return (per_step * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """sum mask * mean_trailing (pred - sg(target))^2 / sum mask; pred, target [B, T, ...], mask [B, T].
+    (pymarl / EPyMARL form; pymarl2's extra factor 0.5 is left to the caller.)"""
+    err = (pred - target.detach()).pow(2)
+    err = err.reshape(*err.shape[:2], -1).mean(-1)
+    mask = mask.float()
+    return (err * mask).sum() / mask.sum().clamp_min(1.0)
