@@ -47,7 +47,7 @@ DEFAULT_TEST_EPISODES = {"hallway_group": 100, "hallway": 100, "macf": 10}
 QUICK_T_MAX = {"hallway_group": 60_000, "hallway": 30_000, "macf": 60_000}
 
 # Keys that do not change a run's numbers: excluded from the run key so that they can be changed on resume.
-NON_RESULT_KEYS = frozenset({"log_interval", "checkpoint_interval", "experiment_tag"})
+NON_RESULT_KEYS = frozenset({"log_interval", "checkpoint_interval"})
 
 
 @dataclass
@@ -60,7 +60,6 @@ class RunConfig:
     env_params: dict = field(default_factory=dict)  # environment parameters (set with env.<name>=value)
     seed: int = 1  # seeds the environment, the networks, exploration and the channel noise
     budget: str = "custom"  # custom | quick | paper (paper = the spec's full t_max)
-    experiment_tag: str = ""  # declared experiment this run belongs to (informational)
     # -- budget and protocol -------------------------------------------------------------------------
     t_max: int = 2_050_000  # environment steps of training
     test_interval: int = 10_000  # environment steps between greedy evaluations
@@ -115,6 +114,7 @@ class RunConfig:
     n_target_quantiles: int = 32
     n_approx_quantiles: int = 32  # quadrature points of the risk value (action selection)
     quantile_weight: str = "pred"  # pred (standard QR/IQN) | target (RiskQ as released)
+    tau_sample: str = "episode"  # IQN fractions drawn per replayed episode (shared over its steps) | step
     sort_quantiles: bool = True  # QR head: sort the quantile outputs (RiskQ)
     # -- mixer ---------------------------------------------------------------------------------------
     mixer: str = "mask"  # qmix | riskq | mask
@@ -309,7 +309,7 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"bad environment parameters for '{cfg.env}': {exc}") from None
     for key, options in (("channel", CHANNELS), ("head", HEADS), ("mixer", MIXERS), ("risk", RISKS),
                          ("ste", STE_VARIANTS), ("budget", BUDGETS), ("optimizer", OPTIMIZERS),
-                         ("quantile_weight", ("pred", "target")),
+                         ("quantile_weight", ("pred", "target")), ("tau_sample", ("episode", "step")),
                          ("target_update_unit", ("updates", "episodes"))):
         _choice(cfg, key, options)
     n = spec.n_agents

@@ -1,0 +1,169 @@
+"""The `mask` command: train one run, reproduce the paper, run a study, build figures, browse runs.
+
+Every subcommand validates its input before anything runs: a bad key, value, algorithm or file is an error
+that names the problem and exits non-zero, and never touches what is already recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+EXIT_BAD_INPUT = 2
+EXIT_FAILED = 1
+
+
+def _train_help() -> str:
+    from mask import registry
+    from mask.config import RunConfig, field_docs
+
+    docs, defaults = field_docs(), RunConfig()
+    lines = ["every config key (set with --set key=value; env parameters with --set env.<name>=value):", ""]
+    for name, doc in docs.items():
+        lines.append(f"  {name:<24} default {getattr(defaults, name)!r:<14} {doc}")
+    lines += ["", "algorithms (their declarations override the defaults above):"]
+    for name in registry.names():
+        spec = registry.get(name)
+        lines.append(f"  {name:<10} channel={spec.channel} encoder={spec.encoder} head={spec.head} "
+                     f"mixer={spec.mixer} risk={spec.risk}({spec.risk_param:g})")
+    return "\n".join(lines)
+
+
+def _progress_printer(prefix: str = ""):
+    state = {"last": 0.0}
+
+    def show(p) -> None:
+        now = time.monotonic()
+        if now - state["last"] < 5.0:
+            return
+        state["last"] = now
+        eta = (p.t_max - p.t_env) / p.steps_per_s if p.steps_per_s > 0 else float("inf")
+        test = " ".join(f"{k.split('/')[-1]}={v:.3g}" for k, v in p.last_test.items()
+                        if k.endswith(("win_group_mean", "return_mean", "crashes_mean", "comm_rate")))
+        print(f"{prefix}t_env {p.t_env}/{p.t_max} ({100 * p.t_env / p.t_max:.0f}%)  {p.steps_per_s:.0f} steps/s  "
+              f"ETA {eta:.0f}s  episodes {p.episodes}  updates {p.updates}  {test}", flush=True)
+    return show
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from mask import config, schema
+    from mask.train import CheckpointError, train
+
+    overrides = config.parse_set(args.set or [])
+    for key, value in (("algo", args.algo), ("env", args.env), ("k", args.k), ("seed", args.seed),
+                       ("erasure_p", args.erasure), ("t_max", args.t_max), ("torch_threads", args.threads)):
+        if value is not None:
+            overrides[key] = value
+    if args.budget:
+        overrides["budget"] = args.budget
+    cfg = config.resolve(overrides)
+    key = config.run_key(cfg)
+    experiment = args.experiment or schema.DEFAULT_EXPERIMENT
+    print(f"run {key}: {cfg.algo} on {cfg.env} (K={cfg.k_effective}, seed {cfg.seed}, t_max {cfg.t_max}, "
+          f"budget {cfg.budget}) -> MLflow experiment '{experiment}'", flush=True)
+    try:
+        result = train(cfg, experiment=experiment, progress=_progress_printer())
+    except CheckpointError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    summary = " ".join(f"{k}={v:.4g}" for k, v in sorted(result.metrics.items()) if k.endswith("_mean"))
+    print(f"{result.status}: run {result.run_id} ({result.reason or 'ok'}) {summary}")
+    return 0 if result.status in ("FINISHED", "SKIPPED") else EXIT_FAILED
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from mask import sweep
+
+    return sweep.reproduce(args.profile, address=args.address, max_retries=args.max_retries, files=args.files or None)
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from mask import study
+
+    return study.run_study(args.file, address=args.address)
+
+
+def cmd_figures(args: argparse.Namespace) -> int:
+    from mask import reports
+
+    return reports.build_all(out_dir=args.out, profile=args.profile)
+
+
+def cmd_ui(args: argparse.Namespace) -> int:
+    from mask import tracking
+
+    return tracking.ui(host=args.host, port=args.port)
+
+
+def cmd_algorithms(args: argparse.Namespace) -> int:
+    from mask import registry
+
+    for name in registry.names():
+        spec = registry.get(name)
+        print(f"{name}: {spec.source}")
+        for d in spec.deviations:
+            print(f"    deviation: {d}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mask", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="train one run", epilog=_train_help(),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--algo", help="registered algorithm (mask, qmix, riskq, masia, random_k)")
+    p.add_argument("--env", help="environment (hallway_group, hallway, macf)")
+    p.add_argument("--k", type=int, help="channel access constraint K (0..N)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--erasure", type=float, help="probability that a score reaches the arbiter (default 1)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--budget", choices=("quick", "paper"), help="quick = a short run, paper = the full t_max")
+    g.add_argument("--t-max", type=int, dest="t_max", help="environment steps of training")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config key (repeatable)")
+    p.add_argument("--experiment", help="MLflow experiment name (default 'adhoc')")
+    p.add_argument("--threads", type=int, help="torch threads (default 1)")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("reproduce", help="run every declared paper experiment through Ray")
+    p.add_argument("--profile", default="paper", choices=("quick", "paper"))
+    p.add_argument("--address", help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
+    p.add_argument("--max-retries", type=int, default=3, dest="max_retries",
+                   help="retries of a run whose worker died (default 3)")
+    p.add_argument("files", nargs="*", help="experiment files (default: studies/fig*.toml)")
+    p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("study", help="an Optuna study declared in a TOML file")
+    p.add_argument("file")
+    p.add_argument("--address", help="Ray cluster address")
+    p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("figures", help="rebuild the paper's figures, tables and claims check from MLflow")
+    p.add_argument("--out", default="reports")
+    p.add_argument("--profile", choices=("quick", "paper"), help="default: every profile that has runs")
+    p.set_defaults(func=cmd_figures)
+
+    p = sub.add_parser("ui", help="the MLflow UI over the project's store, on 127.0.0.1")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=5000)
+    p.set_defaults(func=cmd_ui)
+
+    p = sub.add_parser("algorithms", help="list registered algorithms with their sources and deviations")
+    p.set_defaults(func=cmd_algorithms)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from mask.config import ConfigError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

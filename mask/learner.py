@@ -1,0 +1,202 @@
+"""One gradient step for every algorithm: (distributional) TD loss through the mixer + lambda_repr * L_repr.
+
+The steps (spec algorithms.md 1.3, 2.5, 3.4-3.5; paper Algorithm 1):
+1. online controller over the replayed sequences [B, T+1] -> per-agent quantiles of the taken actions;
+2. target controller over the same sequences; risk-sensitive double-Q: a*_i = argmax_a rho(Z_i^online(a))
+   over the available actions (the online network, detached), target quantiles gathered at a*;
+3. mixers: theta_tot = Mixer(theta, s_t), target theta_tot = TargetMixer(Z_target(a*), s_{t+1});
+4. targets: lambda-returns (lambda = 0 gives one-step targets), element-wise per target quantile;
+5. loss: masked MSE for the scalar head, quantile Huber (weighting by the predicted fraction) otherwise;
+6. L_repr (encoder algorithms): L_AE + lambda_pred L_pred + lambda_rew L_rew against the target encoder;
+7. L_total = L_RL + lambda_repr L_repr; clip the global gradient norm; one optimiser step.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mask.buffer import Batch
+from mask.config import RunConfig
+from mask.mac import Controller, masked_argmax
+from mask.parts.encoder import ReprModel
+from mask.parts.losses import masked_mse, quantile_huber_loss
+from mask.parts.mixers import MaskMixer, QMixer, RiskQMixer
+from mask.parts.risk import make_risk
+
+
+class DivergenceError(RuntimeError):
+    """The loss became NaN or infinite."""
+
+
+def lambda_returns(rewards: torch.Tensor, terminated: torch.Tensor, filled: torch.Tensor, target: torch.Tensor,
+                   gamma: float, lam: float) -> torch.Tensor:
+    """TD(lambda) targets over padded episodes, bootstrapping correctly at each episode's own last step.
+
+    G_t = m_t [r_t + gamma (1 - term_t) ((1 - lam m_{t+1}) Q_{t+1} + lam m_{t+1} G_{t+1})], with m the filled
+    mask (m_{T} = 0). Where an episode ends in a true terminal this is exactly pymarl2's
+    ``build_td_lambda_targets`` on the filled steps (tested); where it ends in a time-out that is bootstrapped
+    (``bootstrap_on_truncation``) the last step bootstraps from Q at its own final observation, which pymarl2's
+    recursion (built for time-outs treated as terminal) does not. lam = 0 gives one-step targets.
+
+    rewards, terminated, filled [B, T]; target [B, T+1, Nq'] -> [B, T, Nq'].
+    """
+    steps = rewards.shape[1]
+    r, term, m = (x.float().unsqueeze(-1) for x in (rewards, terminated, filled))
+    m_next = torch.cat([m[:, 1:], torch.zeros_like(m[:, :1])], dim=1)
+    g = torch.zeros_like(target[:, 0])
+    out = []
+    for t in range(steps - 1, -1, -1):
+        nxt = (1 - lam * m_next[:, t]) * target[:, t + 1] + lam * m_next[:, t] * g
+        g = m[:, t] * (r[:, t] + gamma * (1 - term[:, t]) * nxt)
+        out.append(g)
+    return torch.stack(out[::-1], dim=1)
+
+
+class RunningMeanStd(nn.Module):
+    """EPyMARL's running reward statistics (Chan et al. parallel update), for ``standardise_rewards``."""
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("var", torch.ones((), dtype=torch.float64))
+        self.register_buffer("count", torch.full((), 1e-4, dtype=torch.float64))
+
+    def update(self, x: torch.Tensor) -> None:
+        x = x.double()
+        b_mean, b_var, b_count = x.mean(), x.var(unbiased=False), x.numel()
+        delta, total = b_mean - self.mean, self.count + b_count
+        m2 = self.var * self.count + b_var * b_count + delta.pow(2) * self.count * b_count / total
+        self.mean += delta * b_count / total
+        self.var.copy_(m2 / total)
+        self.count.fill_(total)
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x - self.mean) / self.var.clamp_min(1e-8).sqrt()).to(x.dtype)
+
+
+def make_mixer(cfg: RunConfig, n_agents: int, state_dim: int) -> nn.Module:
+    if cfg.mixer == "qmix":
+        return QMixer(n_agents, state_dim, cfg.mixing_embed_dim, cfg.hypernet_embed)
+    if cfg.mixer == "riskq":
+        return RiskQMixer(n_agents, state_dim)
+    return MaskMixer(n_agents, state_dim, cfg.hypernet_embed, tau_conditioned=cfg.mixer_tau_conditioned)
+
+
+class Learner(nn.Module):
+    """Online and target networks, the optimiser and the update rule of one run."""
+
+    def __init__(self, cfg: RunConfig, n_agents: int, obs_dim: int, state_dim: int, n_actions: int,
+                 generator: torch.Generator):
+        super().__init__()
+        self.cfg, self.n_agents, self.n_actions = cfg, n_agents, n_actions
+        self.generator = generator  # quantile fractions of the updates (the training stream)
+        self.mac = Controller(cfg, n_agents, obs_dim, n_actions)
+        self.mixer = make_mixer(cfg, n_agents, state_dim)
+        self.repr = (ReprModel(n_agents, n_actions, state_dim, cfg.state_repre_dim, lambda_pred=cfg.lambda_pred,
+                               lambda_rew=cfg.lambda_rew) if cfg.encoder else None)
+        self.target_mac = copy.deepcopy(self.mac).requires_grad_(False)
+        self.target_mixer = copy.deepcopy(self.mixer).requires_grad_(False)
+        self.target_repr = copy.deepcopy(self.repr).requires_grad_(False) if self.repr else None
+        self.reward_stats = RunningMeanStd()
+        self.risk = make_risk(cfg.risk, cfg.risk_param)
+        self.params = [p for m in (self.mac, self.mixer, self.repr) if m is not None for p in m.parameters()]
+        if cfg.optimizer == "adam":
+            self.optimiser = torch.optim.Adam(self.params, lr=cfg.lr)
+        else:
+            self.optimiser = torch.optim.RMSprop(self.params, lr=cfg.lr, alpha=cfg.rmsprop_alpha, eps=cfg.optim_eps)
+        self.timings = {"forward": 0.0, "backward": 0.0, "total": 0.0}
+
+    def update_targets(self) -> None:
+        """Hard copy of controller and mixer (and MASIA's momentum encoder/projection, momentum_tau = 1)."""
+        self.target_mac.load_state_dict(self.mac.state_dict())
+        self.target_mixer.load_state_dict(self.mixer.state_dict())
+        if self.repr is not None:
+            self.target_repr.load_state_dict(self.repr.state_dict())
+
+    def _last_actions(self, actions: torch.Tensor) -> torch.Tensor | None:
+        """One-hot of the previous action at each step ([B, T+1, N, A]; zeros at t = 0)."""
+        if not self.mac.uses_last_action:
+            return None
+        onehot = F.one_hot(actions, self.n_actions).float()
+        return torch.cat([torch.zeros_like(onehot[:, :1]), onehot[:, :-1]], dim=1)
+
+    def update(self, batch: Batch, inject_nan: bool = False) -> dict[str, float]:
+        cfg, t0 = self.cfg, time.perf_counter()
+        b, t = batch.reward.shape
+        obs, state, avail, noise = batch.obs, batch.state, batch.avail, batch.noise
+        actions, filled = batch.actions, batch.filled.float()
+        last_actions = self._last_actions(actions)
+        rewards = batch.reward
+        if cfg.standardise_rewards:
+            self.reward_stats.update(rewards[batch.filled])
+            rewards = self.reward_stats.normalise(rewards)
+
+        online = self.mac(obs, noise, last_actions)
+        head = self.mac.head
+        # Quantile fractions shared by all agents (so that they can be mixed); drawn once per replayed episode
+        # (tau_sample="episode": [B, 1, Nq], broadcast over time, T times cheaper) or per step ("step").
+        tau_t = 1 if cfg.tau_sample == "episode" else t
+        pred_taus = head.train_taus((b, tau_t), cfg.n_quantiles, self.generator)  # None for the scalar head
+        theta = head.forward_actions(online.h[:, :-1], pred_taus, actions[:, :-1])  # [B, T, N, Nq]
+        if pred_taus is not None:
+            pred_taus = pred_taus.expand(b, t, -1)
+        theta_tot = self.mixer(theta, state[:, :-1], pred_taus)  # [B, T, Nq]
+
+        with torch.no_grad():
+            target = self.target_mac(obs, noise, last_actions)
+            if cfg.double_q:
+                next_values = self.mac.risk_values(online.h.detach(), self.risk)
+            else:
+                next_values = self.target_mac.risk_values(target.h, self.risk)
+            best = masked_argmax(next_values, avail)  # [B, T+1, N]
+            target_taus = head.train_taus((b, 1 if cfg.tau_sample == "episode" else t + 1),
+                                          cfg.n_target_quantiles, self.generator)
+            target_theta = self.target_mac.head.forward_actions(target.h, target_taus, best)
+            if target_taus is not None:
+                target_taus = target_taus.expand(b, t + 1, -1)
+            target_tot = self.target_mixer(target_theta, state, target_taus)  # [B, T+1, Nq']
+            targets = lambda_returns(rewards, batch.terminated, filled, target_tot, cfg.gamma, cfg.td_lambda)
+
+        if cfg.head == "q":
+            loss_rl = masked_mse(theta_tot, targets, filled)
+        else:
+            loss_rl = quantile_huber_loss(theta_tot, pred_taus, targets, filled, weight_on=cfg.quantile_weight)
+        stats = {"loss_rl": loss_rl}
+        loss = loss_rl
+        if self.repr is not None:
+            with torch.no_grad():
+                target_proj = self.target_repr.project(target.z)
+            obs_mask = torch.cat([torch.ones_like(filled[:, :1]), filled], dim=1)  # observation t exists
+            reward_pad = torch.cat([batch.reward, torch.zeros_like(batch.reward[:, :1])], dim=1)
+            reward_mask = torch.cat([filled, torch.zeros_like(filled[:, :1])], dim=1)
+            repr_losses = self.repr.loss(online.z, target_proj, state, F.one_hot(actions, self.n_actions).float(),
+                                         reward_pad, obs_mask, cfg.pred_len, reward_mask=reward_mask)
+            loss = loss + cfg.lambda_repr * repr_losses["total"]
+            stats.update(loss_repr=repr_losses["total"], loss_ae=repr_losses["ae"], loss_pred=repr_losses["pred"],
+                         loss_rew=repr_losses["rew"])
+        if inject_nan:
+            loss = loss * torch.nan
+        t1 = time.perf_counter()
+        if not torch.isfinite(loss):
+            raise DivergenceError(f"non-finite loss {loss.item()} (loss_rl {loss_rl.item()})")
+        self.optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        t2 = time.perf_counter()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+        self.optimiser.step()
+        t3 = time.perf_counter()
+        self.timings["forward"] += t1 - t0
+        self.timings["backward"] += t2 - t1
+        self.timings["total"] += t3 - t0
+        out = {k: float(v.detach()) for k, v in stats.items()}
+        out["loss"] = float(loss.detach())
+        out["grad_norm"] = float(grad_norm) if math.isfinite(float(grad_norm)) else float("nan")
+        out["scheduled_rate"] = float((online.channel.scheduled[:, :-1].float() * filled.unsqueeze(-1)).sum()
+                                      / (filled.sum() * self.n_agents).clamp_min(1))
+        return out
