@@ -10,11 +10,20 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 import mask.envs as E
 from mask.envs.macf import ACCELERATIONS
 
-SWARM = {"lengths": [3, 5, 4, 6, 2, 7, 3, 4, 5, 6, 2, 8, 4, 4, 3, 5, 6, 7, 3, 4],
-         "group_ids": [0] * 5 + [1] * 5 + [2] * 5 + [3] * 5, "episode_limit": 18}
-CONFIGS = [("hallway_group", {}), ("hallway_group", SWARM), ("hallway_group", {"simultaneous": "retry"}),
-           ("hallway", {}), ("hallway", {"lengths": [4, 6, 10], "episode_limit": 20}),
-           ("macf", {}), ("macf", {"episode_limit": 25})]
+SWARM = {
+    "lengths": [3, 5, 4, 6, 2, 7, 3, 4, 5, 6, 2, 8, 4, 4, 3, 5, 6, 7, 3, 4],
+    "group_ids": [0] * 5 + [1] * 5 + [2] * 5 + [3] * 5,
+    "episode_limit": 18,
+}
+CONFIGS = [
+    ("hallway_group", {}),
+    ("hallway_group", SWARM),
+    ("hallway_group", {"simultaneous": "retry"}),
+    ("hallway", {}),
+    ("hallway", {"lengths": [4, 6, 10], "episode_limit": 20}),
+    ("macf", {}),
+    ("macf", {"episode_limit": 25}),
+]
 IDS = [f"{n}-{i}" for i, (n, _) in enumerate(CONFIGS)]
 
 
@@ -54,7 +63,7 @@ def test_face_spaces_masks_and_episode_info(name, params):
         assert np.array_equal(infos[a]["action_mask"], np.ones(sp.n_actions, dtype=np.int8))
     rng = np.random.default_rng(0)
     for _ in range(sp.episode_limit):
-        obs, rew, term, trunc, infos = env.step({a: int(rng.integers(sp.n_actions)) for a in env.agents})
+        _, _, term, trunc, infos = env.step({a: int(rng.integers(sp.n_actions)) for a in env.agents})
         assert env.state_space.contains(env.state())
         if any(term.values()) or any(trunc.values()):
             break
@@ -79,7 +88,13 @@ def test_render_modes(name):
 def test_spec_matches_built_env(name, params):
     sp, core = E.spec(name, **params), E.make_batched(name, 3, **params)
     assert (sp.n_agents, sp.n_actions, sp.obs_dim, sp.state_dim, sp.episode_limit, sp.metric_names) == (
-        core.n_agents, core.n_actions, core.obs_dim, core.state_dim, core.episode_limit, core.metric_names)
+        core.n_agents,
+        core.n_actions,
+        core.obs_dim,
+        core.state_dim,
+        core.episode_limit,
+        core.metric_names,
+    )
     obs, state = core.reset(seed=0)
     assert obs.shape == (3, sp.n_agents, sp.obs_dim) and state.shape == (3, sp.state_dim)
     assert obs.dtype == state.dtype == np.float64
@@ -121,7 +136,9 @@ def test_open_loop_plan_twenty_agents_four_groups():
     arrival = (11, 13, 15, 17)  # each group needs 2*max(L_g) - 1 steps: 11, 13, 15, 13
     for t in range(1, 18):
         res = core.step(np.tile(open_loop_action(t, SWARM["lengths"], SWARM["group_ids"], arrival), (50, 1)))
-    assert res.terminated.all() and np.all(res.episode["win_group"] == 4) and np.all(res.episode["return"] == 4)
+    assert (
+        res.terminated.all() and np.all(res.episode["win_group"] == 4) and np.all(res.episode["return"] == 4)
+    )
 
 
 def test_member_arriving_early_fails_its_group():
@@ -148,7 +165,11 @@ def test_one_group_wins_other_fails_idles_to_the_limit():
         res = step1(core, 1, 1, 1, 1, 1)
         assert res.reward[0] == 0.0
     assert res.truncated[0] and not res.terminated[0]
-    assert res.episode["win_group"][0] == 1 and res.episode["battle_won"][0] == 0 and res.episode["length"][0] == 20
+    assert (
+        res.episode["win_group"][0] == 1
+        and res.episode["battle_won"][0] == 0
+        and res.episode["length"][0] == 20
+    )
 
 
 def test_simultaneous_arrival_as_shipped():
@@ -192,7 +213,11 @@ def test_simultaneous_arrival_retry_option():
     assert step1(core, 1, 1, 0, 0, 0).reward[0] == 1.0  # group 0 alone
     res = step1(core, 0, 0, 1, 1, 1)  # then group 1
     assert res.terminated[0] and res.reward[0] == 1.0
-    assert res.episode["return"][0] == 1.0 and res.episode["win_group"][0] == 2 and res.episode["battle_won"][0] == 1
+    assert (
+        res.episode["return"][0] == 1.0
+        and res.episode["win_group"][0] == 2
+        and res.episode["battle_won"][0] == 1
+    )
     # on the limit step the retry reading records the corrected count
     core.reset(seed=0)
     edit(core, pos=[[1] * 5], t=[19])
@@ -210,8 +235,14 @@ def test_penalty_factor_and_reward_are_parameters():
 def test_terminal_on_the_limit_step_is_a_termination():
     core = E.make_batched("hallway_group", 1)
     core.reset(seed=0)
-    edit(core, pos=[[0, 0, 1, 1, 1]], agent_active=[[False, False, True, True, True]],
-         group_active=[[False, True]], wins=[1], t=[19])
+    edit(
+        core,
+        pos=[[0, 0, 1, 1, 1]],
+        agent_active=[[False, False, True, True, True]],
+        group_active=[[False, True]],
+        wins=[1],
+        t=[19],
+    )
     res = step1(core, 0, 0, 1, 1, 1)
     assert res.terminated[0] and not res.truncated[0] and res.episode["battle_won"][0] == 1
 
@@ -418,8 +449,15 @@ def test_get_state_set_state_round_trip(name, params):
         out = []
         for act in acts:
             r = env.step(act)
-            out.append((r.obs.copy(), r.reward.copy(), r.terminated.copy(), r.truncated.copy(),
-                        {k: v.copy() for k, v in r.episode.items()}))
+            out.append(
+                (
+                    r.obs.copy(),
+                    r.reward.copy(),
+                    r.terminated.copy(),
+                    r.truncated.copy(),
+                    {k: v.copy() for k, v in r.episode.items()},
+                )
+            )
         return out
 
     first = run(core)
@@ -435,23 +473,26 @@ def test_get_state_set_state_round_trip(name, params):
 
 
 # ---- validation -----------------------------------------------------------------------------------------
-@pytest.mark.parametrize("name,params,needle", [
-    ("hallway_group", {"lengths": [3, 0, 4, 6, 10]}, "lengths"),
-    ("hallway_group", {"lengths": [3, 5]}, "group_ids"),
-    ("hallway_group", {"group_ids": [0, 0, 2, 2, 2]}, "group_ids"),
-    ("hallway_group", {"group_ids": [0, 0, -1, 1, 1]}, "group_ids"),
-    ("hallway_group", {"episode_limit": 0}, "episode_limit"),
-    ("hallway_group", {"episode_limit": 2.5}, "episode_limit"),
-    ("hallway_group", {"reward": float("nan")}, "reward"),
-    ("hallway_group", {"simultaneous": "fixed"}, "simultaneous"),
-    ("hallway_group", {"n_agents": 5}, "n_agents"),
-    ("hallway_group", {"foo": 1}, "foo"),
-    ("hallway", {"lengths": []}, "lengths"),
-    ("hallway", {"group_ids": [0, 0]}, "group_ids"),
-    ("macf", {"episode_limit": -3}, "episode_limit"),
-    ("macf", {"n_agents": 3}, "n_agents"),
-    ("nope", {}, "unknown environment"),
-])
+@pytest.mark.parametrize(
+    "name,params,needle",
+    [
+        ("hallway_group", {"lengths": [3, 0, 4, 6, 10]}, "lengths"),
+        ("hallway_group", {"lengths": [3, 5]}, "group_ids"),
+        ("hallway_group", {"group_ids": [0, 0, 2, 2, 2]}, "group_ids"),
+        ("hallway_group", {"group_ids": [0, 0, -1, 1, 1]}, "group_ids"),
+        ("hallway_group", {"episode_limit": 0}, "episode_limit"),
+        ("hallway_group", {"episode_limit": 2.5}, "episode_limit"),
+        ("hallway_group", {"reward": float("nan")}, "reward"),
+        ("hallway_group", {"simultaneous": "fixed"}, "simultaneous"),
+        ("hallway_group", {"n_agents": 5}, "n_agents"),
+        ("hallway_group", {"foo": 1}, "foo"),
+        ("hallway", {"lengths": []}, "lengths"),
+        ("hallway", {"group_ids": [0, 0]}, "group_ids"),
+        ("macf", {"episode_limit": -3}, "episode_limit"),
+        ("macf", {"n_agents": 3}, "n_agents"),
+        ("nope", {}, "unknown environment"),
+    ],
+)
 def test_bad_parameters_raise(name, params, needle):
     for build in (E.make, E.spec, lambda n, **p: E.make_batched(n, 2, **p)):
         with pytest.raises(ValueError, match=needle):
@@ -471,3 +512,66 @@ def test_bad_calls_raise():
         core.reset(seed=[1, 2, 3])
     with pytest.raises(ValueError, match="render_mode"):
         E.make("macf", render_mode="human")
+
+
+def macf_reference_step(x, v, reached, k, u):
+    """Spec 3.3/3.3a for one copy, written as the original's scalar loop (pure Python floats)."""
+    r = -1.0
+    for i in range(2):
+        if reached[i]:
+            x[i], v[i] = 2.5, 0.0
+            continue
+        a = (2 / 21) * k[i] + (-1)
+        if v[i] + a * 0.1 >= 1.8:
+            t1 = float(np.round(((1.8 - v[i]) / a) * 100)) / 100
+            t2 = 0.1 - t1
+            x[i] = x[i] + (v[i] * t1 + 0.5 * a * t1 * t1) + (1.8 * t2)
+            v[i] = 1.8
+        else:
+            x[i] = x[i] + v[i] * 0.1 + 0.5 * a * 0.1 * 0.1
+            v[i] = v[i] + a * 0.1
+    for i in range(2):
+        r -= abs(x[i] - 2.5)
+        if not reached[i] and abs(x[i] - 2.5) < 0.01:
+            reached[i] = True
+            r += 5
+        if abs(v[i]) > 1 and u[i] <= 0.4 * (v[i] - 1):
+            r -= 1
+    if abs(x[0] - x[1]) <= 0.3:
+        r += 1
+    done = all(reached)
+    if done:
+        r += 10
+    return r, done
+
+
+def test_macf_matches_a_scalar_reference_bit_for_bit():
+    from mask.envs import rng as R
+
+    core = E.make_batched("macf", 1)
+    core.reset(seed=123)
+    gen = np.random.default_rng(5)
+    x, v, reached = [0.0, 0.0], [0.0, 0.0], [False, False]
+    reaches = crashes = caps = 0
+    for t in range(3000):
+        mode = (t // 50) % 3  # random, full throttle, a braking controller aimed at the goal
+        if mode == 0:
+            k = gen.integers(0, 21, 2)
+        elif mode == 1:
+            k = np.array([20, 19])
+        else:
+            k = np.array([0 if xi + vi * abs(vi) / 2 > 2.5 else 20 for xi, vi in zip(x, v)])
+        st = core.get_state()
+        u = R.uniform(st["key"], st["counter"], 2)[0]
+        res = core.step(k[None])
+        before = sum(reached)
+        r, done = macf_reference_step(x, v, reached, k, u)
+        assert res.reward[0] == r and res.terminated[0] == done
+        reaches += sum(reached) - before
+        caps += v.count(1.8)
+        crashes += int(core.get_state()["crashes"][0] > st["crashes"][0])
+        if done or res.truncated[0]:
+            x, v, reached = [0.0, 0.0], [0.0, 0.0], [False, False]
+        else:
+            assert res.state[0].tolist() == [x[0], v[0], x[1], v[1]]
+    assert reaches > 0 and crashes > 0 and caps > 0  # every branch was exercised

@@ -26,7 +26,11 @@ from mask.envs.face import ParallelFace
 from mask.envs.hallway import HallwayCore, HallwayGroupCore
 from mask.envs.macf import MACFCore
 
-_CORES: dict[str, type[ArrayCore]] = {"hallway": HallwayCore, "hallway_group": HallwayGroupCore, "macf": MACFCore}
+_CORES: dict[str, type[ArrayCore]] = {
+    "hallway": HallwayCore,
+    "hallway_group": HallwayGroupCore,
+    "macf": MACFCore,
+}
 ENV_NAMES: tuple[str, ...] = tuple(_CORES)
 
 
@@ -57,5 +61,16 @@ def spec(name: str, **params) -> EnvSpec:
     return _core_class(name).spec_for(**params)
 
 
-__all__ = ["ENV_NAMES", "BatchedEnv", "EnvSpec", "ParallelFace", "PettingZooBatched", "StepResult", "env_fn",
-           "from_pettingzoo", "make", "make_batched", "spec"]
+__all__ = [
+    "ENV_NAMES",
+    "BatchedEnv",
+    "EnvSpec",
+    "ParallelFace",
+    "PettingZooBatched",
+    "StepResult",
+    "env_fn",
+    "from_pettingzoo",
+    "make",
+    "make_batched",
+    "spec",
+]

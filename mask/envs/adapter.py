@@ -37,8 +37,13 @@ class PettingZooBatched(BatchedEnv):
 
     metric_names = ("return", "length")
 
-    def __init__(self, env_fns: Sequence[Callable[[], ParallelEnv]], episode_limit: int | None = None,
-                 reward_reduce: str = "mean", name: str | None = None):
+    def __init__(
+        self,
+        env_fns: Sequence[Callable[[], ParallelEnv]],
+        episode_limit: int | None = None,
+        reward_reduce: str = "mean",
+        name: str | None = None,
+    ):
         if not env_fns:
             raise ValueError("env_fns: need at least one environment constructor")
         if reward_reduce not in ("mean", "sum"):
@@ -52,8 +57,10 @@ class PettingZooBatched(BatchedEnv):
         self._reduce = np.mean if reward_reduce == "mean" else np.sum
         for a in self.agents:
             if not isinstance(first.action_space(a), spaces.Discrete):
-                raise ValueError(f"{self.name}: agent {a!r} has a non-Discrete action space "
-                                 f"{first.action_space(a)}; the adapter supports discrete actions only")
+                raise TypeError(
+                    f"{self.name}: agent {a!r} has a non-Discrete action space "
+                    f"{first.action_space(a)}; the adapter supports discrete actions only"
+                )
         self._n_act = [int(first.action_space(a).n) for a in self.agents]
         self.n_actions = max(self._n_act)
         self._obs_spaces = [self._payload_space(first.observation_space(a)) for a in self.agents]
@@ -73,7 +80,9 @@ class PettingZooBatched(BatchedEnv):
     def _payload_space(space: spaces.Space) -> spaces.Space:
         if isinstance(space, spaces.Dict) and "action_mask" in space.spaces:
             if "observation" not in space.spaces:
-                raise ValueError("a dict observation with 'action_mask' must carry its data under 'observation'")
+                raise ValueError(
+                    "a dict observation with 'action_mask' must carry its data under 'observation'"
+                )
             return space.spaces["observation"]
         return space
 
@@ -84,8 +93,10 @@ class PettingZooBatched(BatchedEnv):
             value = getattr(env.unwrapped, attr, None)
             if isinstance(value, int) and value > 0:
                 return value
-        raise ValueError(f"{self.name}: cannot find the episode limit (no episode_limit/max_cycles/max_steps "
-                         "attribute); pass episode_limit=...")
+        raise ValueError(
+            f"{self.name}: cannot find the episode limit (no episode_limit/max_cycles/max_steps "
+            "attribute); pass episode_limit=..."
+        )
 
     def _state_dim(self, env: ParallelEnv) -> int:
         space = getattr(env, "state_space", None)
@@ -146,7 +157,7 @@ class PettingZooBatched(BatchedEnv):
         episode = {m: np.zeros(B) for m in self.metric_names}
         for b, env in enumerate(self.envs):
             act = {a: int(actions[b, i]) for i, a in enumerate(self.agents) if a in env.agents}
-            obs, rew, term, trunc, infos = env.step(act)
+            obs, rew, term, _trunc, infos = env.step(act)
             reward[b] = float(self._reduce([float(r) for r in rew.values()])) if rew else 0.0
             self._ret[b] += reward[b]
             self._len[b] += 1
@@ -161,8 +172,17 @@ class PettingZooBatched(BatchedEnv):
             truncated[b] = not terminated[b]
             episode["return"][b], episode["length"][b] = self._ret[b], self._len[b]
             self._reset_one(b, None)
-        return StepResult(self._obs.copy(), self._state.copy(), reward, terminated, truncated, final_obs,
-                          final_state, self._avail.copy(), episode)
+        return StepResult(
+            self._obs.copy(),
+            self._state.copy(),
+            reward,
+            terminated,
+            truncated,
+            final_obs,
+            final_state,
+            self._avail.copy(),
+            episode,
+        )
 
     def avail_actions(self) -> np.ndarray:
         return self._avail.copy()

@@ -85,8 +85,16 @@ class BatchedEnv(abc.ABC):
 
     @property
     def spec(self) -> EnvSpec:
-        return EnvSpec(self.name, self.n_agents, self.n_actions, self.obs_dim, self.state_dim,
-                       self.episode_limit, self.metric_names, {})
+        return EnvSpec(
+            self.name,
+            self.n_agents,
+            self.n_actions,
+            self.obs_dim,
+            self.state_dim,
+            self.episode_limit,
+            self.metric_names,
+            {},
+        )
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -165,23 +173,31 @@ class ArrayCore(BatchedEnv):
 
     def step(self, actions: np.ndarray) -> StepResult:
         actions = np.asarray(actions)
-        if actions.shape != (self.num_envs, self.n_agents):
-            raise ValueError(f"actions: expected shape {(self.num_envs, self.n_agents)}, got {actions.shape}")
-        if actions.dtype.kind not in "iu" or actions.min() < 0 or actions.max() >= self.n_actions:
+        if actions.shape != (self.num_envs, self.n_agents) or actions.dtype.kind not in "iu":
+            raise ValueError(
+                f"actions: expected ints of shape {(self.num_envs, self.n_agents)}, "
+                f"got {actions.dtype} {actions.shape}"
+            )
+        if actions.dtype != np.int64:
+            actions = actions.astype(np.int64)
+        if np.count_nonzero(actions.view(np.uint64) >= self.n_actions):  # negatives wrap to huge values
             raise ValueError(f"actions: expected ints in 0..{self.n_actions - 1}")
         reward, terminated, truncated = self._advance(actions)
         obs, st = self._observe()
         done = terminated | truncated
-        if self.autoreset and done.any():
+        any_done = np.count_nonzero(done) > 0  # count_nonzero is much cheaper than .any() on small arrays
+        if self.autoreset and any_done:
             episode = self._metrics()
             final_obs, final_state = obs, st
             self._reset_copies(done)
             obs, st = self._observe()
         else:
-            episode = self._metrics() if done.any() else self._no_episode
+            episode = self._metrics() if any_done else self._no_episode
             final_obs, final_state = obs.copy(), st.copy()
         self._obs, self._st = obs, st
-        return StepResult(obs, st, reward, terminated, truncated, final_obs, final_state, self._avail, episode)
+        return StepResult(
+            obs, st, reward, terminated, truncated, final_obs, final_state, self._avail, episode
+        )
 
     def avail_actions(self) -> np.ndarray:
         return self._avail
@@ -198,7 +214,9 @@ class ArrayCore(BatchedEnv):
         fields = ("key", "counter") + self.STATE_FIELDS
         missing, extra = set(fields) - set(state), set(state) - set(fields)
         if missing or extra:
-            raise ValueError(f"set_state: missing fields {sorted(missing)}, unexpected fields {sorted(extra)}")
+            raise ValueError(
+                f"set_state: missing fields {sorted(missing)}, unexpected fields {sorted(extra)}"
+            )
         for f in fields:
             cur, new = getattr(self, f), np.asarray(state[f])
             if new.shape != cur.shape:

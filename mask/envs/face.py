@@ -12,6 +12,8 @@ exactly the episodes that one copy of the batched core gives with automatic rese
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
@@ -22,7 +24,11 @@ from mask.envs.core import ArrayCore
 class ParallelFace(ParallelEnv):
     """A PettingZoo ``ParallelEnv`` over one copy of an :class:`~mask.envs.core.ArrayCore`."""
 
-    metadata = {"render_modes": ["ansi", "rgb_array"], "name": "mask_env", "is_parallelizable": True}
+    metadata: ClassVar[dict] = {
+        "render_modes": ["ansi", "rgb_array"],
+        "name": "mask_env",
+        "is_parallelizable": True,
+    }
 
     def __init__(self, core: ArrayCore, render_mode: str | None = None):
         if core.num_envs != 1:
@@ -32,12 +38,14 @@ class ParallelFace(ParallelEnv):
         core.autoreset = False
         self.core = core
         self.render_mode = render_mode
+        self.episode_limit = core.episode_limit
         self.metadata = {**ParallelFace.metadata, "name": core.name}
         self.possible_agents = [f"agent_{i}" for i in range(core.n_agents)]
         self.agents: list[str] = []
         low, high = core.obs_bounds()
-        self._observation_spaces = {a: spaces.Box(low[i], high[i], dtype=np.float64)
-                                    for i, a in enumerate(self.possible_agents)}
+        self._observation_spaces = {
+            a: spaces.Box(low[i], high[i], dtype=np.float64) for i, a in enumerate(self.possible_agents)
+        }
         self._action_spaces = {a: spaces.Discrete(core.n_actions) for a in self.possible_agents}
         self.state_space = spaces.Box(*core.state_bounds(), dtype=np.float64)
         self._mask = np.ones(core.n_actions, dtype=np.int8)
@@ -71,8 +79,13 @@ class ParallelFace(ParallelEnv):
             for a in agents:
                 infos[a]["episode"] = dict(episode)
             self.agents = []
-        return (self._obs_dict(res.obs), dict.fromkeys(agents, reward), dict.fromkeys(agents, term),
-                dict.fromkeys(agents, trunc), infos)
+        return (
+            self._obs_dict(res.obs),
+            dict.fromkeys(agents, reward),
+            dict.fromkeys(agents, term),
+            dict.fromkeys(agents, trunc),
+            infos,
+        )
 
     def state(self) -> np.ndarray:
         return self.core.observations()[1][0].copy()

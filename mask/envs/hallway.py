@@ -42,8 +42,12 @@ HALLWAY_GROUP_DEFAULTS = {  # MASIA hallway_group.yaml (spec 2.1)
     "penalty_factor": 1.5,
 }
 HALLWAY_DEFAULTS = {"lengths": (6, 6), "reward": 1.0, "episode_limit": 16}  # MASIA hallway.yaml (spec 1.1)
-_HINTS = {"n_agents": "the number of agents is len(lengths)", "n_groups": "groups are given by group_ids",
-          "state_numbers": "this parameter is called 'lengths' here", "reward_win": "use 'reward'"}
+_HINTS = {
+    "n_agents": "the number of agents is len(lengths)",
+    "n_groups": "groups are given by group_ids",
+    "state_numbers": "this parameter is called 'lengths' here",
+    "reward_win": "use 'reward'",
+}
 
 
 def hallway_group_params(**given) -> dict:
@@ -53,25 +57,32 @@ def hallway_group_params(**given) -> dict:
     lengths = P.int_list(env, "lengths", p["lengths"], minimum=1)
     group_ids = P.int_list(env, "group_ids", p["group_ids"], minimum=0)
     if len(group_ids) != len(lengths):
-        raise ValueError(f"{env}: parameter 'group_ids' must give one group per agent: {len(group_ids)} ids "
-                         f"for {len(lengths)} agents (len(lengths))")
+        raise ValueError(
+            f"{env}: parameter 'group_ids' must give one group per agent: {len(group_ids)} ids "
+            f"for {len(lengths)} agents (len(lengths))"
+        )
     n_groups = max(group_ids) + 1
     if set(group_ids) != set(range(n_groups)):
         raise ValueError(f"{env}: parameter 'group_ids' must use every group id 0..G-1, got {group_ids}")
-    return {"lengths": tuple(lengths), "group_ids": tuple(group_ids),
-            "reward": P.finite_float(env, "reward", p["reward"]),
-            "episode_limit": P.positive_int(env, "episode_limit", p["episode_limit"]),
-            "simultaneous": P.choice(env, "simultaneous", p["simultaneous"], ("shipped", "retry")),
-            "penalty_factor": P.finite_float(env, "penalty_factor", p["penalty_factor"])}
+    return {
+        "lengths": tuple(lengths),
+        "group_ids": tuple(group_ids),
+        "reward": P.finite_float(env, "reward", p["reward"]),
+        "episode_limit": P.positive_int(env, "episode_limit", p["episode_limit"]),
+        "simultaneous": P.choice(env, "simultaneous", p["simultaneous"], ("shipped", "retry")),
+        "penalty_factor": P.finite_float(env, "penalty_factor", p["penalty_factor"]),
+    }
 
 
 def hallway_params(**given) -> dict:
     """Validated Hallway parameters (defaults: spec 1.1, MASIA column)."""
     env = "hallway"
     p = P.merge(env, HALLWAY_DEFAULTS, given, _HINTS)
-    return {"lengths": tuple(P.int_list(env, "lengths", p["lengths"], minimum=1)),
-            "reward": P.finite_float(env, "reward", p["reward"]),
-            "episode_limit": P.positive_int(env, "episode_limit", p["episode_limit"])}
+    return {
+        "lengths": tuple(P.int_list(env, "lengths", p["lengths"], minimum=1)),
+        "reward": P.finite_float(env, "reward", p["reward"]),
+        "episode_limit": P.positive_int(env, "episode_limit", p["episode_limit"]),
+    }
 
 
 class HallwayGroupCore(ArrayCore):
@@ -110,7 +121,9 @@ class HallwayGroupCore(ArrayCore):
         p = cls._validate(**params)
         n = len(p["lengths"])
         obs_dim, state_dim = cls._dims(n)
-        return EnvSpec(cls.name, n, cls.n_actions, obs_dim, state_dim, p["episode_limit"], cls.metric_names, p)
+        return EnvSpec(
+            cls.name, n, cls.n_actions, obs_dim, state_dim, p["episode_limit"], cls.metric_names, p
+        )
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-agent ``(low, high)`` of the observation, each [N, d_o]."""
@@ -163,7 +176,7 @@ class HallwayGroupCore(ArrayCore):
         self._win_group_info = self.wins.copy()
         # step 5: simultaneous arrival of k > 1 groups.
         simultaneous = k > 1
-        if simultaneous.any():
+        if np.count_nonzero(simultaneous):
             penalised = won & simultaneous[:, None]
             members = penalised[:, self.group_ids]
             reward = np.where(simultaneous, reward - self.penalty * k, reward)
@@ -187,15 +200,20 @@ class HallwayGroupCore(ArrayCore):
         return obs, obs.reshape(self.num_envs, -1).copy()
 
     def _metrics(self) -> dict[str, np.ndarray]:
-        return {"return": self.ret.copy(), "length": self.t.astype(np.float64),
-                "win_group": self._win_group_info.astype(np.float64),
-                "battle_won": (self.wins == self.n_groups).astype(np.float64)}
+        return {
+            "return": self.ret.copy(),
+            "length": self.t.astype(np.float64),
+            "win_group": self._win_group_info.astype(np.float64),
+            "battle_won": (self.wins == self.n_groups).astype(np.float64),
+        }
 
     # ---- pictures (used by the PettingZoo face) --------------------------------------------------------
     def render_ansi(self, b: int = 0) -> str:
         """One line per agent: ``G`` the goal cell, ``A``/``a`` the agent (active/frozen), ``.`` a cell."""
-        lines = [f"{self.name}  t={self.t[b]}/{self.episode_limit}  return={self.ret[b]:g}"
-                 + (f"  wins={self.wins[b]} fails={self.fails[b]}" if self.n_groups > 1 else "")]
+        lines = [
+            f"{self.name}  t={self.t[b]}/{self.episode_limit}  return={self.ret[b]:g}"
+            + (f"  wins={self.wins[b]} fails={self.fails[b]}" if self.n_groups > 1 else "")
+        ]
         for i in range(self.n_agents):
             cells = ["G"] + ["."] * int(self.lengths[i])
             cells[self.pos[b, i]] = "A" if self.agent_active[b, i] else "a"
@@ -206,8 +224,19 @@ class HallwayGroupCore(ArrayCore):
 
     def render_rgb(self, b: int = 0, cell: int = 8) -> np.ndarray:
         """A [N*cell, (max L + 1)*cell, 3] uint8 picture: goal column green, agents coloured by group."""
-        palette = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
-                            [140, 86, 75], [227, 119, 194], [127, 127, 127]], dtype=np.uint8)
+        palette = np.array(
+            [
+                [31, 119, 180],
+                [255, 127, 14],
+                [44, 160, 44],
+                [214, 39, 40],
+                [148, 103, 189],
+                [140, 86, 75],
+                [227, 119, 194],
+                [127, 127, 127],
+            ],
+            dtype=np.uint8,
+        )
         width = int(self.lengths.max()) + 1
         grid = np.full((self.n_agents, width, 3), 255, dtype=np.uint8)
         for i in range(self.n_agents):
@@ -223,7 +252,6 @@ class HallwayCore(HallwayGroupCore):
 
     name = "hallway"
     metric_names = ("return", "length", "battle_won")
-    STATE_FIELDS = HallwayGroupCore.STATE_FIELDS
     _validate = staticmethod(hallway_params)
 
     @staticmethod

@@ -92,13 +92,14 @@ class MACFCore(ArrayCore):
         v_new = v + a * DT
         x_new = x + v * DT + 0.5 * a * DT * DT
         capped = v_new >= SPEED_MAX  # the cap is reached inside the step (only possible with a > 0)
-        if capped.any():
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                t1 = np.round(((SPEED_MAX - v) / a) * 100) / 100  # NumPy round: half to even
+        if np.count_nonzero(capped):
+            t1 = np.round(((SPEED_MAX - v) / a) * 100) / 100  # NumPy round: half to even; a is never 0
             t2 = DT - t1
             x_new = np.where(capped, x + (v * t1 + 0.5 * a * t1 * t1) + (SPEED_MAX * t2), x_new)
             v_new = np.where(capped, SPEED_MAX, v_new)
-        if self.reached.any():  # cars that reached on an earlier step are snapped and ignore their action
+        if np.count_nonzero(
+            self.reached
+        ):  # cars that reached on an earlier step are snapped and ignore their action
             x_new = np.where(self.reached, TARGET, x_new)
             v_new = np.where(self.reached, 0.0, v_new)
         self.x, self.v = x, v = x_new, v_new
@@ -116,7 +117,7 @@ class MACFCore(ArrayCore):
         reward = STEP_COST - dist[:, 0] + bonus[:, 0] - cost[:, 0] - dist[:, 1] + bonus[:, 1] - cost[:, 1]
         # steps 4-6: proximity bonus, completion bonus, termination / time limit.
         reward = reward + PROXIMITY_BONUS * (np.abs(x[:, 0] - x[:, 1]) <= OBS_RANGE)
-        terminated = self.reached.all(1)
+        terminated = self.reached[:, 0] & self.reached[:, 1]
         reward = reward + COMPLETION_BONUS * terminated
         self.ret += reward
         truncated = ~terminated & (self.t >= self.episode_limit)
@@ -131,9 +132,13 @@ class MACFCore(ArrayCore):
         return np.where(keep, state[:, None, :], 0.0), state
 
     def _metrics(self) -> dict[str, np.ndarray]:
-        return {"return": self.ret.copy(), "length": self.t.astype(np.float64),
-                "crashes": self.crashes.astype(np.float64), "reached": self.reached.sum(1).astype(np.float64),
-                "overspeed": self.overspeed.astype(np.float64)}
+        return {
+            "return": self.ret.copy(),
+            "length": self.t.astype(np.float64),
+            "crashes": self.crashes.astype(np.float64),
+            "reached": self.reached.sum(1).astype(np.float64),
+            "overspeed": self.overspeed.astype(np.float64),
+        }
 
     # ---- pictures (used by the PettingZoo face) --------------------------------------------------------
     _VIEW = (-0.5, 3.0)  # drawn stretch of the line
@@ -144,7 +149,9 @@ class MACFCore(ArrayCore):
 
     def render_ansi(self, b: int = 0, width: int = 71) -> str:
         """The line from -0.5 to 3.0: ``|`` the goal, ``0``/``1`` the cars (``*`` once reached)."""
-        lines = [f"macf  t={self.t[b]}/{self.episode_limit}  return={self.ret[b]:.2f}  crashes={self.crashes[b]}"]
+        lines = [
+            f"macf  t={self.t[b]}/{self.episode_limit}  return={self.ret[b]:.2f}  crashes={self.crashes[b]}"
+        ]
         for i in (0, 1):
             row = ["-"] * width
             row[self._column(TARGET, width)] = "|"
@@ -158,5 +165,5 @@ class MACFCore(ArrayCore):
         img[:, self._column(TARGET, width)] = (60, 170, 60)
         for i, colour in enumerate(((31, 119, 180), (255, 127, 14))):
             c = self._column(self.x[b, i], width)
-            img[i * lane + 2:(i + 1) * lane - 2, max(c - 3, 0):c + 4] = colour
+            img[i * lane + 2 : (i + 1) * lane - 2, max(c - 3, 0) : c + 4] = colour
         return img

@@ -14,7 +14,9 @@ def merge(env: str, defaults: Mapping[str, Any], given: Mapping[str, Any], hints
     unknown = sorted(set(given) - set(defaults))
     if unknown:
         hint = "".join(f" ({hints[k]})" for k in unknown if k in hints)
-        raise ValueError(f"{env}: unknown parameter(s) {unknown}; valid parameters are {sorted(defaults)}{hint}")
+        raise ValueError(
+            f"{env}: unknown parameter(s) {unknown}; valid parameters are {sorted(defaults)}{hint}"
+        )
     return {**defaults, **given}
 
 
