@@ -128,11 +128,15 @@ class IQNHead(nn.Module):
             j -= 1
         phi = self.embed(taus.reshape(*t_lead[:j], taus.shape[-1]))  # [*t_lead[:j], Nq, H]
         rows = x.reshape(*lead[:j], -1, x.shape[-1])  # [*L[:j], prod(L[j:]) * R, H]
-        return (rows @ phi.transpose(-1, -2)).reshape(*lead, x.shape[-2], taus.shape[-1])
+        # phi @ rows^T (not rows @ phi^T): the gradient reaching ReLU(phi) is then contiguous, ~3x faster backward
+        out = (phi @ rows.transpose(-1, -2)).transpose(-1, -2)
+        return out.reshape(*lead, x.shape[-2], taus.shape[-1])
 
     def train_taus(self, batch_shape: tuple[int, ...], n: int, generator: torch.Generator | None) -> torch.Tensor:
         return torch.rand(*batch_shape, n, generator=generator, device=self.freqs.device)
 
     def risk_value(self, h: torch.Tensor, risk: RiskMeasure, n_approx: int | None = None) -> torch.Tensor:
+        """mean_k Z(tau_k) at the risk quadrature; since fc2 is linear this is fc2(h * mean_k phi(tau_k)) exactly,
+        one Linear instead of Nq evaluations."""
         taus = risk.quadrature(n_approx or self.n_approx).to(h.device)
-        return self(h, taus).mean(-1)
+        return self.fc2(h * self.embed(taus).mean(-2))
