@@ -20,16 +20,22 @@ ENVS = ("hallway_group", "macf")
 BATCHES = (1, 64, 1024)
 
 
-def _timed(step, budget: float, chunk: int) -> tuple[int, float]:
-    """Call ``step(i)`` in chunks until ``budget`` seconds have passed; returns (calls, seconds)."""
-    calls, start = 0, time.perf_counter()
-    while True:
-        for _ in range(chunk):
-            step(calls)
-            calls += 1
-        elapsed = time.perf_counter() - start
-        if elapsed >= budget:
-            return calls, elapsed
+def _timed(step, budget: float, chunk: int, repeats: int = 3) -> tuple[int, float]:
+    """Call ``step(i)`` in chunks until ``budget / repeats`` seconds have passed, ``repeats`` times; returns
+    the (calls, seconds) of the fastest repeat (the machine may be shared: the best repeat is least noisy)."""
+    best = (0, float("inf"))
+    for _ in range(repeats):
+        calls, start = 0, time.perf_counter()
+        while True:
+            for _ in range(chunk):
+                step(calls)
+                calls += 1
+            elapsed = time.perf_counter() - start
+            if elapsed >= budget / repeats:
+                break
+        if elapsed / calls < best[1] / max(best[0], 1):
+            best = (calls, elapsed)
+    return best
 
 
 def bench_face(name: str, budget: float) -> float:

@@ -575,3 +575,41 @@ def test_macf_matches_a_scalar_reference_bit_for_bit():
         else:
             assert res.state[0].tolist() == [x[0], v[0], x[1], v[1]]
     assert reaches > 0 and crashes > 0 and caps > 0  # every branch was exercised
+
+
+# ---- calibration against the numbers measured on the original code ---------------------------------------
+def first_episodes(name, num_envs, policy, **params):
+    """Metrics of the first episode of each of ``num_envs`` copies under ``policy(rng, core)``."""
+    core = E.make_batched(name, num_envs, **params)
+    core.reset(seed=1)
+    gen = np.random.default_rng(0)
+    out = {m: np.full(num_envs, np.nan) for m in core.metric_names}
+    for _ in range(core.episode_limit):
+        res = core.step(policy(gen, core))
+        fresh = (res.terminated | res.truncated) & np.isnan(out["length"])
+        for m, values in out.items():
+            values[fresh] = res.episode[m][fresh]
+    return out
+
+
+def uniform_policy(gen, core):
+    return gen.integers(0, core.n_actions, (core.num_envs, core.n_agents))
+
+
+def test_calibration_random_actions_hallway():
+    # spec 1.6: win rate ~0.0098 on [6, 6] (20k episodes); 2.7: mean return 0.022 (5,000 episodes)
+    won = first_episodes("hallway", 20_000, uniform_policy)["battle_won"]
+    se = np.sqrt(2 * 0.0098 * (1 - 0.0098) / 20_000)  # both estimates have this sampling error
+    assert abs(won.mean() - 0.0098) < 4 * se
+    ret = first_episodes("hallway_group", 20_000, uniform_policy)["return"]
+    se = np.sqrt(ret.var() / 20_000 + ret.var() / 5_000)
+    assert abs(ret.mean() - 0.022) < 4 * se
+
+
+def test_calibration_macf_constant_actions():
+    # spec 3.8: constant k = 10 drifts backwards with return -2279 (deterministic: no overspeed forward)
+    m = first_episodes("macf", 1, lambda g, c: np.full((1, 2), 10))
+    assert m["return"][0] == pytest.approx(-2279.38, abs=0.01) and m["crashes"][0] == 0
+    # constant k = 20: return -5804 with 110 crashes in one episode of the original
+    m = first_episodes("macf", 200, lambda g, c: np.full((200, 2), 20))
+    assert abs(m["crashes"].mean() - 110) < 4 * m["crashes"].std() and abs(m["return"].mean() + 5804) < 40
