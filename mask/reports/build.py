@@ -1,0 +1,104 @@
+"""``make figures``: query MLflow once per declared experiment, then write every figure, table and claim."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from mlflow import MlflowClient
+from mlflow.exceptions import MlflowException
+
+from mask.reports import claims, figures, tables
+from mask.reports.aggregate import ExperimentResult, Series, group
+from mask.reports.catalog import EXPERIMENTS, FIG2, FIG3, FIG4, MASK_K1, MASK_K4, QMIX
+from mask.reports.queries import count_runs, fetch_runs, fetch_trace, resolve_tracking_uri, store_missing
+from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace
+
+PROFILE_PREFERENCE = ("paper", "quick")
+HOW_TO_MAKE_RUNS = ("Make them with `make reproduce PROFILE=quick` (short budget, minutes) or "
+                    "`make reproduce` (the paper's budget), then run `make figures` again.")
+
+
+def build_all(out_dir: str | Path = "reports", profile: str | None = None, tracking_uri: str | None = None,
+              echo: Callable[[str], None] = print) -> int:
+    """Build all figures, tables and the claims check into ``out_dir``; returns the exit code.
+
+    ``profile``: the budget tag to report on ("quick", "paper", ...); ``None`` picks "paper" if it has runs,
+    else "quick". With no runs it says how to make them and returns 0.
+    """
+    uri = resolve_tracking_uri(tracking_uri)
+    names = ", ".join(s.name for s in EXPERIMENTS)
+    if store_missing(uri):
+        echo(f"No MLflow store at {uri}: no runs of the declared experiments ({names}). {HOW_TO_MAKE_RUNS}")
+        return 0
+    try:
+        client = MlflowClient(uri)
+        counts = {p: count_runs(client, EXPERIMENTS, p) for p in dict.fromkeys((profile, *PROFILE_PREFERENCE))
+                  if p is not None}
+    except MlflowException as err:
+        echo(f"Cannot read the MLflow store at {uri}: {err}")
+        return 1
+    chosen = profile or next((p for p in PROFILE_PREFERENCE if counts[p]), None)
+    if chosen is None or counts[chosen] == 0:
+        others = [f"{p} ({n} runs)" for p, n in counts.items() if n and p != chosen]
+        hint = f" Runs exist for: {', '.join(others)}." if others else ""
+        wanted = f"profile {chosen}" if chosen else f"profiles {' or '.join(PROFILE_PREFERENCE)}"
+        echo(f"No runs of the declared experiments ({names}) for {wanted} in {uri}.{hint} {HOW_TO_MAKE_RUNS}")
+        return 0
+
+    results = {spec.name: group(spec, chosen, fetch_runs(client, spec, chosen)) for spec in EXPERIMENTS}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    notes = data_notes(results)
+    raster_trace, raster_note = _trace(client, results[FIG2.name].get(MASK_K4), notes)
+    macf = [_trace(client, results[FIG3.name].get(s), notes) for s in (MASK_K1, QMIX)]
+    written = [
+        *figures.fig2(results[FIG2.name], out),
+        *figures.fig3(results[FIG3.name], out),
+        *figures.fig4(results[FIG4.name], out),
+        *figures.erasure(results[FIG2.name], out),
+        *figures.schedule_raster(raster_trace, raster_note, chosen, out),
+        *figures.macf_trajectories(macf, chosen, out),
+        *tables.write(results, out),
+        *claims.write(claims.evaluate_all(results), chosen, notes, out),
+    ]
+    echo(f"Reports for profile {chosen} from {uri}" + "".join(
+        f"\n  {name}: {r.seed_counts()} in {sum(1 for s in r.series if s.n_seeds)}/{len(r.series)} series"
+        for name, r in results.items()))
+    for note in notes:
+        echo(f"  note: {note}")
+    echo(f"Wrote {len(written)} files to {out}/")
+    return 0
+
+
+def data_notes(results: dict[str, ExperimentResult]) -> list[str]:
+    """Everything a reader must know about the data: missing series, failed, unfinished and extra runs."""
+    notes = []
+    for name, r in results.items():
+        if r.missing:
+            notes.append(f"{name}: missing series (drawn as absent): {', '.join(s.label for s in r.missing)}")
+        for run in r.failed:
+            notes.append(f"{name}: FAILED run excluded from statistics: {run.describe()}")
+        for run in r.unfinished:
+            notes.append(f"{name}: run not finished, included as it stands: {run.describe()}")
+        for s in r.extra:
+            notes.append(f"{name}: runs outside the declared series, drawn and tabulated as '{s.label}'")
+    return notes
+
+
+def _trace(client: MlflowClient, series: Series, notes: list[str]) -> tuple[Trace | None, str]:
+    """The episode trace of the series' lowest-seed run that has one, and a note saying what it is."""
+    if not series.runs:
+        return None, f"no runs of {series.label}"
+    for run in series.runs:
+        data = fetch_trace(client, run.run_id)
+        if data is None:
+            continue
+        try:
+            trace = parse_trace(data)
+        except (ValueError, KeyError, TypeError) as err:
+            notes.append(f"invalid {TRACE_ARTIFACT} in {run.describe()}: {err}")
+            continue
+        when = f", after {trace.t_env:,} steps" if trace.t_env is not None else ""
+        return trace, f"{series.label}, seed {run.seed}{when}"
+    return None, f"no run of {series.label} logged {TRACE_ARTIFACT}"

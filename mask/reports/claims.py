@@ -1,0 +1,286 @@
+"""The claims check: every quantitative claim of the paper, with its criterion fixed in code before any data.
+
+A claim's reproduced value is a linear combination of series means over seeds (one series, a difference,
+a gap averaged over K) with its 95% bootstrap interval (``mask.reports.aggregate.estimate``). The verdict
+is a predicate on that interval only. A claim is *inconclusive* when the interval straddles the criterion's
+boundary, when a series it needs has no runs or when one has fewer than ``MIN_SEEDS`` seeds.
+
+Operational definitions for the claims the paper states in words:
+- group-win values are *final* values (mean of the last 10% of a seed's evaluations), except Figure 4's,
+  which the paper defines as averaged over the whole of training;
+- MACF "high returns throughout training" = test return *averaged over training*, compared with the
+  baselines; "stable" = the std of a seed's test-return curve over the second half of training
+  (*late_std*) at most ``STABLE_RETURN_STD``; "unstable" = above it. A converged greedy MACF policy varies
+  only through the crash draws (-1 each), while the original QMIX code's curve swings by thousands
+  (``reference-curves``), so 100 return units separates the two regimes;
+- "sufficient to mitigate risk" = fewer test crashes per episode in the second half of training (*late_mean*).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mask import schema
+from mask.reports.aggregate import ExperimentResult, estimate
+from mask.reports.catalog import (
+    FIG2,
+    FIG3,
+    FIG4,
+    MASIA,
+    MASK_BY_K,
+    MASK_K1,
+    MASK_K4,
+    MASK_K4_ERASURE,
+    QMIX,
+    RANDOM_BY_K,
+    RISKQ,
+    ExperimentSpec,
+    SeriesSpec,
+)
+from mask.reports.tables import decimals, number
+
+MIN_SEEDS = 2
+STABLE_RETURN_STD = 100.0
+REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
+_CI = "the 95% CI"
+
+
+# ---- criteria: predicates on the interval [lo, hi] -----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AtLeast:
+    threshold: float
+
+    def verdict(self, lo: float, hi: float) -> str:
+        return REPRODUCED if lo >= self.threshold else NOT_REPRODUCED if hi < self.threshold else INCONCLUSIVE
+
+    def __str__(self) -> str:
+        return f"reproduced if {_CI} lies at or above {self.threshold:g}; not reproduced if entirely below"
+
+
+@dataclass(frozen=True)
+class Above:
+    threshold: float
+
+    def verdict(self, lo: float, hi: float) -> str:
+        return REPRODUCED if lo > self.threshold else NOT_REPRODUCED if hi <= self.threshold else INCONCLUSIVE
+
+    def __str__(self) -> str:
+        return f"reproduced if {_CI} lies above {self.threshold:g}; not reproduced if at or below it"
+
+
+@dataclass(frozen=True)
+class AtMost:
+    threshold: float
+
+    def verdict(self, lo: float, hi: float) -> str:
+        return REPRODUCED if hi <= self.threshold else NOT_REPRODUCED if lo > self.threshold else INCONCLUSIVE
+
+    def __str__(self) -> str:
+        return f"reproduced if {_CI} lies at or below {self.threshold:g}; not reproduced if entirely above"
+
+
+@dataclass(frozen=True)
+class Within:
+    low: float
+    high: float
+
+    def verdict(self, lo: float, hi: float) -> str:
+        if self.low <= lo and hi <= self.high:
+            return REPRODUCED
+        return NOT_REPRODUCED if hi < self.low or lo > self.high else INCONCLUSIVE
+
+    def __str__(self) -> str:
+        return (f"reproduced if {_CI} lies within [{self.low:g}, {self.high:g}]; "
+                "not reproduced if entirely outside")
+
+
+# ---- claims ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Term:
+    experiment: ExperimentSpec
+    series: SeriesSpec
+    metric: str
+    summary: str
+    coef: float = 1.0
+
+
+@dataclass(frozen=True)
+class Claim:
+    id: str
+    text: str
+    paper: str
+    quantity: str  # what the reproduced value is, in words
+    terms: tuple[Term, ...]
+    criterion: AtLeast | Above | AtMost | Within
+
+
+def _win(spec: SeriesSpec, summary: str = "final", coef: float = 1.0, experiment=FIG2) -> Term:
+    return Term(experiment, spec, schema.M_TEST_WIN_GROUP, summary, coef)
+
+
+def _k(k: int, coef: float = 1.0, by_k=MASK_BY_K) -> Term:
+    return _win(by_k[k], "average", coef, FIG4)
+
+
+def _ret(spec: SeriesSpec, summary: str, coef: float = 1.0) -> Term:
+    return Term(FIG3, spec, schema.M_TEST_RETURN, summary, coef)
+
+
+def _crashes(spec: SeriesSpec, coef: float = 1.0) -> Term:
+    return Term(FIG3, spec, schema.M_TEST_CRASHES, "late_mean", coef)
+
+
+CLAIMS = (
+    Claim("hg_mask_optimal", "MASK (K=4) reaches the optimal group-win rate on Hallway Group", "2.0",
+          "final group-win, MASK (K=4)", (_win(MASK_K4),), AtLeast(1.9)),
+    Claim("hg_masia_optimal", "MASIA (full communication) also reaches the optimal group-win rate", "2.0",
+          "final group-win, MASIA", (_win(MASIA),), AtLeast(1.9)),
+    Claim("hg_mask_matches_masia", "MASK (K=4) matches MASIA", "equal (2.0 and 2.0)",
+          "final group-win, MASK (K=4) - MASIA", (_win(MASK_K4), _win(MASIA, coef=-1.0)), Within(-0.1, 0.1)),
+    Claim("hg_qmix_range", "QMIX stays between 0.2 and 0.6 group wins", "0.2-0.6",
+          "final group-win, QMIX", (_win(QMIX),), Within(0.2, 0.6)),
+    Claim("hg_riskq_range", "RiskQ stays between 0.2 and 0.6 group wins", "0.2-0.6",
+          "final group-win, RiskQ", (_win(RISKQ),), Within(0.2, 0.6)),
+    Claim("erasure_win", "Under erasure (p=0.7) MASK (K=4) keeps its group-win rate", "≈1.9",
+          "final group-win, MASK (K=4, p=0.7)", (_win(MASK_K4_ERASURE),), Within(1.8, 2.0)),
+    Claim("erasure_comm", "Under erasure (p=0.7) MASK's post-erasure communication rate", "≈0.6",
+          "final test/comm_rate, MASK (K=4, p=0.7)",
+          (Term(FIG2, MASK_K4_ERASURE, schema.M_TEST_COMM_RATE, "final"),), Within(0.55, 0.65)),
+    Claim("k_improves", "Group-win improves as K increases (K=5 above K=0)", "increasing in K",
+          "group-win averaged over training, MASK K=5 - K=0", (_k(5), _k(0, -1.0)), Above(0.0)),
+    Claim("k_largest_gain_0_2", "The largest gain is between K=0 and K=2", "gain(0->2) > gain(2->5)",
+          "(K=2 - K=0) - (K=5 - K=2), MASK, averaged over training", (_k(2, 2.0), _k(0, -1.0), _k(5, -1.0)),
+          Above(0.0)),
+    Claim("k_plateau_2", "MASK plateaus at K=2", "no gain beyond K=2",
+          "mean of K=3,4,5 - K=2, MASK, averaged over training",
+          (_k(3, 1 / 3), _k(4, 1 / 3), _k(5, 1 / 3), _k(2, -1.0)), Within(-0.2, 0.2)),
+    Claim("k2_near_masia", "At K=2 MASK is comparable to full-communication MASIA", "comparable",
+          "MASK K=2 - MASIA, averaged over training (Figure 4 runs)",
+          (_k(2), _win(MASIA, "average", -1.0, FIG4)), Within(-0.2, 0.2)),
+    Claim("asig_beats_random", "A-SIG beats Random-K at equal K", "gap > 0",
+          "mean over K=1..4 of MASK(K) - Random-K(K), averaged over training",
+          tuple(t for k in (1, 2, 3, 4) for t in (_k(k, 0.25), _k(k, -0.25, RANDOM_BY_K))), Above(0.0)),
+    Claim("macf_mask_above_qmix", "On MACF, MASK has higher returns than QMIX", "higher",
+          "test return averaged over training, MASK (K=1) - QMIX",
+          (_ret(MASK_K1, "average"), _ret(QMIX, "average", -1.0)), Above(0.0)),
+    Claim("macf_mask_above_masia", "On MACF, MASK has higher returns than MASIA", "higher",
+          "test return averaged over training, MASK (K=1) - MASIA",
+          (_ret(MASK_K1, "average"), _ret(MASIA, "average", -1.0)), Above(0.0)),
+    Claim("macf_mask_stable", "On MACF, MASK is stable", "stable",
+          "late-training std of the test-return curve, MASK (K=1)", (_ret(MASK_K1, "late_std"),),
+          AtMost(STABLE_RETURN_STD)),
+    Claim("macf_qmix_unstable", "On MACF, QMIX is unstable", "unstable",
+          "late-training std of the test-return curve, QMIX", (_ret(QMIX, "late_std"),),
+          Above(STABLE_RETURN_STD)),
+    Claim("macf_masia_unstable", "On MACF, MASIA is unstable", "unstable",
+          "late-training std of the test-return curve, MASIA", (_ret(MASIA, "late_std"),),
+          Above(STABLE_RETURN_STD)),
+    Claim("macf_mask_fewer_crashes_qmix", "MASK (K=1) mitigates risk: fewer crashes than QMIX", "fewer",
+          "late-training crashes / episode, QMIX - MASK (K=1)", (_crashes(QMIX), _crashes(MASK_K1, -1.0)),
+          Above(0.0)),
+    Claim("macf_mask_fewer_crashes_masia", "MASK (K=1) mitigates risk: fewer crashes than MASIA", "fewer",
+          "late-training crashes / episode, MASIA - MASK (K=1)", (_crashes(MASIA), _crashes(MASK_K1, -1.0)),
+          Above(0.0)),
+)
+
+
+# ---- evaluation --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ClaimResult:
+    claim: Claim
+    verdict: str
+    value: float
+    lo: float
+    hi: float
+    n_seeds: tuple[int, ...]
+    reason: str  # why a claim is inconclusive for lack of data, else ""
+
+
+def evaluate(claim: Claim, results: dict[str, ExperimentResult]) -> ClaimResult:
+    samples, missing, few = [], [], []
+    for term in claim.terms:
+        result = results.get(term.experiment.name)
+        series = result.get(term.series) if result else None
+        values = series.per_seed(term.metric, term.summary) if series else np.array([])
+        name = f"{series.label if series else term.series.label} in {term.experiment.name}"
+        if series is None or series.n_seeds == 0:
+            missing.append(f"no runs of {name}")
+        elif values.size == 0:
+            missing.append(f"no seed of {name} logged {term.metric}")
+        elif values.size < MIN_SEEDS:
+            few.append(f"{name} has {values.size} seed (need >= {MIN_SEEDS})")
+        samples.append(values)
+    reason = "; ".join(dict.fromkeys(missing + few))
+    n = tuple(s.size for s in samples)
+    if missing:
+        return ClaimResult(claim, INCONCLUSIVE, math.nan, math.nan, math.nan, n, reason)
+    e = estimate(samples, [t.coef for t in claim.terms])
+    verdict = INCONCLUSIVE if few else claim.criterion.verdict(e.lo, e.hi)
+    return ClaimResult(claim, verdict, e.value, e.lo, e.hi, n, reason)
+
+
+def evaluate_all(results: dict[str, ExperimentResult]) -> list[ClaimResult]:
+    return [evaluate(c, results) for c in CLAIMS]
+
+
+def _value_text(r: ClaimResult) -> str:
+    if math.isnan(r.value):
+        return "-"
+    digits = decimals(r.value, r.lo, r.hi)
+    interval = f" [{number(r.lo, digits)}, {number(r.hi, digits)}]" if not math.isnan(r.lo) else ""
+    return f"{number(r.value, digits)}{interval}"
+
+
+def markdown(outcomes: list[ClaimResult], profile: str, notes: list[str]) -> str:
+    label = "" if profile == "paper" else f" ({profile} profile)"
+    lines = [f"# Claims check: profile {profile}", ""]
+    if profile != "paper":
+        lines += [(f"**These are {profile}-profile results, a shorter budget than the paper's: a verdict says "
+                   "whether the claim holds at this budget, not whether the paper's result is reproduced.**"), ""]
+    lines += [
+        ("Each criterion was written in `mask/reports/claims.py` before looking at any data; the verdict is "
+         "a predicate on the 95% bootstrap interval over seeds of the reproduced value. Inconclusive when "
+         f"the interval straddles the boundary, a series is missing or has fewer than {MIN_SEEDS} seeds. "
+         "Definitions of final / averaged over training / late-training: `tables.md`."),
+        "",
+        "| # | claim | paper | reproduced quantity | value [95% CI] | seeds | criterion | verdict |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for i, r in enumerate(outcomes, 1):
+        verdict = f"**{r.verdict}**{label}" + (f": {r.reason}" if r.reason else "")
+        seeds = "/".join(str(n) for n in r.n_seeds)
+        lines.append(f"| {i} | {r.claim.text} (`{r.claim.id}`) | {r.claim.paper} | {r.claim.quantity} | "
+                     f"{_value_text(r)} | {seeds} | {r.claim.criterion} | {verdict} |")
+    counts = {v: sum(r.verdict == v for r in outcomes) for v in (REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE)}
+    lines += ["", "Summary: " + ", ".join(f"{n} {v}" for v, n in counts.items()) + "."]
+    if notes:
+        lines += ["", "## Data", "", *(f"- {n}" for n in notes)]
+    return "\n".join(lines) + "\n"
+
+
+def write(outcomes: list[ClaimResult], profile: str, notes: list[str], out_dir: Path) -> list[Path]:
+    """claims.md (for people) and claims.json (for scripts and CI)."""
+    md, js = out_dir / "claims.md", out_dir / "claims.json"
+    md.write_text(markdown(outcomes, profile, notes))
+    js.write_text(json.dumps([{
+        "id": r.claim.id, "claim": r.claim.text, "paper": r.claim.paper, "quantity": r.claim.quantity,
+        "criterion": str(r.claim.criterion), "profile": profile, "value": _finite(r.value),
+        "ci_lo": _finite(r.lo), "ci_hi": _finite(r.hi), "n_seeds": list(r.n_seeds), "verdict": r.verdict,
+        "reason": r.reason,
+    } for r in outcomes], indent=2))
+    return [md, js]
+
+
+def _finite(x: float) -> float | None:
+    return None if math.isnan(x) else x

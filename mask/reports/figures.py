@@ -1,0 +1,212 @@
+"""The figures: each function draws one figure from aggregated results and writes it as PNG and PDF."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mask import schema
+from mask.reports import style
+from mask.reports.aggregate import ExperimentResult, Series, curve
+from mask.reports.catalog import K_VALUES, MASIA, MASK_BY_K, MASK_K4, MASK_K4_ERASURE, RANDOM_BY_K
+from mask.reports.traces import Trace
+
+WIN_LABEL = "test group-win rate (groups won per episode, 0-2)"
+OPTIMAL_WIN = 2.0
+ALGO_NAMES = {"mask": "MASK (A-SIG)", "random_k": "Random-K", "masia": "MASIA"}
+
+
+def _legend_label(series: Series) -> str:
+    return f"{series.label} (n={series.n_seeds})"
+
+
+def _draw_curves(ax, result: ExperimentResult, metric: str) -> list:
+    """Mean line and std band of every series; series without runs (or without the metric) as absent.
+
+    Returns the legend handles. Runs outside the declared series are drawn dash-dotted."""
+    handles = []
+    for series in result.series:
+        c = curve(series, metric, result.interval) if series.n_seeds else None
+        if c is None:
+            handles.append(style.absent_handle(series.label, series.algo))
+            continue
+        dashes = style.EXTRA_LINESTYLE if series.spec is None else style.linestyle(series.erasure)
+        colour = style.color(series.algo)
+        (line,) = ax.plot(c.steps, c.mean, label=_legend_label(series), linewidth=1.4, color=colour,
+                          linestyle=dashes)
+        band = ~np.isnan(c.std)
+        ax.fill_between(c.steps[band], (c.mean - c.std)[band], (c.mean + c.std)[band],
+                        color=colour, alpha=style.BAND_ALPHA, linewidth=0)
+        handles.append(line)
+    style.steps_axis(ax)
+    return handles
+
+
+def _std(values: np.ndarray) -> float:
+    """Std over seeds (ddof = 1); 0 for a single seed, which then draws no error bar."""
+    return float(values.std(ddof=1)) if values.size > 1 else 0.0
+
+
+def _band_note(result: ExperimentResult) -> str:
+    return (f"mean ± std over seeds (band); evaluations binned to the {style.steps_label(result.interval)}-step "
+            "test interval")
+
+
+@style.styled
+def fig2(result: ExperimentResult, out_dir: Path) -> list[Path]:
+    fig, ax = style.new_figure(6.4, 4.2)
+    handles = _draw_curves(ax, result, schema.M_TEST_WIN_GROUP)
+    handles.append(ax.axhline(OPTIMAL_WIN, color="0.5", linewidth=0.8, linestyle=":", zorder=0,
+                              label="optimum (both groups win)"))
+    ax.set_ylim(-0.05, OPTIMAL_WIN + 0.1)
+    ax.set_ylabel(WIN_LABEL)
+    fig.legend(handles=handles, loc="outside lower center", ncols=3, frameon=False)
+    ax.set_title(style.title(f"Figure 2. {result.spec.env_label}: test group-win rate", result.profile,
+                             result.seed_counts(), _band_note(result)))
+    return style.save(fig, out_dir, "fig2_hallway_group")
+
+
+@style.styled
+def fig3(result: ExperimentResult, out_dir: Path) -> list[Path]:
+    fig, (ax_ret, ax_crash) = style.new_figure(9.6, 4.2, ncols=2)
+    handles = _draw_curves(ax_ret, result, schema.M_TEST_RETURN)
+    ax_ret.set_ylabel("test return (per episode)")
+    ax_ret.set_title("test return")
+    _draw_curves(ax_crash, result, schema.M_TEST_CRASHES)
+    ax_crash.set_ylabel("crashes per episode (test)")
+    ax_crash.set_ylim(bottom=0)
+    ax_crash.set_title("crashes per episode (the risk)")
+    fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
+    fig.suptitle(style.title(f"Figure 3. {result.spec.env_label}: test return and crashes", result.profile,
+                             result.seed_counts(), _band_note(result)))
+    return style.save(fig, out_dir, "fig3_macf")
+
+
+@style.styled
+def fig4(result: ExperimentResult, out_dir: Path) -> list[Path]:
+    """Group-win averaged over training against K, error bars = std over seeds, MASIA as a reference."""
+    fig, ax = style.new_figure(5.6, 3.8)
+    handles, notes = [], []
+    for offset, algo, by_k in ((-0.06, "mask", MASK_BY_K), (0.06, "random_k", RANDOM_BY_K)):
+        values = {k: result.get(by_k[k]).per_seed(schema.M_TEST_WIN_GROUP, "average") for k in K_VALUES}
+        present = [k for k in K_VALUES if values[k].size]
+        if present:
+            handles.append(ax.errorbar(
+                [k + offset for k in present], [values[k].mean() for k in present],
+                yerr=[_std(values[k]) for k in present], color=style.color(algo), marker="o", capsize=3,
+                linewidth=1.4, label=ALGO_NAMES[algo]))
+        else:
+            handles.append(style.absent_handle(ALGO_NAMES[algo], algo))
+        if len(present) < len(K_VALUES):
+            absent = ", ".join(str(k) for k in K_VALUES if k not in present)
+            notes.append(f"{ALGO_NAMES[algo]}: no runs at K = {absent}")
+    if notes:
+        ax.text(0.01, 0.98, "\n".join(notes), ha="left", va="top", transform=ax.transAxes, fontsize=7,
+                color="0.35")
+    masia = result.get(MASIA).per_seed(schema.M_TEST_WIN_GROUP, "average")
+    if masia.size:
+        mean, std = masia.mean(), _std(masia)
+        handles.append(ax.axhline(mean, color=style.color("masia"), linestyle="--", linewidth=1.2,
+                                  label=f"MASIA, all transmit (n={masia.size})"))
+        ax.axhspan(mean - std, mean + std, color=style.color("masia"), alpha=style.BAND_ALPHA, linewidth=0)
+    else:
+        handles.append(style.absent_handle("MASIA", "masia"))
+    ax.set_xticks(K_VALUES)
+    ax.set_xlabel("K (agents allowed to transmit per step, of N = 5)")
+    ax.set_ylabel("group-win rate averaged over training (0-2)")
+    ax.set_ylim(0, OPTIMAL_WIN + 0.1)
+    ax.legend(handles=handles, loc="lower right", frameon=False)
+    ax.set_title(style.title(f"Figure 4. {result.spec.env_label}: effect of K", result.profile,
+                             result.seed_counts(), "mean ± std over seeds of each seed's average over training"))
+    return style.save(fig, out_dir, "fig4_k_ablation")
+
+
+@style.styled
+def erasure(result: ExperimentResult, out_dir: Path) -> list[Path]:
+    """MASK (K=4) with and without erasure: final group-win and post-erasure communication rate."""
+    panels = (
+        (schema.M_TEST_WIN_GROUP, "final group-win rate (0-2)", {MASK_K4: 2.0, MASK_K4_ERASURE: 1.9}),
+        (schema.M_TEST_COMM_RATE, "post-erasure communication rate\n(fraction of agent-steps)",
+         {MASK_K4_ERASURE: 0.6}),
+    )
+    fig, axes = style.new_figure(6.4, 3.4, ncols=2)
+    for ax, (metric, ylabel, paper) in zip(axes, panels):
+        for x, spec in enumerate((MASK_K4, MASK_K4_ERASURE)):
+            series = result.get(spec)
+            values = series.per_seed(metric, "final")
+            if values.size:
+                ax.bar(x, values.mean(), yerr=_std(values), capsize=4,
+                       color=style.color("mask"), alpha=1.0 if x == 0 else 0.55,
+                       hatch=None if x == 0 else "//", edgecolor="white")
+                ax.plot(np.full(values.size, x), values, "o", color="black", markersize=3)
+            else:
+                ax.text(x, 0.02, "no runs", ha="center", va="bottom", color="0.35")
+            if spec in paper:
+                ax.plot([x - 0.4, x + 0.4], [paper[spec]] * 2, color="black", linestyle=":", linewidth=1.2)
+        ax.set_xticks([0, 1], [f"{result.get(s).label}\n(n={result.get(s).n_seeds})"
+                               for s in (MASK_K4, MASK_K4_ERASURE)])
+        ax.set_ylabel(ylabel)
+        ax.set_xlim(-0.6, 1.6)
+        ax.set_ylim(bottom=0)
+    axes[0].plot([], [], color="black", linestyle=":", label="paper's value")
+    axes[0].plot([], [], "o", color="black", markersize=3, label="seeds")
+    fig.legend(loc="outside lower center", ncols=2, frameon=False)
+    fig.suptitle(style.title("Erasure channel (p = 0.7), Hallway Group", result.profile, result.seed_counts(),
+                             "final values (last 10% of training), mean ± std over seeds"))
+    return style.save(fig, out_dir, "fig_erasure")
+
+
+@style.styled
+def schedule_raster(trace: Trace | None, note: str, profile: str, out_dir: Path) -> list[Path]:
+    """Who transmits at each step of one episode, cells coloured by the agent's A-SIG score."""
+    fig, ax = style.new_figure(7.2, 3.2)
+    if trace is None or trace.scores is None:
+        style.absent_panel(ax, note)
+    else:
+        steps = np.arange(trace.n_steps)
+        image = ax.imshow(trace.scores.T, aspect="auto", cmap=style.SCORE_CMAP, interpolation="nearest",
+                          extent=(-0.5, trace.n_steps - 0.5, trace.n_agents - 0.5, -0.5))
+        fig.colorbar(image, ax=ax, label="importance score $c_i^t$")
+        ax.grid(False)
+        if trace.transmit is not None:
+            t, i = np.nonzero(trace.transmit)
+            ax.plot(steps[t], i, "o", color="white", markeredgecolor="black", markersize=4, label="transmits")
+        if trace.scheduled is not None and trace.transmit is not None:
+            t, i = np.nonzero(trace.scheduled & ~trace.transmit)
+            ax.plot(steps[t], i, "x", color=style.OKABE_ITO["vermillion"], markersize=5, markeredgewidth=1.5,
+                    label="scheduled, score erased (cannot transmit)")
+        ax.set_yticks(range(trace.n_agents), [f"agent {i}" for i in range(trace.n_agents)])
+        ax.set_xlabel("episode step")
+        fig.legend(loc="outside lower center", ncols=2, frameon=False)
+    ax.set_title(style.title("A-SIG schedule of one greedy episode", profile, "1 seed", note), loc="left")
+    return style.save(fig, out_dir, "fig_schedule_raster")
+
+
+@style.styled
+def macf_trajectories(traces: list[tuple[Trace | None, str]], profile: str, out_dir: Path) -> list[Path]:
+    """Position and speed of both cars against time, one column per (trace or None, note saying whose)."""
+    fig, axes = style.new_figure(4.0 * len(traces), 4.6, nrows=2, ncols=len(traces), sharex="col",
+                                 squeeze=False)
+    car_styles = ("-", "--")
+    for col, (trace, note) in enumerate(traces):
+        ax_pos, ax_vel = axes[0, col], axes[1, col]
+        ax_pos.set_title(note, fontsize=8)
+        if trace is None or trace.positions is None or trace.velocities is None:
+            style.absent_panel(ax_pos, "no trace with positions")
+            style.absent_panel(ax_vel, "no trace with velocities")
+            continue
+        colour = style.color(trace.algo)
+        for i in range(trace.n_agents):
+            ax_pos.plot(trace.time, trace.positions[:, i], car_styles[i % 2], color=colour, label=f"car {i}")
+            ax_vel.plot(trace.time, trace.velocities[:, i], car_styles[i % 2], color=colour, label=f"car {i}")
+        for ax, key, name in ((ax_pos, "goal", "goal"), (ax_vel, "speed_limit", "speed limit (crash risk above)")):
+            if key in trace.env_params:
+                ax.axhline(trace.env_params[key], color="0.4", linestyle=":", linewidth=1, label=name)
+        ax_pos.set_ylabel("position (track units)")
+        ax_vel.set_ylabel("speed (track units / s)")
+        ax_vel.set_xlabel("time (s)" if trace.dt else "episode step")
+        ax_pos.legend(loc="lower right", frameon=False)
+        ax_vel.legend(loc="lower right", frameon=False)
+    fig.suptitle(style.title("MACF: car trajectories of one greedy episode", profile, "1 seed each"))
+    return style.save(fig, out_dir, "fig_macf_trajectories")

@@ -1,0 +1,131 @@
+"""MLflow queries: the only module of ``mask.reports`` that talks to the tracking store.
+
+One ``search_runs`` per declared experiment (filtered by budget tag), then ``get_metric_history`` for the
+few metric keys a report needs, and the episode-trace artifact of a handful of runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from unittest import mock
+
+import numpy as np
+from mlflow import MlflowClient
+from mlflow.entities import RunStatus, ViewType
+from mlflow.environment_variables import MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR
+
+from mask import schema
+from mask.reports.catalog import ExperimentSpec
+from mask.reports.traces import TRACE_ARTIFACT
+
+
+def resolve_tracking_uri(tracking_uri: str | None = None) -> str:
+    """``tracking_uri`` if given, else ``$MLFLOW_TRACKING_URI``, else the project's SQLite store."""
+    if tracking_uri:
+        return tracking_uri
+    if os.environ.get("MLFLOW_TRACKING_URI"):
+        return os.environ["MLFLOW_TRACKING_URI"]
+    home = Path(os.environ.get("MASK_HOME") or Path.cwd())
+    return f"sqlite:///{(home / 'runs' / 'mlflow.db').resolve()}"
+
+
+def store_missing(tracking_uri: str) -> bool:
+    """True for a SQLite store whose file does not exist (opening it would create an empty database)."""
+    prefix = "sqlite:///"
+    return tracking_uri.startswith(prefix) and not Path(tracking_uri[len(prefix) :]).exists()
+
+
+@dataclass
+class RunRecord:
+    """One MLflow run: its identity, tags and the metric histories a report asked for."""
+
+    run_id: str
+    name: str
+    status: str
+    tags: dict[str, str]
+    histories: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    @property
+    def failed(self) -> bool:
+        return self.status == RunStatus.to_string(RunStatus.FAILED)
+
+    @property
+    def finished(self) -> bool:
+        return self.status == RunStatus.to_string(RunStatus.FINISHED)
+
+    @property
+    def seed(self) -> str:
+        return self.tags.get(schema.TAG_SEED, "?")
+
+    def describe(self) -> str:
+        reason = self.tags.get(schema.TAG_FAILURE)
+        text = f"{self.name} (run {self.run_id[:8]}, seed {self.seed}, {self.status}"
+        return text + (f": {reason})" if reason else ")")
+
+
+def budget_filter(profile: str) -> str:
+    return f"tags.`{schema.TAG_BUDGET}` = '{profile}'"
+
+
+def _history(client: MlflowClient, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """Steps and values sorted by step; a step logged twice (a resumed run) keeps its latest value."""
+    latest: dict[int, tuple[int, float]] = {}
+    for m in client.get_metric_history(run_id, key):
+        if m.step not in latest or m.timestamp >= latest[m.step][0]:
+            latest[m.step] = (m.timestamp, m.value)
+    steps = np.array(sorted(latest), dtype=np.int64)
+    return steps, np.array([latest[s][1] for s in steps], dtype=np.float64)
+
+
+def _search(client: MlflowClient, experiment_id: str, filter_string: str):
+    runs, token = [], None
+    while True:
+        page = client.search_runs(
+            [experiment_id], filter_string, ViewType.ACTIVE_ONLY, max_results=1000, page_token=token
+        )
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def count_runs(client: MlflowClient, experiments: tuple[ExperimentSpec, ...], profile: str) -> int:
+    """Number of runs of ``profile`` in the declared experiments (metadata only, no histories)."""
+    total = 0
+    for spec in experiments:
+        exp = client.get_experiment_by_name(spec.name)
+        if exp is not None:
+            total += len(_search(client, exp.experiment_id, budget_filter(profile)))
+    return total
+
+
+def fetch_runs(client: MlflowClient, spec: ExperimentSpec, profile: str) -> list[RunRecord]:
+    """All runs of ``spec`` with budget ``profile``, with the histories of ``spec.metrics``."""
+    exp = client.get_experiment_by_name(spec.name)
+    if exp is None:
+        return []
+    records = []
+    for run in _search(client, exp.experiment_id, budget_filter(profile)):
+        rec = RunRecord(run.info.run_id, run.info.run_name or "", run.info.status, dict(run.data.tags))
+        if not rec.failed:  # failed runs are only named, so their histories are not needed
+            for key in spec.metrics:
+                if key in run.data.metrics:
+                    rec.histories[key] = _history(client, rec.run_id, key)
+        records.append(rec)
+    return records
+
+
+def fetch_trace(client: MlflowClient, run_id: str) -> dict | None:
+    """The run's episode trace (``traces/episode.json``) as a dict, or ``None`` when it has none."""
+    folder = str(Path(TRACE_ARTIFACT).parent)
+    if not any(f.path == TRACE_ARTIFACT for f in client.list_artifacts(run_id, folder)):
+        return None
+    no_progress_bar = mock.patch.dict(os.environ, {MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR.name: "false"})
+    with tempfile.TemporaryDirectory() as tmp, no_progress_bar:
+        local = client.download_artifacts(run_id, TRACE_ARTIFACT, tmp)
+        with open(local) as fh:
+            return json.load(fh)

@@ -1,0 +1,273 @@
+"""`make figures` end to end on a real SQLite MLflow store of synthetic runs with the real tags and metrics.
+
+The synthetic data is designed so that the claims check gives a known mix of verdicts; the expected
+statistics are computed here from the logged arrays, independently of `mask.reports.aggregate`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+
+import mlflow
+import numpy as np
+import pytest
+from mlflow.entities import Metric
+
+from mask import schema
+from mask.reports.aggregate import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED
+from mask.reports.build import build_all
+from mask.reports.traces import TRACE_ARTIFACT, make_trace
+
+PROFILE = "quick"
+STEPS = np.arange(0, 200_001, 10_000)  # 21 evaluations; each seed's steps are jittered a little
+
+
+@dataclass
+class Store:
+    uri: str
+    client: object
+    artifacts: str
+    logged: dict = field(default_factory=dict)  # (experiment, label, seed) -> {metric: (steps, values)}
+    experiments: dict = field(default_factory=dict)
+
+    def run(self, experiment, label, algo, seed, metrics, k="n/a", erasure="1.0", status="FINISHED",
+            budget=PROFILE, trace=None):
+        if experiment not in self.experiments:
+            self.experiments[experiment] = self.client.create_experiment(
+                experiment, artifact_location=f"{self.artifacts}/{experiment}")
+        tags = {schema.TAG_ALGO: algo, schema.TAG_K: str(k), schema.TAG_ERASURE: erasure,
+                schema.TAG_SEED: str(seed), schema.TAG_BUDGET: budget, schema.TAG_SERIES: label,
+                schema.TAG_EXPERIMENT: experiment, schema.TAG_ROLE: "run"}
+        if status == "FAILED":
+            tags[schema.TAG_FAILURE] = "NaN loss"
+        run = self.client.create_run(self.experiments[experiment], tags=tags, run_name=f"{label}-s{seed}")
+        steps = STEPS + 3 * seed  # slightly different evaluation steps per seed
+        batch = [Metric(key, float(v), 0, int(s)) for key, vals in metrics.items() for s, v in zip(steps, vals)]
+        self.client.log_batch(run.info.run_id, metrics=batch)
+        if trace is not None:
+            self.client.log_dict(run.info.run_id, trace, TRACE_ARTIFACT)
+        self.client.set_terminated(run.info.run_id, status)
+        if status != "FAILED" and budget == PROFILE:
+            self.logged[(experiment, label, seed)] = {m: (steps, np.asarray(v, float)) for m, v in metrics.items()}
+        return run.info.run_id
+
+
+def _rise(final, start, rng, noise=0.05):
+    """A learning curve rising from `start` to `final`, constant at `final` +- noise from 160k on."""
+    ramp = np.clip(STEPS / 150_000, 0, 1)
+    return start + (final - start) * ramp + rng.normal(0, noise, STEPS.size) * (ramp < 1)
+
+
+def _schedule_trace(seed):
+    rng = np.random.default_rng(seed)
+    scores = rng.normal(size=(30, 5))
+    scheduled = np.argsort(-scores, axis=1).argsort(axis=1) < 4
+    transmit = scheduled & (rng.random((30, 5)) < 0.9)
+    return make_trace(env="hallway_group", algo="mask", obs=rng.normal(size=(30, 5, 2)),
+                      actions=rng.integers(0, 3, (30, 5)), rewards=np.zeros(30), scores=scores,
+                      scheduled=scheduled, transmit=transmit, t_env=200_000, seed=seed, k=4, erasure_p=1.0)
+
+
+def _macf_trace():
+    t = np.arange(40) * 0.1
+    v = np.stack([np.minimum(t, 0.95), np.minimum(0.9 * t, 0.9)], axis=1)
+    x = np.cumsum(v, axis=0) * 0.1
+    return make_trace(env="macf", algo="mask", obs=np.concatenate([x, v], 1)[:, None, :].repeat(2, 1),
+                      actions=np.full((40, 2), 15), rewards=-np.ones(40), scores=np.zeros((40, 2)),
+                      scheduled=np.eye(2, dtype=bool)[np.arange(40) % 2],
+                      transmit=np.eye(2, dtype=bool)[np.arange(40) % 2], positions=x, velocities=v, dt=0.1,
+                      k=1, env_params={"goal": 2.5, "speed_limit": 1.0})
+
+
+def _populate(store: Store) -> None:
+    rng = np.random.default_rng(0)
+    W, C, S = schema.M_TEST_WIN_GROUP, schema.M_TEST_COMM_RATE, schema.M_TEST_SCHEDULED_RATE
+    ones = np.ones(STEPS.size)
+    # Figure 2: MASK (K=4) reaches 2.0; MASIA straddles 1.9; QMIX plateaus at ~1.1; RiskQ at ~0.4;
+    # the erasure series has a single finished seed (and one FAILED run).
+    for seed in (1, 2, 3):
+        store.run("fig2", "QMIX", "qmix", seed, {W: _rise(1.1 + 0.02 * seed, 0, rng), C: 0 * ones, S: 0 * ones})
+        store.run("fig2", "RiskQ", "riskq", seed, {W: _rise(0.35 + 0.05 * seed, 0, rng), C: 0 * ones, S: 0 * ones})
+        store.run("fig2", "MASIA", "masia", seed, {W: _rise((2.0, 2.0, 1.7)[seed - 1], 0, rng), C: ones, S: ones})
+        store.run("fig2", "MASK (K=4)", "mask", seed, {W: _rise(2.0, 0, rng), C: 0.8 * ones, S: 0.8 * ones},
+                  k=4, trace=_schedule_trace(seed) if seed == 2 else None)
+    store.run("fig2", "MASK (K=4, p=0.7)", "mask", 1, {W: _rise(1.9, 0, rng), C: 0.57 * ones, S: 0.8 * ones},
+              k=4, erasure="0.7")
+    store.run("fig2", "MASK (K=4, p=0.7)", "mask", 2, {W: _rise(1.9, 0, rng)}, k=4, erasure="0.7",
+              status="FAILED")
+    store.run("fig2", "MASK (K=3)", "mask", 1, {W: _rise(1.5, 0, rng)}, k=3)  # not a declared series
+    store.run("fig2", "QMIX", "qmix", 9, {W: 5 * ones}, budget="paper")  # another profile: filtered out
+    # Figure 3: MASK steady near -60, QMIX swinging by ~1000, RiskQ present, MASIA missing.
+    swing = 1000 * np.sin(np.arange(STEPS.size))
+    for seed in (1, 2, 3):
+        store.run("fig3", "MASK (K=1)", "mask", seed, {
+            schema.M_TEST_RETURN: _rise(-60 - seed, -400, rng, noise=5),
+            schema.M_TEST_CRASHES: _rise(0.1 * seed, 3, rng, noise=0.1)}, k=1,
+            trace=_macf_trace() if seed == 1 else None)
+        store.run("fig3", "QMIX", "qmix", seed, {
+            schema.M_TEST_RETURN: -1500 + swing + rng.normal(0, 20, STEPS.size),
+            schema.M_TEST_CRASHES: 4 + seed + rng.normal(0, 0.3, STEPS.size)})
+    for seed in (1, 2):
+        store.run("fig3", "RiskQ", "riskq", seed, {
+            schema.M_TEST_RETURN: _rise(-300, -2000, rng, noise=50),
+            schema.M_TEST_CRASHES: _rise(1.0, 4, rng, noise=0.2)})
+    # Figure 4: plateau at K=2, A-SIG above Random-K, MASIA as a reference.
+    mask_k, random_k = (0.3, 1.0, 1.7, 1.75, 1.8, 1.8), (0.3, 0.6, 1.0, 1.3, 1.6, 1.8)
+    for seed in (1, 2):
+        for k in range(6):
+            for algo, label, level in (("mask", "MASK", mask_k[k]), ("random_k", "Random-K", random_k[k])):
+                store.run("fig4", f"{label} (K={k})", algo, seed, {W: level + rng.normal(0, 0.03, STEPS.size)}, k=k)
+        store.run("fig4", "MASIA", "masia", seed, {W: 1.75 + rng.normal(0, 0.03, STEPS.size)})
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reports")
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    store = Store(uri, mlflow.MlflowClient(uri), str(root / "artifacts"))
+    _populate(store)
+    out = root / "out"
+    lines: list[str] = []
+    code = build_all(out, profile=PROFILE, tracking_uri=uri, echo=lines.append)
+    return store, out, code, "\n".join(lines)
+
+
+# ---- independent statistics --------------------------------------------------------------------------
+
+
+def _summary(steps, values, summary):
+    last = steps[-1]
+    if summary == "average":
+        return values.mean()
+    window = values[steps >= (0.9 if summary == "final" else 0.5) * last]
+    return window.std() if summary == "late_std" else window.mean()
+
+
+def _seeds(store, experiment, label, metric, summary):
+    return np.array([_summary(*m[metric], summary) for (e, lab, _), m in sorted(store.logged.items())
+                     if e == experiment and lab == label and metric in m])
+
+
+def _interval(samples, coefs):
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    total = np.zeros(BOOTSTRAP_RESAMPLES)
+    for c, s in zip(coefs, samples):
+        total += c * s[rng.integers(0, s.size, size=(BOOTSTRAP_RESAMPLES, s.size))].mean(axis=1)
+    return np.percentile(total, [2.5, 97.5])
+
+
+# ---- tests -------------------------------------------------------------------------------------------
+
+
+def test_every_figure_and_table_is_written(built):
+    _, out, code, _ = built
+    assert code == 0
+    figures = ["fig2_hallway_group", "fig3_macf", "fig4_k_ablation", "fig_erasure", "fig_schedule_raster",
+               "fig_macf_trajectories"]
+    for name in [f"{f}.{ext}" for f in figures for ext in ("png", "pdf")] + [
+            "tables.md", "tables.tex", "summary.csv", "claims.md", "claims.json"]:
+        assert (out / name).stat().st_size > 0, name
+    tex = (out / "tables.tex").read_text()
+    assert r"\toprule" in tex and r"\midrule" in tex and r"\bottomrule" in tex and "$\\pm$" in tex
+
+
+def test_table_values_equal_independent_statistics(built):
+    store, out, _, _ = built
+    with (out / "summary.csv").open() as fh:
+        table = list(csv.DictReader(fh))
+    checked = 0
+    for row in table:
+        values = _seeds(store, row["experiment"], row["series"], row["metric"], row["summary"])
+        assert int(row["n_seeds"]) == values.size, row
+        if values.size == 0:
+            assert row["mean"] == "nan"
+            continue
+        assert float(row["mean"]) == pytest.approx(values.mean(), abs=1e-9), row
+        if values.size >= 2:
+            lo, hi = _interval([values], [1.0])
+            assert float(row["std"]) == pytest.approx(values.std(ddof=1), abs=1e-9), row
+            assert (float(row["ci_lo"]), float(row["ci_hi"])) == pytest.approx((lo, hi), abs=1e-9), row
+            checked += 1
+    assert checked > 40
+    # the paper-budget QMIX run (group-win 5) is not mixed into the quick profile
+    qmix = [r for r in table if r["table"] == "fig2" and r["series"] == "QMIX" and r["summary"] == "final"]
+    assert qmix[0]["n_seeds"] == "3" and float(qmix[0]["mean"]) < 1.5
+    # the Markdown table shows the same numbers
+    md = (out / "tables.md").read_text()
+    riskq = _seeds(store, "fig2", "RiskQ", schema.M_TEST_WIN_GROUP, "final")
+    lo, hi = _interval([riskq], [1.0])
+    assert f"{riskq.mean():.3f} ± {riskq.std(ddof=1):.3f} [{lo:.3f}, {hi:.3f}]" in md
+
+
+EXPECTED_VERDICTS = {
+    "hg_mask_optimal": "reproduced",  # 2.0 on every seed
+    "hg_masia_optimal": "inconclusive",  # seeds at 2.0, 2.0, 1.7: the interval straddles 1.9
+    "hg_mask_matches_masia": "inconclusive",
+    "hg_qmix_range": "not reproduced",  # ~1.1
+    "hg_riskq_range": "reproduced",  # ~0.45
+    "erasure_win": "inconclusive",  # one finished seed (the other FAILED)
+    "erasure_comm": "inconclusive",
+    "k_improves": "reproduced",
+    "k_largest_gain_0_2": "reproduced",
+    "k_plateau_2": "reproduced",
+    "k2_near_masia": "reproduced",
+    "asig_beats_random": "reproduced",
+    "macf_mask_above_qmix": "reproduced",
+    "macf_mask_above_masia": "inconclusive",  # MASIA has no MACF runs
+    "macf_mask_stable": "reproduced",
+    "macf_qmix_unstable": "reproduced",
+    "macf_masia_unstable": "inconclusive",
+    "macf_mask_fewer_crashes_qmix": "reproduced",
+    "macf_mask_fewer_crashes_masia": "inconclusive",
+}
+
+
+def test_claims_give_the_expected_verdicts(built):
+    store, out, _, _ = built
+    outcomes = {c["id"]: c for c in json.loads((out / "claims.json").read_text())}
+    assert {k: c["verdict"] for k, c in outcomes.items()} == EXPECTED_VERDICTS
+    assert "1 seed" in outcomes["erasure_win"]["reason"]
+    assert "no runs of MASIA in fig3" in outcomes["macf_mask_above_masia"]["reason"]
+    # a combination's value and interval, recomputed here
+    W = schema.M_TEST_WIN_GROUP
+    mask = [_seeds(store, "fig4", f"MASK (K={k})", W, "average") for k in (1, 2, 3, 4)]
+    rand = [_seeds(store, "fig4", f"Random-K (K={k})", W, "average") for k in (1, 2, 3, 4)]
+    samples = [s for pair in zip(mask, rand) for s in pair]
+    coefs = [0.25, -0.25] * 4
+    gap = outcomes["asig_beats_random"]
+    assert gap["value"] == pytest.approx(sum(c * s.mean() for c, s in zip(coefs, samples)), abs=1e-9)
+    assert (gap["ci_lo"], gap["ci_hi"]) == pytest.approx(tuple(_interval(samples, coefs)), abs=1e-9)
+    md = (out / "claims.md").read_text()
+    assert "quick profile" in md and "lies within [0.2, 0.6]" in md
+
+
+def test_missing_failed_and_extra_runs_are_named(built):
+    _, out, _, echoed = built
+    assert "fig3: missing series (drawn as absent): MASIA" in echoed
+    assert "FAILED run excluded from statistics: MASK (K=4, p=0.7)-s2" in echoed and "NaN loss" in echoed
+    assert "runs outside the declared series, drawn and tabulated as 'MASK (K=3)'" in echoed
+    assert "| MASIA (no runs) | 0 |" in (out / "tables.md").read_text()
+    assert "MASK (K=4, p=0.7)-s2" in (out / "claims.md").read_text()
+
+
+def test_empty_or_absent_store_says_how_to_make_runs(tmp_path):
+    lines: list[str] = []
+    absent = tmp_path / "absent.db"
+    assert build_all(tmp_path / "out", tracking_uri=f"sqlite:///{absent}", echo=lines.append) == 0
+    assert not absent.exists()
+    uri = f"sqlite:///{tmp_path / 'empty.db'}"
+    mlflow.MlflowClient(uri).create_experiment("fig2", artifact_location=str(tmp_path / "a"))
+    assert build_all(tmp_path / "out", tracking_uri=uri, echo=lines.append) == 0
+    assert all("make reproduce PROFILE=quick" in line for line in lines) and len(lines) == 2
+    assert not (tmp_path / "out").exists()
+
+
+def test_profile_defaults_to_paper_when_it_has_runs(built, tmp_path):
+    store, _, _, _ = built
+    lines: list[str] = []
+    assert build_all(tmp_path, tracking_uri=store.uri, echo=lines.append) == 0
+    assert lines[0].startswith("Reports for profile paper")
+    outcomes = json.loads((tmp_path / "claims.json").read_text())
+    assert {c["verdict"] for c in outcomes} == {"inconclusive"}  # one paper run: never enough seeds
