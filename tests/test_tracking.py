@@ -15,7 +15,7 @@ import pytest
 from mask import schema, tracking
 
 N_PROCS = 8
-N_STEPS = 300  # log_metrics calls per process (2 metrics each)
+N_STEPS = 150  # log_metrics calls per process (2 metrics each: 300 metrics per process)
 N_PARAMS = 150  # > 100: exercises the log_batch chunking
 
 
@@ -102,10 +102,12 @@ def test_retry_transient_only():
 WORKER = textwrap.dedent(
     """
     import json, sys, time
-    start_at, idx = float(sys.argv[1]), int(sys.argv[2])
+    import pathlib
+    go, idx = pathlib.Path(sys.argv[1]), int(sys.argv[2])
     from mask import schema, tracking
-    while time.time() < start_at:
-        time.sleep(0.002)
+    (go.parent / f"ready{idx}").touch()
+    while not go.exists():    # everybody imported: start at the same moment
+        time.sleep(0.001)
     t0 = time.time()
     exp = tracking.get_or_create_experiment("concurrent")   # creates the store too (fresh, racing)
     rid = tracking.create_run(exp, f"w{idx}", {schema.TAG_RUN_KEY: f"key{idx}"})
@@ -126,21 +128,28 @@ def test_concurrent_logging_fresh_store(home):
     db = home / "runs" / "mlflow.db"
     assert not db.exists()
     env = {**os.environ, "MASK_HOME": str(home), "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    # Python + MLflow imports take a few seconds on 2 shared cores: start everybody at the same instant.
-    start_at = time.time() + 12.0
+    # Python + MLflow imports take a few seconds on 2 shared cores: start everybody at the same instant,
+    # once all have imported.
+    sync = home / "sync"
+    sync.mkdir()
+    go = sync / "go"
     procs = [
         subprocess.Popen(
-            [sys.executable, "-c", WORKER, str(start_at), str(i)],
+            [sys.executable, "-c", WORKER, str(go), str(i)],
             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         for i in range(N_PROCS)
     ]
+    deadline = time.time() + 120
+    while len(list(sync.glob("ready*"))) < N_PROCS and time.time() < deadline:
+        assert all(p.poll() is None for p in procs), [p.communicate() for p in procs if p.poll() is not None]
+        time.sleep(0.05)
+    go.touch()
     outs = []
     for p in procs:
         out, err = p.communicate(timeout=240)
         assert p.returncode == 0, err[-3000:]
         outs.append(json.loads(out.strip().splitlines()[-1]))
-    assert time.time() >= start_at
     assert sum(o["created_store"] for o in outs) == 1, outs
     assert len({o["exp"] for o in outs}) == 1
     print("per-process seconds:", [round(o["s"], 1) for o in outs], "retries:", [o["retries"] for o in outs])

@@ -1,0 +1,158 @@
+"""Progress of many runs: workers report to a small Ray actor, the driver prints one line every few seconds.
+
+Workers (Ray tasks, on any node of a cluster) call ``Reporter(board, run_key, ...)`` from the trainer's
+``progress`` callback; it forwards ``t_env``, ``t_max``, ``steps_per_s`` plus the worker's pid and node to
+the ``ProgressBoard`` actor (fire-and-forget, at most once a second). The driver polls ``snapshot()`` and
+formats a status line with runs done / running / left, the slowest run and an ETA. No shared file system is
+needed, so the same code works on a laptop and on a cluster.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+
+class ProgressBoard:
+    """Plain class; wrapped with ``ray.remote(num_cpus=0)`` by ``make_board``."""
+
+    def __init__(self) -> None:
+        self._runs: dict[str, dict[str, Any]] = {}
+
+    def report(self, key: str, info: dict[str, Any]) -> None:
+        entry = self._runs.setdefault(key, {})
+        entry.update(info)
+        entry["updated"] = time.time()
+
+    def snapshot(self) -> dict[str, dict[str, Any]]:
+        return {k: dict(v) for k, v in self._runs.items()}
+
+
+def make_board():
+    import ray
+
+    return ray.remote(num_cpus=0)(ProgressBoard).remote()
+
+
+class Reporter:
+    """The trainer's ``progress`` callback inside a worker. ``p`` has ``t_env``, ``t_max``, ``steps_per_s``."""
+
+    def __init__(self, board, key: str, attempt: int = 1, min_interval_s: float = 1.0) -> None:
+        self.board, self.key, self.attempt, self.min_interval_s = board, key, attempt, min_interval_s
+        self._last = 0.0
+        self.started = time.time()
+        self.send(state="running", t_env=0, pid=os.getpid(), node=socket.gethostname(), attempt=attempt,
+                  started=self.started)
+
+    def send(self, **info: Any) -> None:
+        if self.board is None:
+            return
+        try:
+            self.board.report.remote(self.key, info)
+        except Exception:  # noqa: BLE001 - progress must never break a run
+            pass
+
+    def __call__(self, p: Any) -> None:
+        now = time.time()
+        if now - self._last < self.min_interval_s:
+            return
+        self._last = now
+        self.send(state="running", t_env=int(getattr(p, "t_env", 0)), t_max=int(getattr(p, "t_max", 0) or 0),
+                  steps_per_s=float(getattr(p, "steps_per_s", 0.0) or 0.0), pid=os.getpid())
+
+
+# ---- formatting ------------------------------------------------------------------------------------------
+
+
+def fmt_duration(seconds: float | None) -> str:
+    if seconds is None or seconds != seconds or seconds == float("inf"):
+        return "?"
+    seconds = int(round(max(0.0, seconds)))
+    h, rem = divmod(seconds, 3600)
+    m, s = divmod(rem, 60)
+    if h:
+        return f"{h}h{m:02d}m"
+    if m:
+        return f"{m}m{s:02d}s"
+    return f"{s}s"
+
+
+def fmt_steps(n: float) -> str:
+    if n >= 1_000_000:
+        return f"{n / 1e6:.2f}M"
+    if n >= 10_000:
+        return f"{n / 1e3:.0f}k"
+    if n >= 1000:
+        return f"{n / 1e3:.1f}k"
+    return str(int(n))
+
+
+@dataclass
+class Status:
+    done: int
+    running: int
+    left: int
+    failed: int
+    line: str
+    eta_s: float | None
+
+
+def summarize(
+    title: str,
+    total: int,
+    done: int,
+    failed: int,
+    running: dict[str, dict[str, Any]],
+    pending_steps: int,
+    labels: dict[str, str],
+    elapsed_s: float,
+) -> Status:
+    """One status line. ``running``: progress entries of the runs in flight (key -> info);
+    ``pending_steps``: the t_max sum of runs not started yet. ETA = remaining steps / current total rate."""
+    remaining = pending_steps
+    rate = 0.0
+    slowest_key, slowest_eta = None, -1.0
+    for key, info in running.items():
+        t_env, t_max = info.get("t_env", 0), info.get("t_max", 0) or 0
+        sps = info.get("steps_per_s", 0.0) or 0.0
+        rem = max(0, t_max - t_env)
+        remaining += rem
+        rate += sps
+        eta = rem / sps if sps > 0 else float("inf")
+        if eta > slowest_eta:
+            slowest_key, slowest_eta = key, eta
+    left = total - done - len(running)
+    parts = [f"[{title}] {done}/{total} done", f"{len(running)} running", f"{left} left"]
+    if failed:
+        parts.append(f"{failed} failed")
+    line = ", ".join(parts)
+    if slowest_key is not None:
+        info = running[slowest_key]
+        t_env, t_max = info.get("t_env", 0), info.get("t_max", 0) or 0
+        pct = f" ({100 * t_env / t_max:.0f}%)" if t_max else ""
+        sps = info.get("steps_per_s", 0.0) or 0.0
+        att = info.get("attempt", 1)
+        retry = f" attempt {att}" if att and att > 1 else ""
+        line += (f" | slowest: {labels.get(slowest_key, slowest_key)} {fmt_steps(t_env)}/{fmt_steps(t_max)}"
+                 f"{pct} {sps:.0f} steps/s{retry}")
+    eta = None
+    if rate > 0:
+        # Runs not started yet will run at about the per-run rate seen now, on the slots now in use.
+        eta = remaining / rate
+        line += f" | ETA {fmt_duration(eta)}"
+    elif left or running:
+        line += " | ETA ?"
+    line += f" | elapsed {fmt_duration(elapsed_s)}"
+    return Status(done=done, running=len(running), left=left, failed=failed, line=line, eta_s=eta)
+
+
+def default_interval() -> float:
+    """Seconds between status lines: 5 on a terminal, 15 in CI logs / pipes."""
+    env = os.environ.get("MASK_PROGRESS_INTERVAL")
+    if env:
+        return max(0.5, float(env))
+    return 5.0 if sys.stdout.isatty() and not os.environ.get("CI") else 15.0

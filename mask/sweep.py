@@ -1,0 +1,570 @@
+"""Declared experiments (TOML files in ``studies/``) -> run configs -> Ray tasks, one CPU each.
+
+An experiment file declares a grid (see ``studies/fig2_hallway_group.toml``)::
+
+    experiment = "fig2"            # MLflow experiment name
+    env = "hallway_group"
+    seeds = [1, 2, 3]
+    [common]                       # config overrides for every series (optional)
+    [profiles.paper]               # budget overrides per profile; a profile may also set `seeds`
+    t_max = 2_050_000
+    [profiles.quick]
+    t_max = 20_000
+    [[series]]                     # one curve; any config key; a list value for k gives one series per K
+    label = "MASK (K={k})"
+    algo = "mask"
+    k = [0, 1, 2]
+
+Expansion: file x profile -> one ``RunSpec`` (series label, resolved config, run key, tags) per series and
+seed. Layers (later wins): file ``env``, ``[common]``, profile, series. ``budget`` is the profile name when it
+is a known budget (``quick``, ``paper``), else ``custom``; the tag ``mask.budget`` is the profile name.
+
+Running (``run_specs``): the MLflow store and experiments are created first; runs whose run key already has a
+FINISHED run in their experiment are skipped without starting anything; the others fan out as Ray tasks
+(``num_cpus=1``) that call ``mask.train.train`` (which resumes an unfinished run from its checkpoint into the
+same MLflow run). A task whose worker dies (killed, out of memory, node lost) is submitted again, up to
+``max_retries`` times, and resumes from its checkpoint. A run that diverges is marked FAILED by the trainer and
+the sweep goes on. At the end a summary lists what failed and why; the exit code is 1 if anything failed.
+
+Laptop vs cluster: ``address`` (or ``RAY_ADDRESS``) selects an existing Ray cluster, ``MLFLOW_TRACKING_URI``
+an MLflow server; the driver passes ``MASK_HOME`` and the resolved tracking URI to every task.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+import tomllib
+import traceback
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mask import progress, schema, tracking
+
+PAPER_EXPERIMENTS = ("fig2_hallway_group.toml", "fig3_macf.toml", "fig4_k_ablation.toml")
+TOP_KEYS = {"experiment", "description", "env", "seeds", "common", "profiles", "series"}
+SERIES_META = {"label", "seeds"}
+DEFAULT_MAX_RETRIES = 2
+RAY_NAMESPACE = "mask"
+
+# Worker failures that are worth a retry from the checkpoint (the process or node died, not the code).
+_RETRYABLE = (
+    "WorkerCrashedError",
+    "NodeDiedError",
+    "OutOfMemoryError",
+    "ObjectLostError",
+    "OwnerDiedError",
+    "LocalRayletDiedError",
+    "RaySystemError",
+)
+
+
+class ExperimentError(ValueError):
+    """A bad experiment file or request: the message names the file and the offending entry."""
+
+
+@dataclass
+class RunSpec:
+    experiment: str  # MLflow experiment name
+    file: str
+    profile: str
+    series: str
+    seed: int
+    overrides: dict[str, Any]  # what resolve() gets (reproducible from the file)
+    run_key: str
+    t_max: int
+    tags: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        return f"{self.experiment} | {self.series} | seed {self.seed}"
+
+    @property
+    def uid(self) -> str:
+        """Unique within a sweep: the same config may appear in two experiments (e.g. MASK K=4 in fig2 and
+        fig4), and each experiment gets its own MLflow run and checkpoint."""
+        return f"{self.experiment}/{self.run_key}"
+
+
+@dataclass
+class Experiment:
+    name: str
+    path: Path
+    env: str
+    seeds: list[int]
+    common: dict[str, Any]
+    profiles: dict[str, dict[str, Any]]
+    series: list[dict[str, Any]]
+    description: str = ""
+
+
+# ---- files --------------------------------------------------------------------------------------------
+
+
+def studies_dir() -> Path:
+    """The repository's ``studies/`` folder (beside the ``mask`` package)."""
+    return Path(__file__).resolve().parents[1] / "studies"
+
+
+def find_file(name: str | os.PathLike) -> Path:
+    """A path as given (relative to the working directory), else a name inside ``studies/``."""
+    p = Path(name).expanduser()
+    candidates = [p, studies_dir() / p, studies_dir() / (str(p) + ".toml")]
+    for c in candidates:
+        if c.is_file():
+            return c.resolve()
+    known = ", ".join(sorted(f.name for f in studies_dir().glob("*.toml")))
+    raise ExperimentError(f"no such experiment file: {str(name)!r} (looked in . and {studies_dir()}; known: {known})")
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ExperimentError(f"{path}: not valid TOML: {exc}") from None
+
+
+def _int_list(value: Any, where: str) -> list[int]:
+    vals = value if isinstance(value, list) else [value]
+    if not vals or not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
+        raise ExperimentError(f"{where}: 'seeds' must be an integer or a non-empty list of integers, got {value!r}")
+    if len(set(vals)) != len(vals):
+        raise ExperimentError(f"{where}: 'seeds' has duplicates: {value!r}")
+    return list(vals)
+
+
+def load_experiment(path: str | os.PathLike) -> Experiment:
+    path = find_file(path)
+    data = _read_toml(path)
+    unknown = set(data) - TOP_KEYS
+    if unknown:
+        raise ExperimentError(f"{path}: unknown top-level key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}")
+    for key in ("experiment", "env", "seeds", "series"):
+        if key not in data:
+            raise ExperimentError(f"{path}: missing required key '{key}'")
+    if not isinstance(data["experiment"], str) or not data["experiment"].strip():
+        raise ExperimentError(f"{path}: 'experiment' must be a non-empty string")
+    series = data["series"]
+    if not isinstance(series, list) or not series or not all(isinstance(s, dict) for s in series):
+        raise ExperimentError(f"{path}: 'series' must be a non-empty array of tables ([[series]])")
+    profiles = data.get("profiles", {})
+    if not isinstance(profiles, dict) or not all(isinstance(v, dict) for v in profiles.values()):
+        raise ExperimentError(f"{path}: 'profiles' must be tables ([profiles.<name>])")
+    common = data.get("common", {})
+    if not isinstance(common, dict):
+        raise ExperimentError(f"{path}: 'common' must be a table")
+    return Experiment(
+        name=data["experiment"].strip(),
+        path=path,
+        env=str(data["env"]),
+        seeds=_int_list(data["seeds"], str(path)),
+        common=_flatten(common),
+        profiles={k: _flatten(v) for k, v in profiles.items()},
+        series=series,
+        description=str(data.get("description", "")),
+    )
+
+
+def _flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """TOML dotted keys (``env.n_groups = 3``) parse as nested tables: flatten them back to ``env.n_groups``
+    (a table under ``env_params`` stays a table)."""
+    out: dict[str, Any] = {}
+    for k, v in table.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and key != "env_params":
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _series_variants(entry: dict[str, Any], where: str) -> list[dict[str, Any]]:
+    """A series entry -> one or more concrete entries (a list value for ``k`` expands)."""
+    entry = _flatten(entry)
+    if "label" not in entry or not isinstance(entry["label"], str) or not entry["label"].strip():
+        raise ExperimentError(f"{where}: every series needs a non-empty 'label'")
+    if "algo" not in entry:
+        raise ExperimentError(f"{where} '{entry['label']}': missing 'algo'")
+    list_keys = [k for k, v in entry.items() if isinstance(v, list) and k != "seeds"]
+    bad = [k for k in list_keys if k != "k"]
+    if bad:
+        raise ExperimentError(
+            f"{where} '{entry['label']}': only 'k' (and 'seeds') may be a list, got a list for {bad}")
+    ks = entry["k"] if "k" in list_keys else [None]
+    if not ks:
+        raise ExperimentError(f"{where} '{entry['label']}': 'k' is an empty list")
+    out = []
+    for k in ks:
+        e = dict(entry)
+        if k is not None:
+            e["k"] = k
+        label = e["label"]
+        try:
+            e["label"] = label.format_map({kk: vv for kk, vv in e.items() if kk != "label"})
+        except (KeyError, IndexError, ValueError) as exc:
+            raise ExperimentError(f"{where} '{label}': bad placeholder in label: {exc}") from None
+        if k is not None and e["label"] == label and len(ks) > 1:
+            e["label"] = f"{label} (K={k})"
+        out.append(e)
+    return out
+
+
+def expand(exp: Experiment, profile: str) -> list[RunSpec]:
+    """All runs of ``exp`` under ``profile``: one per series and seed, each config resolved and validated."""
+    from mask import config
+
+    if profile not in exp.profiles:
+        raise ExperimentError(
+            f"{exp.path}: no profile '{profile}' (declared: {', '.join(sorted(exp.profiles)) or 'none'})")
+    prof = dict(exp.profiles[profile])
+    seeds = _int_list(prof.pop("seeds"), f"{exp.path} [profiles.{profile}]") if "seeds" in prof else exp.seeds
+    budget = profile if profile in config.BUDGETS else "custom"
+    specs: list[RunSpec] = []
+    seen_labels: dict[str, str] = {}
+    seen_keys: dict[str, str] = {}
+    for i, raw in enumerate(exp.series):
+        where = f"{exp.path}: series[{i}]"
+        for entry in _series_variants(raw, where):
+            label = entry.pop("label").strip()
+            if label in seen_labels:
+                raise ExperimentError(f"{where} '{label}': duplicate series label (also {seen_labels[label]})")
+            seen_labels[label] = where
+            series_seeds = _int_list(entry.pop("seeds"), f"{where} '{label}'") if "seeds" in entry else seeds
+            for seed in series_seeds:
+                overrides = {"env": exp.env, "budget": budget, **exp.common, **prof, **entry, "seed": seed}
+                try:
+                    cfg = config.resolve(overrides)
+                except config.ConfigError as exc:
+                    raise ExperimentError(f"{where} '{label}' (profile {profile}, seed {seed}): {exc}") from None
+                key = config.run_key(cfg)
+                if key in seen_keys:
+                    raise ExperimentError(
+                        f"{where} '{label}' seed {seed}: same resolved config as {seen_keys[key]} (run key {key})")
+                seen_keys[key] = f"'{label}' seed {seed}"
+                tags = {
+                    schema.TAG_EXPERIMENT: exp.name,
+                    schema.TAG_SERIES: label,
+                    schema.TAG_BUDGET: profile,
+                }
+                specs.append(RunSpec(exp.name, str(exp.path), profile, label, seed, overrides, key,
+                                     int(cfg.t_max), tags))
+    return specs
+
+
+def expand_files(files: Iterable[str | os.PathLike], profile: str) -> list[RunSpec]:
+    specs: list[RunSpec] = []
+    names: dict[str, Path] = {}
+    for f in files:
+        exp = load_experiment(f)
+        if exp.name in names and names[exp.name] != exp.path:
+            raise ExperimentError(f"{exp.path}: experiment name '{exp.name}' is also used by {names[exp.name]}")
+        names[exp.name] = exp.path
+        specs.extend(expand(exp, profile))
+    return specs
+
+
+# ---- the Ray task ----------------------------------------------------------------------------------------
+
+
+def execute(spec: dict[str, Any], board=None, attempt: int = 1) -> dict[str, Any]:
+    """Run one declared run in this process (the body of the Ray task). Never raises for a run's own failure:
+    the trainer marks divergence FAILED; any other exception is returned as status ERROR with its traceback."""
+    t0 = time.time()
+    uid = f"{spec['experiment']}/{spec['run_key']}"
+    out: dict[str, Any] = {"run_key": spec["run_key"], "pid": os.getpid(), "attempt": attempt}
+    try:
+        import torch
+
+        torch.set_num_threads(1)  # Ray sets OMP_NUM_THREADS per task; torch needs it explicitly
+        from mask import config, train
+
+        cfg = config.resolve(spec["overrides"])
+        reporter = progress.Reporter(board, uid, attempt=attempt)
+        reporter.send(t_max=int(cfg.t_max))
+        res = train.train(cfg, experiment=spec["experiment"], tags=dict(spec["tags"]), progress=reporter)
+        out.update(run_id=res.run_id, status=res.status, reason=res.reason,
+                   metrics={k: float(v) for k, v in (res.metrics or {}).items()})
+        reporter.send(state="done", status=res.status, t_env=int(cfg.t_max))
+    except Exception as exc:  # noqa: BLE001 - reported to the driver, which goes on
+        out.update(status="ERROR", reason=f"{type(exc).__name__}: {exc}",
+                   traceback=traceback.format_exc(limit=20))
+    out["seconds"] = time.time() - t0
+    return out
+
+
+# ---- Ray connection ---------------------------------------------------------------------------------------
+
+
+def task_runtime_env(address: str | None) -> dict[str, Any]:
+    """What every task needs: where the project's runs live and where to log. On a cluster (an address) the
+    project is shipped as the task's working_dir unless MASK_RAY_WORKING_DIR=0 (a shared venv/checkout)."""
+    env_vars = {
+        "MASK_HOME": str(tracking.project_home()),
+        "MLFLOW_TRACKING_URI": tracking.tracking_uri(),
+        "MLFLOW_DISABLE_TELEMETRY": os.environ.get("MLFLOW_DISABLE_TELEMETRY", "true"),
+        "DO_NOT_TRACK": os.environ.get("DO_NOT_TRACK", "true"),
+    }
+    for k in ("MASK_ARTIFACT_ROOT", "MASK_MLFLOW_TELEMETRY", "MASK_SQLITE_WAL"):
+        if k in os.environ:
+            env_vars[k] = os.environ[k]
+    renv: dict[str, Any] = {"env_vars": env_vars}
+    if address and os.environ.get("MASK_RAY_WORKING_DIR", "1") not in ("0", "false", "no"):
+        root = Path(__file__).resolve().parents[1]
+        renv["working_dir"] = str(root)
+        renv["excludes"] = [".venv", ".git", "runs", "reports", "mlruns", "*.db", "__pycache__", ".pytest_cache",
+                            "*.egg-info"]
+    return renv
+
+
+def connect(address: str | None = None, num_cpus: int | None = None) -> bool:
+    """Connect to Ray; returns True if this call started/connected it (and should shut it down)."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    log_to_driver = os.environ.get("MASK_RAY_LOG_TO_DRIVER", "0") in ("1", "true", "yes")
+    if address:
+        print(f"Connecting to the Ray cluster at {address}", flush=True)
+        ray.init(address=address, namespace=RAY_NAMESPACE, log_to_driver=log_to_driver)
+    else:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1",
+                 namespace=RAY_NAMESPACE, log_to_driver=log_to_driver)
+    return True
+
+
+# ---- the driver -------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Outcome:
+    spec: RunSpec
+    status: str  # FINISHED | SKIPPED | FAILED | ERROR | DIED
+    reason: str | None = None
+    run_id: str | None = None
+    attempts: int = 0
+    seconds: float = 0.0
+    metrics: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status in ("FINISHED", "SKIPPED")
+
+
+@dataclass
+class SweepResult:
+    outcomes: list[Outcome]
+    seconds: float
+
+    @property
+    def failed(self) -> list[Outcome]:
+        return [o for o in self.outcomes if not o.ok]
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if self.failed else 0
+
+
+def _is_retryable(exc: BaseException) -> bool:
+    return any(cls.__name__ in _RETRYABLE for cls in type(exc).__mro__)
+
+
+def prepare_tracking(specs: Sequence[RunSpec]) -> dict[str, str]:
+    """Create the store and every experiment before fan-out; return experiment name -> id."""
+    tracking.ensure_store()
+    return {name: tracking.get_or_create_experiment(name) for name in dict.fromkeys(s.experiment for s in specs)}
+
+
+def run_specs(
+    specs: Sequence[RunSpec],
+    *,
+    title: str = "sweep",
+    address: str | None = None,
+    max_retries: int = DEFAULT_MAX_RETRIES,
+    num_cpus: int | None = None,
+    interval_s: float | None = None,
+    monitor: Callable[[dict[str, dict[str, Any]]], None] | None = None,
+    out=None,
+) -> SweepResult:
+    """Run ``specs`` (skipping finished ones) as Ray tasks; print progress; return every outcome.
+    ``monitor(snapshot)`` is called on each poll with the progress board's entries of the runs in flight
+    (key -> {t_env, t_max, steps_per_s, pid, node, attempt, ...}); tests use it to inject faults."""
+    out = out or sys.stdout
+    t0 = time.time()
+    interval_s = progress.default_interval() if interval_s is None else interval_s
+
+    def say(msg: str) -> None:
+        print(msg, file=out, flush=True)
+
+    exp_ids = prepare_tracking(specs)
+    outcomes: dict[str, Outcome] = {}
+    todo: list[RunSpec] = []
+    for s in specs:
+        run = tracking.find_run(exp_ids[s.experiment], s.run_key)
+        if run is not None and run.info.status == "FINISHED":
+            outcomes[s.uid] = Outcome(s, "SKIPPED", "already finished", run.info.run_id)
+        else:
+            todo.append(s)
+    say(f"[{title}] {len(specs)} runs: {len(specs) - len(todo)} already finished, {len(todo)} to run "
+        f"(tracking: {tracking.tracking_uri()})")
+    if not todo:
+        return SweepResult([outcomes[s.uid] for s in specs], time.time() - t0)
+
+    import ray
+
+    started = connect(address, num_cpus)
+    try:
+        board = progress.make_board()
+        renv = task_runtime_env(address or os.environ.get("RAY_ADDRESS"))
+        remote = ray.remote(execute)
+        labels = {s.uid: s.label for s in specs}
+        inflight: dict[Any, tuple[RunSpec, int, float]] = {}
+        attempts: dict[str, int] = {}
+
+        def submit(s: RunSpec) -> None:
+            attempts[s.uid] = attempts.get(s.uid, 0) + 1
+            ref = remote.options(num_cpus=1, max_retries=0, retry_exceptions=False, runtime_env=renv,
+                                 name=f"mask:{s.experiment}:{s.series}:s{s.seed}"[:100]).remote(
+                dataclasses.asdict(s), board, attempts[s.uid])
+            inflight[ref] = (s, attempts[s.uid], time.time())
+
+        for s in todo:
+            submit(s)
+        last_line = 0.0
+        done_count = len(outcomes)
+        while inflight:
+            ready, _ = ray.wait(list(inflight), num_returns=len(inflight), timeout=1.0)
+            for ref in ready:
+                s, attempt, t_sub = inflight.pop(ref)
+                try:
+                    res = ray.get(ref)
+                except Exception as exc:  # noqa: BLE001
+                    name = type(exc).__name__
+                    if _is_retryable(exc) and attempt <= max_retries:
+                        say(f"  worker died: {s.label} ({name}); retrying from its checkpoint "
+                            f"(attempt {attempt + 1}/{max_retries + 1})")
+                        submit(s)
+                        continue
+                    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                    outcomes[s.uid] = Outcome(s, "DIED", f"{name} after {attempt} attempt(s): {first}"[:500],
+                                              attempts=attempt, seconds=time.time() - t_sub)
+                    say(f"  FAILED  {s.label}: {outcomes[s.uid].reason}")
+                    continue
+                status = res.get("status", "ERROR")
+                oc = Outcome(s, status, res.get("reason"), res.get("run_id"), attempt, res.get("seconds", 0.0),
+                             res.get("metrics") or {})
+                outcomes[s.uid] = oc
+                if oc.ok:
+                    say(f"  done    {s.label}: {status} in {progress.fmt_duration(oc.seconds)}"
+                        + (f" (attempt {attempt})" if attempt > 1 else ""))
+                else:
+                    say(f"  FAILED  {s.label}: {status}: {oc.reason}")
+                    if res.get("traceback"):
+                        say("    " + res["traceback"].strip().replace("\n", "\n    "))
+            done_count = len(outcomes)
+            now = time.time()
+            snap = {}
+            if monitor is not None or now - last_line >= interval_s or not inflight:
+                try:
+                    snap = ray.get(board.snapshot.remote(), timeout=10)
+                except Exception:  # noqa: BLE001
+                    snap = {}
+                inflight_keys = {s.uid for s, _, _ in inflight.values()}
+                running = {k: v for k, v in snap.items() if k in inflight_keys and v.get("state") == "running"}
+                if monitor is not None:
+                    monitor(running)
+                if now - last_line >= interval_s and inflight:
+                    pending = sum(s.t_max for s, _, _ in inflight.values() if s.uid not in running)
+                    failed = sum(1 for o in outcomes.values() if not o.ok)
+                    st = progress.summarize(title, len(specs), done_count, failed, running, pending, labels,
+                                            now - t0)
+                    say(st.line)
+                    last_line = now
+    except KeyboardInterrupt:
+        say(f"[{title}] interrupted: run the same command again to resume (finished runs are skipped, "
+            "unfinished ones resume from their checkpoints)")
+        raise
+    finally:
+        if started:
+            ray.shutdown()
+    return SweepResult([outcomes[s.uid] for s in specs], time.time() - t0)
+
+
+def print_summary(result: SweepResult, title: str, out=None) -> None:
+    out = out or sys.stdout
+    counts: dict[str, int] = {}
+    for o in result.outcomes:
+        counts[o.status] = counts.get(o.status, 0) + 1
+    parts = ", ".join(f"{n} {k.lower()}" for k, n in sorted(counts.items()))
+    print(f"[{title}] summary: {len(result.outcomes)} runs in {progress.fmt_duration(result.seconds)}: {parts}",
+          file=out)
+    for o in result.failed:
+        rid = f" (MLflow run {o.run_id})" if o.run_id else ""
+        print(f"  {o.status:<8} {o.spec.label}{rid}: {o.reason}", file=out)
+    if result.failed:
+        print(f"[{title}] {len(result.failed)} run(s) failed; fix the cause and run the same command again "
+              "(finished runs are skipped)", file=out)
+    out.flush()
+
+
+def sweep(
+    files: Sequence[str | os.PathLike],
+    profile: str,
+    *,
+    address: str | None = None,
+    max_retries: int = DEFAULT_MAX_RETRIES,
+    num_cpus: int | None = None,
+    title: str | None = None,
+) -> int:
+    """Run the declared experiment files under ``profile``; returns the exit code (0 ok, 1 a run failed,
+    2 bad input)."""
+    title = title or f"{profile}"
+    try:
+        specs = expand_files(files, profile)
+    except ExperimentError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        result = run_specs(specs, title=title, address=address, max_retries=max_retries, num_cpus=num_cpus)
+    except KeyboardInterrupt:
+        return 130
+    except tracking.TrackingError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print_summary(result, title)
+    return result.exit_code
+
+
+def reproduce(
+    profile: str = "quick",
+    address: str | None = None,
+    max_retries: int = DEFAULT_MAX_RETRIES,
+    files: Sequence[str | os.PathLike] | None = None,
+    num_cpus: int | None = None,
+) -> int:
+    """``mask reproduce``: every paper experiment (``PAPER_EXPERIMENTS``) under ``profile`` (quick | paper)."""
+    files = list(files) if files else [studies_dir() / f for f in PAPER_EXPERIMENTS]
+    return sweep(files, profile, address=address, max_retries=max_retries, num_cpus=num_cpus,
+                 title=f"reproduce {profile}")
+
+
+def list_experiments() -> list[tuple[str, str, list[str]]]:
+    """(file, experiment name, profiles) of every experiment file in ``studies/``."""
+    out = []
+    for f in sorted(studies_dir().glob("*.toml")):
+        data = _read_toml(f)
+        if "series" in data:
+            out.append((f.name, str(data.get("experiment", "?")), sorted(data.get("profiles", {}))))
+    return out
+
+
+__all__ = [
+    "ExperimentError", "Experiment", "RunSpec", "Outcome", "SweepResult", "PAPER_EXPERIMENTS",
+    "load_experiment", "expand", "expand_files", "execute", "run_specs", "sweep", "reproduce",
+    "print_summary", "list_experiments", "connect", "task_runtime_env", "studies_dir", "find_file",
+]

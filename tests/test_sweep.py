@@ -1,0 +1,203 @@
+"""mask.sweep: experiment files, expansion, and real sweeps (Ray + MLflow + the real trainer)."""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from mask import schema, sweep, tracking
+from mask.reports import catalog
+
+# A budget the real trainer finishes in seconds: tiny replay and batch so that updates start at once.
+TINY = dict(t_max=400, test_interval=200, test_episodes=2, log_interval=200, checkpoint_interval=200,
+            batch_size=4, buffer_size=50)
+
+
+def _toml_table(d: dict) -> str:
+    return "\n".join(f"{k} = {v!r}".replace("'", '"') for k, v in d.items())
+
+
+def write_experiment(path: Path, name: str, series: list[dict], seeds=(1, 2), budget: dict | None = None) -> Path:
+    body = [f'experiment = "{name}"', 'env = "hallway_group"', f"seeds = {list(seeds)}",
+            "[profiles.tiny]", _toml_table(budget or TINY)]
+    for s in series:
+        body += ["[[series]]", _toml_table(s)]
+    path.write_text("\n".join(body) + "\n")
+    return path
+
+
+@pytest.fixture()
+def home(tmp_path, monkeypatch):
+    monkeypatch.setenv("MASK_HOME", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("MASK_PROGRESS_INTERVAL", "3")
+    return tmp_path
+
+
+# ---- files and expansion (no Ray) -------------------------------------------------------------------------
+
+
+def test_paper_experiments_expand():
+    files = [sweep.studies_dir() / f for f in sweep.PAPER_EXPERIMENTS]
+    by_exp = {}
+    for profile in ("quick", "paper"):
+        specs = sweep.expand_files(files, profile)
+        assert len({s.uid for s in specs}) == len(specs)
+        by_exp[profile] = {}
+        for s in specs:
+            by_exp[profile].setdefault(s.experiment, set()).add(s.series)
+            assert s.tags == {schema.TAG_EXPERIMENT: s.experiment, schema.TAG_SERIES: s.series,
+                              schema.TAG_BUDGET: profile}
+            assert s.overrides["budget"] == profile
+        assert len(specs) == (5 + 4 + 13) * 3
+    # the series labels are the ones the reports expect
+    for spec in catalog.EXPERIMENTS:
+        assert by_exp["paper"][spec.name] == {s.label for s in spec.series}
+        assert by_exp["quick"][spec.name] == {s.label for s in spec.series}
+    paper = {(s.experiment, s.t_max) for s in sweep.expand_files(files, "paper")}
+    assert paper == {("fig2", 2_050_000), ("fig3", 2_010_000), ("fig4", 2_050_000)}
+    quick = sweep.expand_files(files, "quick")
+    assert sum(s.t_max for s in quick) < sum(s.t_max for s in sweep.expand_files(files, "paper")) / 100
+
+
+def test_k_list_expands_and_profile_seeds(tmp_path):
+    f = write_experiment(tmp_path / "e.toml", "e", [{"label": "MASK (K={k}) lr", "algo": "mask", "k": [0, 2]},
+                                                   {"label": "R", "algo": "random_k", "k": [1, 3]}],
+                         budget={**TINY, "seeds": [7]})
+    specs = sweep.expand(sweep.load_experiment(f), "tiny")
+    assert [(s.series, s.seed) for s in specs] == [("MASK (K=0) lr", 7), ("MASK (K=2) lr", 7),
+                                                  ("R (K=1)", 7), ("R (K=3)", 7)]
+    assert [s.overrides["k"] for s in specs] == [0, 2, 1, 3]
+    assert {s.overrides["budget"] for s in specs} == {"custom"} and specs[0].tags[schema.TAG_BUDGET] == "tiny"
+
+
+@pytest.mark.parametrize("series,needle", [
+    ({"label": "X", "algo": "mask", "kk": 2}, "series[0] 'X'"),
+    ({"label": "X", "algo": "nope"}, "unknown algorithm 'nope'"),
+    ({"label": "X", "algo": "mask", "k": 9}, "config key 'k'"),
+    ({"label": "X", "algo": "mask", "lr": [1, 2]}, "only 'k'"),
+    ({"algo": "mask"}, "label"),
+])
+def test_bad_series_named(tmp_path, series, needle):
+    f = write_experiment(tmp_path / "bad.toml", "bad", [series])
+    with pytest.raises(sweep.ExperimentError) as ei:
+        sweep.expand(sweep.load_experiment(f), "tiny")
+    assert str(f) in str(ei.value) and needle in str(ei.value)
+
+
+def test_bad_input_exit_code_and_nothing_recorded(home, tmp_path, capsys):
+    assert sweep.sweep(["no_such_experiment.toml"], "quick") == 2
+    assert "no such experiment file" in capsys.readouterr().err
+    f = write_experiment(tmp_path / "bad.toml", "bad", [{"label": "X", "algo": "mask", "kk": 2}])
+    assert sweep.sweep([f], "tiny") == 2
+    err = capsys.readouterr().err
+    assert "unknown config key 'kk'" in err and "did you mean 'k'" in err and "bad.toml" in err
+    assert sweep.reproduce("nope") == 2
+    assert "no profile 'nope'" in capsys.readouterr().err
+    (tmp_path / "top.toml").write_text('experiment = "x"\nenv = "macf"\nseeds = [1]\nsries = []\n')
+    assert sweep.sweep([tmp_path / "top.toml"], "tiny") == 2
+    assert "unknown top-level key" in capsys.readouterr().err
+    assert not (home / "runs").exists()  # nothing created
+
+
+def test_progress_line():
+    from mask import progress
+
+    st = progress.summarize("quick", 10, 3, 1, {"a": {"t_env": 500, "t_max": 1000, "steps_per_s": 100.0},
+                                                "b": {"t_env": 900, "t_max": 1000, "steps_per_s": 100.0}},
+                            pending_steps=1000, labels={"a": "fig2 | QMIX | seed 1"}, elapsed_s=65)
+    assert st.done == 3 and st.running == 2 and st.left == 5
+    assert "3/10 done, 2 running, 5 left, 1 failed" in st.line
+    assert "slowest: fig2 | QMIX | seed 1 500/1.0k (50%)" in st.line
+    assert "ETA 8s" in st.line and "elapsed 1m05s" in st.line  # (500 + 100 + 1000) / 200
+
+
+# ---- real sweeps -----------------------------------------------------------------------------------------
+
+
+def test_sweep_2x2_then_nothing(home, tmp_path, capsys):
+    f = write_experiment(tmp_path / "two.toml", "two", [{"label": "QMIX", "algo": "qmix"},
+                                                       {"label": "MASK (K=2)", "algo": "mask", "k": 2}])
+    t0 = time.time()
+    assert sweep.sweep([f], "tiny", num_cpus=2) == 0
+    first = time.time() - t0
+    out = capsys.readouterr().out
+    assert "4 runs: 0 already finished, 4 to run" in out and "summary: 4 runs" in out
+    exp = tracking.client().get_experiment_by_name("two")
+    runs = tracking.search_runs(exp.experiment_id)
+    assert len(runs) == 4
+    assert {(r.data.tags[schema.TAG_SERIES], r.data.tags[schema.TAG_SEED]) for r in runs} == {
+        ("QMIX", "1"), ("QMIX", "2"), ("MASK (K=2)", "1"), ("MASK (K=2)", "2")}
+    for r in runs:
+        assert r.info.status == "FINISHED"
+        assert r.data.tags[schema.TAG_EXPERIMENT] == "two" and r.data.tags[schema.TAG_BUDGET] == "tiny"
+        steps = [m.step for m in tracking.metric_history(r.info.run_id, schema.M_TEST_RETURN)]
+        assert steps == [0, 200, 400]
+
+    import ray
+
+    t0 = time.time()
+    assert sweep.sweep([f], "tiny", num_cpus=2) == 0
+    out = capsys.readouterr().out
+    assert "4 already finished, 0 to run" in out and "4 skipped" in out
+    assert not ray.is_initialized()  # nothing was started
+    assert len(tracking.search_runs(exp.experiment_id)) == 4  # no duplicates
+    print(f"first sweep {first:.1f}s, second {time.time() - t0:.1f}s")
+
+
+def test_sweep_survives_killed_worker_and_divergence(home, tmp_path):
+    """Run A's worker is SIGKILLed mid-run (after a checkpoint): it is retried, resumes from the checkpoint
+    and its curves stay continuous. Run B diverges (injected NaN): FAILED in MLflow with the reason, the
+    sweep completes, reports it, and exits 1."""
+    from mask import train
+
+    budget = dict(TINY, t_max=4000, checkpoint_interval=400)
+    f = write_experiment(tmp_path / "faults.toml", "faults",
+                         [{"label": "A", "algo": "qmix"},
+                          {"label": "B", "algo": "qmix", "debug_nan_at_step": 300}], seeds=[1], budget=budget)
+    specs = sweep.expand(sweep.load_experiment(f), "tiny")
+    a, b = specs
+    ckpt = train.checkpoint_dir("faults", a.run_key) / train.CHECKPOINT_NAME
+    killed: list[dict] = []
+
+    def monitor(running):
+        info = running.get(a.uid)
+        # mid-run (well before t_max) and after its first checkpoint
+        if not killed and info and 800 <= info.get("t_env", 0) <= 2800 and ckpt.exists():
+            os.kill(info["pid"], signal.SIGKILL)
+            killed.append(dict(info))
+
+    out = io.StringIO()
+    res = sweep.run_specs(specs, title="faults", num_cpus=2, max_retries=2, monitor=monitor, out=out,
+                          interval_s=3)
+    sweep.print_summary(res, "faults", out=out)
+    text = out.getvalue()
+    print(text)
+    assert killed, "the worker was never seen mid-run with a checkpoint"
+    oa, ob = res.outcomes
+    assert oa.status == "FINISHED" and oa.attempts == 2, oa
+    assert ob.status == "FAILED" and "diverged" in ob.reason
+    assert res.exit_code == 1
+    assert "worker died: faults | A | seed 1" in text and "FAILED   faults | B | seed 1" in text
+
+    c = tracking.client()
+    exp = c.get_experiment_by_name("faults").experiment_id
+    runs = tracking.search_runs(exp)
+    assert len(runs) == 2  # the retry resumed into the same MLflow run
+    run_a = tracking.find_run(exp, a.run_key)
+    assert run_a.info.status == "FINISHED" and run_a.info.run_id == oa.run_id
+    steps = [m.step for m in tracking.metric_history(oa.run_id, schema.M_TEST_RETURN)]
+    assert steps == list(range(0, budget["t_max"] + 1, budget["test_interval"]))  # no gap, no duplicate
+    for key in tracking.get_run(oa.run_id).data.metrics:
+        st = [m.step for m in tracking.metric_history(oa.run_id, key)]
+        assert st == sorted(set(st)), key  # strictly increasing
+    run_b = tracking.find_run(exp, b.run_key)
+    assert run_b.info.status == "FAILED"
+    assert "diverged" in run_b.data.tags[schema.TAG_FAILURE]
