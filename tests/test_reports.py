@@ -128,10 +128,9 @@ def built(tmp_path_factory):
     uri = f"sqlite:///{root / 'mlflow.db'}"
     store = Store(uri, mlflow.MlflowClient(uri), str(root / "artifacts"))
     _populate(store)
-    out = root / "out"
     lines: list[str] = []
-    code = build_all(out, profile=PROFILE, tracking_uri=uri, echo=lines.append)
-    return store, out, code, "\n".join(lines)
+    code = build_all(root / "out", profile=PROFILE, tracking_uri=uri, echo=lines.append)
+    return store, root / "out" / PROFILE, code, "\n".join(lines)
 
 
 # ---- independent statistics --------------------------------------------------------------------------
@@ -264,10 +263,13 @@ def test_empty_or_absent_store_says_how_to_make_runs(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-def test_profile_defaults_to_paper_when_it_has_runs(built, tmp_path):
+def test_without_a_profile_every_profile_with_runs_gets_its_own_folder(built, tmp_path):
     store, _, _, _ = built
     lines: list[str] = []
     assert build_all(tmp_path, tracking_uri=store.uri, echo=lines.append) == 0
-    assert lines[0].startswith("Reports for profile paper")
-    outcomes = json.loads((tmp_path / "claims.json").read_text())
-    assert {c["verdict"] for c in outcomes} == {"inconclusive"}  # one paper run: never enough seeds
+    assert [line.split("\n")[0] for line in lines if line.startswith("Reports")] == [
+        "Reports for profile paper", "Reports for profile quick"]
+    paper = json.loads((tmp_path / "paper" / "claims.json").read_text())
+    assert {c["verdict"] for c in paper} == {"inconclusive"}  # a single paper run: never enough seeds
+    quick = json.loads((tmp_path / "quick" / "claims.json").read_text())
+    assert {c["id"]: c["verdict"] for c in quick} == EXPECTED_VERDICTS

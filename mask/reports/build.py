@@ -14,17 +14,18 @@ from mask.reports.catalog import EXPERIMENTS, FIG2, FIG3, FIG4, MASK_K1, MASK_K4
 from mask.reports.queries import count_runs, fetch_runs, fetch_trace, resolve_tracking_uri, store_missing
 from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace
 
-PROFILE_PREFERENCE = ("paper", "quick")
+PROFILES = ("paper", "quick")
 HOW_TO_MAKE_RUNS = ("Make them with `make reproduce PROFILE=quick` (short budget, minutes) or "
                     "`make reproduce` (the paper's budget), then run `make figures` again.")
 
 
 def build_all(out_dir: str | Path = "reports", profile: str | None = None, tracking_uri: str | None = None,
               echo: Callable[[str], None] = print) -> int:
-    """Build all figures, tables and the claims check into ``out_dir``; returns the exit code.
+    """Build all figures, tables and the claims check into ``out_dir/<profile>/``; returns the exit code.
 
-    ``profile``: the budget tag to report on ("quick", "paper", ...); ``None`` picks "paper" if it has runs,
-    else "quick". With no runs it says how to make them and returns 0.
+    ``profile``: the budget tag to report on ("quick", "paper", or any other budget); ``None`` builds every
+    one of ``PROFILES`` that has runs, each in its own folder, so a quick look never overwrites the
+    paper-budget results. With no runs it says how to make them and returns 0.
     """
     uri = resolve_tracking_uri(tracking_uri)
     names = ", ".join(s.name for s in EXPERIMENTS)
@@ -33,21 +34,23 @@ def build_all(out_dir: str | Path = "reports", profile: str | None = None, track
         return 0
     try:
         client = MlflowClient(uri)
-        counts = {p: count_runs(client, EXPERIMENTS, p) for p in dict.fromkeys((profile, *PROFILE_PREFERENCE))
-                  if p is not None}
+        counts = {p: count_runs(client, EXPERIMENTS, p) for p in ((profile,) if profile else PROFILES)}
     except MlflowException as err:
         echo(f"Cannot read the MLflow store at {uri}: {err}")
         return 1
-    chosen = profile or next((p for p in PROFILE_PREFERENCE if counts[p]), None)
-    if chosen is None or counts[chosen] == 0:
-        others = [f"{p} ({n} runs)" for p, n in counts.items() if n and p != chosen]
-        hint = f" Runs exist for: {', '.join(others)}." if others else ""
-        wanted = f"profile {chosen}" if chosen else f"profiles {' or '.join(PROFILE_PREFERENCE)}"
-        echo(f"No runs of the declared experiments ({names}) for {wanted} in {uri}.{hint} {HOW_TO_MAKE_RUNS}")
+    chosen = [p for p, n in counts.items() if n]
+    if not chosen:
+        wanted = " or ".join(counts)
+        echo(f"No runs of the declared experiments ({names}) for profile {wanted} in {uri}. {HOW_TO_MAKE_RUNS}")
         return 0
+    for p in chosen:
+        build_profile(client, p, Path(out_dir) / p, echo)
+    return 0
 
-    results = {spec.name: group(spec, chosen, fetch_runs(client, spec, chosen)) for spec in EXPERIMENTS}
-    out = Path(out_dir)
+
+def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[[str], None]) -> list[Path]:
+    """Every figure, table and the claims check of one profile, into ``out``; returns the files written."""
+    results = {spec.name: group(spec, profile, fetch_runs(client, spec, profile)) for spec in EXPERIMENTS}
     out.mkdir(parents=True, exist_ok=True)
     notes = data_notes(results)
     raster_trace, raster_note = _trace(client, results[FIG2.name].get(MASK_K4), notes)
@@ -57,18 +60,18 @@ def build_all(out_dir: str | Path = "reports", profile: str | None = None, track
         *figures.fig3(results[FIG3.name], out),
         *figures.fig4(results[FIG4.name], out),
         *figures.erasure(results[FIG2.name], out),
-        *figures.schedule_raster(raster_trace, raster_note, chosen, out),
-        *figures.macf_trajectories(macf, chosen, out),
+        *figures.schedule_raster(raster_trace, raster_note, profile, out),
+        *figures.macf_trajectories(macf, profile, out),
         *tables.write(results, out),
-        *claims.write(claims.evaluate_all(results), chosen, notes, out),
+        *claims.write(claims.evaluate_all(results), profile, notes, out),
     ]
-    echo(f"Reports for profile {chosen} from {uri}" + "".join(
+    echo(f"Reports for profile {profile}" + "".join(
         f"\n  {name}: {r.seed_counts()} in {sum(1 for s in r.series if s.n_seeds)}/{len(r.series)} series"
         for name, r in results.items()))
     for note in notes:
         echo(f"  note: {note}")
-    echo(f"Wrote {len(written)} files to {out}/")
-    return 0
+    echo(f"  wrote {len(written)} files to {out}/")
+    return written
 
 
 def data_notes(results: dict[str, ExperimentResult]) -> list[str]:

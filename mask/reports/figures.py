@@ -29,7 +29,8 @@ def _draw_curves(ax, result: ExperimentResult, metric: str) -> list:
     for series in result.series:
         c = curve(series, metric, result.interval) if series.n_seeds else None
         if c is None:
-            handles.append(style.absent_handle(series.label, series.algo))
+            why = f"no {metric} logged" if series.n_seeds else "no runs"
+            handles.append(style.absent_handle(series.label, series.algo, why))
             continue
         dashes = style.EXTRA_LINESTYLE if series.spec is None else style.linestyle(series.erasure)
         colour = style.color(series.algo)
@@ -49,6 +50,8 @@ def _std(values: np.ndarray) -> float:
 
 
 def _band_note(result: ExperimentResult) -> str:
+    if not any(s.n_seeds for s in result.series):
+        return f"no runs of {result.spec.name} for this profile (make reproduce PROFILE={result.profile})"
     return (f"mean ± std over seeds (band); evaluations binned to the {style.steps_label(result.interval)}-step "
             "test interval")
 

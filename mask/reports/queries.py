@@ -18,25 +18,20 @@ from mlflow import MlflowClient
 from mlflow.entities import RunStatus, ViewType
 from mlflow.environment_variables import MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR
 
-from mask import schema
+from mask import schema, tracking
 from mask.reports.catalog import ExperimentSpec
 from mask.reports.traces import TRACE_ARTIFACT
 
 
 def resolve_tracking_uri(tracking_uri: str | None = None) -> str:
-    """``tracking_uri`` if given, else ``$MLFLOW_TRACKING_URI``, else the project's SQLite store."""
-    if tracking_uri:
-        return tracking_uri
-    if os.environ.get("MLFLOW_TRACKING_URI"):
-        return os.environ["MLFLOW_TRACKING_URI"]
-    home = Path(os.environ.get("MASK_HOME") or Path.cwd())
-    return f"sqlite:///{(home / 'runs' / 'mlflow.db').resolve()}"
+    """``tracking_uri`` if given, else the project's store (``mask.tracking.tracking_uri``)."""
+    return tracking_uri or tracking.tracking_uri()
 
 
 def store_missing(tracking_uri: str) -> bool:
     """True for a SQLite store whose file does not exist (opening it would create an empty database)."""
-    prefix = "sqlite:///"
-    return tracking_uri.startswith(prefix) and not Path(tracking_uri[len(prefix) :]).exists()
+    db = tracking.sqlite_path(tracking_uri)
+    return db is not None and not db.exists()
 
 
 @dataclass

@@ -90,9 +90,9 @@ def steps_label(x: float, _pos=None) -> str:
     return f"{x:g}"
 
 
-def absent_handle(label: str, algo: str) -> Line2D:
-    """A legend entry for a series without runs."""
-    return Line2D([], [], color=color(algo), linestyle=":", alpha=0.6, label=f"{label} (no runs)")
+def absent_handle(label: str, algo: str, why: str = "no runs") -> Line2D:
+    """A legend entry for a series that has nothing to draw, saying why."""
+    return Line2D([], [], color=color(algo), linestyle=":", alpha=0.6, label=f"{label} ({why})")
 
 
 def absent_panel(ax, note: str) -> None:

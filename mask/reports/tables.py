@@ -116,14 +116,20 @@ def _caption(table: TableSpec, result: ExperimentResult) -> str:
     return f"{table.title}. Budget: profile {result.profile}, {result.seed_counts()}."
 
 
-def markdown(table: TableSpec, result: ExperimentResult) -> str:
-    headers = ["series", "seeds", "env steps", *(c.header for c in table.columns)]
+def _headers(table: TableSpec) -> list[str]:
+    return ["series", "seeds", "env steps", *(c.header for c in table.columns)]
+
+
+def _cells(row: Row) -> list[str]:
+    label = row.series.label + ("" if row.series.n_seeds else " (no runs)")
+    return [label, _seeds_text(row.series), str(row.steps or "-"), *(cell_text(e) for e in row.cells)]
+
+
+def markdown(table: TableSpec, result: ExperimentResult, table_rows: list[Row]) -> str:
+    headers = _headers(table)
     lines = [f"### {_caption(table, result)}", "", "| " + " | ".join(headers) + " |",
              "|" + "---|" * len(headers)]
-    for row in rows(table, result):
-        label = row.series.label + ("" if row.series.n_seeds else " (no runs)")
-        cells = [label, _seeds_text(row.series), str(row.steps or "-"), *(cell_text(e) for e in row.cells)]
-        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["| " + " | ".join(_cells(row)) + " |" for row in table_rows]
     return "\n".join(lines) + "\n"
 
 
@@ -135,8 +141,8 @@ def _tex(text: str) -> str:
     return text
 
 
-def latex(table: TableSpec, result: ExperimentResult) -> str:
-    headers = ["series", "seeds", "env steps", *(c.header for c in table.columns)]
+def latex(table: TableSpec, result: ExperimentResult, table_rows: list[Row]) -> str:
+    headers = _headers(table)
     lines = [
         r"\begin{table}[t]", r"\centering", r"\scriptsize",
         rf"\caption{{{_tex(_caption(table, result))} {_tex(DEFINITIONS)}}}",
@@ -144,10 +150,7 @@ def latex(table: TableSpec, result: ExperimentResult) -> str:
         r"\begin{tabular}{l" + "r" * (len(headers) - 1) + "}", r"\toprule",
         " & ".join(_tex(h) for h in headers) + r" \\", r"\midrule",
     ]
-    for row in rows(table, result):
-        label = row.series.label + ("" if row.series.n_seeds else " (no runs)")
-        cells = [label, _seeds_text(row.series), str(row.steps or "-"), *(cell_text(e) for e in row.cells)]
-        lines.append(" & ".join(_tex(c) for c in cells) + r" \\")
+    lines += [" & ".join(_tex(c) for c in _cells(row)) + r" \\" for row in table_rows]
     lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
     return "\n".join(lines) + "\n"
 
@@ -160,9 +163,10 @@ def write(results: dict[str, ExperimentResult], out_dir: Path) -> list[Path]:
     csv_rows = []
     for table in present:
         result = results[table.experiment]
-        md.append(markdown(table, result))
-        tex.append(latex(table, result))
-        for row in rows(table, result):
+        table_rows = rows(table, result)
+        md.append(markdown(table, result, table_rows))
+        tex.append(latex(table, result, table_rows))
+        for row in table_rows:
             for column, e in zip(table.columns, row.cells):
                 csv_rows.append({
                     "table": table.name, "experiment": table.experiment, "profile": result.profile,
