@@ -34,8 +34,9 @@ def _draw_curves(ax, result: ExperimentResult, metric: str) -> list:
             continue
         dashes = style.EXTRA_LINESTYLE if series.spec is None else style.linestyle(series.erasure)
         colour = style.color(series.algo)
+        marker = "o" if c.steps.size <= style.MARKERS_UP_TO else None  # few evaluations: show each one
         (line,) = ax.plot(c.steps, c.mean, label=_legend_label(series), linewidth=1.4, color=colour,
-                          linestyle=dashes)
+                          linestyle=dashes, marker=marker, markersize=3)
         band = ~np.isnan(c.std)
         ax.fill_between(c.steps[band], (c.mean - c.std)[band], (c.mean + c.std)[band],
                         color=colour, alpha=style.BAND_ALPHA, linewidth=0)

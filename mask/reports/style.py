@@ -48,6 +48,7 @@ RC = {
 }
 BAND_ALPHA = 0.2
 EXTRA_LINESTYLE = "-."  # runs outside an experiment's declared series
+MARKERS_UP_TO = 12  # curves with at most this many grid points mark each evaluation
 
 
 def color(algo: str) -> str:
