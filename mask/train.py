@@ -42,6 +42,7 @@ from mask.registry import get as get_algorithm
 
 CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
+TRACE_EVAL_INDEX = 10**6  # evaluation index of the traced episode (its own seed, outside the test series)
 
 
 class CheckpointError(RuntimeError):
@@ -276,11 +277,10 @@ class Trainer:
                 scheduled += float(ch.scheduled[live].sum())
                 transmitted += float(ch.transmit[live].sum())
                 agent_steps += float(active.sum()) * self.n
-                if trace:
-                    steps.append({"obs": obs[0].tolist(), "state": state[0].tolist(), "actions": actions[0].tolist(),
-                                  "reward": float(res.reward[0]),
-                                  "scores": None if ch.scores is None else ch.scores[0, 0].tolist(),
-                                  "transmit": ch.transmit[0, 0].tolist(), "active": bool(active[0])})
+                if trace and active[0]:
+                    steps.append({"obs": obs[0], "state": state[0], "actions": actions[0], "reward": res.reward[0],
+                                  "scores": None if ch.scores is None else ch.scores[0, 0].numpy(),
+                                  "scheduled": ch.scheduled[0, 0].numpy(), "transmit": ch.transmit[0, 0].numpy()})
                 finished = (res.terminated | res.truncated) & active
                 for name in results:
                     results[name][finished] = res.episode[name][finished]
@@ -529,14 +529,25 @@ def train(cfg: RunConfig, experiment: str = schema.DEFAULT_EXPERIMENT, tags: dic
 
 
 def _log_final_artifacts(trainer: Trainer, run_id: str, client) -> None:
-    """The trained networks (no buffer) and one traced greedy episode, as MLflow artifacts."""
+    """The trained networks (no buffer) and one traced greedy episode (`mask.reports.traces` format)."""
+    from mask.reports.traces import TRACE_ARTIFACT, make_trace
+
+    cfg = trainer.cfg
     with tempfile.TemporaryDirectory() as tmp:
         model = Path(tmp) / "model.pt"
-        torch.save({"version": CHECKPOINT_VERSION, "config": trainer.cfg.to_dict(),
+        torch.save({"version": CHECKPOINT_VERSION, "config": cfg.to_dict(),
                     "learner": trainer.learner.state_dict()}, model)
         tracking.log_artifact(run_id, model, c=client)
-        trace = trainer.evaluate(index=10**6, trace=True)["trace_steps"]
-        path = Path(tmp) / "episode.json"
-        path.write_text(json.dumps({"env": trainer.cfg.env, "algo": trainer.cfg.algo, "steps": trace}))
-        tracking.log_artifact(run_id, path, "traces", c=client)
-
+    steps = trainer.evaluate(index=TRACE_EVAL_INDEX, trace=True)["trace_steps"]
+    state = np.array([s["state"] for s in steps])
+    macf = cfg.env == "macf"
+    trace = make_trace(
+        env=cfg.env, algo=cfg.algo, obs=np.array([s["obs"] for s in steps]),
+        actions=np.array([s["actions"] for s in steps]), rewards=np.array([s["reward"] for s in steps]),
+        scores=None if steps[0]["scores"] is None else np.array([s["scores"] for s in steps]),
+        scheduled=np.array([s["scheduled"] for s in steps]), transmit=np.array([s["transmit"] for s in steps]),
+        positions=state[:, [0, 2]] if macf else None, velocities=state[:, [1, 3]] if macf else None,
+        t_env=trainer.counters["t_env"], seed=cfg.seed, k=cfg.k_effective if trainer.uses_k else None,
+        erasure_p=cfg.erasure_p, dt=0.1 if macf else None,
+        env_params={"goal": 2.5, "speed_limit": 1.0} if macf else None)
+    tracking.retry(client.log_dict, run_id, trace, TRACE_ARTIFACT)

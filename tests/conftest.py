@@ -1,0 +1,30 @@
+"""Shared fixtures: an isolated project home (MLflow store, checkpoints) per test, tiny run configs."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+torch.set_num_threads(1)
+
+
+@pytest.fixture
+def home(tmp_path, monkeypatch):
+    """A fresh MASK_HOME with its own SQLite MLflow store; MLFLOW_TRACKING_URI unset."""
+    monkeypatch.setenv("MASK_HOME", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    return tmp_path
+
+
+# A few hundred steps, tiny batches and evaluations: every algorithm-environment pair end to end in seconds.
+TINY = {"t_max": 400, "batch_size": 3, "buffer_size": 50, "test_interval": 200, "test_episodes": 3,
+        "log_interval": 200, "checkpoint_interval": 200, "target_update_interval": 5, "n_quantiles": 8,
+        "n_target_quantiles": 8, "n_approx_quantiles": 8}
+
+
+@pytest.fixture
+def tiny():
+    return dict(TINY)

@@ -1,0 +1,148 @@
+"""The training loop end to end on real MLflow stores: smoke runs over the registry, determinism, resume,
+idempotence, corrupt checkpoints, divergence, and the lambda-return recursion."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mask import registry, schema, tracking
+from mask.config import resolve
+from mask.learner import lambda_returns
+from mask.parts.losses import td_lambda_targets
+from mask.train import CHECKPOINT_NAME, CheckpointError, checkpoint_dir, train
+
+ENVS = ("hallway_group", "hallway", "macf")
+
+
+def _history(run_id: str, key: str) -> list[tuple[int, float]]:
+    return [(m.step, m.value) for m in tracking.metric_history(run_id, key)]
+
+
+@pytest.mark.parametrize("env", ENVS)
+@pytest.mark.parametrize("algo", registry.names())
+def test_smoke_every_algorithm_on_every_environment(home, tiny, algo, env):
+    k = {"hallway_group": 2, "hallway": 1, "macf": 1}[env]
+    macf = {"t_max": 600, "batch_size": 1} if env == "macf" else {}  # 200-step episodes
+    cfg = resolve({"algo": algo, "env": env, "k": k, "seed": 3, **tiny, **macf})
+    result = train(cfg, experiment="smoke")
+    assert result.status == "FINISHED", result.reason
+    run = tracking.get_run(result.run_id)
+    assert run.data.tags[schema.TAG_ALGO] == algo and run.data.tags[schema.TAG_ENV] == env
+    assert run.data.tags[schema.TAG_RUN_KEY] == result.run_key
+    assert run.data.params["lr"] == str(cfg.lr)
+    steps = [s for s, _ in _history(result.run_id, schema.M_TEST_RETURN)]
+    assert steps[0] == 0 and steps == sorted(set(steps)) and steps[-1] == cfg.t_max
+    assert schema.M_LOSS in run.data.metrics and schema.M_ENV_STEPS_PER_S in run.data.metrics
+    comm = run.data.metrics[schema.M_TEST_COMM_RATE]
+    if registry.get(algo).channel == "none":
+        assert comm == 0.0
+    elif registry.get(algo).channel == "all":
+        assert comm == 1.0
+    else:
+        assert comm == pytest.approx(k / cfg.n_agents)
+    assert (checkpoint_dir("smoke", result.run_key) / CHECKPOINT_NAME).exists()
+
+
+def test_same_config_and_seed_give_identical_metrics(home, tiny):
+    cfg = resolve({"algo": "mask", "env": "hallway_group", "k": 3, "seed": 5, "erasure_p": 0.7, **tiny})
+    a = train(cfg, experiment="det-a")
+    b = train(cfg, experiment="det-b")
+    for key in (schema.M_TEST_RETURN, schema.M_TEST_WIN_GROUP, schema.M_TEST_COMM_RATE, schema.M_LOSS,
+                schema.M_COMM_RATE):
+        assert _history(a.run_id, key) == _history(b.run_id, key), key
+    c = train(resolve({**cfg.to_dict(), "seed": 6}), experiment="det-a")
+    assert _history(a.run_id, schema.M_LOSS) != _history(c.run_id, schema.M_LOSS)
+
+
+def test_a_finished_run_is_skipped(home, tiny):
+    cfg = resolve({"algo": "qmix", "env": "hallway", "seed": 1, **tiny})
+    first = train(cfg, experiment="idem")
+    again = train(cfg, experiment="idem")
+    assert again.status == "SKIPPED" and again.run_id == first.run_id
+    client = tracking.client()
+    exp = client.get_experiment_by_name("idem")
+    assert len(tracking.search_runs(exp.experiment_id)) == 1
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_a_killed_run_resumes_into_the_same_mlflow_run_without_gaps_or_duplicates(home, tiny):
+    overrides = {"algo": "mask", "env": "hallway_group", "k": 4, "seed": 2, **tiny, "t_max": 1000}
+    cfg = resolve(overrides)
+    reference = train(cfg, experiment="uninterrupted")
+
+    from mask import train as train_module
+
+    original = train_module.Trainer.collect_step
+
+    def dying(self):
+        if self.counters["t_env"] == 730:  # after the checkpoint at 600, between evaluations
+            raise _Stop()
+        original(self)
+
+    train_module.Trainer.collect_step = dying
+    try:
+        with pytest.raises(_Stop):
+            train(cfg, experiment="interrupted")
+    finally:
+        train_module.Trainer.collect_step = original
+    resumed = train(cfg, experiment="interrupted")
+    assert resumed.status == "FINISHED"
+    exp = tracking.client().get_experiment_by_name("interrupted")
+    assert len(tracking.search_runs(exp.experiment_id)) == 1
+    for key in (schema.M_TEST_RETURN, schema.M_TEST_WIN_GROUP, schema.M_TEST_COMM_RATE, schema.M_LOSS):
+        assert _history(resumed.run_id, key) == _history(reference.run_id, key), key
+
+
+def test_a_corrupt_checkpoint_is_a_clear_error_and_destroys_nothing(home, tiny):
+    cfg = resolve({"algo": "qmix", "env": "hallway", "seed": 4, **tiny})
+    result = train(cfg, experiment="corrupt")
+    run = tracking.get_run(result.run_id)
+    # pretend the run died: an unfinished run with a checkpoint that got truncated
+    tracking.client().update_run(result.run_id, status="FAILED")
+    path = checkpoint_dir("corrupt", result.run_key) / CHECKPOINT_NAME
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(CheckpointError, match="corrupt or unreadable"):
+        train(cfg, experiment="corrupt")
+    after = tracking.get_run(result.run_id)
+    assert after.data.metrics == run.data.metrics
+    assert path.stat().st_size == 100  # left for the user to inspect
+
+
+def test_a_diverging_run_is_marked_failed_with_the_reason(home, tiny):
+    cfg = resolve({"algo": "masia", "env": "hallway", "seed": 1, **tiny, "debug_nan_at_step": 250})
+    result = train(cfg, experiment="nan")
+    assert result.status == "FAILED" and "diverged" in result.reason
+    run = tracking.get_run(result.run_id)
+    assert run.info.status == "FAILED" and "non-finite loss" in run.data.tags[schema.TAG_FAILURE]
+    assert train(cfg, experiment="nan").status == "FAILED"  # a deterministic failure is not rerun
+
+
+def test_lambda_returns_equal_pymarl2_recursion_on_terminal_episodes():
+    gen = torch.Generator().manual_seed(0)
+    b, t, nq = 4, 7, 3
+    lengths = torch.tensor([7, 5, 3, 6])
+    filled = (torch.arange(t)[None] < lengths[:, None]).float()
+    terminated = torch.zeros(b, t)
+    terminated[torch.arange(b), lengths - 1] = 1
+    rewards = torch.randn(b, t, generator=gen) * filled
+    target = torch.randn(b, t + 1, nq, generator=gen)
+    for lam in (0.0, 0.6, 1.0):
+        ours = lambda_returns(rewards, terminated, filled, target, 0.99, lam)
+        theirs = td_lambda_targets(rewards, terminated, filled, target, 0.99, lam)
+        assert torch.allclose(ours * filled[..., None], theirs * filled[..., None], atol=1e-6)
+
+
+def test_lambda_returns_bootstrap_a_truncated_episode_at_its_own_last_step():
+    rewards = torch.tensor([[1.0, 2.0, 0.0]])
+    filled = torch.tensor([[1.0, 1.0, 0.0]])
+    terminated = torch.zeros(1, 3)  # time-out, bootstrapped
+    target = torch.tensor([[[10.0], [20.0], [30.0], [99.0]]])
+    g = lambda_returns(rewards, terminated, filled, target, 0.5, 0.0)
+    assert g[0, :2, 0].tolist() == [1 + 0.5 * 20, 2 + 0.5 * 30]
+    g = lambda_returns(rewards, terminated, filled, target, 0.5, 1.0)
+    assert g[0, 1, 0].item() == 2 + 0.5 * 30  # the padded step's value (99) is never used
+    assert g[0, 0, 0].item() == 1 + 0.5 * (2 + 0.5 * 30)
