@@ -300,9 +300,9 @@ def execute(spec: dict[str, Any], board=None, attempt: int = 1) -> dict[str, Any
 # ---- Ray connection ---------------------------------------------------------------------------------------
 
 
-def task_runtime_env(address: str | None) -> dict[str, Any]:
-    """What every task needs: where the project's runs live and where to log. On a cluster (an address) the
-    project is shipped as the task's working_dir unless MASK_RAY_WORKING_DIR=0 (a shared venv/checkout)."""
+def task_runtime_env() -> dict[str, Any]:
+    """What every task needs to see: where the project's runs live and where to log (resolved on the driver:
+    workers of a cluster do not inherit the driver's environment)."""
     env_vars = {
         "MASK_HOME": str(tracking.project_home()),
         "MLFLOW_TRACKING_URI": tracking.tracking_uri(),
@@ -312,17 +312,24 @@ def task_runtime_env(address: str | None) -> dict[str, Any]:
     for k in ("MASK_ARTIFACT_ROOT", "MASK_MLFLOW_TELEMETRY", "MASK_SQLITE_WAL"):
         if k in os.environ:
             env_vars[k] = os.environ[k]
-    renv: dict[str, Any] = {"env_vars": env_vars}
-    if address and os.environ.get("MASK_RAY_WORKING_DIR", "1") not in ("0", "false", "no"):
+    return {"env_vars": env_vars}
+
+
+def job_runtime_env() -> dict[str, Any]:
+    """On a cluster the project is shipped as the job's working_dir (Ray allows local directories only at the
+    job level) unless MASK_RAY_WORKING_DIR=0 (nodes share this checkout and virtualenv)."""
+    renv = task_runtime_env()
+    if os.environ.get("MASK_RAY_WORKING_DIR", "1") not in ("0", "false", "no"):
         root = Path(__file__).resolve().parents[1]
         renv["working_dir"] = str(root)
-        renv["excludes"] = [".venv", ".git", "runs", "reports", "mlruns", "*.db", "__pycache__", ".pytest_cache",
-                            "*.egg-info"]
+        renv["excludes"] = [".venv/", ".git/", "runs/", "reports/", "mlruns/", "*.db", "__pycache__/",
+                            ".pytest_cache/", "*.egg-info/", "benchmarks/"]
     return renv
 
 
 def connect(address: str | None = None, num_cpus: int | None = None) -> bool:
-    """Connect to Ray; returns True if this call started/connected it (and should shut it down)."""
+    """Connect to Ray; returns True if this call started/connected it (and should shut it down).
+    Without an address (nor RAY_ADDRESS): a local instance over this machine's CPUs, bound to 127.0.0.1."""
     import ray
 
     if ray.is_initialized():
@@ -331,7 +338,8 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> bool:
     log_to_driver = os.environ.get("MASK_RAY_LOG_TO_DRIVER", "0") in ("1", "true", "yes")
     if address:
         print(f"Connecting to the Ray cluster at {address}", flush=True)
-        ray.init(address=address, namespace=RAY_NAMESPACE, log_to_driver=log_to_driver)
+        ray.init(address=address, namespace=RAY_NAMESPACE, log_to_driver=log_to_driver,
+                 runtime_env=job_runtime_env())
     else:
         ray.init(num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1",
                  namespace=RAY_NAMESPACE, log_to_driver=log_to_driver)
@@ -420,7 +428,7 @@ def run_specs(
     started = connect(address, num_cpus)
     try:
         board = progress.make_board()
-        renv = task_runtime_env(address or os.environ.get("RAY_ADDRESS"))
+        renv = task_runtime_env()
         remote = ray.remote(execute)
         labels = {s.uid: s.label for s in specs}
         inflight: dict[Any, tuple[RunSpec, int, float]] = {}
@@ -566,5 +574,5 @@ def list_experiments() -> list[tuple[str, str, list[str]]]:
 __all__ = [
     "ExperimentError", "Experiment", "RunSpec", "Outcome", "SweepResult", "PAPER_EXPERIMENTS",
     "load_experiment", "expand", "expand_files", "execute", "run_specs", "sweep", "reproduce",
-    "print_summary", "list_experiments", "connect", "task_runtime_env", "studies_dir", "find_file",
+    "print_summary", "list_experiments", "connect", "task_runtime_env", "job_runtime_env", "studies_dir", "find_file",
 ]

@@ -105,6 +105,7 @@ WORKER = textwrap.dedent(
     import pathlib
     go, idx = pathlib.Path(sys.argv[1]), int(sys.argv[2])
     from mask import schema, tracking
+    import mlflow.tracking  # imported before the start line: the race below is on the store, not imports
     (go.parent / f"ready{idx}").touch()
     while not go.exists():    # everybody imported: start at the same moment
         time.sleep(0.001)

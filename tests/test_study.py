@@ -1,0 +1,134 @@
+"""mask.study: Optuna over Ray with the real trainer; parent/child MLflow runs; resume; reports."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from mask import schema, study, tracking
+
+STUDY = """
+study = "tiny_lr"
+env = "hallway_group"
+algo = "mask"
+seeds = [1, 2]
+n_trials = 2
+metric = "test/return_mean"
+direction = "maximize"
+sampler_seed = 3
+n_startup_trials = 1
+[pruner]
+n_startup_trials = 1
+[fixed]
+k = 2
+t_max = 400
+test_interval = 200
+test_episodes = 2
+log_interval = 200
+checkpoint_interval = 200
+batch_size = 4
+buffer_size = 50
+[params.lambda_repr]
+low = 0.01
+high = 10.0
+log = true
+"""
+
+
+@pytest.fixture()
+def home(tmp_path, monkeypatch):
+    monkeypatch.setenv("MASK_HOME", str(tmp_path))
+    for k in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS", "MASK_OPTUNA_STORAGE"):
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("MASK_PROGRESS_INTERVAL", "5")
+    return tmp_path
+
+
+def test_shipped_studies_load():
+    a = study.load_study("study_alpha.toml")
+    assert a.fixed["risk"] == "cvar" and set(a.params) == {"risk_param"}
+    assert 0 < a.params["risk_param"]["low"] and a.params["risk_param"]["high"] == 1.0
+    lr = study.load_study("study_lambda_repr.toml")
+    assert lr.params["lambda_repr"]["log"] is True and lr.metric == schema.M_TEST_WIN_GROUP
+
+
+@pytest.mark.parametrize("patch,needle", [
+    ('[params.lambda_repr]\nlow = 0.01\nhigh = 10.0\nlog = true', None),
+    ('[params.lambda_rep]\nlow = 0.01\nhigh = 10.0', "lambda_rep"),
+    ('[params.lambda_repr]\nlow = 1.0\nhigh = 0.5', "low < high"),
+    ('[params.lambda_repr]\nlow = 0.0\nhigh = 1.0\nlog = true', "log-scale"),
+])
+def test_bad_study_file_named(home, tmp_path, patch, needle, capsys):
+    text = STUDY.split("[params.lambda_repr]")[0] + patch + "\n"
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    if needle is None:
+        study.load_study(f)
+        return
+    assert study.run_study(f) == 2
+    err = capsys.readouterr().err
+    assert str(f) in err and needle in err
+    assert not (home / "runs" / "optuna").exists()
+
+
+def test_unknown_study_file(home, capsys):
+    assert study.run_study("study_nope.toml") == 2
+    assert "no such study file" in capsys.readouterr().err
+
+
+def test_study_runs_resumes_and_records_runs(home, tmp_path, capsys):
+    import optuna
+
+    f = tmp_path / "tiny.toml"
+    f.write_text(STUDY)
+    # first one trial, then the same command continues to n_trials = 2, then there is nothing left to do
+    assert study.run_study(f, n_trials=1, num_cpus=2) == 0
+    assert study.run_study(f, num_cpus=2) == 0
+    out = capsys.readouterr().out
+    assert "1 trial(s) done, 1 to run" in out
+    assert study.run_study(f, num_cpus=2) == 0
+    out = capsys.readouterr().out
+    assert "2 trial(s) done, 0 to run" in out and "(0 new this time)" in out
+
+    storage = f"sqlite:///{home}/runs/optuna/optuna.db"
+    ost = optuna.load_study(study_name="tiny_lr", storage=storage)
+    assert len(ost.trials) == 2 and all(t.state.name == "COMPLETE" for t in ost.trials)
+    assert ost.user_attrs["optuna_version"] == optuna.__version__
+    # both trials report the running mean of the seed-mean curve at each evaluation step
+    assert all(sorted(t.intermediate_values) == [0, 200, 400] for t in ost.trials)
+
+    c = tracking.client()
+    exp = c.get_experiment_by_name("study_tiny_lr").experiment_id
+    runs = tracking.search_runs(exp)
+    parents = [r for r in runs if r.data.tags.get(schema.TAG_ROLE) == "study_parent"]
+    children = [r for r in runs if r.data.tags.get(schema.TAG_ROLE) == "trial"]
+    assert len(parents) == 1 and len(children) == 4 and len(runs) == 5
+    pid = parents[0].info.run_id
+    assert parents[0].data.tags[schema.TAG_VERSIONS_PREFIX + "optuna"] == optuna.__version__
+    assert parents[0].info.status == "FINISHED"
+    assert {(r.data.tags[schema.TAG_TRIAL], r.data.tags[schema.TAG_SEED]) for r in children} == {
+        ("0", "1"), ("0", "2"), ("1", "1"), ("1", "2")}
+    for r in children:
+        assert r.data.tags["mlflow.parentRunId"] == pid
+        assert r.data.tags[schema.TAG_STUDY] == "tiny_lr" and r.info.status == "FINISHED"
+    # child runs are filterable in the UI / API
+    flt = f"tags.`{schema.TAG_STUDY}` = 'tiny_lr' and tags.`{schema.TAG_ROLE}` = 'trial'"
+    assert len(tracking.search_runs(exp, flt)) == 4
+    hist = tracking.metric_history(pid, "study/objective")
+    assert [m.step for m in hist] == [0, 1]
+    assert abs(max(m.value for m in hist) - ost.best_value) < 1e-9
+    assert parents[0].data.tags["mask.best.lambda_repr"]
+
+    reports = home / "reports"
+    assert (reports / "study_tiny_lr_history.png").stat().st_size > 1000
+    md = (reports / "study_tiny_lr.md").read_text()
+    assert f"Optuna {optuna.__version__}" in md and "TPESampler(seed=3" in md and "Best value" in md
+
+
+def test_objective_statistics():
+    curves = [{0: 0.0, 10: 1.0, 20: 2.0}, {0: 1.0, 10: 1.0, 20: 4.0}]
+    assert study.mean_curve(curves) == [(0, 0.5), (10, 1.0), (20, 3.0)]
+    assert study.objective_value(curves, "mean_over_training") == pytest.approx((1.0 + 2.0) / 2)
+    assert study.objective_value(curves, "final") == pytest.approx(3.0)
+    assert Path(study.__file__).name == "study.py"

@@ -1,0 +1,126 @@
+"""The cluster path: a sweep by address on an existing Ray cluster, logging to an MLflow server.
+
+Both services are started here on 127.0.0.1 (free ports, their own temp dirs) and always stopped in the
+fixture teardown, by their own process groups only.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from mask import schema, sweep
+
+from test_sweep import TINY, write_experiment
+
+BIN = Path(sys.executable).parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop_group(proc: subprocess.Popen, timeout: float = 20) -> None:
+    if proc.poll() is not None:
+        return
+    for sig, wait in ((signal.SIGTERM, timeout), (signal.SIGKILL, 10)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def wait_until(pred, timeout: float, what: str, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"{what}: process exited with {proc.returncode}")
+        try:
+            if pred():
+                return
+        except Exception:  # noqa: BLE001
+            pass
+        time.sleep(0.5)
+    raise TimeoutError(f"{what} did not come up within {timeout}s")
+
+
+@pytest.fixture()
+def cluster(tmp_path):
+    ray_port, mlflow_port = free_port(), free_port()
+    ray_tmp = tempfile.mkdtemp(prefix="rt", dir="/tmp")  # short: Ray's socket paths have a length limit
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "MLFLOW_TRACKING_URI")}
+    env["RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S"] = "0"  # stop at once on SIGTERM (no 30 s node drain)
+    procs: list[subprocess.Popen] = []
+    try:
+        ray_head = subprocess.Popen(
+            [str(BIN / "ray"), "start", "--head", f"--port={ray_port}", "--node-ip-address=127.0.0.1",
+             "--num-cpus=2", "--include-dashboard=false", f"--temp-dir={ray_tmp}", "--block",
+             "--disable-usage-stats"],
+            stdout=open(logs / "ray.log", "w"), stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        procs.append(ray_head)
+        server = subprocess.Popen(
+            [str(BIN / "mlflow"), "server", "--host", "127.0.0.1", "--port", str(mlflow_port),
+             "--backend-store-uri", f"sqlite:///{tmp_path}/server.db",
+             "--artifacts-destination", str(tmp_path / "server-artifacts"), "--workers", "1"],
+            stdout=open(logs / "mlflow.log", "w"), stderr=subprocess.STDOUT, env=env, start_new_session=True,
+            cwd=tmp_path)
+        procs.append(server)
+        url = f"http://127.0.0.1:{mlflow_port}"
+        wait_until(lambda: urllib.request.urlopen(url + "/health", timeout=2).status == 200, 90, "mlflow server",
+                   server)
+        wait_until(lambda: subprocess.run([str(BIN / "ray"), "status", f"--address=127.0.0.1:{ray_port}"],
+                                          capture_output=True, env=env, timeout=30).returncode == 0,
+                   90, "ray head", ray_head)
+        yield {"ray": f"127.0.0.1:{ray_port}", "mlflow": url, "logs": logs}
+    finally:
+        for p in reversed(procs):
+            stop_group(p)
+
+
+def test_sweep_on_cluster_logs_to_server(cluster, tmp_path, monkeypatch, capsys):
+    home = tmp_path / "home"
+    home.mkdir()
+    monkeypatch.setenv("MASK_HOME", str(home))
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", cluster["mlflow"])
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    f = write_experiment(tmp_path / "clu.toml", "clu", [{"label": "QMIX", "algo": "qmix"}], seeds=[1, 2])
+    code = sweep.sweep([f], "tiny", address=cluster["ray"])
+    out = capsys.readouterr().out
+    print(out)
+    assert code == 0, out
+    assert f"Connecting to the Ray cluster at {cluster['ray']}" in out
+
+    from mlflow.tracking import MlflowClient
+
+    c = MlflowClient(tracking_uri=cluster["mlflow"])
+    exp = c.get_experiment_by_name("clu")
+    runs = c.search_runs([exp.experiment_id])
+    assert len(runs) == 2
+    assert {r.data.tags[schema.TAG_SEED] for r in runs} == {"1", "2"}
+    for r in runs:
+        assert r.info.status == "FINISHED"
+        assert [m.step for m in c.get_metric_history(r.info.run_id, schema.M_TEST_RETURN)] == [0, 200, 400]
+    # nothing went to a local store
+    assert not (home / "runs" / "mlflow.db").exists()
+    # a second invocation by address runs nothing
+    assert sweep.sweep([f], "tiny", address=cluster["ray"]) == 0
+    assert "2 already finished, 0 to run" in capsys.readouterr().out
+    assert TINY["t_max"] == 400
