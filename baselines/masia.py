@@ -10,7 +10,7 @@ Deliberate deviations: none intended. The target encoder of L_pred is the target
 released code keeps a separate momentum copy, hard-copied at the same moments: the same weights).
 """
 
-from mask.registry import AlgorithmSpec, register
+from mask.registry import EPYMARL_DEFAULTS, AlgorithmSpec, register
 
 SPEC = register(AlgorithmSpec(
     name="masia",
@@ -19,11 +19,7 @@ SPEC = register(AlgorithmSpec(
     head="q",
     mixer="qmix",
     risk="neutral",
-    defaults={
-        "optimizer": "adam", "lr": 5e-4, "td_lambda": 0.0, "standardise_rewards": True,
-        "epsilon_anneal_steps": 50_000, "target_update_interval": 200, "target_update_unit": "updates",
-        "obs_last_action": False, "lambda_repr": 1.0, "lambda_pred": 1.0, "lambda_rew": 1.0,
-    },
+    defaults={**EPYMARL_DEFAULTS, "lambda_repr": 1.0, "lambda_pred": 1.0, "lambda_rew": 1.0},
     source="Guan et al. 2022; chenf-ai/MASIA@0106fea masia.yaml",
     deviations=("the L_pred target encoder is the target controller's encoder (same weights as the released "
                 "momentum copy with momentum_tau 1)",),

@@ -11,7 +11,7 @@ Deliberate deviations:
 - EPyMARL's qmix.yaml sets use_rnn False; we use the GRU agent (use_rnn True), as the reference run did.
 """
 
-from mask.registry import AlgorithmSpec, register
+from mask.registry import EPYMARL_DEFAULTS, AlgorithmSpec, register
 
 SPEC = register(AlgorithmSpec(
     name="qmix",
@@ -20,11 +20,7 @@ SPEC = register(AlgorithmSpec(
     head="q",
     mixer="qmix",
     risk="neutral",
-    defaults={
-        "optimizer": "adam", "lr": 5e-4, "td_lambda": 0.0, "standardise_rewards": True,
-        "epsilon_anneal_steps": 50_000, "target_update_interval": 200, "target_update_unit": "updates",
-        "obs_last_action": False,
-    },
+    defaults=EPYMARL_DEFAULTS,
     env_defaults={"macf": {
         "optimizer": "rmsprop", "lr": 1e-3, "standardise_rewards": False, "epsilon_anneal_steps": 100_000,
         "target_update_unit": "episodes", "obs_last_action": True,

@@ -38,6 +38,12 @@ class AlgorithmSpec:
                 "risk": self.risk, "risk_param": self.risk_param}
 
 
+# The settings EPyMARL's qmix.yaml and MASIA's masia.yaml share (spec algorithms.md 1.5 and 3.6).
+EPYMARL_DEFAULTS: dict[str, Any] = {
+    "optimizer": "adam", "lr": 5e-4, "td_lambda": 0.0, "standardise_rewards": True, "epsilon_anneal_steps": 50_000,
+    "target_update_interval": 200, "target_update_unit": "updates", "obs_last_action": False,
+}
+
 _REGISTRY: dict[str, AlgorithmSpec] = {}
 
 
