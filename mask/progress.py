@@ -44,6 +44,7 @@ class Reporter:
     def __init__(self, board, key: str, attempt: int = 1, min_interval_s: float = 1.0) -> None:
         self.board, self.key, self.attempt, self.min_interval_s = board, key, attempt, min_interval_s
         self._last = 0.0
+        self._first: tuple[float, int] | None = None
         self.started = time.time()
         self.send(state="running", t_env=0, pid=os.getpid(), node=socket.gethostname(), attempt=attempt,
                   started=self.started)
@@ -58,11 +59,19 @@ class Reporter:
 
     def __call__(self, p: Any) -> None:
         now = time.time()
+        t_env = int(getattr(p, "t_env", 0))
+        if self._first is None and t_env > 0:
+            self._first = (now, t_env)
         if now - self._last < self.min_interval_s:
             return
         self._last = now
-        self.send(state="running", t_env=int(getattr(p, "t_env", 0)), t_max=int(getattr(p, "t_max", 0) or 0),
-                  steps_per_s=float(getattr(p, "steps_per_s", 0.0) or 0.0), pid=os.getpid())
+        # The rate for the ETA: env steps per wall second since this attempt's loop started (evaluations,
+        # checkpoints and logging included), once there are 2 s of it; None before.
+        rate = None
+        if self._first is not None and now - self._first[0] >= 2.0:
+            rate = (t_env - self._first[1]) / (now - self._first[0])
+        self.send(state="running", t_env=t_env, t_max=int(getattr(p, "t_max", 0) or 0), steps_per_s=rate,
+                  inst_steps_per_s=float(getattr(p, "steps_per_s", 0.0) or 0.0), pid=os.getpid())
 
 
 # ---- formatting ------------------------------------------------------------------------------------------
@@ -113,12 +122,17 @@ def summarize(
 ) -> Status:
     """One status line. ``running``: progress entries of the runs in flight (key -> info);
     ``pending_steps``: the t_max sum of runs not started yet. ETA = remaining steps / current total rate."""
+    # Per-run rates (None until a run has a couple of seconds of training); runs without one yet are
+    # assumed to go at the mean rate of the others. Runs not started yet share the slots in use now.
+    rates = {k: v.get("steps_per_s") for k, v in running.items()}
+    known = [r for r in rates.values() if r]
+    mean_rate = sum(known) / len(known) if known else None
     remaining = pending_steps
     rate = 0.0
     slowest_key, slowest_eta = None, -1.0
     for key, info in running.items():
         t_env, t_max = info.get("t_env", 0), info.get("t_max", 0) or 0
-        sps = info.get("steps_per_s", 0.0) or 0.0
+        sps = rates[key] or mean_rate or 0.0
         rem = max(0, t_max - t_env)
         remaining += rem
         rate += sps
@@ -134,14 +148,13 @@ def summarize(
         info = running[slowest_key]
         t_env, t_max = info.get("t_env", 0), info.get("t_max", 0) or 0
         pct = f" ({100 * t_env / t_max:.0f}%)" if t_max else ""
-        sps = info.get("steps_per_s", 0.0) or 0.0
+        sps = info.get("steps_per_s")
         att = info.get("attempt", 1)
         retry = f" attempt {att}" if att and att > 1 else ""
         line += (f" | slowest: {labels.get(slowest_key, slowest_key)} {fmt_steps(t_env)}/{fmt_steps(t_max)}"
-                 f"{pct} {sps:.0f} steps/s{retry}")
+                 f"{pct} {f'{sps:.0f}' if sps else '?'} steps/s{retry}")
     eta = None
     if rate > 0:
-        # Runs not started yet will run at about the per-run rate seen now, on the slots now in use.
         eta = remaining / rate
         line += f" | ETA {fmt_duration(eta)}"
     elif left or running:

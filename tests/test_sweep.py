@@ -117,6 +117,13 @@ def test_progress_line():
     assert "3/10 done, 2 running, 5 left, 1 failed" in st.line
     assert "slowest: fig2 | QMIX | seed 1 500/1.0k (50%)" in st.line
     assert "ETA 8s" in st.line and "elapsed 1m05s" in st.line  # (500 + 100 + 1000) / 200
+    # a run without a rate yet counts at the others' mean rate; nothing known -> "ETA ?"
+    st = progress.summarize("q", 3, 0, 0, {"a": {"t_env": 0, "t_max": 1000, "steps_per_s": None},
+                                           "b": {"t_env": 500, "t_max": 1000, "steps_per_s": 50.0}},
+                            pending_steps=0, labels={}, elapsed_s=1)
+    assert "slowest: a 0/1.0k (0%) ? steps/s" in st.line and "ETA 15s" in st.line
+    st = progress.summarize("q", 1, 0, 0, {"a": {"t_env": 0, "t_max": 1000}}, 0, {}, 1)
+    assert "ETA ?" in st.line
 
 
 # ---- real sweeps -----------------------------------------------------------------------------------------
