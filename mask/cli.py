@@ -75,13 +75,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from mask import sweep
 
-    return sweep.reproduce(args.profile, address=args.address, max_retries=args.max_retries, files=args.files or None)
+    return sweep.reproduce(args.profile, address=args.address, max_retries=args.max_retries, files=args.files or None,
+                           num_cpus=args.num_cpus)
 
 
 def cmd_study(args: argparse.Namespace) -> int:
     from mask import study
 
-    return study.run_study(args.file, address=args.address)
+    return study.run_study(args.file, address=args.address, n_trials=args.n_trials, num_cpus=args.num_cpus)
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
@@ -131,12 +132,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
     p.add_argument("--max-retries", type=int, default=3, dest="max_retries",
                    help="retries of a run whose worker died (default 3)")
+    p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
     p.add_argument("files", nargs="*", help="experiment files (default: studies/fig*.toml)")
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("study", help="an Optuna study declared in a TOML file")
     p.add_argument("file")
     p.add_argument("--address", help="Ray cluster address")
+    p.add_argument("--n-trials", type=int, dest="n_trials", help="override the study file's n_trials")
+    p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("figures", help="rebuild the paper's figures, tables and claims check from MLflow")
