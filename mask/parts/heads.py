@@ -67,7 +67,11 @@ class QRHead(nn.Module):
         return z.sort(dim=-1).values if self.sort else z
 
     def forward_actions(self, h: torch.Tensor, taus: torch.Tensor | None, actions: torch.Tensor) -> torch.Tensor:
-        return self(h).gather(-2, actions[..., None, None].expand(*actions.shape, 1, self.n_quantiles)).squeeze(-2)
+        """Quantiles of the given actions: gather, then sort only those (sorting acts per action, so this equals
+        gathering the sorted forward, at 1/A of the sorting cost)."""
+        z = self.fc(h).unflatten(-1, (self.n_actions, self.n_quantiles))
+        z = z.gather(-2, actions[..., None, None].expand(*actions.shape, 1, self.n_quantiles)).squeeze(-2)
+        return z.sort(dim=-1).values if self.sort else z
 
     def train_taus(self, batch_shape: tuple[int, ...], n: int, generator: torch.Generator | None) -> torch.Tensor:
         if n != self.n_quantiles:
