@@ -267,8 +267,9 @@ def resolve(overrides: dict[str, Any] | None = None) -> RunConfig:
     _apply(values, {k: v for k, v in overrides.items() if k in ("algo", "env", "budget")}, "overrides")
 
     env_name = values["env"]
-    if env_name not in envs.ENV_NAMES:
-        raise ConfigError(f"unknown environment '{env_name}'; known: {', '.join(envs.ENV_NAMES)}")
+    if env_name not in envs.names():
+        raise ConfigError(f"unknown environment '{env_name}'; known: {', '.join(envs.names())} "
+                          f"(register your own with mask.envs.register)")
     values["t_max"] = PAPER_T_MAX.get(env_name, values["t_max"])
     try:
         spec = registry.get(values["algo"])

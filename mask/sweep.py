@@ -309,7 +309,7 @@ def task_runtime_env() -> dict[str, Any]:
         "MLFLOW_DISABLE_TELEMETRY": os.environ.get("MLFLOW_DISABLE_TELEMETRY", "true"),
         "DO_NOT_TRACK": os.environ.get("DO_NOT_TRACK", "true"),
     }
-    for k in ("MASK_ARTIFACT_ROOT", "MASK_MLFLOW_TELEMETRY", "MASK_SQLITE_WAL"):
+    for k in ("MASK_ARTIFACT_ROOT", "MASK_MLFLOW_TELEMETRY", "MASK_SQLITE_WAL", "MASK_ENV_MODULES"):
         if k in os.environ:
             env_vars[k] = os.environ[k]
     return {"env_vars": env_vars}

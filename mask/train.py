@@ -326,7 +326,7 @@ class Trainer:
             "rng": rng_state(self.rng),
             "generator": self.generator.get_state(),
             "torch_rng": torch.get_rng_state(),
-            "env": {k: _to_tensor(v) for k, v in self.env.get_state().items()},
+            "env": self._env_state(),
             "scratch": {k: torch.from_numpy(v.copy()) for k, v in self.scratch.items()},
             "ep_t": torch.from_numpy(self.ep_t.copy()),
             "ep_return": torch.from_numpy(self.ep_return.copy()),
@@ -334,6 +334,12 @@ class Trainer:
             "hidden_encoder": None if self.hidden.encoder is None else self.hidden.encoder.clone(),
             "last_actions": torch.from_numpy(self.last_actions.copy()),
         }
+
+    def _env_state(self) -> dict | None:
+        try:
+            return {k: _to_tensor(v) for k, v in self.env.get_state().items()}
+        except NotImplementedError:  # a third-party environment behind the adapter
+            return None
 
     def load_state_dict(self, state: dict) -> None:
         if state["run_key"] != run_key(self.cfg):
@@ -345,6 +351,10 @@ class Trainer:
         self.rng = rng_from_state(state["rng"])
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
+        self._reset_accumulators()
+        if state["env"] is None:  # the environment could not be saved: restart the episodes in progress
+            self.obs, self.state = self.env.reset(seed=derive_seed(self.cfg.seed, 5, self.counters["t_env"]))
+            return
         self.env.set_state({k: _from_tensor(v) for k, v in state["env"].items()})
         self.obs, self.state = self.env.observations()
         self.scratch = {k: v.numpy().copy() for k, v in state["scratch"].items()}
@@ -352,7 +362,6 @@ class Trainer:
         self.hidden = Hidden(state["hidden_agent"].clone(),
                              None if state["hidden_encoder"] is None else state["hidden_encoder"].clone())
         self.last_actions = state["last_actions"].numpy().copy()
-        self._reset_accumulators()
 
     # -- the loop --------------------------------------------------------------------------------------
     def run(self, log: Callable[[dict[str, float], int], None], checkpoint: Callable[[], None],
