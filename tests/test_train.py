@@ -146,3 +146,14 @@ def test_lambda_returns_bootstrap_a_truncated_episode_at_its_own_last_step():
     g = lambda_returns(rewards, terminated, filled, target, 0.5, 1.0)
     assert g[0, 1, 0].item() == 2 + 0.5 * 30  # the padded step's value (99) is never used
     assert g[0, 0, 0].item() == 1 + 0.5 * (2 + 0.5 * 30)
+
+
+def test_evaluation_never_changes_the_training_stream(home, tiny):
+    """Evaluating every 100 steps or only at the start and the end leaves the training losses identical."""
+    base = {"algo": "mask", "env": "hallway_group", "k": 2, "seed": 7, "erasure_p": 0.7, **tiny, "t_max": 600}
+    often = train(resolve({**base, "test_interval": 100}), experiment="eval-often")
+    rarely = train(resolve({**base, "test_interval": 600}), experiment="eval-rarely")
+    assert len(tracking.metric_history(often.run_id, schema.M_TEST_RETURN)) == 7
+    assert len(tracking.metric_history(rarely.run_id, schema.M_TEST_RETURN)) == 2
+    for key in (schema.M_LOSS, schema.M_COMM_RATE, schema.M_TRAIN_RETURN):
+        assert _history(often.run_id, key) == _history(rarely.run_id, key), key
