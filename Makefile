@@ -19,9 +19,9 @@ $(VENV)/.setup-stamp: pyproject.toml
 test: setup
 	$(PY) -m pytest -q tests
 
+# The figures are built even when a run failed (they name it); the sweep's exit code is kept.
 reproduce: setup
-	$(PY) -m mask.cli reproduce --profile $(PROFILE)
-	$(MAKE) figures
+	$(PY) -m mask.cli reproduce --profile $(PROFILE); status=$$?; $(MAKE) figures; exit $$status
 
 figures: setup
 	$(PY) -m mask.cli figures
