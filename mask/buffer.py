@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-# field name -> (per-step shape builder, dtype, steps: "obs" = L + 1, "tr" = L)
+# field name -> (steps: "obs" = L + 1 observation-like steps, "tr" = L transitions; dtype)
 _FIELDS = {
     "obs": ("obs", np.float32),
     "state": ("obs", np.float32),
@@ -37,10 +37,6 @@ class Batch:
     reward: torch.Tensor
     terminated: torch.Tensor
     filled: torch.Tensor
-
-    @property
-    def max_t(self) -> int:
-        return self.reward.shape[1]
 
 
 class EpisodeBuffer:
@@ -67,7 +63,7 @@ class EpisodeBuffer:
         slot = self.next
         for name, arr in self.data.items():
             arr[slot] = 0
-            steps = length + 1 if arr.shape[1] == self.limit + 1 else length
+            steps = length + 1 if _FIELDS[name][0] == "obs" else length
             arr[slot, :steps] = episode[name][:steps]
         self.lengths[slot] = length
         self.next = (self.next + 1) % self.capacity
@@ -81,7 +77,7 @@ class EpisodeBuffer:
         t = int(self.lengths[idx].max())
         out = {}
         for name, arr in self.data.items():
-            steps = t + 1 if arr.shape[1] == self.limit + 1 else t
+            steps = t + 1 if _FIELDS[name][0] == "obs" else t
             out[name] = torch.from_numpy(np.ascontiguousarray(arr[idx, :steps]))
         return Batch(**out)
 

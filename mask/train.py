@@ -18,7 +18,6 @@ evaluation a fresh generator seeded from (seed, evaluation index). All are check
 from __future__ import annotations
 
 import json
-import math
 import os
 import subprocess
 import sys
@@ -127,6 +126,7 @@ class Trainer:
 
     def __init__(self, cfg: RunConfig, callbacks: Callbacks | None = None):
         self.cfg, self.callbacks = cfg, callbacks or Callbacks()
+        self.key = run_key(cfg)
         torch.set_num_threads(cfg.torch_threads)
         self.spec = envs.spec(cfg.env, **cfg.env_params)
         s = self.spec
@@ -318,7 +318,7 @@ class Trainer:
     def state_dict(self) -> dict:
         return {
             "version": CHECKPOINT_VERSION,
-            "run_key": run_key(self.cfg),
+            "run_key": self.key,
             "counters": dict(self.counters),
             "learner": self.learner.state_dict(),
             "optimiser": self.learner.optimiser.state_dict(),
@@ -342,8 +342,8 @@ class Trainer:
             return None
 
     def load_state_dict(self, state: dict) -> None:
-        if state["run_key"] != run_key(self.cfg):
-            raise CheckpointError(f"checkpoint belongs to run {state['run_key']}, not {run_key(self.cfg)}")
+        if state["run_key"] != self.key:
+            raise CheckpointError(f"checkpoint belongs to run {state['run_key']}, not {self.key}")
         self.counters = dict(state["counters"])
         self.learner.load_state_dict(state["learner"])
         self.learner.optimiser.load_state_dict(state["optimiser"])
@@ -388,7 +388,7 @@ class Trainer:
             if progress is not None and now - last_progress > 2.0:
                 last_progress = now
                 wall = max(now - self.acc["wall"], 1e-9)
-                progress(Progress(run_key(cfg), c["t_env"], cfg.t_max, (c["t_env"] - self.acc["t_env"]) / wall,
+                progress(Progress(self.key, c["t_env"], cfg.t_max, (c["t_env"] - self.acc["t_env"]) / wall,
                                   c["episodes"], c["updates"], last_test))
         if c["evals"] == 0 or c["next_test"] - cfg.test_interval < cfg.t_max:  # t_max off the test grid
             last_test = self._evaluate_and_log(log, force=True)
