@@ -128,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("reproduce", help="run every declared paper experiment through Ray")
-    p.add_argument("--profile", default="paper", choices=("quick", "paper"))
+    p.add_argument("--profile", default="paper",
+                   help="a profile the experiment files declare: quick, short, paper, or your own (default paper)")
     p.add_argument("--address", help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
     p.add_argument("--max-retries", type=int, default=3, dest="max_retries",
                    help="retries of a run whose worker died (default 3)")
@@ -145,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("figures", help="rebuild the paper's figures, tables and claims check from MLflow")
     p.add_argument("--out", default="reports")
-    p.add_argument("--profile", choices=("quick", "paper"), help="default: every profile that has runs")
+    p.add_argument("--profile", help="quick, short, paper or your own (default: every profile that has runs)")
     p.set_defaults(func=cmd_figures)
 
     p = sub.add_parser("ui", help="the MLflow UI over the project's store, on 127.0.0.1")

@@ -38,6 +38,7 @@ RISKS = ("neutral", "cvar", "wang", "cpw")
 STE_VARIANTS = ("identity", "sigmoid", "gumbel")
 BUDGETS = ("custom", "quick", "paper")
 OPTIMIZERS = ("adam", "rmsprop")
+REPR_LOSSES = ("masia", "paper")
 
 # Paper budgets (spec: hallway_group.yaml t_max 2.05M, macf.yaml 2.01M) and test protocol of the MASK paper
 # (every 10k steps, 100 episodes on Hallway Group, 10 on MACF).
@@ -48,6 +49,17 @@ QUICK_T_MAX = {"hallway_group": 60_000, "hallway": 30_000, "macf": 60_000}
 
 # Keys that do not change a run's numbers: excluded from the run key so that they can be changed on resume.
 NON_RESULT_KEYS = frozenset({"log_interval", "checkpoint_interval"})
+
+# The results version: bumped whenever a change to the code alters what runs compute for an unchanged config
+# (a bug fix in what the learner sees, a changed default, a new loss term). It is part of every run key and the
+# tag ``mask.results_version`` of every run, so a store made by older code never hands its runs to
+# ``mask reproduce`` as finished, nor to ``make figures`` as current. History:
+#   1  the first harness (commits up to ff80b6d, 2026-12-14);
+#   2  previous-action input zero at t = 0 while acting (as in replay); A-SIG scores computed in float64 and
+#      rounded to float32 (schedules independent of the batch shape); L_AE / L_pred exclude the bootstrap
+#      observation after a terminal step (MASIA's mask); MASIA anneals epsilon over 100k steps on MACF like
+#      every other algorithm there.
+RESULTS_VERSION = 2
 
 
 @dataclass
@@ -79,7 +91,7 @@ class RunConfig:
     optimizer: str = "adam"  # adam | rmsprop
     lr: float = 5e-4
     rmsprop_alpha: float = 0.99
-    optim_eps: float = 1e-5  # RMSprop eps (pymarl); Adam uses torch's default 1e-8 unless set > 0 here
+    optim_eps: float = 1e-5  # RMSprop eps (pymarl); Adam always uses torch's default 1e-8 (EPyMARL, MASIA)
     gamma: float = 0.99
     grad_clip: float = 10.0  # global L2 norm
     td_lambda: float = 0.0  # 0 = one-step targets; RiskQ uses 0.6 (pymarl2 TD(lambda))
@@ -108,6 +120,7 @@ class RunConfig:
     lambda_pred: float = 1.0  # weight of the multi-step latent prediction in L_repr
     lambda_rew: float = 1.0  # weight of MASIA's reward prediction in L_repr (0 = paper's L_repr only)
     pred_len: int = 2  # prediction horizon H
+    repr_loss: str = "masia"  # masia (MASIA's L_pred, k = 0..H, + L_rew) | paper (latent-space L_pred, k = 1..H)
     # -- per-agent head ------------------------------------------------------------------------------
     head: str = "iqn"  # q | qr | iqn
     n_quantiles: int = 32  # quantiles of the online network per sample
@@ -311,6 +324,7 @@ def validate(cfg: RunConfig) -> None:
     for key, options in (("channel", CHANNELS), ("head", HEADS), ("mixer", MIXERS), ("risk", RISKS),
                          ("ste", STE_VARIANTS), ("budget", BUDGETS), ("optimizer", OPTIMIZERS),
                          ("quantile_weight", ("pred", "target")), ("tau_sample", ("episode", "step")),
+                         ("repr_loss", REPR_LOSSES),
                          ("target_update_unit", ("updates", "episodes"))):
         _choice(cfg, key, options)
     n = spec.n_agents
@@ -356,5 +370,6 @@ def validate(cfg: RunConfig) -> None:
 def run_key(cfg: RunConfig) -> str:
     """A stable hash of everything that can change the run's numbers."""
     payload = {k: v for k, v in cfg.to_dict().items() if k not in NON_RESULT_KEYS}
+    payload["results_version"] = RESULTS_VERSION
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]

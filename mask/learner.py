@@ -7,7 +7,9 @@ The steps (spec algorithms.md 1.3, 2.5, 3.4-3.5; paper Algorithm 1):
 3. mixers: theta_tot = Mixer(theta, s_t), target theta_tot = TargetMixer(Z_target(a*), s_{t+1});
 4. targets: lambda-returns (lambda = 0 gives one-step targets), element-wise per target quantile;
 5. loss: masked MSE for the scalar head, quantile Huber (weighting by the predicted fraction) otherwise;
-6. L_repr (encoder algorithms): L_AE + lambda_pred L_pred + lambda_rew L_rew against the target encoder;
+6. L_repr (encoder algorithms): L_AE + lambda_pred L_pred + lambda_rew L_rew against the target encoder
+   (``repr_loss="masia"``), or the paper's literal L_AE + lambda_pred latent-space L_pred (``"paper"``), both over
+   MASIA's mask of the T+1 observations (the bootstrap observation after a terminal step is left out);
 7. L_total = L_RL + lambda_repr L_repr; clip the global gradient norm; one optimiser step.
 """
 
@@ -170,13 +172,20 @@ class Learner(nn.Module):
         stats = {"loss_rl": loss_rl}
         loss = loss_rl
         if self.repr is not None:
-            with torch.no_grad():
-                target_proj = self.target_repr.project(target.z)
-            obs_mask = torch.cat([torch.ones_like(filled[:, :1]), filled], dim=1)  # observation t exists
-            reward_pad = torch.cat([batch.reward, torch.zeros_like(batch.reward[:, :1])], dim=1)
-            reward_mask = torch.cat([filled, torch.zeros_like(filled[:, :1])], dim=1)
-            repr_losses = self.repr.loss(online.z, target_proj, state, F.one_hot(actions, self.n_actions).float(),
-                                         reward_pad, obs_mask, cfg.pred_len, reward_mask=reward_mask)
+            # MASIA's mask over the T+1 observations: m_0 = 1, m_t = filled_{t-1} (1 - term_{t-1}), so the
+            # bootstrap observation after a terminal step (or a time-out treated as terminal) is left out.
+            alive = filled * (1 - batch.terminated.float())
+            obs_mask = torch.cat([torch.ones_like(filled[:, :1]), alive], dim=1)
+            actions_onehot = F.one_hot(actions, self.n_actions).float()
+            if cfg.repr_loss == "paper":
+                repr_losses = self.repr.loss_paper(online.z, state, actions_onehot, obs_mask, cfg.pred_len)
+            else:
+                with torch.no_grad():
+                    target_proj = self.target_repr.project(target.z)
+                reward_pad = torch.cat([batch.reward, torch.zeros_like(batch.reward[:, :1])], dim=1)
+                reward_mask = torch.cat([filled, torch.zeros_like(filled[:, :1])], dim=1)
+                repr_losses = self.repr.loss(online.z, target_proj, state, actions_onehot, reward_pad, obs_mask,
+                                             cfg.pred_len, reward_mask=reward_mask)
             loss = loss + cfg.lambda_repr * repr_losses["total"]
             stats.update(loss_repr=repr_losses["total"], loss_ae=repr_losses["ae"], loss_pred=repr_losses["pred"],
                          loss_rew=repr_losses["rew"])

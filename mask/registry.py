@@ -55,9 +55,8 @@ def register(spec: AlgorithmSpec) -> AlgorithmSpec:
 
 
 def _load() -> None:
-    if len(_REGISTRY) < len(_MODULES):
-        for module in _MODULES:
-            importlib.import_module(module)
+    for module in _MODULES:  # cheap once imported (sys.modules)
+        importlib.import_module(module)
 
 
 def names() -> tuple[str, ...]:

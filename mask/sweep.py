@@ -45,7 +45,7 @@ from typing import Any
 
 from mask import progress, schema, tracking
 
-PAPER_EXPERIMENTS = ("fig2_hallway_group.toml", "fig3_macf.toml", "fig4_k_ablation.toml")
+PAPER_EXPERIMENTS = ("fig2_hallway_group.toml", "fig4_k_ablation.toml", "fig3_macf.toml", "ablation_mask_losses.toml")
 TOP_KEYS = {"experiment", "description", "env", "seeds", "common", "profiles", "series"}
 SERIES_META = {"label", "seeds"}
 DEFAULT_MAX_RETRIES = 2

@@ -30,11 +30,10 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from mask import envs, schema, tracking
 from mask.buffer import EpisodeBuffer, rng_from_state, rng_state
-from mask.config import RunConfig, run_key
+from mask.config import RESULTS_VERSION, RunConfig, run_key
 from mask.learner import DivergenceError, Learner
 from mask.mac import Hidden, epsilon_greedy
 from mask.registry import get as get_algorithm
@@ -75,6 +74,15 @@ class Callbacks:
     on_episode_end: list[Callable[..., None]] = field(default_factory=list)  # (trainer, metrics: dict)
     on_update: list[Callable[..., None]] = field(default_factory=list)  # (trainer, losses: dict)
     on_evaluation: list[Callable[..., None]] = field(default_factory=list)  # (trainer, test metrics: dict)
+
+
+NO_ACTION = -1  # the previous action at an episode's first step: its one-hot is all zeros (as in replay)
+
+
+def _last_action_onehot(last_actions: np.ndarray, n_actions: int) -> torch.Tensor:
+    """One-hot [B, N, A] of the previous actions; NO_ACTION (t = 0) gives zeros, as the learner replays it
+    (``Learner._last_actions``) and as pymarl/EPyMARL ``_build_inputs`` and RiskQ's controller feed it."""
+    return (torch.from_numpy(last_actions)[..., None] == torch.arange(n_actions)).float()
 
 
 def derive_seed(*words: int) -> int:
@@ -147,7 +155,7 @@ class Trainer:
         self.ep_t = np.zeros(b, np.int64)
         self.ep_return = np.zeros(b, np.float64)
         self.hidden = self._zero_hidden(b)
-        self.last_actions = np.zeros((b, self.n), np.int64)
+        self.last_actions = np.full((b, self.n), NO_ACTION, np.int64)
         self.counters = {"t_env": 0, "episodes": 0, "updates": 0, "since_update": 0, "last_target": 0,
                          "next_test": 0, "next_log": 0, "next_ckpt": cfg.checkpoint_interval, "evals": 0}
         self._reset_accumulators()
@@ -174,8 +182,7 @@ class Trainer:
         b = obs.shape[0]
         noise = rng.random((b, self.n, 2), dtype=np.float32)
         mac = self.learner.mac
-        last = (F.one_hot(torch.from_numpy(last_actions), self.a).float()[:, None]
-                if mac.uses_last_action else None)
+        last = _last_action_onehot(last_actions, self.a)[:, None] if mac.uses_last_action else None
         with torch.no_grad():
             out = mac(torch.from_numpy(obs).float()[:, None], torch.from_numpy(noise)[:, None], last, hidden)
             values = mac.risk_values(out.h[:, 0], self.learner.risk)
@@ -222,7 +229,7 @@ class Trainer:
                 self.acc["returns"].append(self.ep_return[i])
                 for cb in self.callbacks.on_episode_end:
                     cb(self, metrics)
-            self.ep_t[done], self.ep_return[done], self.last_actions[done] = 0, 0.0, 0
+            self.ep_t[done], self.ep_return[done], self.last_actions[done] = 0, 0.0, NO_ACTION
             hidden_rows = torch.from_numpy(np.repeat(done, self.n))
             self.hidden.agent[hidden_rows] = 0
             if self.hidden.encoder is not None:
@@ -261,7 +268,7 @@ class Trainer:
         env, n_eval = self.eval_env, self.cfg.test_episodes
         rng = np.random.default_rng(derive_seed(self.cfg.seed, 6, index))
         obs, state = env.reset(seed=derive_seed(self.cfg.seed, 7, index))
-        hidden, last = self._zero_hidden(n_eval), np.zeros((n_eval, self.n), np.int64)
+        hidden, last = self._zero_hidden(n_eval), np.full((n_eval, self.n), NO_ACTION, np.int64)
         active = np.ones(n_eval, bool)
         results = {name: np.zeros(n_eval) for name in self.spec.metric_names}
         scheduled = transmitted = agent_steps = 0.0
@@ -440,6 +447,7 @@ def run_tags(cfg: RunConfig, key: str) -> dict[str, str]:
         schema.TAG_N_AGENTS: str(cfg.n_agents), schema.TAG_SEED: str(cfg.seed),
         schema.TAG_ERASURE: repr(float(cfg.erasure_p)), schema.TAG_BUDGET: cfg.budget, schema.TAG_RUN_KEY: key,
         schema.TAG_GIT_COMMIT: git_commit(), schema.TAG_ROLE: "run",
+        schema.TAG_RESULTS_VERSION: str(RESULTS_VERSION),
     }
     tags.update({schema.TAG_VERSIONS_PREFIX + k: v for k, v in package_versions().items()})
     return tags

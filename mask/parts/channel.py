@@ -17,7 +17,10 @@ Decision: the Gumbel perturbation is taken from column 1 rather than from a sepa
 subset explored while acting is the one the learner recomputes. ``noise`` may be None when nothing random is
 used (p = 1 and no random keys / Gumbel noise needed).
 
-Ties are broken deterministically in favour of the lower agent index (stable descending sort, not torch.topk).
+Ties are broken deterministically in favour of the lower agent index (stable descending sort, not torch.topk),
+so exactly K agents are granted access: the paper's b_i = 1[c_i >= Rank_K(c)] with ties resolved by index.
+Scores are computed in float64 and rounded to float32 (``ASIGChannel.score``) so that the schedule depends on
+the observations and the weights only, never on the batch shape or the BLAS path.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 KINDS = ("none", "all", "asig", "random")
@@ -130,7 +134,7 @@ class ASIGChannel(Channel):
 
     def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> ChannelOut:
         delivered = self.delivered(obs, noise)
-        scores = self.scorer(obs).squeeze(-1)
+        scores = self.score(obs)
         received = torch.where(delivered, scores, torch.zeros_like(scores))
         ranked = received
         if self.ste == "gumbel" and self.training:
@@ -146,6 +150,21 @@ class ASIGChannel(Channel):
             soft = self._surrogate(ranked)
             gate = hard + (soft - soft.detach())
         return ChannelOut(gate, transmit, scheduled, scores, delivered)
+
+    def score(self, obs: torch.Tensor) -> torch.Tensor:
+        """c_i = C_omega(o_i) [..., N], a function of the observation and the weights only.
+
+        A float32 ``Linear`` gives two identical observations scores that are equal in one batch shape and one
+        ulp apart in another (the BLAS kernel treats rows differently), so acting (B = 1, T = 1) and replay
+        ([B, T+1]) could rank tied agents differently. The scorer is therefore evaluated in float64 and the score
+        rounded to float32: the batch-shape noise (~1e-16 relative) is far below float32 resolution, so equal
+        observations give bit-equal scores on both sides (exact ties then go to the lower index) and scores
+        that differ only by float noise become equal. The gradient flows through the casts as usual.
+        """
+        x = obs.double()
+        for layer in self.scorer:
+            x = F.linear(x, layer.weight.double(), layer.bias.double()) if isinstance(layer, nn.Linear) else layer(x)
+        return x.squeeze(-1).to(obs.dtype)
 
     def _surrogate(self, c: torch.Tensor) -> torch.Tensor:
         if self.ste == "identity":

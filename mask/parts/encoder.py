@@ -119,5 +119,27 @@ class ReprModel(nn.Module):
         return {"ae": ae, "pred": pred, "rew": rew, "total": total}
 
 
+    def loss_paper(self, z: torch.Tensor, state: torch.Tensor, actions_onehot: torch.Tensor, mask: torch.Tensor,
+                   pred_len: int = 2) -> dict[str, torch.Tensor]:
+        """The paper's literal L_repr = L_AE + lambda_pred L_pred, with L_pred in latent space:
+
+        L_pred = sum_{k=1..H} masked mean_t ||zhat^k_t - sg(z_{t+k})||^2, zhat^0_t = z_t,
+        zhat^k_t = M(zhat^{k-1}_t, a_{t+k-1}) (the paper's L_xi(zhat^{t+k-1}, A^{t+k-1})), squared L2 summed over the
+        Dz latent dims, mask m_{t+k}. No k = 0 term, no projection/predictor, no reward term. The target latent
+        is the online encoder's z with the gradient stopped (the paper names no target encoder for L_repr).
+        Same shapes as ``loss``; returns {"ae", "pred", "rew" (0), "total"}.
+        """
+        mask = mask.float()
+        steps = z.shape[1]
+        ae = _masked_mean(F.mse_loss(self.decoder(z), state, reduction="none").mean(-1), mask)
+        pred = z.new_zeros(())
+        target, zhat = z.detach(), z
+        for k in range(1, min(pred_len, steps - 1) + 1):  # zhat^k is defined for t = 0..T-k
+            zhat = self.transition(zhat[:, :-1], actions_onehot[:, k - 1:steps - 1])
+            pred = pred + _masked_mean((zhat - target[:, k:]).pow(2).sum(-1), mask[:, k:])
+        total = ae + self.lambda_pred * pred
+        return {"ae": ae, "pred": pred, "rew": z.new_zeros(()), "total": total}
+
+
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp_min(1.0)

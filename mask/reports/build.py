@@ -14,7 +14,7 @@ from mask.reports.catalog import EXPERIMENTS, FIG2, FIG3, FIG4, MASK_K1, MASK_K4
 from mask.reports.queries import count_runs, fetch_runs, fetch_trace, resolve_tracking_uri, store_missing
 from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace
 
-PROFILES = ("paper", "quick")
+PROFILES = ("paper", "short", "quick")
 HOW_TO_MAKE_RUNS = ("Make them with `make reproduce PROFILE=quick` (short budget, minutes) or "
                     "`make reproduce` (the paper's budget), then run `make figures` again.")
 
