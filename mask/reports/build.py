@@ -8,7 +8,8 @@ from pathlib import Path
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
-from mask.reports import claims, figures, tables
+from mask.config import RESULTS_VERSION
+from mask.reports import ablation, claims, fidelity, figures, tables
 from mask.reports.aggregate import ExperimentResult, Series, group
 from mask.reports.catalog import EXPERIMENTS, FIG2, FIG3, FIG4, MASK_K1, MASK_K4, QMIX
 from mask.reports.queries import count_runs, fetch_runs, fetch_trace, resolve_tracking_uri, store_missing
@@ -64,6 +65,8 @@ def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[
         *figures.macf_trajectories(macf, profile, out),
         *tables.write(results, out),
         *claims.write(claims.evaluate_all(results), profile, notes, out),
+        *fidelity.write(client, profile, out, str(RESULTS_VERSION)),
+        *ablation.write(client, profile, out, str(RESULTS_VERSION)),
     ]
     echo(f"Reports for profile {profile}" + "".join(
         f"\n  {name}: {r.seed_counts()} in {sum(1 for s in r.series if s.n_seeds)}/{len(r.series)} series"

@@ -1,0 +1,173 @@
+"""Our baselines beside the original codes' learning curves: one figure per baseline and a table saying where
+ours falls outside the original seeds' spread.
+
+The reference curves (``reference_curves/``, copied from ``../shared/reference-curves/``, with its README) are
+the original public codes run unmodified on this kind of machine: QMIX and MASIA on Hallway Group
+(chenf-ai/MASIA@0106fea; QMIX with three seeds), QMIX and RiskQ on MACF (xmu-rl-3dv/RiskQ@5d7bcc1; one seed).
+
+The comparison, stated before any data: both sides are smoothed with a centred moving average over
+``SMOOTH_STEPS`` environment steps (test curves are noisy evaluations of 5-100 episodes); at every evaluation
+step up to the shorter horizon the range of our seeds and the range of the reference seeds are compared. A step
+where the two ranges do not overlap is *separated*. Verdict per baseline: "inside the spread" when at most
+``MAX_SEPARATED`` of the compared steps are separated, else "outside", with the steps where it happens. With a
+single reference seed its range is one curve: then the question is whether our seeds' range contains it.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mask import schema
+from mask.reports import style
+
+REFERENCE_DIR = Path(__file__).with_name("reference_curves")
+SMOOTH_STEPS = 50_000
+MAX_SEPARATED = 0.25
+
+
+@dataclass(frozen=True)
+class Reference:
+    algo: str
+    env: str
+    metric: str  # ours
+    ref_metric: str  # the original code's name
+    files: tuple[str, ...]  # one per original seed
+    label: str
+
+
+REFERENCES = (
+    Reference("qmix", "hallway_group", schema.M_TEST_WIN_GROUP, "test_win_group_mean",
+              ("qmix_hallway_group.csv", "qmix_hallway_group_seed2.csv", "qmix_hallway_group_seed3.csv"),
+              "test group-win (0-2)"),
+    Reference("masia", "hallway_group", schema.M_TEST_WIN_GROUP, "test_win_group_mean",
+              ("masia_hallway_group.csv",), "test group-win (0-2)"),
+    Reference("qmix", "macf", schema.M_TEST_RETURN, "test_return_mean", ("qmix_macf.csv",), "test return"),
+    Reference("riskq", "macf", schema.M_TEST_RETURN, "test_return_mean", ("riskq_macf.csv",), "test return"),
+)
+
+
+@dataclass
+class Comparison:
+    ref: Reference
+    ours: list[tuple[str, np.ndarray, np.ndarray]] = field(default_factory=list)  # (seed, steps, values)
+    theirs: list[tuple[str, np.ndarray, np.ndarray]] = field(default_factory=list)
+    compared: int = 0
+    separated_steps: list[int] = field(default_factory=list)
+
+    @property
+    def verdict(self) -> str:
+        if not self.ours:
+            return "no runs of ours"
+        if not self.compared:
+            return "no overlapping steps"
+        share = len(self.separated_steps) / self.compared
+        return "inside the spread" if share <= MAX_SEPARATED else "outside the spread"
+
+
+def load_reference(name: str, metric: str, directory: Path = REFERENCE_DIR) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, values) of one metric of one reference file, sorted by step."""
+    steps, values = [], []
+    with open(directory / name, newline="") as fh:
+        for row in csv.DictReader(fh):
+            if row["metric"] == metric:
+                steps.append(int(row["t_env"]))
+                values.append(float(row["value"]))
+    order = np.argsort(steps)
+    return np.asarray(steps, np.int64)[order], np.asarray(values, np.float64)[order]
+
+
+def smooth_at(steps: np.ndarray, values: np.ndarray, at: np.ndarray, window: float = SMOOTH_STEPS) -> np.ndarray:
+    """Centred moving average of (steps, values) evaluated at ``at`` (NaN where no point is within the window)."""
+    out = np.full(at.shape, np.nan)
+    for i, s in enumerate(at):
+        near = np.abs(steps - s) <= window / 2
+        if near.any():
+            out[i] = values[near].mean()
+    return out
+
+
+def compare(ref: Reference, ours: list[tuple[str, np.ndarray, np.ndarray]],
+            directory: Path = REFERENCE_DIR) -> Comparison:
+    cmp = Comparison(ref, ours=ours)
+    for i, name in enumerate(ref.files, 1):
+        steps, values = load_reference(name, ref.ref_metric, directory)
+        cmp.theirs.append((f"original seed {i}", steps, values))
+    if not ours:
+        return cmp
+    horizon = min(max(s[-1] for _, s, _ in ours), min(s[-1] for _, s, _ in cmp.theirs))
+    grid = np.unique(np.concatenate([s for _, s, _ in ours]))
+    grid = grid[(grid >= SMOOTH_STEPS / 2) & (grid <= horizon - SMOOTH_STEPS / 2)]
+    mine = np.array([smooth_at(s, v, grid) for _, s, v in ours])
+    theirs = np.array([smooth_at(s, v, grid) for _, s, v in cmp.theirs])
+    valid = ~np.isnan(mine).any(0) & ~np.isnan(theirs).any(0)
+    lo_m, hi_m = mine.min(0), mine.max(0)
+    lo_t, hi_t = theirs.min(0), theirs.max(0)
+    separated = valid & ((hi_m < lo_t) | (hi_t < lo_m))
+    cmp.compared = int(valid.sum())
+    cmp.separated_steps = [int(s) for s in grid[separated]]
+    return cmp
+
+
+def fetch_ours(client, ref: Reference, profile: str, results_version: str | None) -> list:
+    """Every finished run of the baseline on the environment for ``profile``, in any experiment."""
+    filt = (f"tags.`{schema.TAG_ALGO}` = '{ref.algo}' and tags.`{schema.TAG_ENV}` = '{ref.env}' and "
+            f"tags.`{schema.TAG_BUDGET}` = '{profile}' and attributes.status = 'FINISHED'")
+    if results_version is not None:
+        filt += f" and tags.`{schema.TAG_RESULTS_VERSION}` = '{results_version}'"
+    exps = [e.experiment_id for e in client.search_experiments()]
+    runs = client.search_runs(exps, filt, max_results=1000) if exps else []
+    by_seed: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
+    for run in runs:  # one run per seed (the same config may sit in several experiments: identical numbers)
+        seed = run.data.tags.get(schema.TAG_SEED, "?")
+        if seed in by_seed or ref.metric not in run.data.metrics:
+            continue
+        hist = sorted((m.step, m.value) for m in client.get_metric_history(run.info.run_id, ref.metric))
+        by_seed[seed] = (f"ours seed {seed}", np.array([h[0] for h in hist]), np.array([h[1] for h in hist]))
+    return [by_seed[s] for s in sorted(by_seed, key=lambda x: (len(x), x))]
+
+
+@style.styled
+def figure(cmp: Comparison, profile: str, out_dir: Path) -> list[Path]:
+    ref = cmp.ref
+    fig, ax = style.new_figure(6.4, 3.4)
+    horizon = max([s[-1] for _, s, _ in cmp.ours], default=None)
+    for i, (label, s, v) in enumerate(cmp.theirs):
+        keep = s <= 1.5 * horizon if horizon else slice(None)
+        ax.plot(s[keep], v[keep], color="0.45", linewidth=1.0, linestyle=("-", "--", ":")[i % 3],
+                label=label, alpha=0.8)
+    for label, s, v in cmp.ours:
+        ax.plot(s, v, color=style.color(ref.algo), linewidth=1.2, alpha=0.85, label=label)
+    style.steps_axis(ax)
+    ax.set_ylabel(ref.label)
+    ax.legend(loc="best", frameon=False)
+    note = f"{cmp.verdict}: {len(cmp.separated_steps)}/{cmp.compared} compared steps separated" if cmp.ours else ""
+    ax.set_title(style.title(f"{ref.algo.upper() if ref.algo != 'masia' else 'MASIA'} on {ref.env}: ours vs the "
+                             "original code", profile, f"{len(cmp.ours)} seeds of ours", note))
+    return style.save(fig, out_dir, f"fidelity_{ref.algo}_{ref.env}")
+
+
+def write(client, profile: str, out_dir: Path, results_version: str | None) -> list[Path]:
+    """The fidelity figures and ``fidelity.md`` for ``profile``."""
+    rows, written = [], []
+    for ref in REFERENCES:
+        cmp = compare(ref, fetch_ours(client, ref, profile, results_version))
+        written += figure(cmp, profile, out_dir)
+        where = ", ".join(style.steps_label(s) for s in cmp.separated_steps[:12])
+        more = " ..." if len(cmp.separated_steps) > 12 else ""
+        rows.append(f"| {ref.algo} | {ref.env} | {ref.metric} | {len(cmp.theirs)} | {len(cmp.ours)} | "
+                    f"{cmp.compared} | {len(cmp.separated_steps)} | {cmp.verdict} | {where}{more} |")
+    text = "\n".join([
+        f"# Baselines against the original codes [profile: {profile}]", "",
+        __doc__.split("\n\n", 2)[2].strip(), "",
+        "| baseline | env | metric | original seeds | our seeds | compared steps | separated | verdict | "
+        "separated at |",
+        "|---|---|---|---|---|---|---|---|---|", *rows, "",
+        "Figures: `fidelity_<algo>_<env>.png`. The original curves: "
+        "`mask/reports/reference_curves/README.md`.", ""])
+    path = out_dir / "fidelity.md"
+    path.write_text(text)
+    return [*written, path]

@@ -1,0 +1,43 @@
+"""The baseline-vs-original comparison and the ablation table, on synthetic curves and the shipped references."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mask.reports import ablation, fidelity
+
+
+def test_every_reference_file_is_shipped_and_has_its_metric():
+    for ref in fidelity.REFERENCES:
+        for name in ref.files:
+            steps, values = fidelity.load_reference(name, ref.ref_metric)
+            assert steps.size > 20 and np.all(np.diff(steps) > 0) and np.isfinite(values).all(), name
+
+
+def _ours(offset: float, seeds=3):
+    steps = np.arange(0, 600_001, 10_000)
+    ref = fidelity.REFERENCES[0]  # QMIX on Hallway Group: three original seeds, one rose to ~1.1, two stayed ~0
+    base = np.mean([np.interp(steps, *fidelity.load_reference(f, ref.ref_metric)) for f in ref.files], axis=0)
+    return [(f"ours seed {i}", steps, base + offset + 0.01 * i) for i in range(seeds)]
+
+
+def test_curves_on_top_of_the_reference_are_inside_and_far_ones_outside():
+    ref = fidelity.REFERENCES[0]  # QMIX on Hallway Group, three original seeds
+    inside = fidelity.compare(ref, _ours(0.0))
+    assert inside.compared > 20 and inside.verdict == "inside the spread"
+    outside = fidelity.compare(ref, _ours(1.5))
+    assert outside.verdict == "outside the spread" and len(outside.separated_steps) > outside.compared // 2
+    assert fidelity.compare(ref, []).verdict == "no runs of ours"
+
+
+def test_smoothing_averages_within_the_window_only():
+    steps = np.array([0, 10, 20, 100])
+    values = np.array([1.0, 2.0, 3.0, 10.0])
+    got = fidelity.smooth_at(steps, values, np.array([10, 100, 500]), window=25)
+    assert got[0] == 2.0 and got[1] == 10.0 and np.isnan(got[2])
+
+
+def test_first_reach_of_the_threshold():
+    steps = np.array([0, 10, 20, 30])
+    assert ablation.first_reach(steps, np.array([0.0, 1.0, 1.95, 2.0])) == 20
+    assert ablation.first_reach(steps, np.array([0.0, 1.0, 1.5, 1.8])) is None
