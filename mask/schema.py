@@ -20,6 +20,7 @@ TAG_RUN_KEY = "mask.run_key"  # hash of the resolved config: identifies a run ac
 TAG_EXPERIMENT = "mask.experiment"  # declared experiment name (e.g. "fig2"), "" for ad-hoc runs
 TAG_SERIES = "mask.series"  # the curve a run belongs to in its declared experiment, e.g. "MASK (K=4)"
 TAG_GIT_COMMIT = "mask.git_commit"
+TAG_COPIED_FROM = "mask.copied_from"  # a run copied from an identical run (same run key) of another experiment
 TAG_RESULTS_VERSION = "mask.results_version"  # mask.config.RESULTS_VERSION of the code that made the run
 TAG_VERSIONS_PREFIX = "mask.version."  # + package name, e.g. "mask.version.torch"
 TAG_FAILURE = "mask.failure_reason"  # set when a run is marked FAILED (e.g. NaN loss)

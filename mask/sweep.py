@@ -43,9 +43,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import progress, schema, tracking
+from mask import progress, schema, throughput, tracking
 
-PAPER_EXPERIMENTS = ("fig2_hallway_group.toml", "fig4_k_ablation.toml", "fig3_macf.toml", "ablation_mask_losses.toml")
+PAPER_EXPERIMENTS = ("fig2_hallway_group.toml", "ablation_mask_losses.toml", "fig4_k_ablation.toml", "fig3_macf.toml")
 TOP_KEYS = {"experiment", "description", "env", "seeds", "common", "profiles", "series"}
 SERIES_META = {"label", "seeds"}
 DEFAULT_MAX_RETRIES = 2
@@ -352,7 +352,7 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> bool:
 @dataclass
 class Outcome:
     spec: RunSpec
-    status: str  # FINISHED | SKIPPED | FAILED | ERROR | DIED
+    status: str  # FINISHED | SKIPPED | COPIED | FAILED | ERROR | DIED
     reason: str | None = None
     run_id: str | None = None
     attempts: int = 0
@@ -361,7 +361,7 @@ class Outcome:
 
     @property
     def ok(self) -> bool:
-        return self.status in ("FINISHED", "SKIPPED")
+        return self.status in ("FINISHED", "SKIPPED", "COPIED")
 
 
 @dataclass
@@ -376,6 +376,15 @@ class SweepResult:
     @property
     def exit_code(self) -> int:
         return 1 if self.failed else 0
+
+
+def remaining_steps(experiment_id: str, s: RunSpec) -> int:
+    """Environment steps left for a run: its budget minus the last step an unfinished run logged."""
+    run = tracking.find_run(experiment_id, s.run_key)
+    if run is None:
+        return s.t_max
+    done = max(tracking.metric_steps(run.info.run_id, schema.M_EPSILON) or {0})
+    return max(s.t_max - done, 0)
 
 
 def _is_retryable(exc: BaseException) -> bool:
@@ -412,14 +421,34 @@ def run_specs(
     exp_ids = prepare_tracking(specs)
     outcomes: dict[str, Outcome] = {}
     todo: list[RunSpec] = []
+    # The same run key in two experiments (MASK K=4 in fig2, fig4 and the ablation) is the same config, seed and
+    # results version, hence the same numbers: it is trained once and copied into the other experiments.
+    primary: dict[str, RunSpec] = {}
+    waiting: dict[str, list[RunSpec]] = {}
+
+    def copy_into(s: RunSpec, source_id: str) -> Outcome:
+        rid = tracking.copy_run(source_id, exp_ids[s.experiment], s.tags)
+        return Outcome(s, "COPIED", f"identical run {source_id} (same run key) copied", rid)
+
     for s in specs:
         run = tracking.find_run(exp_ids[s.experiment], s.run_key)
         if run is not None and run.info.status == "FINISHED":
             outcomes[s.uid] = Outcome(s, "SKIPPED", "already finished", run.info.run_id)
+            continue
+        source = tracking.find_finished_anywhere(s.run_key)
+        if source is not None:
+            outcomes[s.uid] = copy_into(s, source.info.run_id)
+        elif s.run_key in primary:
+            waiting.setdefault(s.run_key, []).append(s)
         else:
+            primary[s.run_key] = s
             todo.append(s)
-    say(f"[{title}] {len(specs)} runs: {len(specs) - len(todo)} already finished, {len(todo)} to run "
-        f"(tracking: {tracking.tracking_uri()})")
+    copied = sum(1 for o in outcomes.values() if o.status == "COPIED")
+    finished = len(outcomes) - copied
+    dup = sum(len(v) for v in waiting.values())
+    say(f"[{title}] {len(specs)} runs: {finished} already finished, "
+        + (f"{copied} copied from an identical run, " if copied else "") + f"{len(todo)} to run" + (f" ({dup} more copied from those when they finish)" if dup else "")
+        + f" (tracking: {tracking.tracking_uri()})")
     if not todo:
         return SweepResult([outcomes[s.uid] for s in specs], time.time() - t0)
 
@@ -427,6 +456,9 @@ def run_specs(
 
     started = connect(address, num_cpus)
     try:
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        say(throughput.estimate_line(title, [(s.overrides, s.t_max, remaining_steps(exp_ids[s.experiment], s))
+                                             for s in todo], cpus, copies=sum(len(v) for v in waiting.values())))
         board = progress.make_board()
         renv = task_runtime_env()
         remote = ray.remote(execute)
@@ -470,7 +502,12 @@ def run_specs(
                 if oc.ok:
                     say(f"  done    {s.label}: {status} in {progress.fmt_duration(oc.seconds)}"
                         + (f" (attempt {attempt})" if attempt > 1 else ""))
+                    for w in waiting.pop(s.run_key, []):
+                        outcomes[w.uid] = copy_into(w, oc.run_id)
+                        say(f"  copied  {w.label}: identical to {s.label}")
                 else:
+                    for w in waiting.pop(s.run_key, []):  # train the duplicates themselves
+                        submit(w)
                     say(f"  FAILED  {s.label}: {status}: {oc.reason}")
                     if res.get("traceback"):
                         say("    " + res["traceback"].strip().replace("\n", "\n    "))

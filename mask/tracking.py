@@ -293,6 +293,49 @@ def find_run(experiment_id: str, run_key: str, c=None):
     return runs[0] if runs else None
 
 
+def find_finished_anywhere(run_key: str, c=None):
+    """A FINISHED active run tagged ``run_key`` in any experiment of the store, or None."""
+    c = _c(c)
+    ids = [e.experiment_id for e in retry(c.search_experiments)]
+    if not ids:
+        return None
+    runs = search_runs(ids, f"tags.`{schema.TAG_RUN_KEY}` = {_q(run_key)} and attributes.status = 'FINISHED'",
+                       c=c, max_results=1)
+    return runs[0] if runs else None
+
+
+def copy_run(source_run_id: str, experiment_id: str, tags: Mapping[str, Any] | None = None, c=None) -> str:
+    """Copy a finished run into another experiment: params, tags (plus ``tags``, which win), every metric
+    history with its steps and timestamps, and every artifact; the copy is tagged ``schema.TAG_COPIED_FROM``
+    with the source run id and ends FINISHED. Used when the same run key (same resolved config, seed and
+    results version, hence the same numbers) is declared by two experiments, so it is trained once."""
+    import tempfile
+
+    from mlflow.entities import Metric
+
+    c = _c(c)
+    src = get_run(source_run_id, c=c)
+    all_tags = {k: v for k, v in src.data.tags.items() if not k.startswith("mlflow.")}
+    all_tags.update(tags or {})
+    all_tags[schema.TAG_COPIED_FROM] = source_run_id
+    run_id = create_run(experiment_id, src.info.run_name, all_tags, c=c)
+    try:
+        log_params(run_id, src.data.params, c=c)
+        items = [Metric(m.key, m.value, m.timestamp, m.step)
+                 for key in src.data.metrics for m in metric_history(source_run_id, key, c=c)]
+        for chunk in _chunks(items, MAX_METRICS_PER_BATCH):
+            retry(c.log_batch, run_id, metrics=chunk)
+        if retry(c.list_artifacts, source_run_id):
+            with tempfile.TemporaryDirectory() as tmp:
+                local = retry(c.download_artifacts, source_run_id, "", tmp)
+                retry(c.log_artifacts, run_id, local)
+    except BaseException:
+        retry(c.delete_run, run_id)  # nothing half-copied stays active
+        raise
+    set_terminated(run_id, "FINISHED", c=c)
+    return run_id
+
+
 def _str_val(value: Any, limit: int) -> str:
     s = value if isinstance(value, str) else str(value)
     return s if len(s) <= limit else s[: limit - len(_TRUNC_MARK)] + _TRUNC_MARK

@@ -47,7 +47,7 @@ def home(tmp_path, monkeypatch):
 def test_paper_experiments_expand():
     files = [sweep.studies_dir() / f for f in sweep.PAPER_EXPERIMENTS]
     by_exp = {}
-    for profile in ("quick", "paper"):
+    for profile in ("quick", "short", "paper"):
         specs = sweep.expand_files(files, profile)
         assert len({s.uid for s in specs}) == len(specs)
         by_exp[profile] = {}
@@ -55,14 +55,19 @@ def test_paper_experiments_expand():
             by_exp[profile].setdefault(s.experiment, set()).add(s.series)
             assert s.tags == {schema.TAG_EXPERIMENT: s.experiment, schema.TAG_SERIES: s.series,
                               schema.TAG_BUDGET: profile}
-            assert s.overrides["budget"] == profile
-        assert len(specs) == (5 + 4 + 13) * 3
+            assert s.overrides["budget"] == (profile if profile != "short" else "custom")
+        assert len(specs) == (5 + 4 + 13 + 2) * 3
     # the series labels are the ones the reports expect
     for spec in catalog.EXPERIMENTS:
         assert by_exp["paper"][spec.name] == {s.label for s in spec.series}
         assert by_exp["quick"][spec.name] == {s.label for s in spec.series}
     paper = {(s.experiment, s.t_max) for s in sweep.expand_files(files, "paper")}
-    assert paper == {("fig2", 2_050_000), ("fig3", 2_010_000), ("fig4", 2_050_000)}
+    assert paper == {("fig2", 2_050_000), ("fig3", 2_010_000), ("fig4", 2_050_000),
+                     ("ablation_mask_losses", 2_050_000)}
+    short = {(s.experiment, s.t_max, s.overrides["test_interval"], s.overrides["test_episodes"])
+             for s in sweep.expand_files(files, "short")}
+    assert short == {("fig2", 300_000, 10_000, 100), ("fig4", 300_000, 10_000, 100), ("fig3", 500_000, 10_000, 10),
+                     ("ablation_mask_losses", 300_000, 10_000, 100)}
     quick = sweep.expand_files(files, "quick")
     assert sum(s.t_max for s in quick) < sum(s.t_max for s in sweep.expand_files(files, "paper")) / 100
 
@@ -136,7 +141,8 @@ def test_sweep_2x2_then_nothing(home, tmp_path, capsys):
     assert sweep.sweep([f], "tiny", num_cpus=2) == 0
     first = time.time() - t0
     out = capsys.readouterr().out
-    assert "4 runs: 0 already finished, 4 to run" in out and "summary: 4 runs" in out
+    assert "4 runs: 0 already finished, 4 to run" in out
+    assert "summary: 4 runs" in out and "estimate: 4 runs" in out
     exp = tracking.client().get_experiment_by_name("two")
     runs = tracking.search_runs(exp.experiment_id)
     assert len(runs) == 4
@@ -208,3 +214,28 @@ def test_sweep_survives_killed_worker_and_divergence(home, tmp_path):
     run_b = tracking.find_run(exp, b.run_key)
     assert run_b.info.status == "FAILED"
     assert "diverged" in run_b.data.tags[schema.TAG_FAILURE]
+
+
+def test_a_run_declared_by_two_experiments_is_trained_once_and_copied(home, tmp_path, capsys):
+    series = [{"label": "MASK (K=2)", "algo": "mask", "k": 2}]
+    a = write_experiment(tmp_path / "a.toml", "exp_a", series, budget={**TINY, "seeds": [1]})
+    b = write_experiment(tmp_path / "b.toml", "exp_b", series, budget={**TINY, "seeds": [1]})
+    assert sweep.sweep([a, b], "tiny", num_cpus=2) == 0
+    out = capsys.readouterr().out
+    assert "1 to run (1 more copied from those when they finish)" in out and "copied  exp_b" in out
+    c = tracking.client()
+    run_a, = tracking.search_runs(c.get_experiment_by_name("exp_a").experiment_id)
+    run_b, = tracking.search_runs(c.get_experiment_by_name("exp_b").experiment_id)
+    assert run_b.info.status == "FINISHED" and run_b.data.tags[schema.TAG_COPIED_FROM] == run_a.info.run_id
+    assert run_b.data.tags[schema.TAG_EXPERIMENT] == "exp_b" and run_b.data.params == run_a.data.params
+    for key in (schema.M_TEST_RETURN, schema.M_LOSS):
+        hist = [[(m.step, m.value, m.timestamp) for m in tracking.metric_history(r.info.run_id, key)]
+                for r in (run_a, run_b)]
+        assert hist[0] == hist[1] and hist[0]
+    assert {f.path for f in c.list_artifacts(run_b.info.run_id)} == {f.path for f in c.list_artifacts(run_a.info.run_id)}
+    # a later sweep of b alone finds its run finished; a new experiment declaring it gets a copy at once
+    assert sweep.sweep([b], "tiny", num_cpus=2) == 0
+    assert "1 already finished, 0 to run" in capsys.readouterr().out
+    d = write_experiment(tmp_path / "d.toml", "exp_d", series, budget={**TINY, "seeds": [1]})
+    assert sweep.sweep([d], "tiny", num_cpus=2) == 0
+    assert "1 copied from an identical run, 0 to run" in capsys.readouterr().out
