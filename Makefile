@@ -4,9 +4,10 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PROFILE ?= paper
 STUDY  ?= lambda_repr
+STUDY_PROFILE ?= default
 # MLflow usage telemetry is off unless the user opts in (MASK_MLFLOW_TELEMETRY=1, see README).
 
-.PHONY: setup test reproduce figures study ui bench bench-env bench-train clean
+.PHONY: setup test reproduce figures study study-ui ui bench bench-env bench-train clean
 
 setup: $(VENV)/.setup-stamp
 
@@ -27,7 +28,11 @@ figures: setup
 	$(PY) -m mask.cli figures
 
 study: setup
-	$(PY) -m mask.cli study studies/study_$(STUDY).toml
+	$(PY) -m mask.cli study studies/study_$(STUDY).toml --profile $(STUDY_PROFILE)
+
+# optuna-dashboard over the study storage, on 127.0.0.1 (like `make ui` for MLflow).
+study-ui: setup
+	$(PY) -m mask.cli study-ui
 
 ui: setup
 	$(PY) -m mask.cli ui

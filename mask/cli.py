@@ -82,13 +82,20 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def cmd_study(args: argparse.Namespace) -> int:
     from mask import study
 
-    return study.run_study(args.file, address=args.address, n_trials=args.n_trials, num_cpus=args.num_cpus)
+    return study.run_study(args.file, address=args.address, n_trials=args.n_trials, num_cpus=args.num_cpus,
+                           profile=args.profile)
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
     from mask import reports
 
     return reports.build_all(out_dir=args.out, profile=args.profile)
+
+
+def cmd_study_ui(args: argparse.Namespace) -> int:
+    from mask import study
+
+    return study.dashboard(host=args.host, port=args.port, storage=args.storage)
 
 
 def cmd_ui(args: argparse.Namespace) -> int:
@@ -141,8 +148,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file")
     p.add_argument("--address", help="Ray cluster address")
     p.add_argument("--n-trials", type=int, dest="n_trials", help="override the study file's n_trials")
+    p.add_argument("--profile", default="default",
+                   help="default (the file's budget) or a declared [profiles.<name>], e.g. quick")
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
     p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("study-ui", help="optuna-dashboard over the study storage, on 127.0.0.1")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--storage", help="an Optuna storage URL (default: $MASK_OPTUNA_STORAGE or runs/optuna)")
+    p.set_defaults(func=cmd_study_ui)
 
     p = sub.add_parser("figures", help="rebuild the paper's figures, tables and claims check from MLflow")
     p.add_argument("--out", default="reports")

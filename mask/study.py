@@ -48,10 +48,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import schema, sweep, tracking
+from mask import progress, schema, sweep, tracking
 
 TOP_KEYS = {"study", "description", "experiment", "env", "algo", "seeds", "n_trials", "metric", "direction",
-            "objective", "sampler_seed", "n_startup_trials", "pruner", "fixed", "params", "storage"}
+            "objective", "sampler_seed", "n_startup_trials", "pruner", "fixed", "params", "storage", "profiles",
+            "late_metrics"}
+PROFILE_KEYS = {"n_trials", "seeds", "fixed", "pruner"}
+DEFAULT_PROFILE = "default"
+LATE_FRACTION = 0.25  # "late training": the last quarter of a run's evaluations
+HEARTBEAT_S = int(os.environ.get("MASK_OPTUNA_HEARTBEAT", "10"))  # Optuna RDB heartbeat of a running trial
 OBJECTIVES = ("mean_over_training", "final")
 PARAM_KEYS = {"type", "low", "high", "log", "step", "choices"}
 
@@ -79,9 +84,16 @@ class StudySpec:
     params: dict[str, dict[str, Any]]
     storage: str | None = None
     description: str = ""
+    profile: str = DEFAULT_PROFILE
+    late_metrics: list[str] = field(default_factory=list)  # recorded per trial over late training
+    profiles: tuple[str, ...] = ()
 
 
-def load_study(path: str | os.PathLike) -> StudySpec:
+def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> StudySpec:
+    """Load and validate a study file. ``profile``: ``default`` (the file's top-level settings) or a declared
+    ``[profiles.<name>]`` that overrides ``n_trials``, ``seeds``, ``pruner`` and ``[fixed]`` keys; a profile other
+    than the default is its own Optuna study (``<study>-<profile>``) and MLflow experiment, so a pipeline check
+    never mixes with the real study."""
     from mask import config
 
     try:
@@ -102,6 +114,20 @@ def load_study(path: str | os.PathLike) -> StudySpec:
     name = str(d["study"]).strip()
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise StudyError(f"{p}: 'study' must be a simple name (letters, digits, _ . -), got {name!r}")
+    profiles = d.get("profiles", {})
+    if not isinstance(profiles, dict) or not all(isinstance(v, dict) for v in profiles.values()):
+        raise StudyError(f"{p}: 'profiles' must be tables ([profiles.<name>])")
+    experiment = str(d.get("experiment", f"study_{name}"))
+    if profile != DEFAULT_PROFILE:
+        if profile not in profiles:
+            raise StudyError(f"{p}: no profile '{profile}' (declared: {', '.join([DEFAULT_PROFILE, *profiles])})")
+        prof = profiles[profile]
+        bad = set(prof) - PROFILE_KEYS
+        if bad:
+            raise StudyError(f"{p}: [profiles.{profile}] unknown key(s) {sorted(bad)}; allowed: {sorted(PROFILE_KEYS)}")
+        d = {**d, **{k: v for k, v in prof.items() if k != "fixed"},
+             "fixed": {**d.get("fixed", {}), **prof.get("fixed", {})}}
+        name, experiment = f"{name}-{profile}", f"{experiment}_{profile}"
     seeds = sweep._int_list(d["seeds"], str(p))
     direction = d.get("direction", "maximize")
     if direction not in ("maximize", "minimize"):
@@ -134,8 +160,12 @@ def load_study(path: str | os.PathLike) -> StudySpec:
             raise StudyError(f"{where}: a log-scale range needs low > 0")
     fixed = sweep._flatten(d.get("fixed", {}))
     pruner = d.get("pruner")
+    late = d.get("late_metrics", [])
+    if not isinstance(late, list) or not all(isinstance(m, str) and m.startswith(schema.TEST_PREFIX) for m in late):
+        raise StudyError(f"{p}: 'late_metrics' must be a list of test metrics ({schema.TEST_PREFIX}...)")
     study = StudySpec(
-        name=name, path=p, experiment=str(d.get("experiment", f"study_{name}")), env=str(d["env"]),
+        name=name, path=p, experiment=experiment, env=str(d["env"]), profile=profile, late_metrics=list(late),
+        profiles=(DEFAULT_PROFILE, *profiles),
         algo=str(d["algo"]), seeds=seeds, n_trials=n_trials, metric=metric, direction=direction,
         objective=objective, sampler_seed=int(d.get("sampler_seed", 0)),
         n_startup_trials=int(d.get("n_startup_trials", 5)), pruner=pruner, fixed=fixed, params=params,
@@ -264,6 +294,7 @@ class StudyOutcome:
     reports: list[Path] = field(default_factory=list)
     parent_run_id: str | None = None
     new_trials: int = 0
+    steps_saved: int = 0
 
 
 class _TrialFailed(Exception):
@@ -271,6 +302,10 @@ class _TrialFailed(Exception):
 
 
 def _make_study(study: StudySpec, storage: str):
+    """The Optuna study on its storage. An RDB storage (SQLite by default, PostgreSQL on a cluster) records a
+    heartbeat of every running trial; a trial whose driver died (no heartbeat for ``3 * HEARTBEAT_S``) is failed
+    by Optuna's own mechanism and ``RetryFailedTrialCallback`` enqueues its parameters again, so the study
+    re-runs it (its runs resume from their checkpoints)."""
     import optuna
 
     sampler = optuna.samplers.TPESampler(seed=study.sampler_seed, n_startup_trials=study.n_startup_trials,
@@ -281,31 +316,108 @@ def _make_study(study: StudySpec, storage: str):
         pr = dict(study.pruner) if isinstance(study.pruner, dict) else {}
         pruner = optuna.pruners.MedianPruner(n_startup_trials=int(pr.get("n_startup_trials", 3)),
                                              n_warmup_steps=int(pr.get("n_warmup_steps", 0)))
-    return optuna.create_study(study_name=study.name, storage=storage, sampler=sampler, pruner=pruner,
+    rdb = optuna.storages.RDBStorage(
+        storage, heartbeat_interval=HEARTBEAT_S, grace_period=3 * HEARTBEAT_S,
+        heartbeat_stale_trial_callback=optuna.storages.RetryFailedTrialCallback(max_retry=3))
+    return optuna.create_study(study_name=study.name, storage=rdb, sampler=sampler, pruner=pruner,
                                direction=study.direction, load_if_exists=True)
 
 
 def _recover_stale(ostudy) -> int:
-    """Trials left RUNNING (or WAITING) by a driver that died: fail them and enqueue their parameters again
-    (the runs of those parameters resume from their checkpoints). Returns how many."""
-    from optuna.trial import TrialState
+    """Fail the trials whose heartbeat stopped (their driver was killed) and let the retry callback enqueue
+    them again, now rather than at the next ``ask``, so the count of trials left is right. Returns how many."""
+    import optuna
 
-    n = 0
-    for t in ostudy.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        ostudy._storage.set_trial_user_attr(t._trial_id, "stale", True)
-        ostudy._storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL)
-        if t.params:
-            ostudy.enqueue_trial(dict(t.params))
-        n += 1
-    return n
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the heartbeat API is marked experimental
+        before = _retried(ostudy)
+        optuna.storages.fail_stale_trials(ostudy)
+        return len(_retried(ostudy) - before)
+
+
+def _retried(ostudy) -> set[int]:
+    """Numbers of the trials that were failed as stale and enqueued again."""
+    from optuna.storages import RetryFailedTrialCallback
+
+    out = set()
+    for t in ostudy.get_trials(deepcopy=False):
+        n = RetryFailedTrialCallback.retried_trial_number(t)
+        if n is not None:
+            out.add(n)
+    return out
 
 
 def _counted(ostudy) -> int:
+    """Trials that count towards n_trials: complete, pruned, or failed on their own (not stale and retried)."""
     from optuna.trial import TrialState
 
+    retried = _retried(ostudy)
     return sum(1 for t in ostudy.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED,
                                                                      TrialState.FAIL))
-               if not t.user_attrs.get("stale"))
+               if t.number not in retried)
+
+
+def estimate_line(study: StudySpec, remaining: int, cpus: int) -> str:
+    """The wall-time bound of the trials left (no pruning), from the measured throughput."""
+    from mask import config, throughput
+
+    cfg = config.resolve(trial_overrides(study, {k: (s["choices"][0] if "choices" in s else s["low"])
+                                                 for k, s in study.params.items()}, study.seeds[0]))
+    per_trial = throughput.estimate_seconds([({"algo": study.algo, "env": study.env}, cfg.t_max)] * len(study.seeds),
+                                            cpus)
+    return (f"[study {study.name}] estimate: {remaining} trial(s) x {len(study.seeds)} seed(s) x "
+            f"{cfg.t_max / 1e3:g}k steps, at most {progress.fmt_duration(remaining * per_trial)} on {cpus} CPU(s) "
+            "at the measured throughput (less when trials are pruned)")
+
+
+class TrialMonitor:
+    """The sweep controller of one trial: reports the objective so far to Optuna as evaluations arrive (from
+    the progress board) and, when the pruner says so, asks every seed of the trial to stop."""
+
+    def __init__(self, trial, study: StudySpec, uids: list[str], t_max: int):
+        self.trial, self.study, self.uids, self.t_max = trial, study, uids, t_max
+        self.reported: set[int] = set()
+        self.pruned_at: int | None = None
+        self.steps_saved = 0
+
+    def __call__(self, snapshot: dict[str, dict[str, Any]]) -> dict[str, str] | None:
+        if self.pruned_at is not None:
+            return None
+        curves = [{t: m[self.study.metric] for t, m in snapshot.get(u, {}).get("evals", {}).items()
+                   if self.study.metric in m} for u in self.uids]
+        for step, value in intermediate_values(curves, self.study.objective):
+            if step in self.reported:
+                continue
+            self.reported.add(step)
+            self.trial.report(value, step)
+            if self.trial.should_prune():
+                self.pruned_at = step
+                self.steps_saved = sum(max(0, self.t_max - int(snapshot.get(u, {}).get("t_env", 0)))
+                                       for u in self.uids)
+                reason = f"pruned by Optuna (trial {self.trial.number}) at t_env={step}"
+                return {u: reason for u in self.uids}
+        return None
+
+
+def intermediate_values(curves: list[dict[int, float]], objective: str) -> list[tuple[int, float]]:
+    """The objective so far at every evaluation step all seeds have: the running mean of the seed-mean curve
+    (``mean_over_training``) or its current value (``final``)."""
+    mc = mean_curve(curves)
+    out = []
+    for i, (step, value) in enumerate(mc):
+        out.append((step, sum(v for _, v in mc[: i + 1]) / (i + 1) if objective == "mean_over_training" else value))
+    return out
+
+
+def late_value(curves: list[dict[int, float]]) -> float:
+    """Mean over seeds of each seed's mean over its last ``LATE_FRACTION`` of evaluations."""
+    vals = []
+    for c in curves:
+        steps = sorted(c)
+        if steps:
+            tail = steps[-max(1, math.ceil(LATE_FRACTION * len(steps))):]
+            vals.append(sum(c[s] for s in tail) / len(tail))
+    return sum(vals) / len(vals) if vals else math.nan
 
 
 def optimize(study: StudySpec, *, address: str | None = None, max_retries: int = sweep.DEFAULT_MAX_RETRIES,
@@ -346,23 +458,35 @@ def optimize(study: StudySpec, *, address: str | None = None, max_retries: int =
                                        config.run_key(cfg), int(cfg.t_max), tags))
         shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in values.items())
         print(f"[study {study.name}] trial {trial.number}: {shown} x seeds {study.seeds}", file=out, flush=True)
+        monitor = TrialMonitor(trial, study, [s.uid for s in specs], specs[0].t_max)
         res = sweep.run_specs(specs, title=f"study {study.name} trial {trial.number}", address=address,
-                              max_retries=max_retries, num_cpus=num_cpus, out=out)
-        trial.set_user_attr("run_ids", [o.run_id for o in res.outcomes])
+                              max_retries=max_retries, num_cpus=num_cpus, out=out, controller=monitor)
+        run_ids = [o.run_id for o in res.outcomes]
+        trial.set_user_attr("run_ids", run_ids)
         if res.failed:
             reasons = "; ".join(f"seed {o.spec.seed}: {o.reason}" for o in res.failed)
             trial.set_user_attr("failure", reasons[:2000])
             raise _TrialFailed(reasons)
-        curves = seed_curves([o.run_id for o in res.outcomes], study.metric)
+        if monitor.pruned_at is not None or any(o.status == "STOPPED" for o in res.outcomes):
+            step = monitor.pruned_at
+            reason = f"pruned at t_env={step}: objective so far below the pruner's threshold"
+            for rid in filter(None, run_ids):
+                tracking.set_tags(rid, {schema.TAG_PRUNED: reason})
+            trial.set_user_attr("steps_saved", monitor.steps_saved)
+            tracking.log_metrics(parent, {"study/pruned_at_step": float(step or 0),
+                                          "study/steps_saved": float(monitor.steps_saved)}, step=trial.number)
+            print(f"[study {study.name}] trial {trial.number} pruned at t_env={step}; "
+                  f"{monitor.steps_saved:,} env steps saved", file=out, flush=True)
+            raise optuna.TrialPruned(reason)
+        curves = seed_curves(run_ids, study.metric)
         if any(not c for c in curves):
             raise _TrialFailed(f"a run has no '{study.metric}' history (wrong metric for {study.env}?)")
-        mc = mean_curve(curves)
-        for i, (step, _) in enumerate(mc):
-            trial.report(sum(v for _, v in mc[: i + 1]) / (i + 1) if study.objective == "mean_over_training"
-                         else mc[i][1], step)
-            if trial.should_prune():
-                tracking.log_metrics(parent, {"study/pruned_at_step": float(step)}, step=trial.number)
-                raise optuna.TrialPruned(f"pruned at t_env={step}")
+        for step, value in intermediate_values(curves, study.objective):  # steps the monitor did not see
+            if step not in monitor.reported:
+                trial.report(value, step)
+        trial.set_user_attr("seed_objectives", [objective_value([c], study.objective) for c in curves])
+        for m in study.late_metrics:
+            trial.set_user_attr(f"late:{m}", late_value(seed_curves(run_ids, m)))
         value = objective_value(curves, study.objective)
         tracking.log_metrics(parent, {"study/objective": value}, step=trial.number)
         return value
@@ -378,6 +502,9 @@ def optimize(study: StudySpec, *, address: str | None = None, max_retries: int =
     if remaining:
         connected = sweep.connect(address, num_cpus)
         try:
+            import ray
+
+            print(estimate_line(study, remaining, int(ray.cluster_resources().get("CPU", 1))), file=out, flush=True)
             before = len(ostudy.trials)
             ostudy.optimize(objective, n_trials=remaining, catch=(_TrialFailed,), callbacks=[after],
                             gc_after_trial=False)
@@ -389,16 +516,20 @@ def optimize(study: StudySpec, *, address: str | None = None, max_retries: int =
                 ray.shutdown()
 
     trials = ostudy.get_trials(deepcopy=False)
+    retried = _retried(ostudy)
     n_complete = sum(t.state == TrialState.COMPLETE for t in trials)
     outcome = StudyOutcome(study.name, n_complete, sum(t.state == TrialState.PRUNED for t in trials),
-                           sum(t.state == TrialState.FAIL and not t.user_attrs.get("stale") for t in trials),
+                           sum(t.state == TrialState.FAIL and t.number not in retried for t in trials),
                            None, None, parent_run_id=parent, new_trials=new)
+    outcome.steps_saved = sum(int(t.user_attrs.get("steps_saved", 0)) for t in trials)
     if n_complete:
         outcome.best_params, outcome.best_value = dict(ostudy.best_params), float(ostudy.best_value)
         tracking.set_tags(parent, {f"mask.best.{k}": v for k, v in outcome.best_params.items()}
                           | {"mask.best.value": outcome.best_value, "mask.best.trial": ostudy.best_trial.number})
     outcome.importances, imp_note = _importances(ostudy)
-    outcome.reports = _write_reports(study, ostudy, outcome, storage, imp_note)
+    from mask.reports import study as study_report
+
+    outcome.reports = study_report.write(study, ostudy, outcome, _redact(storage), imp_note, reports_dir())
     for p in outcome.reports:
         tracking.log_artifact(parent, p, "reports")
     tracking.set_terminated(parent, "FINISHED")
@@ -422,73 +553,43 @@ def reports_dir() -> Path:
     return d
 
 
-def _write_reports(study: StudySpec, ostudy, outcome: StudyOutcome, storage: str, imp_note: str) -> list[Path]:
-    import matplotlib
+def dashboard(host: str = "127.0.0.1", port: int = 8080, storage: str | None = None) -> int:
+    """``mask study-ui``: optuna-dashboard over the study storage, bound to ``host`` (loopback by default);
+    stops its server on Ctrl-C or SIGTERM."""
+    import signal
+    import subprocess
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import optuna
-    from optuna.visualization import matplotlib as ovm
+    url = storage or os.environ.get("MASK_OPTUNA_STORAGE", "").strip() or None
+    if url is None:
+        db = tracking.runs_dir() / "optuna" / "optuna.db"
+        if not db.exists():
+            print(f"no Optuna storage at {db}: run a study first (make study STUDY=lambda_repr)", file=sys.stderr)
+            return 2
+        url = f"sqlite:///{db.as_posix()}"
+    cmd = [sys.executable, "-c", "from optuna_dashboard._cli import main; main()", url, "--host", host,
+           "--port", str(port)]
+    print(f"optuna-dashboard over {_redact(url)}\n  open http://{host}:{port}  (Ctrl-C to stop)", flush=True)
+    proc = subprocess.Popen(cmd)
 
-    d = reports_dir()
-    paths: list[Path] = []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # optuna's matplotlib backend is marked experimental
-        plots = [("history", lambda: ovm.plot_optimization_history(ostudy))]
-        if outcome.importances:
-            plots.append(("importances", lambda: ovm.plot_param_importances(ostudy)))
-        for kind, make in plots:
-            try:
-                ax = make()
-            except (ValueError, RuntimeError) as exc:
-                imp_note += f"; {kind} plot unavailable: {exc}"
-                continue
-            fig = ax.figure if hasattr(ax, "figure") else ax.flat[0].figure
-            fig.set_size_inches(7, 4.5)
-            fig.tight_layout()
-            p = d / f"study_{study.name}_{kind}.png"
-            fig.savefig(p, dpi=120)
-            plt.close(fig)
-            paths.append(p)
-    md = d / f"study_{study.name}.md"
-    lines = [f"# Study `{study.name}`", "", study.description, "",
-             f"- file: `{study.path.name}`; env `{study.env}`, algo `{study.algo}`, seeds {study.seeds}",
-             f"- objective: {study.direction} {study.objective} of `{study.metric}` (mean over seeds)",
-             f"- Optuna {optuna.__version__}, TPESampler(seed={study.sampler_seed}, "
-             f"n_startup_trials={study.n_startup_trials}, multivariate=True); storage `{_redact(storage)}`",
-             f"- trials: {outcome.n_complete} complete, {outcome.n_pruned} pruned, {outcome.n_failed} failed", ""]
-    if outcome.best_params is not None:
-        lines += [f"Best value: **{outcome.best_value:.4g}** (trial {ostudy.best_trial.number})", "",
-                  "| parameter | best |", "|---|---|"]
-        lines += [f"| `{k}` | {v:.6g} |" if isinstance(v, float) else f"| `{k}` | {v} |"
-                  for k, v in outcome.best_params.items()]
-        lines.append("")
-    if outcome.importances:
-        lines += ["| parameter | importance |", "|---|---|"]
-        lines += [f"| `{k}` | {v:.3f} |" for k, v in outcome.importances.items()]
-        lines.append("")
-    if imp_note:
-        lines += [imp_note.strip("; "), ""]
-    lines += ["| trial | state | value | " + " | ".join(study.params) + " |",
-              "|---|---|---|" + "---|" * len(study.params)]
-    for t in ostudy.get_trials(deepcopy=False):
-        if t.user_attrs.get("stale"):
-            continue
-        val = f"{t.value:.4g}" if t.value is not None else ""
-        ps = " | ".join(f"{t.params[k]:.4g}" if isinstance(t.params.get(k), float) else str(t.params.get(k, ""))
-                        for k in study.params)
-        lines.append(f"| {t.number} | {t.state.name} | {val} | {ps} |")
-    md.write_text("\n".join(lines) + "\n")
-    paths.append(md)
-    return paths
+    def stop(*_):
+        proc.terminate()
+
+    old = signal.signal(signal.SIGTERM, stop)
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        proc.terminate()
+        return proc.wait()
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def run_study(path: str | os.PathLike, *, address: str | None = None, max_retries: int = sweep.DEFAULT_MAX_RETRIES,
-              n_trials: int | None = None, num_cpus: int | None = None) -> int:
-    """``mask study FILE``: run (or resume) the study; print the best parameters. Exit code 0 if at least one
-    trial completed, 1 if none did, 2 for a bad study file."""
+              n_trials: int | None = None, num_cpus: int | None = None, profile: str = DEFAULT_PROFILE) -> int:
+    """``mask study FILE [--profile P]``: run (or resume) the study; print the best parameters. Exit code 0 if at
+    least one trial completed, 1 if none did, 2 for a bad study file."""
     try:
-        study = load_study(path)
+        study = load_study(path, profile)
     except StudyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -497,8 +598,8 @@ def run_study(path: str | os.PathLike, *, address: str | None = None, max_retrie
     except KeyboardInterrupt:
         print(f"[study {study.name}] interrupted: run the same command again to resume", file=sys.stderr)
         return 130
-    print(f"[study {study.name}] {res.n_complete} complete, {res.n_pruned} pruned, {res.n_failed} failed "
-          f"({res.new_trials} new this time)")
+    print(f"[study {study.name}] {res.n_complete} complete, {res.n_pruned} pruned "
+          f"({res.steps_saved:,} env steps saved), {res.n_failed} failed ({res.new_trials} new this time)")
     if res.best_params is not None:
         print(f"[study {study.name}] best value {res.best_value:.4g} with {res.best_params}")
     if res.importances:

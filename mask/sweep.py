@@ -286,7 +286,9 @@ def execute(spec: dict[str, Any], board=None, attempt: int = 1) -> dict[str, Any
         cfg = config.resolve(spec["overrides"])
         reporter = progress.Reporter(board, uid, attempt=attempt)
         reporter.send(t_max=int(cfg.t_max))
-        res = train.train(cfg, experiment=spec["experiment"], tags=dict(spec["tags"]), progress=reporter)
+        callbacks = train.Callbacks(on_evaluation=[reporter.evaluation])
+        res = train.train(cfg, experiment=spec["experiment"], tags=dict(spec["tags"]), progress=reporter,
+                          callbacks=callbacks)
         out.update(run_id=res.run_id, status=res.status, reason=res.reason,
                    metrics={k: float(v) for k, v in (res.metrics or {}).items()})
         reporter.send(state="done", status=res.status, t_env=int(cfg.t_max))
@@ -352,7 +354,7 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> bool:
 @dataclass
 class Outcome:
     spec: RunSpec
-    status: str  # FINISHED | SKIPPED | COPIED | FAILED | ERROR | DIED
+    status: str  # FINISHED | SKIPPED | COPIED | STOPPED (asked by the driver) | FAILED | ERROR | DIED
     reason: str | None = None
     run_id: str | None = None
     attempts: int = 0
@@ -361,7 +363,7 @@ class Outcome:
 
     @property
     def ok(self) -> bool:
-        return self.status in ("FINISHED", "SKIPPED", "COPIED")
+        return self.status in ("FINISHED", "SKIPPED", "COPIED", "STOPPED")
 
 
 @dataclass
@@ -406,11 +408,15 @@ def run_specs(
     num_cpus: int | None = None,
     interval_s: float | None = None,
     monitor: Callable[[dict[str, dict[str, Any]]], None] | None = None,
+    controller: Callable[[dict[str, dict[str, Any]]], dict[str, str] | None] | None = None,
     out=None,
 ) -> SweepResult:
     """Run ``specs`` (skipping finished ones) as Ray tasks; print progress; return every outcome.
     ``monitor(snapshot)`` is called on each poll with the progress board's entries of the runs in flight
-    (key -> {t_env, t_max, steps_per_s, pid, node, attempt, ...}); tests use it to inject faults."""
+    (key -> {t_env, t_max, steps_per_s, pid, node, attempt, ...}); tests use it to inject faults.
+    ``controller(snapshot)`` is called on each poll with the board's entries of every run of the sweep
+    (including ``evals``: {t_env: test metrics} as they arrive) and returns {uid: reason} of runs to stop:
+    running ones checkpoint and end KILLED with the reason, queued ones are cancelled; both are STOPPED."""
     out = out or sys.stdout
     t0 = time.time()
     interval_s = progress.default_interval() if interval_s is None else interval_s
@@ -477,6 +483,7 @@ def run_specs(
             submit(s)
         last_line = 0.0
         done_count = len(outcomes)
+        stopping: dict[str, str] = {}  # uid -> reason, asked by the controller
         while inflight:
             ready, _ = ray.wait(list(inflight), num_returns=len(inflight), timeout=1.0)
             for ref in ready:
@@ -485,6 +492,9 @@ def run_specs(
                     res = ray.get(ref)
                 except Exception as exc:  # noqa: BLE001
                     name = type(exc).__name__
+                    if s.uid in stopping:  # a queued task cancelled on request
+                        outcomes[s.uid] = Outcome(s, "STOPPED", stopping[s.uid], attempts=attempt)
+                        continue
                     if _is_retryable(exc) and attempt <= max_retries:
                         say(f"  worker died: {s.label} ({name}); retrying from its checkpoint "
                             f"(attempt {attempt + 1}/{max_retries + 1})")
@@ -499,7 +509,11 @@ def run_specs(
                 oc = Outcome(s, status, res.get("reason"), res.get("run_id"), attempt, res.get("seconds", 0.0),
                              res.get("metrics") or {})
                 outcomes[s.uid] = oc
-                if oc.ok:
+                if status == "STOPPED":
+                    say(f"  stopped {s.label}: {oc.reason}")
+                    for w in waiting.pop(s.run_key, []):
+                        outcomes[w.uid] = Outcome(w, "STOPPED", oc.reason)
+                elif oc.ok:
                     say(f"  done    {s.label}: {status} in {progress.fmt_duration(oc.seconds)}"
                         + (f" (attempt {attempt})" if attempt > 1 else ""))
                     for w in waiting.pop(s.run_key, []):
@@ -514,6 +528,19 @@ def run_specs(
             done_count = len(outcomes)
             now = time.time()
             snap = {}
+            if controller is not None and inflight:
+                try:
+                    full = ray.get(board.snapshot.remote(), timeout=10)
+                except Exception:  # noqa: BLE001
+                    full = {}
+                for uid, reason in (controller(full) or {}).items():
+                    if uid in stopping:
+                        continue
+                    stopping[uid] = reason
+                    board.request_stop.remote(uid, reason)
+                    for ref, (s, _, _) in list(inflight.items()):
+                        if s.uid == uid and full.get(uid, {}).get("state") != "running":
+                            ray.cancel(ref)  # not started yet: never starts
             if monitor is not None or now - last_line >= interval_s or not inflight:
                 try:
                     snap = ray.get(board.snapshot.remote(), timeout=10)

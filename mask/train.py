@@ -36,6 +36,7 @@ from mask.buffer import EpisodeBuffer, rng_from_state, rng_state
 from mask.config import RESULTS_VERSION, RunConfig, run_key
 from mask.learner import DivergenceError, Learner
 from mask.mac import Hidden, epsilon_greedy
+from mask.progress import RunStopped
 from mask.registry import get as get_algorithm
 
 CHECKPOINT_VERSION = 1
@@ -62,7 +63,7 @@ class Progress:
 class RunResult:
     run_id: str
     run_key: str
-    status: str  # FINISHED | FAILED | SKIPPED
+    status: str  # FINISHED | FAILED | SKIPPED | STOPPED (the driver asked; KILLED in MLflow, resumable)
     metrics: dict[str, float] = field(default_factory=dict)
     reason: str | None = None
 
@@ -535,6 +536,12 @@ def train(cfg: RunConfig, experiment: str = schema.DEFAULT_EXPERIMENT, tags: dic
         reason = f"diverged at t_env={trainer.counters['t_env']}: {exc}"
         tracking.set_terminated(run_id, "FAILED", reason, c=client)
         return RunResult(run_id, key, "FAILED", {}, reason)
+    except RunStopped as exc:  # the driver asked for it (a pruned trial): keep what was done, resumable
+        checkpoint()
+        reason = f"stopped at t_env={trainer.counters['t_env']}: {exc}"
+        tracking.set_tags(run_id, {schema.TAG_STOPPED_AT: str(trainer.counters["t_env"])}, c=client)
+        tracking.set_terminated(run_id, "KILLED", reason, c=client)
+        return RunResult(run_id, key, "STOPPED", {"t_env": float(trainer.counters["t_env"])}, reason)
     except KeyboardInterrupt:
         tracking.set_terminated(run_id, "KILLED", "interrupted", c=client)
         raise

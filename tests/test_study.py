@@ -123,7 +123,9 @@ def test_study_runs_resumes_and_records_runs(home, tmp_path, capsys):
     reports = home / "reports"
     assert (reports / "study_tiny_lr_history.png").stat().st_size > 1000
     md = (reports / "study_tiny_lr.md").read_text()
-    assert f"Optuna {optuna.__version__}" in md and "TPESampler(seed=3" in md and "Best value" in md
+    assert f"Optuna {optuna.__version__}" in md and "TPESampler(seed=3" in md and "Separation" in md
+    assert ("Best value" in md) != ("not named a best value" in md)
+    assert "budget: 400 env steps per run" in md and "2 seeds per trial" in md
 
 
 def test_objective_statistics():
@@ -132,3 +134,126 @@ def test_objective_statistics():
     assert study.objective_value(curves, "mean_over_training") == pytest.approx((1.0 + 2.0) / 2)
     assert study.objective_value(curves, "final") == pytest.approx(3.0)
     assert Path(study.__file__).name == "study.py"
+
+
+PRUNE = """
+study = "tiny_prune"
+env = "hallway_group"
+algo = "mask"
+seeds = [1, 2]
+n_trials = 3
+metric = "test/comm_rate"
+direction = "maximize"
+sampler_seed = 3
+n_startup_trials = 1
+[pruner]
+n_startup_trials = 2
+n_warmup_steps = 0
+[fixed]
+t_max = 4000
+test_interval = 200
+test_episodes = 2
+log_interval = 200
+checkpoint_interval = 1000
+batch_size = 4
+buffer_size = 50
+[params.k]
+choices = [4, 0]
+"""
+
+
+def test_a_trial_below_the_median_is_stopped_early_and_recorded_pruned(home, tmp_path, capsys):
+    """K = 4 transmits 80% of the time from the first evaluation, K = 0 never: with two K = 4 trials done, the
+    K = 0 trial's objective is below the median at its first intermediate value, so its running seeds are
+    stopped long before their 4000-step budget, and it is PRUNED in Optuna and in MLflow."""
+    import optuna
+
+    f = tmp_path / "prune.toml"
+    f.write_text(PRUNE)
+    storage = f"sqlite:///{home}/runs/optuna/optuna.db"
+    (home / "runs" / "optuna").mkdir(parents=True)
+    ost = optuna.create_study(study_name="tiny_prune", storage=storage, direction="maximize")
+    for k in (4, 4, 0):
+        ost.enqueue_trial({"k": k})
+    assert study.run_study(f, num_cpus=2) == 0
+    out = capsys.readouterr().out
+    ost = optuna.load_study(study_name="tiny_prune", storage=storage)
+    states = [t.state.name for t in ost.trials]
+    assert states == ["COMPLETE", "COMPLETE", "PRUNED"], states
+    pruned = ost.trials[2]
+    assert pruned.params == {"k": 0} and pruned.user_attrs["steps_saved"] > 4000
+    assert "trial 2 pruned at t_env=" in out and "env steps saved" in out
+    exp = tracking.client().get_experiment_by_name("study_tiny_prune").experiment_id
+    runs = tracking.search_runs(exp, f"tags.`{schema.TAG_TRIAL}` = '2'")
+    assert len(runs) == 2
+    for r in runs:
+        assert r.info.status == "KILLED" and r.data.tags[schema.TAG_PRUNED].startswith("pruned at t_env=")
+        assert int(r.data.tags[schema.TAG_STOPPED_AT]) < 4000 / 2
+    md = (home / "reports" / "study_tiny_prune.md").read_text()
+    assert "1 pruned (" in md and "env steps saved" in md and "| 2 | PRUNED | pruned at" in md
+
+
+def test_a_killed_study_resumes_and_reruns_the_interrupted_trial(home, tmp_path):
+    """The driver is killed while a trial's seeds train; after the heartbeat grace period the same command
+    fails that trial as stale through Optuna's heartbeat, enqueues its parameters again and completes the study;
+    the re-run trial's runs resume from their checkpoints into the same MLflow runs."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import optuna
+
+    f = tmp_path / "kill.toml"
+    f.write_text(STUDY.replace('study = "tiny_lr"', 'study = "tiny_kill"').replace("n_trials = 2", "n_trials = 1")
+                 .replace("t_max = 400", "t_max = 3000").replace("checkpoint_interval = 200",
+                                                                 "checkpoint_interval = 400"))
+    env = {**os.environ, "MASK_HOME": str(home), "MASK_OPTUNA_HEARTBEAT": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "mask.cli", "study", str(f), "--num-cpus", "2"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    ckpts = home / "runs" / "checkpoints" / "study_tiny_kill"
+    deadline = time.time() + 240
+    while time.time() < deadline and len(list(ckpts.glob("*/checkpoint.pt"))) < 2:
+        time.sleep(1)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert len(list(ckpts.glob("*/checkpoint.pt"))) == 2, "the trial's seeds should have checkpointed"
+    storage = f"sqlite:///{home}/runs/optuna/optuna.db"
+    first = optuna.load_study(study_name="tiny_kill", storage=storage).trials
+    assert [t.state.name for t in first] == ["RUNNING"]
+    time.sleep(4)  # the grace period is 3 heartbeats of 1 s
+    os.environ["MASK_OPTUNA_HEARTBEAT"] = "1"
+    try:
+        import importlib
+
+        importlib.reload(study)
+        assert study.run_study(f, num_cpus=2) == 0
+    finally:
+        del os.environ["MASK_OPTUNA_HEARTBEAT"]
+        importlib.reload(study)
+    trials = optuna.load_study(study_name="tiny_kill", storage=storage).trials
+    assert [t.state.name for t in trials] == ["FAIL", "COMPLETE"]
+    assert trials[1].params == trials[0].params
+    exp = tracking.client().get_experiment_by_name("study_tiny_kill").experiment_id
+    children = [r for r in tracking.search_runs(exp) if r.data.tags.get(schema.TAG_ROLE) == "trial"]
+    assert len(children) == 2 and all(r.info.status == "FINISHED" for r in children)  # resumed, not new runs
+    for r in children:
+        steps = [m.step for m in tracking.metric_history(r.info.run_id, schema.M_TEST_RETURN)]
+        assert steps == sorted(set(steps)) and steps[-1] == 3000
+
+
+def test_separation_rule():
+    from types import SimpleNamespace as NS
+
+    from mask.reports.study import separation
+
+    def t(n, value, seeds, state="COMPLETE"):
+        return NS(number=n, value=value, state=NS(name=state), user_attrs={"seed_objectives": seeds})
+
+    apart = [t(0, 1.9, [1.85, 1.95]), t(1, 0.2, [0.1, 0.3]), t(2, 0.5, [0.4, 0.6])]
+    assert separation(apart, "maximize")[0]
+    within = [t(0, 1.0, [0.2, 1.8]), t(1, 0.9, [0.5, 1.3]), t(2, 0.8, [0.6, 1.0])]
+    ok, text = separation(within, "maximize")
+    assert not ok and "within the seed spread" in text
+    assert separation([t(0, 1.0, [1.0, 1.0])], "maximize")[0] is False

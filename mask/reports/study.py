@@ -1,0 +1,166 @@
+"""The report of an Optuna study: ``reports/study_<name>.md`` and its plots.
+
+Plots: Optuna's optimisation history and parameter importances; the objective against each searched parameter
+with every trial's seeds (pruned trials at their last intermediate value); and, when the study records late
+training metrics (``late_metrics``, e.g. MACF crashes), the objective against each of them.
+
+Whether the objective separates the trials is decided by a rule fixed before any data: the best trial is
+*separated* from another completed trial when its worst seed scored above that trial's best seed; the study
+*separates* the trials when the best trial is separated from at least half of the other completed trials.
+Otherwise the differences are within the seed spread and the report names no best value.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mask.reports import style
+
+
+def separation(trials: list[Any], direction: str) -> tuple[bool, str]:
+    """(separates, sentence) for the completed trials (each with user attr ``seed_objectives``)."""
+    done = [t for t in trials if t.state.name == "COMPLETE" and t.user_attrs.get("seed_objectives")]
+    if len(done) < 2:
+        return False, "fewer than two completed trials: nothing to separate"
+    sign = 1.0 if direction == "maximize" else -1.0
+    best = max(done, key=lambda t: sign * t.value)
+    worst_of_best = min(sign * v for v in best.user_attrs["seed_objectives"])
+    others = [t for t in done if t.number != best.number]
+    beaten = sum(1 for t in others if worst_of_best > max(sign * v for v in t.user_attrs["seed_objectives"]))
+    ok = beaten >= math.ceil(len(others) / 2)
+    text = (f"the best trial ({best.number}) has every seed above every seed of {beaten} of the {len(others)} "
+            "other completed trials")
+    return ok, text + (": the objective separates the trials" if ok else
+                       ": the differences are within the seed spread, so no best value is named")
+
+
+@style.styled
+def _param_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
+    names = list(study.params)
+    fig, axes = style.new_figure(4.0 * len(names), 3.2, ncols=len(names), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        for t in trials:
+            if name not in t.params:
+                continue
+            x = t.params[name]
+            if t.state.name == "COMPLETE":
+                seeds = t.user_attrs.get("seed_objectives", [])
+                ax.scatter([x] * len(seeds), seeds, s=10, color=style.color(study.algo), alpha=0.6)
+                ax.scatter([x], [t.value], s=40, marker="D", color=style.color(study.algo))
+            elif t.state.name == "PRUNED" and t.intermediate_values:
+                step = max(t.intermediate_values)
+                ax.scatter([x], [t.intermediate_values[step]], s=30, marker="x", color="0.4")
+        if study.params[name].get("log"):
+            ax.set_xscale("log")
+        ax.set_xlabel(name)
+        ax.set_ylabel(f"objective ({study.objective} of {study.metric})")
+    fig.suptitle(f"study {study.name}: objective per trial (diamond: mean, dots: seeds, x: pruned at its last "
+                 "intermediate value)", fontsize=8)
+    return style.save(fig, out_dir, f"study_{study.name}_params")
+
+
+@style.styled
+def _late_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
+    done = [t for t in trials if t.state.name == "COMPLETE"]
+    fig, axes = style.new_figure(4.2 * len(study.late_metrics), 3.4, ncols=len(study.late_metrics), squeeze=False)
+    pname = next(iter(study.params))
+    values = np.array([t.params.get(pname, np.nan) for t in done], dtype=float)
+    for ax, metric in zip(axes[0], study.late_metrics):
+        x = np.array([t.user_attrs.get(f"late:{metric}", np.nan) for t in done], dtype=float)
+        y = np.array([t.value for t in done], dtype=float)
+        sc = ax.scatter(x, y, c=values, cmap=style.SCORE_CMAP, s=30)
+        for t, xi, yi in zip(done, x, y):
+            ax.annotate(str(t.number), (xi, yi), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        ax.set_xlabel(f"{metric}, last {int(100 * 0.25)}% of evaluations (mean over seeds)")
+        ax.set_ylabel(f"objective ({study.objective} of {study.metric})")
+        fig.colorbar(sc, ax=ax, label=pname)
+    fig.suptitle(f"study {study.name}: objective against late-training metrics, one point per completed trial",
+                 fontsize=8)
+    return style.save(fig, out_dir, f"study_{study.name}_late")
+
+
+def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import optuna
+    from optuna.visualization import matplotlib as ovm
+
+    from mask import config
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    trials = [t for t in ostudy.get_trials(deepcopy=False)]
+    paths: list[Path] = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # optuna's matplotlib backend is marked experimental
+        plots = [("history", lambda: ovm.plot_optimization_history(ostudy))]
+        if outcome.importances:
+            plots.append(("importances", lambda: ovm.plot_param_importances(ostudy)))
+        for kind, make in plots:
+            try:
+                ax = make()
+            except (ValueError, RuntimeError) as exc:
+                imp_note += f"; {kind} plot unavailable: {exc}"
+                continue
+            fig = ax.figure if hasattr(ax, "figure") else ax.flat[0].figure
+            fig.set_size_inches(7, 4.5)
+            fig.tight_layout()
+            p = out_dir / f"study_{study.name}_{kind}.png"
+            fig.savefig(p, dpi=120)
+            plt.close(fig)
+            paths.append(p)
+    if any(t.state.name in ("COMPLETE", "PRUNED") for t in trials):
+        paths += [p for p in _param_plot(study, trials, out_dir) if p.suffix == ".png"]
+        if study.late_metrics and any(t.state.name == "COMPLETE" for t in trials):
+            paths += [p for p in _late_plot(study, trials, out_dir) if p.suffix == ".png"]
+    cfg = config.resolve({"env": study.env, "algo": study.algo, **study.fixed, "seed": study.seeds[0]})
+    separates, sep_text = separation(trials, study.direction)
+    md = out_dir / f"study_{study.name}.md"
+    lines = [f"# Study `{study.name}`", "", study.description, "",
+             f"- file: `{study.path.name}` (profile `{study.profile}`); env `{study.env}`, algo `{study.algo}`",
+             f"- budget: {cfg.t_max:,} env steps per run, greedy test every {cfg.test_interval:,} steps over "
+             f"{cfg.test_episodes} episodes; {len(study.seeds)} seeds per trial ({study.seeds})",
+             f"- objective: {study.direction} {study.objective} of `{study.metric}` (mean over seeds)",
+             f"- Optuna {optuna.__version__}, TPESampler(seed={study.sampler_seed}, "
+             f"n_startup_trials={study.n_startup_trials}, multivariate=True); pruner {study.pruner or 'none'}; "
+             f"storage `{storage}`",
+             f"- trials: {outcome.n_complete} complete, {outcome.n_pruned} pruned "
+             f"({outcome.steps_saved:,} env steps saved by stopping their seeds), {outcome.n_failed} failed", "",
+             f"Separation (rule in `mask/reports/study.py`): {sep_text}.", ""]
+    if outcome.best_params is not None and separates:
+        lines += [f"Best value: **{outcome.best_value:.4g}** (trial {ostudy.best_trial.number})", "",
+                  "| parameter | best |", "|---|---|"]
+        lines += [f"| `{k}` | {v:.6g} |" if isinstance(v, float) else f"| `{k}` | {v} |"
+                  for k, v in outcome.best_params.items()]
+        lines.append("")
+    elif outcome.best_params is not None:
+        lines += [f"Highest trial mean: {outcome.best_value:.4g} (trial {ostudy.best_trial.number}), not named "
+                  "a best value: see the separation above.", ""]
+    if outcome.importances:
+        lines += ["| parameter | importance |", "|---|---|"]
+        lines += [f"| `{k}` | {v:.3f} |" for k, v in outcome.importances.items()]
+        lines.append("")
+    if imp_note:
+        lines += [imp_note.strip("; "), ""]
+    late = [f"late {m}" for m in study.late_metrics]
+    lines += ["| trial | state | value | seeds | " + " | ".join([*study.params, *late]) + " |",
+              "|---|---|---|---|" + "---|" * (len(study.params) + len(late))]
+    for t in trials:
+        val = f"{t.value:.4g}" if t.value is not None else ""
+        if t.state.name == "PRUNED" and t.intermediate_values:
+            val = f"pruned at {style.steps_label(max(t.intermediate_values))}"
+        seeds = ", ".join(f"{v:.3g}" for v in t.user_attrs.get("seed_objectives", []))
+        ps = [f"{t.params[k]:.4g}" if isinstance(t.params.get(k), float) else str(t.params.get(k, ""))
+              for k in study.params]
+        ls = [f"{t.user_attrs[f'late:{m}']:.3g}" if f"late:{m}" in t.user_attrs else "" for m in study.late_metrics]
+        lines.append(f"| {t.number} | {t.state.name} | {val} | {seeds} | " + " | ".join(ps + ls) + " |")
+    lines += ["", "Plots: " + ", ".join(f"`{p.name}`" for p in paths), ""]
+    md.write_text("\n".join(lines) + "\n")
+    paths.append(md)
+    return paths
