@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 EXIT_BAD_INPUT = 2
 EXIT_FAILED = 1
@@ -98,6 +99,29 @@ def cmd_study_ui(args: argparse.Namespace) -> int:
     return study.dashboard(host=args.host, port=args.port, storage=args.storage)
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from mask import config
+    from mask.evaluate import EvalError, evaluate
+
+    try:
+        res = evaluate(args.run, episodes=args.episodes, seed=args.seed, erasure=args.erasure,
+                       env_overrides=config.parse_set(args.set or []), render=args.render, log=not args.no_log,
+                       out_dir=args.out)
+    except (EvalError, config.ConfigError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    cfg = res["config"]
+    print(f"{cfg.algo} on {cfg.env} (K={cfg.k_effective}, erasure p={cfg.erasure_p:g}), "
+          f"{cfg.test_episodes} greedy episodes:")
+    for k, v in sorted(res["metrics"].items()):
+        print(f"  {k:<28} {v:.4g}")
+    if res["artifact"]:
+        print(f"  rendered episode: {res['artifact']}")
+    if res["run_id"]:
+        print(f"  logged as evaluation run {res['run_id']}")
+    return 0
+
+
 def cmd_ui(args: argparse.Namespace) -> int:
     from mask import tracking
 
@@ -163,6 +187,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="reports")
     p.add_argument("--profile", help="quick, short, paper or your own (default: every profile that has runs)")
     p.set_defaults(func=cmd_figures)
+
+    p = sub.add_parser("eval", help="evaluate a trained policy greedily (other channel or env settings), "
+                                    "render an episode")
+    p.add_argument("run", metavar="RUN", help="an MLflow run id, a run key, or a model.pt / checkpoint.pt path")
+    p.add_argument("--episodes", type=int, help="greedy episodes (default: the paper's test protocol)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
+    p.add_argument("--erasure", type=float, help="probability that a score reaches the arbiter")
+    p.add_argument("--set", action="append", metavar="env.KEY=VALUE", help="an environment parameter (repeatable)")
+    p.add_argument("--render", default="none", choices=("none", "ansi", "gif"), help="render one episode")
+    p.add_argument("--out", type=Path, help="folder for the rendered episode (default: a temporary folder)")
+    p.add_argument("--no-log", action="store_true", dest="no_log", help="do not log an evaluation run")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("ui", help="the MLflow UI over the project's store, on 127.0.0.1")
     p.add_argument("--host", default="127.0.0.1")

@@ -23,6 +23,7 @@ TAG_GIT_COMMIT = "mask.git_commit"
 TAG_COPIED_FROM = "mask.copied_from"  # a run copied from an identical run (same run key) of another experiment
 TAG_RESULTS_VERSION = "mask.results_version"  # mask.config.RESULTS_VERSION of the code that made the run
 TAG_VERSIONS_PREFIX = "mask.version."  # + package name, e.g. "mask.version.torch"
+TAG_EVAL_OF = "mask.eval_of"  # on an evaluation run (`mask eval`): the training run it evaluated
 TAG_PRUNED = "mask.pruned"  # the reason, on the runs of a trial Optuna pruned
 TAG_STOPPED_AT = "mask.stopped_at"  # t_env at which the driver stopped the run (a pruned trial's seeds)
 TAG_FAILURE = "mask.failure_reason"  # set when a run is marked FAILED (e.g. NaN loss)

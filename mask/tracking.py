@@ -236,6 +236,12 @@ class TrackingError(RuntimeError):
     pass
 
 
+# MLflow 3's UI opens an experiment by its kind: untagged ones land on the GenAI onboarding page, this kind on
+# the runs table and the metric charts of model training.
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
+
+
 def get_or_create_experiment(name: str, c=None) -> str:
     """The id of experiment ``name``, created (with the artifact location beside the store) if missing.
     Race-safe: if another process creates it at the same moment, its id is returned."""
@@ -251,9 +257,12 @@ def get_or_create_experiment(name: str, c=None) -> str:
                     f"MLflow experiment {name!r} (id {exp.experiment_id}) is deleted; restore it "
                     f"(`mlflow experiments restore --experiment-id {exp.experiment_id}`) or pick another name"
                 )
+            if exp.tags.get(EXPERIMENT_KIND_TAG) != EXPERIMENT_KIND:  # made by an older version of the project
+                retry(c.set_experiment_tag, exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
             return exp.experiment_id
         try:
-            return retry(c.create_experiment, name, artifact_location=artifact_root(uri))
+            return retry(c.create_experiment, name, artifact_location=artifact_root(uri),
+                         tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
         except MlflowException:
             # Most likely created concurrently (unique name): look it up again.
             time.sleep(random.uniform(0.05, 0.3))
@@ -440,13 +449,25 @@ def ui(host: str = "127.0.0.1", port: int = 5000) -> int:
     ensure_store(uri)
     cmd = ui_command(host, port, uri)
     print(f"MLflow UI over {uri}\n  open http://{host}:{port}  (Ctrl-C to stop)", flush=True)
-    proc = subprocess.Popen(cmd)
+    import signal
+
+    proc = subprocess.Popen(cmd, start_new_session=True)  # its own process group: the server and its workers
+
+    def stop(*_):  # SIGTERM (e.g. `kill`, a supervisor) stops the server's whole group, as Ctrl-C does
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+
+    previous = signal.signal(signal.SIGTERM, stop)
     try:
         return proc.wait()
     except KeyboardInterrupt:
+        stop()
         proc.terminate()
         try:
             return proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
             return proc.wait()
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -554,7 +554,7 @@ def train(cfg: RunConfig, experiment: str = schema.DEFAULT_EXPERIMENT, tags: dic
 
 def _log_final_artifacts(trainer: Trainer, run_id: str, client) -> None:
     """The trained networks (no buffer) and one traced greedy episode (`mask.reports.traces` format)."""
-    from mask.reports.traces import TRACE_ARTIFACT, make_trace
+    from mask.reports.traces import TRACE_ARTIFACT
 
     cfg = trainer.cfg
     with tempfile.TemporaryDirectory() as tmp:
@@ -563,9 +563,17 @@ def _log_final_artifacts(trainer: Trainer, run_id: str, client) -> None:
                     "learner": trainer.learner.state_dict()}, model)
         tracking.log_artifact(run_id, model, c=client)
     steps = trainer.evaluate(index=TRACE_EVAL_INDEX, trace=True)["trace_steps"]
+    tracking.retry(client.log_dict, run_id, episode_trace(trainer, steps), TRACE_ARTIFACT)
+
+
+def episode_trace(trainer: Trainer, steps: list[dict]) -> dict:
+    """The ``mask.reports.traces`` dict of one evaluated episode (``evaluate(..., trace=True)["trace_steps"]``)."""
+    from mask.reports.traces import make_trace
+
+    cfg = trainer.cfg
     state = np.array([s["state"] for s in steps])
     macf = cfg.env == "macf"
-    trace = make_trace(
+    return make_trace(
         env=cfg.env, algo=cfg.algo, obs=np.array([s["obs"] for s in steps]),
         actions=np.array([s["actions"] for s in steps]), rewards=np.array([s["reward"] for s in steps]),
         scores=None if steps[0]["scores"] is None else np.array([s["scores"] for s in steps]),
@@ -574,4 +582,3 @@ def _log_final_artifacts(trainer: Trainer, run_id: str, client) -> None:
         t_env=trainer.counters["t_env"], seed=cfg.seed, k=cfg.k_effective if trainer.uses_k else None,
         erasure_p=cfg.erasure_p, dt=0.1 if macf else None,
         env_params={"goal": 2.5, "speed_limit": 1.0} if macf else None)
-    tracking.retry(client.log_dict, run_id, trace, TRACE_ARTIFACT)

@@ -165,3 +165,40 @@ def test_concurrent_logging_fresh_store(home):
         for key in ("m/a", "m/b"):
             hist = tracking.metric_history(o["run_id"], key)
             assert [m.step for m in hist] == list(range(N_STEPS)), key
+
+
+def test_experiments_are_tagged_as_model_training_for_the_ui(home):
+    c = tracking.client()
+    exp_id = tracking.get_or_create_experiment("kind")
+    assert c.get_experiment(exp_id).tags[tracking.EXPERIMENT_KIND_TAG] == "custom_model_development"
+    old = c.create_experiment("made_before")  # an experiment of an older store, untagged
+    assert tracking.get_or_create_experiment("made_before") == old
+    assert c.get_experiment(old).tags[tracking.EXPERIMENT_KIND_TAG] == "custom_model_development"
+
+
+def test_ui_stops_its_server_on_sigterm(home):
+    """`mask ui` under SIGTERM (not only Ctrl-C) stops the MLflow server and its workers: the port is free."""
+    import signal
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "MASK_HOME": str(home)}
+    proc = subprocess.Popen([sys.executable, "-m", "mask.cli", "ui", "--port", str(port)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def listening() -> bool:
+        with socket.socket() as s:
+            return s.connect_ex(("127.0.0.1", port)) == 0
+
+    deadline = time.time() + 90
+    while time.time() < deadline and not listening():
+        time.sleep(0.5)
+    assert listening(), "the UI server should be up"
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=30)
+    deadline = time.time() + 15
+    while time.time() < deadline and listening():
+        time.sleep(0.5)
+    assert not listening(), "the server (or one of its workers) survived SIGTERM"

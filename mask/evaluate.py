@@ -1,0 +1,268 @@
+"""``mask eval``: load a trained policy, evaluate it greedily under the conditions you choose, watch an episode.
+
+``RUN`` is an MLflow run id, a run key (``mask.run_key``), or a path to a ``model.pt`` / ``checkpoint.pt``. The
+networks are rebuilt from the run's logged config (``config.json``, or the config inside ``model.pt``) with the
+evaluation overrides applied (``--erasure P``, ``--set env.<param>=...``, ``--episodes N``), their weights
+loaded, and the policy evaluated greedily with the paper's test protocol by default (100 episodes on Hallway
+Group, 10 on MACF), on its own seeds (``--seed S``): training is never resumed and nothing of the training run
+changes. The metrics are printed and logged as an evaluation run, a child of the training run
+(``mlflow.parentRunId``, tag ``mask.eval_of``), in the training run's experiment, with the rendered episode
+(``--render ansi``: a text transcript; ``gif``: an animation showing the agents and, for scheduled channels,
+who transmitted at each step) as an artifact.
+
+Evaluating under conditions the policy was not trained on is the point: a MASK policy trained on a perfect
+channel evaluated at erasure p = 0.7, 0.5, 0.3; a Hallway Group policy on other corridor lengths.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mask import config, schema, tracking
+
+EVAL_INDEX_BASE = 2 * 10**6  # evaluation indices of `mask eval` (the training grid uses 0.., the trace 10**6)
+RENDERS = ("none", "ansi", "gif")
+
+
+class EvalError(ValueError):
+    """Bad input to ``mask eval``: the message is one line naming the problem."""
+
+
+@dataclass
+class Source:
+    config: dict[str, Any]
+    learner_state: dict[str, Any]
+    run: Any | None  # the MLflow training run, if known
+    where: str
+
+
+def _load_torch(path: Path) -> dict:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch raises several types for garbage
+        raise EvalError(f"{path} is not a readable model or checkpoint ({type(exc).__name__})") from None
+    if not isinstance(state, dict) or "learner" not in state:
+        raise EvalError(f"{path} holds no trained networks (no 'learner' entry)")
+    return state
+
+
+def _run_by_key(run_key: str):
+    c = tracking.client()
+    ids = [e.experiment_id for e in tracking.retry(c.search_experiments)]
+    runs = tracking.search_runs(ids, f"tags.`{schema.TAG_RUN_KEY}` = '{run_key}' and "
+                                     f"tags.`{schema.TAG_ROLE}` != 'eval'", max_results=50) if ids else []
+    finished = [r for r in runs if r.info.status == "FINISHED"]
+    return (finished or runs or [None])[0]
+
+
+def load_source(ref: str) -> Source:
+    """The config and weights of ``ref`` (run id, run key, or a model/checkpoint path)."""
+    path = Path(ref)
+    if path.suffix == ".pt" or path.exists():
+        if not path.is_file():
+            raise EvalError(f"no such model or checkpoint file: {path}")
+        state = _load_torch(path)
+        cfg = state.get("config")
+        run = None
+        if cfg is None:  # a training checkpoint: the config is the run's (its folder is the run key)
+            run = _run_by_key(str(state.get("run_key", path.parent.name)))
+            if run is None:
+                raise EvalError(f"{path} is a checkpoint of run key {state.get('run_key')!r}, which no MLflow run "
+                                "in this store has: its config is unknown")
+            cfg = _logged_config(run)
+        return Source(cfg, state["learner"], run, str(path))
+    c = tracking.client()
+    run = None
+    if re.fullmatch(r"[0-9a-f]{32}", ref):
+        from mlflow.exceptions import MlflowException
+
+        try:
+            run = tracking.retry(c.get_run, ref)
+        except MlflowException:
+            run = None
+    if run is None and re.fullmatch(r"[0-9a-f]{16}", ref):
+        run = _run_by_key(ref)
+    if run is None:
+        raise EvalError(f"unknown run {ref!r}: not an MLflow run id, a run key or a model file in {tracking.tracking_uri()}")
+    names = {f.path for f in tracking.retry(c.list_artifacts, run.info.run_id)}
+    if "model.pt" not in names:
+        raise EvalError(f"run {run.info.run_id} ({run.info.run_name}, {run.info.status}) has no model.pt: "
+                        "it has not finished training")
+    with tempfile.TemporaryDirectory() as tmp:
+        local = Path(tracking.retry(c.download_artifacts, run.info.run_id, "model.pt", tmp))
+        state = _load_torch(local)
+    return Source(state.get("config") or _logged_config(run), state["learner"], run, f"run {run.info.run_id}")
+
+
+def _logged_config(run) -> dict:
+    c = tracking.client()
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            local = tracking.retry(c.download_artifacts, run.info.run_id, "config.json", tmp)
+        except Exception:  # noqa: BLE001
+            raise EvalError(f"run {run.info.run_id} has no config.json artifact") from None
+        return json.loads(Path(local).read_text())
+
+
+def build(source: Source, overrides: dict[str, Any]):
+    """A Trainer for the evaluation config with the source's weights loaded; raises EvalError."""
+    from mask.train import Trainer
+
+    from mask import envs
+
+    base = {k: v for k, v in source.config.items() if k in config.RunConfig.__dataclass_fields__}
+    env, params = base.get("env", "hallway_group"), dict(base.get("env_params", {}))
+    new_params = {**params, **{k[4:]: v for k, v in overrides.items() if k.startswith("env.")}}
+    try:
+        a, b = envs.spec(env, **params), envs.spec(env, **new_params)
+    except (TypeError, ValueError) as exc:
+        raise EvalError(f"bad environment parameters for '{env}': {exc}") from None
+    for what in ("n_agents", "obs_dim", "n_actions", "state_dim"):
+        if getattr(a, what) != getattr(b, what):
+            raise EvalError(f"the evaluation environment changes {what} ({getattr(a, what)} -> {getattr(b, what)}): "
+                            "the trained networks cannot act in it")
+    try:
+        cfg = config.resolve({**base, **overrides})
+    except config.ConfigError as exc:
+        raise EvalError(str(exc)) from None
+    trainer = Trainer(cfg)
+    try:
+        trainer.learner.load_state_dict(source.learner_state)
+    except (RuntimeError, KeyError) as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise EvalError(f"the model in {source.where} does not match its config: {first[:200]}") from None
+    return trainer
+
+
+def evaluate(ref: str, *, episodes: int | None = None, seed: int = 0, erasure: float | None = None,
+             env_overrides: dict[str, Any] | None = None, render: str = "none", log: bool = True,
+             out_dir: Path | None = None) -> dict[str, Any]:
+    """Evaluate ``ref`` greedily; returns {"metrics", "run_id" (the evaluation run), "artifact", "config"}."""
+    if render not in RENDERS:
+        raise EvalError(f"--render must be one of {', '.join(RENDERS)}, got {render!r}")
+    for key in env_overrides or {}:
+        if not key.startswith("env."):
+            raise EvalError(f"--set takes environment parameters only (env.<name>=value), got {key!r}")
+    overrides: dict[str, Any] = dict(env_overrides or {})
+    if episodes is not None:
+        if episodes < 1:
+            raise EvalError(f"--episodes must be >= 1, got {episodes}")
+        overrides["test_episodes"] = episodes
+    if erasure is not None:
+        overrides["erasure_p"] = erasure
+    import os
+    from unittest import mock
+
+    with mock.patch.dict(os.environ, {"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"}):
+        source = load_source(ref)
+    trainer = build(source, overrides)
+    cfg = trainer.cfg
+    index = EVAL_INDEX_BASE + int(seed)
+    result = trainer.evaluate(index=index, trace=render != "none")
+    metrics = {k: float(v) for k, v in result.items() if isinstance(v, float)}
+    artifact = None
+    if render != "none":
+        from mask.train import episode_trace
+
+        trace = episode_trace(trainer, result["trace_steps"])
+        out_dir = Path(out_dir or tempfile.mkdtemp(prefix="mask-eval-"))
+        out_dir.mkdir(parents=True, exist_ok=True)
+        artifact = (render_gif if render == "gif" else render_ansi)(trace, out_dir)
+    run_id = None
+    if log:
+        run_id = _log(source, cfg, overrides, seed, metrics, artifact)
+    return {"metrics": metrics, "run_id": run_id, "artifact": artifact, "config": cfg}
+
+
+def _log(source: Source, cfg, overrides: dict[str, Any], seed: int, metrics: dict[str, float],
+         artifact: Path | None) -> str:
+    train_run = source.run
+    exp_id = train_run.info.experiment_id if train_run else tracking.get_or_create_experiment("eval")
+    tags = {schema.TAG_ROLE: "eval", schema.TAG_ALGO: cfg.algo, schema.TAG_ENV: cfg.env, schema.TAG_SEED: str(seed),
+            schema.TAG_ERASURE: repr(float(cfg.erasure_p)), schema.TAG_RUN_KEY: config.run_key(cfg),
+            schema.TAG_RESULTS_VERSION: str(config.RESULTS_VERSION), "mask.eval_source": source.where}
+    if train_run is not None:
+        tags.update({"mlflow.parentRunId": train_run.info.run_id, schema.TAG_EVAL_OF: train_run.info.run_id})
+        for k in (schema.TAG_SERIES, schema.TAG_EXPERIMENT, schema.TAG_BUDGET, schema.TAG_K):
+            if k in train_run.data.tags:
+                tags[k] = train_run.data.tags[k]
+    name = f"eval-{cfg.algo}-{cfg.env}-p{cfg.erasure_p:g}-s{seed}"
+    run_id = tracking.create_run(exp_id, name, tags)
+    tracking.log_params(run_id, {"eval.overrides": json.dumps(overrides, sort_keys=True), "eval.seed": seed,
+                                 "eval.episodes": cfg.test_episodes})
+    tracking.log_metrics(run_id, metrics, step=0)
+    if artifact is not None:
+        tracking.log_artifact(run_id, artifact, "render")
+    tracking.set_terminated(run_id, "FINISHED")
+    return run_id
+
+
+# ---- rendering ------------------------------------------------------------------------------------------
+
+def render_ansi(trace: dict, out_dir: Path) -> Path:
+    """A text transcript: one line per step with each agent's observation, action, and channel flags."""
+    lines = [f"{trace['algo']} on {trace['env']}: {trace['n_steps']} steps, K={trace.get('k')}, "
+             f"erasure p={trace.get('erasure_p')}, return {sum(trace['rewards']):.3g}",
+             "legend: agent i = obs / action; [T] transmitted, [s] scheduled but erased, [ ] silent"]
+    for t in range(trace["n_steps"]):
+        cells = []
+        for i in range(trace["n_agents"]):
+            flag = " "
+            if trace.get("transmit") is not None:
+                flag = "T" if trace["transmit"][t][i] else ("s" if trace["scheduled"][t][i] else " ")
+            obs = ",".join(f"{x:g}" for x in trace["obs"][t][i])
+            cells.append(f"{i}:[{flag}] ({obs}) a={trace['actions'][t][i]}")
+        lines.append(f"t={t:3d}  " + "  ".join(cells) + f"  r={trace['rewards'][t]:.3g}")
+    path = out_dir / "episode.txt"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def render_gif(trace: dict, out_dir: Path, fps: int = 4) -> Path:
+    """An animated GIF: the agents (Hallway Group: position in their corridor; MACF: the cars on the road),
+    filled when they transmitted at that step, ringed when scheduled but erased."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from mask.reports import style
+
+    n, steps = trace["n_agents"], trace["n_steps"]
+    obs = np.asarray(trace["obs"], dtype=float)
+    macf = trace["env"] == "macf" and trace.get("positions") is not None
+    xs = np.asarray(trace["positions"], dtype=float) if macf else obs[:, :, 0]
+    fig = Figure(figsize=(5.0, 0.5 + 0.45 * n))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.set_xlim(min(0.0, xs.min()) - 0.5, xs.max() + 0.5)
+    ax.set_ylim(-0.7, n - 0.3)
+    ax.set_yticks(range(n))
+    ax.set_yticklabels([f"agent {i}" for i in range(n)])
+    ax.set_xlabel("position" if macf else "distance to the corridor's end")
+    colour = style.color(trace["algo"])
+    dots = ax.scatter(xs[0], range(n), s=120, edgecolors=colour, facecolors="none", linewidths=2)
+    title = ax.set_title("")
+
+    def frame(t: int):
+        face = ["none"] * n
+        if trace.get("transmit") is not None:
+            face = [colour if trace["transmit"][t][i] else "none" for i in range(n)]
+        dots.set_offsets(np.column_stack([xs[t], np.arange(n)]))
+        dots.set_facecolors(face)
+        sent = sum(bool(x) for x in trace["transmit"][t]) if trace.get("transmit") is not None else 0
+        title.set_text(f"{trace['algo']} on {trace['env']}  t={t}  transmitted {sent}/{n}  "
+                       f"reward {trace['rewards'][t]:.3g}")
+        return dots, title
+
+    anim = FuncAnimation(fig, frame, frames=steps, blit=False)
+    path = out_dir / "episode.gif"
+    anim.save(path, writer=PillowWriter(fps=fps))
+    return path
