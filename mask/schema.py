@@ -17,6 +17,7 @@ TAG_ERASURE = "mask.erasure_p"  # probability that a score reaches the arbiter (
 TAG_BUDGET = "mask.budget"  # "quick" | "paper" | "custom"
 TAG_PROFILE = TAG_BUDGET  # the declared experiments' profile is the budget name
 TAG_RUN_KEY = "mask.run_key"  # hash of the resolved config: identifies a run across restarts
+TAG_RESULTS_VERSION = "mask.results_version"  # mask.config.RESULTS_VERSION of the code that made the run
 TAG_EXPERIMENT = "mask.experiment"  # declared experiment name (e.g. "fig2"), "" for ad-hoc runs
 TAG_SERIES = "mask.series"  # the curve a run belongs to in its declared experiment, e.g. "MASK (K=4)"
 TAG_GIT_COMMIT = "mask.git_commit"

@@ -16,11 +16,13 @@ import pytest
 from mlflow.entities import Metric
 
 from mask import schema
-from mask.reports.aggregate import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED
+from scipy import stats
+
 from mask.reports.build import build_all
 from mask.reports.traces import TRACE_ARTIFACT, make_trace
 
-PROFILE = "quick"
+PROFILE = "paper"  # the verdicts are checked on the paper profile; "quick" is a pipeline check only
+OTHER_PROFILE = "quick"
 STEPS = np.arange(0, 200_001, 10_000)  # 21 evaluations; each seed's steps are jittered a little
 
 
@@ -98,7 +100,7 @@ def _populate(store: Store) -> None:
     store.run("fig2", "MASK (K=4, p=0.7)", "mask", 2, {W: _rise(1.9, 0, rng)}, k=4, erasure="0.7",
               status="FAILED")
     store.run("fig2", "MASK (K=3)", "mask", 1, {W: _rise(1.5, 0, rng)}, k=3)  # not a declared series
-    store.run("fig2", "QMIX", "qmix", 9, {W: 5 * ones}, budget="paper")  # another profile: filtered out
+    store.run("fig2", "QMIX", "qmix", 9, {W: 5 * ones}, budget=OTHER_PROFILE)  # another profile: filtered out
     # Figure 3: MASK steady near -60, QMIX swinging by ~1000, RiskQ present, MASIA missing.
     swing = 1000 * np.sin(np.arange(STEPS.size))
     for seed in (1, 2, 3):
@@ -150,11 +152,15 @@ def _seeds(store, experiment, label, metric, summary):
 
 
 def _interval(samples, coefs):
-    rng = np.random.default_rng(BOOTSTRAP_SEED)
-    total = np.zeros(BOOTSTRAP_RESAMPLES)
-    for c, s in zip(coefs, samples):
-        total += c * s[rng.integers(0, s.size, size=(BOOTSTRAP_RESAMPLES, s.size))].mean(axis=1)
-    return np.percentile(total, [2.5, 97.5])
+    """95% t interval of sum_j c_j mean_j, Welch-Satterthwaite degrees of freedom."""
+    value = sum(c * s.mean() for c, s in zip(coefs, samples))
+    v = np.array([c ** 2 * s.var(ddof=1) / s.size for c, s in zip(coefs, samples)])
+    n = np.array([s.size for s in samples])
+    if v.sum() == 0:
+        return np.array([value, value])
+    df = v.sum() ** 2 / np.sum(v[v > 0] ** 2 / (n[v > 0] - 1))
+    half = stats.t.ppf(0.975, df) * np.sqrt(v.sum())
+    return np.array([value - half, value + half])
 
 
 # ---- tests -------------------------------------------------------------------------------------------
@@ -239,7 +245,16 @@ def test_claims_give_the_expected_verdicts(built):
     assert gap["value"] == pytest.approx(sum(c * s.mean() for c, s in zip(coefs, samples)), abs=1e-9)
     assert (gap["ci_lo"], gap["ci_hi"]) == pytest.approx(tuple(_interval(samples, coefs)), abs=1e-9)
     md = (out / "claims.md").read_text()
-    assert "quick profile" in md and "lies within [0.2, 0.6]" in md
+    assert "lies within [0.2, 0.6]" in md and "Student's t interval" in md and "pipeline check" not in md
+    # the learning preconditions are declared, shown beside the criterion, and met by this data
+    assert outcomes["k_plateau_2"]["precondition_met"] is True
+    assert outcomes["k_plateau_2"]["precondition_value"] == pytest.approx(
+        max(_seeds(store, "fig4", f"MASK (K={k})", W, "final").mean() for k in (2, 3, 4, 5)), abs=1e-9)
+    assert "at least 1 (half the optimum of 2 group wins)" in outcomes["k_plateau_2"]["precondition"]
+    assert outcomes["macf_mask_stable"]["precondition_met"] is True
+    assert outcomes["hg_mask_optimal"]["precondition"] is None
+    assert "random-play level" in md and "met (" in md
+    assert "Student's t interval" in (out / "tables.md").read_text()
 
 
 def test_missing_failed_and_extra_runs_are_named(built):
@@ -269,7 +284,9 @@ def test_without_a_profile_every_profile_with_runs_gets_its_own_folder(built, tm
     assert build_all(tmp_path, tracking_uri=store.uri, echo=lines.append) == 0
     assert [line.split("\n")[0] for line in lines if line.startswith("Reports")] == [
         "Reports for profile paper", "Reports for profile quick"]
-    paper = json.loads((tmp_path / "paper" / "claims.json").read_text())
-    assert {c["verdict"] for c in paper} == {"inconclusive"}  # a single paper run: never enough seeds
     quick = json.loads((tmp_path / "quick" / "claims.json").read_text())
-    assert {c["id"]: c["verdict"] for c in quick} == EXPECTED_VERDICTS
+    assert {c["verdict"] for c in quick} == {"pipeline check"}  # the quick profile never gives a verdict
+    md = (tmp_path / "quick" / "claims.md").read_text()
+    assert "pipeline check" in md and "**reproduced**" not in md and "Summary: 19 pipeline check." in md
+    paper = json.loads((tmp_path / "paper" / "claims.json").read_text())
+    assert {c["id"]: c["verdict"] for c in paper} == EXPECTED_VERDICTS

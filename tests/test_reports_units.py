@@ -75,3 +75,126 @@ def test_estimate_needs_two_seeds_for_an_interval():
 def test_criteria_are_predicates_on_the_interval(criterion, interval, verdict):
     assert criterion.verdict(*interval) == verdict
     assert "95% CI" in str(criterion)
+
+
+# ---- intervals: coverage at the seed counts used ------------------------------------------------------
+
+
+def _coverage(ns, sigmas, coefs, reps, seed):
+    """Fraction of `reps` simulated normal data sets whose 95% interval covers the true combination (0)."""
+    rng = np.random.default_rng(seed)
+    hits = 0
+    for _ in range(reps):
+        samples = [rng.normal(3.0 * c, s, n) for n, s, c in zip(ns, sigmas, coefs)]  # true value: 3*sum c^2
+        e = estimate(samples, coefs)
+        truth = 3.0 * sum(c * c for c in coefs)
+        hits += e.lo <= truth <= e.hi
+    return hits / reps
+
+
+@pytest.mark.parametrize("n", [3, 5])
+def test_interval_covers_a_normal_mean_at_the_nominal_rate(n):
+    assert _coverage((n,), (1.0,), (1.0,), reps=4000, seed=n) >= 0.93
+
+
+@pytest.mark.parametrize("ns, sigmas, coefs", [
+    ((3, 3), (1.0, 4.0), (1.0, -1.0)),  # a difference of two series with unequal spreads
+    ((5, 3), (1.0, 1.0), (1.0, -1.0)),
+    ((3,) * 8, (1.0,) * 8, (0.25, -0.25) * 4),  # the A-SIG vs Random-K gap averaged over K
+    ((3,) * 4, (0.2, 0.2, 0.2, 1.0), (1 / 3, 1 / 3, 1 / 3, -1.0)),  # the plateau contrast
+])
+def test_interval_of_a_combination_keeps_its_coverage(ns, sigmas, coefs):
+    assert _coverage(ns, sigmas, coefs, reps=2000, seed=len(ns)) >= 0.93
+
+
+def test_a_percentile_bootstrap_would_not_cover_at_three_seeds():
+    """Why the t interval: the percentile bootstrap this module used before covers ~75% at n = 3."""
+    rng = np.random.default_rng(0)
+    reps, resamples, n = 2000, 1000, 3
+    data = rng.normal(0.0, 1.0, (reps, n))
+    idx = rng.integers(0, n, (reps, resamples, n))
+    boot = np.take_along_axis(data[:, None, :].repeat(resamples, 1), idx, 2).mean(axis=2)
+    lo, hi = np.percentile(boot, [2.5, 97.5], axis=1)
+    assert np.mean((lo <= 0) & (0 <= hi)) < 0.85
+
+
+def test_zero_spread_gives_the_point_itself():
+    e = estimate([np.array([2.0, 2.0, 2.0])])
+    assert (e.value, e.lo, e.hi) == (2.0, 2.0, 2.0)
+    d = estimate([np.array([2.0, 2.0, 2.0]), np.array([1.0, 1.5, 2.0])], [1.0, -1.0])
+    assert d.lo < d.value < d.hi and d.df == pytest.approx(2.0)  # only the second term has spread
+
+
+# ---- learning preconditions and profiles ---------------------------------------------------------------
+
+
+def _results(level_by_series: dict, experiment, n_seeds=3, profile="paper", noise=0.01):
+    """An ExperimentResult whose series sit flat at the given level (+ a little noise), from RunRecords."""
+    from mask.reports.aggregate import group
+
+    rng = np.random.default_rng(1)
+    steps = np.arange(0, 100_001, 10_000)
+    runs = []
+    for spec, level in level_by_series.items():
+        for seed in range(1, n_seeds + 1):
+            values = level + rng.normal(0, noise, steps.size)
+            tags = {schema.TAG_ALGO: spec.algo, schema.TAG_K: str(spec.k if spec.k is not None else "n/a"),
+                    schema.TAG_ERASURE: str(spec.erasure or 1.0), schema.TAG_SEED: str(seed)}
+            runs.append(RunRecord(f"{spec.label}{seed}", spec.label, "FINISHED", tags,
+                                  {m: (steps, values) for m in experiment.metrics}))
+    return {experiment.name: group(experiment, profile, runs)}
+
+
+def test_a_plateau_of_untrained_curves_is_inconclusive():
+    from mask.reports import claims
+    from mask.reports.catalog import FIG4, MASIA, MASK_BY_K, RANDOM_BY_K
+
+    plateau = next(c for c in claims.CLAIMS if c.id == "k_plateau_2")
+    flat = {**{MASK_BY_K[k]: 0.03 for k in range(6)}, **{RANDOM_BY_K[k]: 0.03 for k in range(6)}, MASIA: 0.03}
+    untrained = claims.evaluate(plateau, _results(flat, FIG4))
+    assert plateau.criterion.verdict(untrained.lo, untrained.hi) == REPRODUCED  # would pass on noise...
+    assert untrained.verdict == INCONCLUSIVE and untrained.precondition_met is False  # ...but does not
+    assert "learning not shown" in untrained.reason and "< 1 (half the optimum" in untrained.reason
+    learned = claims.evaluate(plateau, _results({**flat, **{MASK_BY_K[k]: 1.8 for k in (2, 3, 4, 5)}}, FIG4))
+    assert learned.verdict == REPRODUCED and learned.precondition_met is True
+    assert learned.precondition_value == pytest.approx(1.8, abs=0.02)
+
+
+def test_macf_stability_needs_a_return_above_random_play():
+    from mask.reports import claims
+    from mask.reports.catalog import FIG3, MASK_K1
+    from mask.reports.reference import MACF_RANDOM_RETURN
+
+    stable = next(c for c in claims.CLAIMS if c.id == "macf_mask_stable")
+    below = claims.evaluate(stable, _results({MASK_K1: MACF_RANDOM_RETURN - 500}, FIG3))
+    assert below.verdict == INCONCLUSIVE and "random-play level" in below.reason
+    above = claims.evaluate(stable, _results({MASK_K1: -60.0}, FIG3))
+    assert above.verdict == REPRODUCED and above.reason == ""
+
+
+def test_every_learning_claim_declares_its_precondition():
+    from mask.reports import claims
+
+    needing = {"hg_mask_matches_masia", "k_plateau_2", "k2_near_masia", "asig_beats_random",
+               "macf_mask_stable", "macf_qmix_unstable", "macf_masia_unstable"}
+    assert {c.id for c in claims.CLAIMS if c.precondition is not None} == needing
+
+
+def test_the_quick_profile_is_only_a_pipeline_check():
+    from mask.reports import claims
+    from mask.reports.catalog import FIG3, MASK_K1
+
+    outcomes = claims.evaluate_all(_results({MASK_K1: -60.0}, FIG3, profile="quick"))
+    assert {r.verdict for r in outcomes} == {claims.PIPELINE_CHECK}
+    md = claims.markdown(outcomes, "quick", [])
+    assert md.count("**pipeline check**") == len(claims.CLAIMS) and "reproduced**" not in md
+
+
+def test_random_play_levels_are_what_the_environment_gives():
+    from mask.reports import reference
+
+    macf = reference.random_play("macf")
+    assert macf["return"][0] == pytest.approx(reference.MACF_RANDOM_RETURN, abs=0.01)
+    hg = reference.random_play("hallway_group")
+    assert hg["win_group"][0] == pytest.approx(reference.HALLWAY_GROUP_RANDOM_WIN_GROUP, abs=1e-9)
+    assert reference.HALLWAY_GROUP_RANDOM_WIN_GROUP < reference.HALLWAY_GROUP_OPTIMUM_WIN_GROUP / 2

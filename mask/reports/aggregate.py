@@ -1,4 +1,4 @@
-"""From runs to statistics: grouping by tags, curves on a common grid, per-seed summaries, bootstrap.
+"""From runs to statistics: grouping by tags, curves on a common grid, per-seed summaries, t intervals.
 
 Definitions (all per seed, on the seed's test evaluations of one metric, step = environment steps):
 
@@ -13,15 +13,21 @@ Definitions (all per seed, on the seed's test evaluations of one metric, step = 
 - **late_mean** / **late_std**: mean and standard deviation (ddof = 0, the spread of the curve itself)
   of the seed's evaluations in the last ``LATE_FRACTION`` of its training steps.
 
-Across seeds: mean, standard deviation (ddof = 1) and a 95% percentile bootstrap interval of the mean:
-``BOOTSTRAP_RESAMPLES`` resamples of the seeds with replacement, from a fresh
-``numpy.random.default_rng(BOOTSTRAP_SEED)`` per interval. For a linear combination of several series'
-means (a difference, a gap averaged over K), each series is resampled independently, in the order of the
-terms, from the same generator: ``idx_j = rng.integers(0, n_j, size=(BOOTSTRAP_RESAMPLES, n_j))``.
+Across seeds: mean, standard deviation (ddof = 1) and a 95% **Student's t interval** of the mean
+(``INTERVAL_METHOD``): ``mean ± t_{0.975, n-1} * s / sqrt(n)``. For a linear combination
+``sum_j c_j * mean_j`` of independent series' means (a difference, a gap averaged over K) the standard error
+is ``sqrt(sum_j c_j^2 s_j^2 / n_j)`` and the degrees of freedom are Welch-Satterthwaite's,
+``(sum_j v_j)^2 / sum_j (v_j^2 / (n_j - 1))`` with ``v_j = c_j^2 s_j^2 / n_j`` (terms with ``v_j = 0`` left
+out); when every term has zero spread the interval is the point itself. Why not a bootstrap: at the seed
+counts used here (n = 2..5) a percentile bootstrap of the mean is far too narrow (at n = 3 it covers a
+normal mean about 75% of the time for a nominal 95%), while the t interval is exact for normal seeds and
+Welch's version stays at >= 94% for the combinations the claims use (tested in
+``tests/test_reports_units.py``). It needs at least 2 seeds in every term.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -33,9 +39,9 @@ from mask.reports.queries import RunRecord
 
 FINAL_FRACTION = 0.1
 LATE_FRACTION = 0.5
-BOOTSTRAP_SEED = 20240601
-BOOTSTRAP_RESAMPLES = 10_000
 CONFIDENCE = 0.95
+INTERVAL_METHOD = ("Student's t interval of the mean over seeds (Welch-Satterthwaite degrees of freedom for "
+                   "a combination of several series)")
 SUMMARIES = ("final", "average", "late_mean", "late_std")
 
 
@@ -207,17 +213,21 @@ def curve(series: Series, metric: str, interval: float) -> Curve | None:
 
 @dataclass(frozen=True)
 class Estimate:
-    """Mean over seeds (or a linear combination of means), its std and 95% bootstrap interval."""
+    """Mean over seeds (or a linear combination of means), its std and 95% t interval."""
 
     value: float
     std: float  # NaN for combinations and single seeds
     lo: float  # NaN with fewer than 2 seeds in some term
     hi: float
     n: tuple[int, ...]  # seeds per term
+    df: float = float("nan")  # degrees of freedom of the t quantile (inf: zero spread, the point itself)
 
 
-def estimate(samples: Sequence[np.ndarray], coefs: Sequence[float] | None = None) -> Estimate:
-    """sum_j coef_j * mean(samples_j), with the bootstrap interval of the module docstring."""
+def estimate(samples: Sequence[np.ndarray], coefs: Sequence[float] | None = None,
+             confidence: float = CONFIDENCE) -> Estimate:
+    """sum_j coef_j * mean(samples_j), with the t interval of the module docstring."""
+    from scipy import stats
+
     coefs = [1.0] * len(samples) if coefs is None else list(coefs)
     samples = [np.asarray(s, dtype=np.float64) for s in samples]
     n = tuple(len(s) for s in samples)
@@ -227,10 +237,10 @@ def estimate(samples: Sequence[np.ndarray], coefs: Sequence[float] | None = None
     std = float(samples[0].std(ddof=1)) if len(samples) == 1 and n[0] >= 2 else np.nan
     if min(n) < 2:
         return Estimate(value, std, np.nan, np.nan, n)
-    rng = np.random.default_rng(BOOTSTRAP_SEED)
-    boot = np.zeros(BOOTSTRAP_RESAMPLES)
-    for c, s in zip(coefs, samples):
-        boot += c * s[rng.integers(0, len(s), size=(BOOTSTRAP_RESAMPLES, len(s)))].mean(axis=1)
-    tail = 100 * (1 - CONFIDENCE) / 2
-    lo, hi = np.percentile(boot, [tail, 100 - tail])
-    return Estimate(value, std, float(lo), float(hi), n)
+    v = [c * c * s.var(ddof=1) / len(s) for c, s in zip(coefs, samples)]
+    se2 = float(sum(v))
+    if se2 <= 0.0:
+        return Estimate(value, std, value, value, n, float("inf"))
+    df = se2 * se2 / sum(vj * vj / (nj - 1) for vj, nj in zip(v, n) if vj > 0)
+    half = float(stats.t.ppf(0.5 + confidence / 2, df)) * math.sqrt(se2)
+    return Estimate(value, std, value - half, value + half, n, float(df))

@@ -11,10 +11,18 @@ from mlflow.exceptions import MlflowException
 from mask.reports import claims, figures, tables
 from mask.reports.aggregate import ExperimentResult, Series, group
 from mask.reports.catalog import EXPERIMENTS, FIG2, FIG3, FIG4, MASK_K1, MASK_K4, QMIX
-from mask.reports.queries import count_runs, fetch_runs, fetch_trace, resolve_tracking_uri, store_missing
+from mask import schema
+from mask.reports.queries import (
+    count_runs,
+    fetch_runs,
+    fetch_trace,
+    resolve_tracking_uri,
+    results_version,
+    store_missing,
+)
 from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace
 
-PROFILES = ("paper", "quick")
+PROFILES = ("paper", "short", "quick")
 HOW_TO_MAKE_RUNS = ("Make them with `make reproduce PROFILE=quick` (short budget, minutes) or "
                     "`make reproduce` (the paper's budget), then run `make figures` again.")
 
@@ -50,9 +58,11 @@ def build_all(out_dir: str | Path = "reports", profile: str | None = None, track
 
 def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[[str], None]) -> list[Path]:
     """Every figure, table and the claims check of one profile, into ``out``; returns the files written."""
-    results = {spec.name: group(spec, profile, fetch_runs(client, spec, profile)) for spec in EXPERIMENTS}
+    ignored: dict[str, list] = {spec.name: [] for spec in EXPERIMENTS}
+    results = {spec.name: group(spec, profile, fetch_runs(client, spec, profile, ignored[spec.name]))
+               for spec in EXPERIMENTS}
     out.mkdir(parents=True, exist_ok=True)
-    notes = data_notes(results)
+    notes = data_notes(results) + version_notes(ignored)
     raster_trace, raster_note = _trace(client, results[FIG2.name].get(MASK_K4), notes)
     macf = [_trace(client, results[FIG3.name].get(s), notes) for s in (MASK_K1, QMIX)]
     written = [
@@ -63,7 +73,7 @@ def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[
         *figures.schedule_raster(raster_trace, raster_note, profile, out),
         *figures.macf_trajectories(macf, profile, out),
         *tables.write(results, out),
-        *claims.write(claims.evaluate_all(results), profile, notes, out),
+        *claims.write(claims.evaluate_all(results, profile), profile, notes, out),
     ]
     echo(f"Reports for profile {profile}" + "".join(
         f"\n  {name}: {r.seed_counts()} in {sum(1 for s in r.series if s.n_seeds)}/{len(r.series)} series"
@@ -86,6 +96,18 @@ def data_notes(results: dict[str, ExperimentResult]) -> list[str]:
             notes.append(f"{name}: run not finished, included as it stands: {run.describe()}")
         for s in r.extra:
             notes.append(f"{name}: runs outside the declared series, drawn and tabulated as '{s.label}'")
+    return notes
+
+
+def version_notes(ignored: dict[str, list]) -> list[str]:
+    """One note per experiment that has runs of another results version (left out of every statistic)."""
+    current = results_version()
+    notes = []
+    for name, runs in ignored.items():
+        if runs:
+            versions = sorted({r.tags.get(schema.TAG_RESULTS_VERSION, "none") for r in runs})
+            notes.append(f"{name}: {len(runs)} run(s) of another results version ({', '.join(versions)}; "
+                         f"current {current}) left out")
     return notes
 
 

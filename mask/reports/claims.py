@@ -1,9 +1,22 @@
 """The claims check: every quantitative claim of the paper, with its criterion fixed in code before any data.
 
 A claim's reproduced value is a linear combination of series means over seeds (one series, a difference,
-a gap averaged over K) with its 95% bootstrap interval (``mask.reports.aggregate.estimate``). The verdict
+a gap averaged over K) with its 95% Student's t interval (Welch-Satterthwaite degrees of freedom for a
+combination; ``mask.reports.aggregate.estimate``), whose coverage holds at the 2-5 seeds used. The verdict
 is a predicate on that interval only. A claim is *inconclusive* when the interval straddles the criterion's
 boundary, when a series it needs has no runs or when one has fewer than ``MIN_SEEDS`` seeds.
+
+Learning preconditions. A claim that presupposes learning (a plateau, "comparable", "matches", "beats", the
+MACF stability claims) would pass on untrained, flat and equal curves. Such a claim declares a
+``Learned`` precondition, fixed here with its criterion: the best of the series it compares (mean over seeds
+of the *final* value) must have left the untrained level, on Hallway Group at least half the optimum
+(``HALF_OPTIMUM`` = 1.0 of 2.0 group wins), on MACF a test return above the random-play level
+(``mask.reports.reference.MACF_RANDOM_RETURN``, measured with uniform random actions on a fixed seed set).
+If it is not met the claim is *inconclusive*, whatever its interval says.
+
+Profiles. The ``quick`` profile (``PIPELINE_CHECK_PROFILES``) only checks that the pipeline runs: every one
+of its claims has the verdict *pipeline check*, never reproduced or not. Other short profiles get verdicts
+with the note that they hold at that budget only.
 
 Operational definitions for the claims the paper states in words:
 - group-win values are *final* values (mean of the last 10% of a seed's evaluations), except Figure 4's,
@@ -18,6 +31,7 @@ Operational definitions for the claims the paper states in words:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -26,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from mask import schema
-from mask.reports.aggregate import ExperimentResult, estimate
+from mask.reports.aggregate import INTERVAL_METHOD, ExperimentResult, estimate
 from mask.reports.catalog import (
     FIG2,
     FIG3,
@@ -42,11 +56,15 @@ from mask.reports.catalog import (
     ExperimentSpec,
     SeriesSpec,
 )
+from mask.reports.reference import HALLWAY_GROUP_OPTIMUM_WIN_GROUP, MACF_RANDOM_RETURN
 from mask.reports.tables import decimals, number
 
 MIN_SEEDS = 2
 STABLE_RETURN_STD = 100.0
+HALF_OPTIMUM = HALLWAY_GROUP_OPTIMUM_WIN_GROUP / 2
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
+PIPELINE_CHECK = "pipeline check"
+PIPELINE_CHECK_PROFILES = ("quick",)
 _CI = "the 95% CI"
 
 
@@ -101,6 +119,35 @@ class Within:
                 "not reproduced if entirely outside")
 
 
+# ---- preconditions: learning shown ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Learned:
+    """The best of the claim's series (mean over seeds of ``summary``) reaches ``threshold`` (``>`` if
+    ``strict``, else ``>=``): the series being compared have left the untrained level."""
+
+    metric: str
+    threshold: float
+    level: str  # what the threshold is, in words
+    strict: bool = False
+    summary: str = "final"
+
+    def met(self, best: float) -> bool:
+        return best > self.threshold if self.strict else best >= self.threshold
+
+    def __str__(self) -> str:
+        relation = "above" if self.strict else "at least"
+        return (f"learning shown: the best compared series has a mean {self.summary} {self.metric} {relation} "
+                f"{self.threshold:g} ({self.level}); else inconclusive")
+
+
+HG_LEARNED = Learned(schema.M_TEST_WIN_GROUP, HALF_OPTIMUM,
+                     f"half the optimum of {HALLWAY_GROUP_OPTIMUM_WIN_GROUP:g} group wins")
+MACF_LEARNED = Learned(schema.M_TEST_RETURN, MACF_RANDOM_RETURN,
+                       "the random-play level, mask/reports/reference.py", strict=True)
+
+
 # ---- claims ------------------------------------------------------------------------------------------
 
 
@@ -121,6 +168,7 @@ class Claim:
     quantity: str  # what the reproduced value is, in words
     terms: tuple[Term, ...]
     criterion: AtLeast | Above | AtMost | Within
+    precondition: Learned | None = None
 
 
 def _win(spec: SeriesSpec, summary: str = "final", coef: float = 1.0, experiment=FIG2) -> Term:
@@ -145,7 +193,8 @@ CLAIMS = (
     Claim("hg_masia_optimal", "MASIA (full communication) also reaches the optimal group-win rate", "2.0",
           "final group-win, MASIA", (_win(MASIA),), AtLeast(1.9)),
     Claim("hg_mask_matches_masia", "MASK (K=4) matches MASIA", "equal (2.0 and 2.0)",
-          "final group-win, MASK (K=4) - MASIA", (_win(MASK_K4), _win(MASIA, coef=-1.0)), Within(-0.1, 0.1)),
+          "final group-win, MASK (K=4) - MASIA", (_win(MASK_K4), _win(MASIA, coef=-1.0)), Within(-0.1, 0.1),
+          HG_LEARNED),
     Claim("hg_qmix_range", "QMIX stays between 0.2 and 0.6 group wins", "0.2-0.6",
           "final group-win, QMIX", (_win(QMIX),), Within(0.2, 0.6)),
     Claim("hg_riskq_range", "RiskQ stays between 0.2 and 0.6 group wins", "0.2-0.6",
@@ -162,13 +211,14 @@ CLAIMS = (
           Above(0.0)),
     Claim("k_plateau_2", "MASK plateaus at K=2", "no gain beyond K=2",
           "mean of K=3,4,5 - K=2, MASK, averaged over training",
-          (_k(3, 1 / 3), _k(4, 1 / 3), _k(5, 1 / 3), _k(2, -1.0)), Within(-0.2, 0.2)),
+          (_k(3, 1 / 3), _k(4, 1 / 3), _k(5, 1 / 3), _k(2, -1.0)), Within(-0.2, 0.2), HG_LEARNED),
     Claim("k2_near_masia", "At K=2 MASK is comparable to full-communication MASIA", "comparable",
           "MASK K=2 - MASIA, averaged over training (Figure 4 runs)",
-          (_k(2), _win(MASIA, "average", -1.0, FIG4)), Within(-0.2, 0.2)),
+          (_k(2), _win(MASIA, "average", -1.0, FIG4)), Within(-0.2, 0.2), HG_LEARNED),
     Claim("asig_beats_random", "A-SIG beats Random-K at equal K", "gap > 0",
           "mean over K=1..4 of MASK(K) - Random-K(K), averaged over training",
-          tuple(t for k in (1, 2, 3, 4) for t in (_k(k, 0.25), _k(k, -0.25, RANDOM_BY_K))), Above(0.0)),
+          tuple(t for k in (1, 2, 3, 4) for t in (_k(k, 0.25), _k(k, -0.25, RANDOM_BY_K))), Above(0.0),
+          HG_LEARNED),
     Claim("macf_mask_above_qmix", "On MACF, MASK has higher returns than QMIX", "higher",
           "test return averaged over training, MASK (K=1) - QMIX",
           (_ret(MASK_K1, "average"), _ret(QMIX, "average", -1.0)), Above(0.0)),
@@ -177,13 +227,13 @@ CLAIMS = (
           (_ret(MASK_K1, "average"), _ret(MASIA, "average", -1.0)), Above(0.0)),
     Claim("macf_mask_stable", "On MACF, MASK is stable", "stable",
           "late-training std of the test-return curve, MASK (K=1)", (_ret(MASK_K1, "late_std"),),
-          AtMost(STABLE_RETURN_STD)),
+          AtMost(STABLE_RETURN_STD), MACF_LEARNED),
     Claim("macf_qmix_unstable", "On MACF, QMIX is unstable", "unstable",
           "late-training std of the test-return curve, QMIX", (_ret(QMIX, "late_std"),),
-          Above(STABLE_RETURN_STD)),
+          Above(STABLE_RETURN_STD), MACF_LEARNED),
     Claim("macf_masia_unstable", "On MACF, MASIA is unstable", "unstable",
           "late-training std of the test-return curve, MASIA", (_ret(MASIA, "late_std"),),
-          Above(STABLE_RETURN_STD)),
+          Above(STABLE_RETURN_STD), MACF_LEARNED),
     Claim("macf_mask_fewer_crashes_qmix", "MASK (K=1) mitigates risk: fewer crashes than QMIX", "fewer",
           "late-training crashes / episode, QMIX - MASK (K=1)", (_crashes(QMIX), _crashes(MASK_K1, -1.0)),
           Above(0.0)),
@@ -204,14 +254,44 @@ class ClaimResult:
     lo: float
     hi: float
     n_seeds: tuple[int, ...]
-    reason: str  # why a claim is inconclusive for lack of data, else ""
+    reason: str  # why a claim is inconclusive for lack of data or learning, else ""
+    precondition_value: float = math.nan  # the best compared series' level (NaN: no precondition / no data)
+    precondition_met: bool | None = None  # None: the claim has no precondition, or no data to test it
+
+
+def _series_of(term: Term, results: dict[str, ExperimentResult]):
+    result = results.get(term.experiment.name)
+    return result.get(term.series) if result else None
+
+
+def precondition(claim: Claim, results: dict[str, ExperimentResult]) -> tuple[float, bool | None, str]:
+    """The best level among the claim's series, whether it meets the claim's ``Learned`` precondition, and
+    the reason when it does not."""
+    cond = claim.precondition
+    if cond is None:
+        return math.nan, None, ""
+    levels = {}
+    for term in claim.terms:
+        series = _series_of(term, results)
+        if series is not None and series.n_seeds:
+            values = series.per_seed(cond.metric, cond.summary)
+            if values.size:
+                levels[f"{series.label} in {term.experiment.name}"] = float(values.mean())
+    if not levels:
+        return math.nan, None, ""
+    best_name = max(levels, key=levels.get)
+    best = levels[best_name]
+    if cond.met(best):
+        return best, True, ""
+    relation = "<=" if cond.strict else "<"
+    return best, False, (f"learning not shown: best compared series {best_name} has mean {cond.summary} "
+                         f"{cond.metric} {best:.4g} {relation} {cond.threshold:g} ({cond.level})")
 
 
 def evaluate(claim: Claim, results: dict[str, ExperimentResult]) -> ClaimResult:
     samples, missing, few = [], [], []
     for term in claim.terms:
-        result = results.get(term.experiment.name)
-        series = result.get(term.series) if result else None
+        series = _series_of(term, results)
         values = series.per_seed(term.metric, term.summary) if series else np.array([])
         name = f"{series.label if series else term.series.label} in {term.experiment.name}"
         if series is None or series.n_seeds == 0:
@@ -221,17 +301,33 @@ def evaluate(claim: Claim, results: dict[str, ExperimentResult]) -> ClaimResult:
         elif values.size < MIN_SEEDS:
             few.append(f"{name} has {values.size} seed (need >= {MIN_SEEDS})")
         samples.append(values)
-    reason = "; ".join(dict.fromkeys(missing + few))
+    level, met, unlearned = precondition(claim, results)
+    reason = "; ".join(dict.fromkeys(missing + few + ([unlearned] if unlearned else [])))
     n = tuple(s.size for s in samples)
     if missing:
-        return ClaimResult(claim, INCONCLUSIVE, math.nan, math.nan, math.nan, n, reason)
+        return ClaimResult(claim, INCONCLUSIVE, math.nan, math.nan, math.nan, n, reason, level, met)
     e = estimate(samples, [t.coef for t in claim.terms])
-    verdict = INCONCLUSIVE if few else claim.criterion.verdict(e.lo, e.hi)
-    return ClaimResult(claim, verdict, e.value, e.lo, e.hi, n, reason)
+    verdict = INCONCLUSIVE if few or met is False else claim.criterion.verdict(e.lo, e.hi)
+    return ClaimResult(claim, verdict, e.value, e.lo, e.hi, n, reason, level, met)
 
 
-def evaluate_all(results: dict[str, ExperimentResult]) -> list[ClaimResult]:
-    return [evaluate(c, results) for c in CLAIMS]
+def evaluate_all(results: dict[str, ExperimentResult], profile: str | None = None) -> list[ClaimResult]:
+    """Every claim; for a pipeline-check profile (``quick``) every verdict is ``PIPELINE_CHECK``."""
+    if profile is None:
+        profile = next((r.profile for r in results.values()), None)
+    outcomes = [evaluate(c, results) for c in CLAIMS]
+    if profile in PIPELINE_CHECK_PROFILES:
+        outcomes = [dataclasses.replace(r, verdict=PIPELINE_CHECK) for r in outcomes]
+    return outcomes
+
+
+def _precondition_text(r: ClaimResult) -> str:
+    cond = r.claim.precondition
+    if cond is None:
+        return "none"
+    status = ("met" if r.precondition_met else "**not met**") if r.precondition_met is not None else "no data"
+    level = f" ({number(r.precondition_value)})" if not math.isnan(r.precondition_value) else ""
+    return f"{cond}: {status}{level}"
 
 
 def _value_text(r: ClaimResult) -> str:
@@ -243,26 +339,35 @@ def _value_text(r: ClaimResult) -> str:
 
 
 def markdown(outcomes: list[ClaimResult], profile: str, notes: list[str]) -> str:
-    label = "" if profile == "paper" else f" ({profile} profile)"
+    pipeline = profile in PIPELINE_CHECK_PROFILES
+    label = "" if profile == "paper" or pipeline else f" ({profile} profile)"
     lines = [f"# Claims check: profile {profile}", ""]
-    if profile != "paper":
+    if pipeline:
+        lines += [(f"**The {profile} profile is a pipeline check: its budget is far too short for the paper's "
+                   f"claims, so every verdict is '{PIPELINE_CHECK}'. The values show that each claim is "
+                   "computed end to end, not whether it holds.**"), ""]
+    elif profile != "paper":
         lines += [(f"**These are {profile}-profile results, a shorter budget than the paper's: a verdict says "
                    "whether the claim holds at this budget, not whether the paper's result is reproduced.**"), ""]
     lines += [
-        ("Each criterion was written in `mask/reports/claims.py` before looking at any data; the verdict is "
-         "a predicate on the 95% bootstrap interval over seeds of the reproduced value. Inconclusive when "
-         f"the interval straddles the boundary, a series is missing or has fewer than {MIN_SEEDS} seeds. "
-         "Definitions of final / averaged over training / late-training: `tables.md`."),
+        ("Each criterion and each precondition was written in `mask/reports/claims.py` before looking at any "
+         f"data. Interval: {INTERVAL_METHOD}, 95%, whose coverage holds at the seed counts used (a "
+         "percentile bootstrap over 3 seeds would cover only about 75%). The verdict is a predicate on that "
+         f"interval. Inconclusive when the interval straddles the boundary, a series is missing or has fewer "
+         f"than {MIN_SEEDS} seeds, or the claim presupposes learning and the compared series have not left "
+         "the untrained level (precondition; levels in `mask/reports/reference.py`). Definitions of final / "
+         "averaged over training / late-training: `tables.md`."),
         "",
-        "| # | claim | paper | reproduced quantity | value [95% CI] | seeds | criterion | verdict |",
-        "|---|---|---|---|---|---|---|---|",
+        "| # | claim | paper | reproduced quantity | value [95% CI] | seeds | criterion | precondition | verdict |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for i, r in enumerate(outcomes, 1):
         verdict = f"**{r.verdict}**{label}" + (f": {r.reason}" if r.reason else "")
         seeds = "/".join(str(n) for n in r.n_seeds)
         lines.append(f"| {i} | {r.claim.text} (`{r.claim.id}`) | {r.claim.paper} | {r.claim.quantity} | "
-                     f"{_value_text(r)} | {seeds} | {r.claim.criterion} | {verdict} |")
-    counts = {v: sum(r.verdict == v for r in outcomes) for v in (REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE)}
+                     f"{_value_text(r)} | {seeds} | {r.claim.criterion} | {_precondition_text(r)} | {verdict} |")
+    kinds = (PIPELINE_CHECK,) if pipeline else (REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE)
+    counts = {v: sum(r.verdict == v for r in outcomes) for v in kinds}
     lines += ["", "Summary: " + ", ".join(f"{n} {v}" for v, n in counts.items()) + "."]
     if notes:
         lines += ["", "## Data", "", *(f"- {n}" for n in notes)]
@@ -276,8 +381,10 @@ def write(outcomes: list[ClaimResult], profile: str, notes: list[str], out_dir: 
     js.write_text(json.dumps([{
         "id": r.claim.id, "claim": r.claim.text, "paper": r.claim.paper, "quantity": r.claim.quantity,
         "criterion": str(r.claim.criterion), "profile": profile, "value": _finite(r.value),
-        "ci_lo": _finite(r.lo), "ci_hi": _finite(r.hi), "n_seeds": list(r.n_seeds), "verdict": r.verdict,
-        "reason": r.reason,
+        "ci_lo": _finite(r.lo), "ci_hi": _finite(r.hi), "interval": INTERVAL_METHOD,
+        "n_seeds": list(r.n_seeds), "verdict": r.verdict, "reason": r.reason,
+        "precondition": None if r.claim.precondition is None else str(r.claim.precondition),
+        "precondition_value": _finite(r.precondition_value), "precondition_met": r.precondition_met,
     } for r in outcomes], indent=2))
     return [md, js]
 

@@ -2,6 +2,10 @@
 
 One ``search_runs`` per declared experiment (filtered by budget tag), then ``get_metric_history`` for the
 few metric keys a report needs, and the episode-trace artifact of a handful of runs.
+
+Results version: when the code defines ``mask.config.RESULTS_VERSION`` (bumped whenever a change alters what
+runs compute), only runs tagged ``schema.TAG_RESULTS_VERSION`` with that value are reported; runs of another
+version, or made before versions existed (no tag), are left out and named in the reports' data notes.
 """
 
 from __future__ import annotations
@@ -66,6 +70,20 @@ def budget_filter(profile: str) -> str:
     return f"tags.`{schema.TAG_BUDGET}` = '{profile}'"
 
 
+def results_version() -> str | None:
+    """``mask.config.RESULTS_VERSION`` as a tag value, or None when the code does not define one."""
+    from mask import config
+
+    version = getattr(config, "RESULTS_VERSION", None)
+    return None if version is None else str(version)
+
+
+def is_current(tags: dict[str, str]) -> bool:
+    """True for a run of the current results version (always true when the code defines none)."""
+    version = results_version()
+    return version is None or tags.get(schema.TAG_RESULTS_VERSION) == version
+
+
 def _history(client: MlflowClient, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
     """Steps and values sorted by step; a step logged twice (a resumed run) keeps its latest value."""
     latest: dict[int, tuple[int, float]] = {}
@@ -94,18 +112,25 @@ def count_runs(client: MlflowClient, experiments: tuple[ExperimentSpec, ...], pr
     for spec in experiments:
         exp = client.get_experiment_by_name(spec.name)
         if exp is not None:
-            total += len(_search(client, exp.experiment_id, budget_filter(profile)))
+            runs = _search(client, exp.experiment_id, budget_filter(profile))
+            total += sum(1 for run in runs if is_current(run.data.tags))
     return total
 
 
-def fetch_runs(client: MlflowClient, spec: ExperimentSpec, profile: str) -> list[RunRecord]:
-    """All runs of ``spec`` with budget ``profile``, with the histories of ``spec.metrics``."""
+def fetch_runs(client: MlflowClient, spec: ExperimentSpec, profile: str,
+               ignored: list[RunRecord] | None = None) -> list[RunRecord]:
+    """All runs of ``spec`` with budget ``profile`` and the current results version, with the histories of
+    ``spec.metrics``; runs of another results version are appended to ``ignored`` (without histories)."""
     exp = client.get_experiment_by_name(spec.name)
     if exp is None:
         return []
     records = []
     for run in _search(client, exp.experiment_id, budget_filter(profile)):
         rec = RunRecord(run.info.run_id, run.info.run_name or "", run.info.status, dict(run.data.tags))
+        if not is_current(rec.tags):
+            if ignored is not None:
+                ignored.append(rec)
+            continue
         if not rec.failed:  # failed runs are only named, so their histories are not needed
             for key in spec.metrics:
                 if key in run.data.metrics:

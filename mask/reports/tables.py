@@ -1,6 +1,6 @@
 """The tables: per series, final and averaged-over-training metrics over seeds, in Markdown and LaTeX.
 
-Every cell is ``mean ± std [95% bootstrap interval]`` over seeds (definitions in ``mask.reports.aggregate``).
+Every cell is ``mean ± std [95% t interval]`` over seeds (definitions in ``mask.reports.aggregate``).
 The same numbers go, unrounded, to ``summary.csv``.
 """
 
@@ -13,9 +13,8 @@ from pathlib import Path
 
 from mask import schema
 from mask.reports.aggregate import (
-    BOOTSTRAP_RESAMPLES,
-    BOOTSTRAP_SEED,
     FINAL_FRACTION,
+    INTERVAL_METHOD,
     LATE_FRACTION,
     Estimate,
     ExperimentResult,
@@ -59,8 +58,8 @@ TABLES = (
               (WIN_FINAL, COMM_FINAL, SCHED_FINAL), only=(MASK_K4, MASK_K4_ERASURE)),
 )
 DEFINITIONS = (
-    f"Cells: mean ± std (ddof = 1) over seeds [95% percentile bootstrap interval of the mean, "
-    f"{BOOTSTRAP_RESAMPLES} resamples, numpy default_rng({BOOTSTRAP_SEED})]. Final = mean of a seed's test "
+    f"Cells: mean ± std (ddof = 1) over seeds [95% interval of the mean: {INTERVAL_METHOD}, "
+    "mean ± t(0.975, n - 1) * std / sqrt(n)]. Final = mean of a seed's test "
     f"evaluations in the last {FINAL_FRACTION:.0%} of its steps; averaged over training = mean of all its test "
     f"evaluations; late-training std = std of its test curve over the last {LATE_FRACTION:.0%} of its steps. "
     "Env steps = training environment steps of the longest seed. FAILED runs are excluded."
