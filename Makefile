@@ -6,7 +6,7 @@ PROFILE ?= paper
 STUDY  ?= lambda_repr
 # MLflow usage telemetry is off unless the user opts in (MASK_MLFLOW_TELEMETRY=1, see README).
 
-.PHONY: setup test reproduce figures study ui bench bench-env bench-train clean
+.PHONY: setup test reproduce figures export import study ui bench bench-env bench-train clean
 
 setup: $(VENV)/.setup-stamp
 
@@ -25,6 +25,19 @@ reproduce: setup
 
 figures: setup
 	$(PY) -m mask.cli figures
+
+# Finished runs as text files under reports/<profile>/runs/ (commit them), and back into the store:
+# on a new machine `make import figures` rebuilds every committed figure without training.
+export: setup
+	$(PY) -m mask.cli export
+
+RUN_FOLDERS := $(wildcard reports/*/runs)
+import: setup
+ifneq ($(strip $(RUN_FOLDERS)),)
+	$(PY) -m mask.cli import $(RUN_FOLDERS)
+else
+	@echo "no reports/*/runs folders to import"
+endif
 
 study: setup
 	$(PY) -m mask.cli study studies/study_$(STUDY).toml

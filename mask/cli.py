@@ -1,4 +1,5 @@
-"""The `mask` command: train one run, reproduce the paper, run a study, build figures, browse runs.
+"""The `mask` command: train one run, reproduce the paper, run a study, build figures, browse runs, and
+export / import finished runs as small text files that travel in git.
 
 Every subcommand validates its input before anything runs: a bad key, value, algorithm or file is an error
 that names the problem and exits non-zero, and never touches what is already recorded.
@@ -91,6 +92,36 @@ def cmd_figures(args: argparse.Namespace) -> int:
     return reports.build_all(out_dir=args.out, profile=args.profile)
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from mask import tracking, transfer
+
+    uri = tracking.tracking_uri()
+    db = tracking.sqlite_path(uri)
+    if db is not None and not db.exists():
+        print(f"No MLflow store at {uri}: nothing to export.")
+        return 0
+    result = transfer.export_runs(args.out, profile=args.profile)
+    folders = sorted({str(f.parent) for f in result.files})
+    print(f"exported {len(result.files)} finished run(s) ({len(result.written)} written, "
+          f"{len(result.unchanged)} unchanged) to {', '.join(folders) or 'nowhere (no finished runs)'}")
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    from mask import transfer
+
+    try:
+        result = transfer.import_runs(args.paths)
+    except transfer.TransferError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    for line in result.conflicts:
+        print(f"warning: {line}", file=sys.stderr)
+    print(f"imported {len(result.imported)} run(s); {len(result.present)} already present"
+          + (f"; {len(result.conflicts)} not imported (see warnings)" if result.conflicts else ""))
+    return 0
+
+
 def cmd_ui(args: argparse.Namespace) -> int:
     from mask import tracking
 
@@ -145,8 +176,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("figures", help="rebuild the paper's figures, tables and claims check from MLflow")
     p.add_argument("--out", default="reports")
-    p.add_argument("--profile", choices=("quick", "paper"), help="default: every profile that has runs")
+    p.add_argument("--profile", help="quick, short, paper or any budget tag (default: every profile that has runs)")
     p.set_defaults(func=cmd_figures)
+
+    p = sub.add_parser("export", help="write every finished run of fig2-4 to reports/<profile>/runs/*.json")
+    p.add_argument("--profile", help="only runs of this budget tag (default: every profile)")
+    p.add_argument("--out", default="reports", help="folder that gets <profile>/runs/ (default: reports)")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("import", help="load exported run files (or folders of them) into the MLflow store")
+    p.add_argument("paths", nargs="+", metavar="PATH", help="run files or folders, e.g. reports/paper/runs")
+    p.set_defaults(func=cmd_import)
 
     p = sub.add_parser("ui", help="the MLflow UI over the project's store, on 127.0.0.1")
     p.add_argument("--host", default="127.0.0.1")
@@ -160,6 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from mask.config import ConfigError
+    from mask.tracking import TrackingError
 
     args = build_parser().parse_args(argv)
     try:
@@ -167,6 +208,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except TrackingError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

@@ -14,10 +14,9 @@ import mlflow
 import numpy as np
 import pytest
 from mlflow.entities import Metric
-
-from mask import schema
 from scipy import stats
 
+from mask import schema
 from mask.reports.build import build_all
 from mask.reports.traces import TRACE_ARTIFACT, make_trace
 
@@ -35,15 +34,17 @@ class Store:
     experiments: dict = field(default_factory=dict)
 
     def run(self, experiment, label, algo, seed, metrics, k="n/a", erasure="1.0", status="FINISHED",
-            budget=PROFILE, trace=None):
+            budget=PROFILE, trace=None, extra_tags=None):
         if experiment not in self.experiments:
             self.experiments[experiment] = self.client.create_experiment(
                 experiment, artifact_location=f"{self.artifacts}/{experiment}")
         tags = {schema.TAG_ALGO: algo, schema.TAG_K: str(k), schema.TAG_ERASURE: erasure,
                 schema.TAG_SEED: str(seed), schema.TAG_BUDGET: budget, schema.TAG_SERIES: label,
-                schema.TAG_EXPERIMENT: experiment, schema.TAG_ROLE: "run"}
+                schema.TAG_EXPERIMENT: experiment, schema.TAG_ROLE: "run",
+                schema.TAG_RUN_KEY: f"{algo}-k{k}-p{erasure}-s{seed}-{budget}-{status}"}
         if status == "FAILED":
             tags[schema.TAG_FAILURE] = "NaN loss"
+        tags.update(extra_tags or {})
         run = self.client.create_run(self.experiments[experiment], tags=tags, run_name=f"{label}-s{seed}")
         steps = STEPS + 3 * seed  # slightly different evaluation steps per seed
         batch = [Metric(key, float(v), 0, int(s)) for key, vals in metrics.items() for s, v in zip(steps, vals)]
@@ -290,3 +291,28 @@ def test_without_a_profile_every_profile_with_runs_gets_its_own_folder(built, tm
     assert "pipeline check" in md and "**reproduced**" not in md and "Summary: 19 pipeline check." in md
     paper = json.loads((tmp_path / "paper" / "claims.json").read_text())
     assert {c["id"]: c["verdict"] for c in paper} == EXPECTED_VERDICTS
+
+
+def test_only_runs_of_the_current_results_version_are_reported(tmp_path, monkeypatch):
+    from mask import config
+
+    monkeypatch.setattr(config, "RESULTS_VERSION", 7, raising=False)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    store = Store(uri, mlflow.MlflowClient(uri), str(tmp_path / "artifacts"))
+    current = {schema.TAG_RESULTS_VERSION: "7"}
+    for seed in (1, 2, 3):
+        store.run("fig2", "QMIX", "qmix", seed, {schema.M_TEST_WIN_GROUP: 0.4 + 0.01 * seed * np.ones(STEPS.size)},
+                  extra_tags=current)
+    store.run("fig2", "QMIX", "qmix", 4, {schema.M_TEST_WIN_GROUP: 5 * np.ones(STEPS.size)},
+              extra_tags={schema.TAG_RESULTS_VERSION: "6"})
+    store.run("fig2", "QMIX", "qmix", 5, {schema.M_TEST_WIN_GROUP: 5 * np.ones(STEPS.size)})  # before versions
+    lines: list[str] = []
+    assert build_all(tmp_path / "out", profile=PROFILE, tracking_uri=uri, echo=lines.append) == 0
+    with (tmp_path / "out" / PROFILE / "summary.csv").open() as fh:
+        row = next(r for r in csv.DictReader(fh) if r["table"] == "fig2" and r["series"] == "QMIX")
+    assert row["n_seeds"] == "3" and float(row["mean"]) == pytest.approx(0.42)
+    assert "fig2: 2 run(s) of another results version (6, none; current 7) left out" in "\n".join(lines)
+    monkeypatch.setattr(config, "RESULTS_VERSION", 8)
+    lines.clear()
+    assert build_all(tmp_path / "out8", profile=PROFILE, tracking_uri=uri, echo=lines.append) == 0
+    assert "No runs of the declared experiments" in lines[0]

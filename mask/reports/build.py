@@ -8,10 +8,10 @@ from pathlib import Path
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
+from mask import schema
 from mask.reports import claims, figures, tables
 from mask.reports.aggregate import ExperimentResult, Series, group
 from mask.reports.catalog import EXPERIMENTS, FIG2, FIG3, FIG4, MASK_K1, MASK_K4, QMIX
-from mask import schema
 from mask.reports.queries import (
     count_runs,
     fetch_runs,

@@ -1,0 +1,415 @@
+"""Results that travel in git: finished runs as small text files, and back into an MLflow store.
+
+``mask export [--profile P]`` writes every FINISHED run of the declared experiments (``fig2``, ``fig3``,
+``fig4``; ``mask.reports.catalog.EXPERIMENTS``) to ``reports/<profile>/runs/<experiment>-<run key>.json``,
+one file per run; ``<profile>`` is the run's ``mask.budget`` tag. ``mask import PATH...`` (files, or folders
+whose ``*.json`` files are read) loads such files into the current store (``mask.tracking.tracking_uri``).
+``make import`` imports every ``reports/*/runs``: on a new machine ``make import figures`` rebuilds every
+committed figure in seconds, without training.
+
+Import is idempotent by run key: a file whose run key already has a FINISHED run in its experiment is
+skipped, so importing twice adds nothing, and ``mask reproduce`` skips an imported run as it skips one it
+trained (same experiment, tags incl. ``mask.run_key``, params, status FINISHED). A run key that has a run in
+another state (RUNNING, FAILED, KILLED) is not imported either (it would make two runs of one seed); the
+import names it. Every file is read and validated completely before the first run is created: a malformed or
+truncated file is refused with its name and nothing is imported. A run is marked FINISHED only after all of
+its data is in; if the store fails half-way, the partial run is deleted.
+
+File format ``mask.run.v1`` (UTF-8 JSON, keys sorted, one line per tag / param / metric; numbers as Python's
+``json`` writes them, so non-finite values appear as ``NaN`` / ``Infinity``)::
+
+    {
+     "format": "mask.run.v1",
+     "experiment": "fig2",                  # MLflow experiment name
+     "run_key": "3f2a...",                  # = tags["mask.run_key"]
+     "run_name": "mask-hallway_group-k4-s1",
+     "status": "FINISHED",
+     "start_time": 1718000000000,           # ms since the epoch (null if unknown)
+     "end_time": 1718000360000,
+     "tags": {"mask.algo": "mask", ...},    # every tag of the run (incl. mlflow.*), values as strings
+     "params": {"lr": "0.0005", ...},
+     "metrics": {                           # every metric's full history, sorted by (step, timestamp, value)
+      "test/win_group_mean": {"step": [0, 10000, ...], "timestamp": [1718..., ...], "value": [0.0, 0.4, ...]},
+      ...},
+     "artifacts": {"config.json": {...}, "traces/episode.json": {...}}   # the run's small JSON artifacts
+    }
+
+Steps, timestamps and values are kept exactly (floats round-trip through ``repr``), so figures, tables and
+claims built from an imported store equal those of the original. Checkpoints and ``model.pt`` do not travel.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mask import schema, tracking
+
+FORMAT = "mask.run.v1"
+ARTIFACTS = ("config.json", "traces/episode.json")  # the JSON artifacts that travel (TRACE_ARTIFACT incl.)
+RUNS_DIRNAME = "runs"
+_KEYS = {"format", "experiment", "run_key", "run_name", "status", "start_time", "end_time", "tags", "params",
+         "metrics", "artifacts"}
+_FINISHED = "FINISHED"
+_RUN_NAME_TAG = "mlflow.runName"
+MAX_KEY_LENGTH = 250  # MLflow's limit on tag, param and metric names
+
+
+class TransferError(ValueError):
+    """A run file that cannot be imported, or a bad request; the message names the file."""
+
+
+# ---- export --------------------------------------------------------------------------------------------
+
+
+def declared_experiments() -> tuple[str, ...]:
+    from mask.reports.catalog import EXPERIMENTS
+
+    return tuple(spec.name for spec in EXPERIMENTS)
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _artifacts(client, run_id: str) -> dict[str, Any]:
+    """The run's travelling JSON artifacts, parsed."""
+    import os
+    import tempfile
+    from unittest import mock
+
+    from mlflow.environment_variables import MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR
+
+    present = set()
+    for folder in sorted({str(Path(a).parent) for a in ARTIFACTS}):  # "." is the artifact root
+        listed = tracking.retry(client.list_artifacts, run_id, None if folder == "." else folder)
+        present |= {f.path for f in listed if not f.is_dir}
+    out = {}
+    quiet = mock.patch.dict(os.environ, {MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR.name: "false"})
+    with tempfile.TemporaryDirectory() as tmp, quiet:
+        for path in ARTIFACTS:
+            if path in present:
+                local = tracking.retry(client.download_artifacts, run_id, path, tmp)
+                with open(local) as fh:
+                    out[path] = json.load(fh)
+    return out
+
+
+def run_document(client, run) -> dict[str, Any]:
+    """One MLflow run as a ``mask.run.v1`` document (plain dict)."""
+    run_id = run.info.run_id
+    tags = dict(run.data.tags)
+    metrics = {}
+    for key in sorted(run.data.metrics):
+        hist = sorted(tracking.retry(client.get_metric_history, run_id, key),
+                      key=lambda m: (m.step, m.timestamp, m.value))
+        metrics[key] = {"step": [int(m.step) for m in hist], "timestamp": [int(m.timestamp) for m in hist],
+                        "value": [float(m.value) for m in hist]}
+    return {
+        "format": FORMAT,
+        "experiment": tags.get(schema.TAG_EXPERIMENT) or _experiment_name(client, run.info.experiment_id),
+        "run_key": tags.get(schema.TAG_RUN_KEY, ""),
+        "run_name": run.info.run_name or tags.get(_RUN_NAME_TAG, ""),
+        "status": run.info.status,
+        "start_time": run.info.start_time,
+        "end_time": run.info.end_time,
+        "tags": dict(sorted(tags.items())),
+        "params": dict(sorted(run.data.params.items())),
+        "metrics": metrics,
+        "artifacts": _artifacts(client, run_id),
+    }
+
+
+_EXPERIMENT_NAMES: dict[tuple[str, str], str] = {}
+
+
+def _experiment_name(client, experiment_id: str) -> str:
+    key = (client.tracking_uri, experiment_id)
+    if key not in _EXPERIMENT_NAMES:
+        _EXPERIMENT_NAMES[key] = tracking.retry(client.get_experiment, experiment_id).name
+    return _EXPERIMENT_NAMES[key]
+
+
+def dumps(doc: dict[str, Any]) -> str:
+    """The canonical text of a run document: deterministic, one line per tag, param, metric and artifact."""
+
+    def one(x: Any) -> str:
+        return json.dumps(x, sort_keys=True, ensure_ascii=False, separators=(", ", ": "))
+
+    def table(name: str, items: dict[str, Any]) -> str:
+        if not items:
+            return f' "{name}": {{}}'
+        body = ",\n".join(f"  {one(k)}: {one(v)}" for k, v in sorted(items.items()))
+        return f' "{name}": {{\n{body}\n }}'
+
+    scalars = [f" {one(k)}: {one(doc[k])}" for k in ("format", "experiment", "run_key", "run_name", "status",
+                                                       "start_time", "end_time")]
+    tables = [table(k, doc[k]) for k in ("tags", "params", "metrics", "artifacts")]
+    return "{\n" + ",\n".join(scalars + tables) + "\n}\n"
+
+
+def file_name(doc: dict[str, Any]) -> str:
+    """``<experiment>-<run key>.json``, any character outside ``[A-Za-z0-9._-]`` replaced by ``_``."""
+    return re.sub(r"[^A-Za-z0-9._-]", "_", f"{doc['experiment']}-{doc['run_key']}") + ".json"
+
+
+@dataclass
+class ExportResult:
+    written: list[Path]
+    unchanged: list[Path]
+
+    @property
+    def files(self) -> list[Path]:
+        return sorted(self.written + self.unchanged)
+
+
+def export_runs(out_dir: str | Path = "reports", profile: str | None = None, uri: str | None = None,
+                echo: Callable[[str], None] = print) -> ExportResult:
+    """Write every FINISHED run of the declared experiments (of budget ``profile``, or all budgets) to
+    ``out_dir/<budget>/runs/<experiment>-<run key>.json``. A file whose text would not change is left as is."""
+    c = tracking.client(uri)
+    result = ExportResult([], [])
+    query = f"attributes.status = '{_FINISHED}'"
+    if profile:
+        query += f" and tags.`{schema.TAG_BUDGET}` = {tracking._q(profile)}"
+    for name in declared_experiments():
+        exp = tracking.retry(c.get_experiment_by_name, name)
+        if exp is None or exp.lifecycle_stage != "active":
+            continue
+        for run in sorted(tracking.search_runs(exp.experiment_id, query, c=c), key=lambda r: r.info.run_id):
+            if not run.data.tags.get(schema.TAG_RUN_KEY):
+                echo(f"  skipped run {run.info.run_id} of {name}: no {schema.TAG_RUN_KEY} tag")
+                continue
+            doc = run_document(c, run)
+            doc["experiment"] = name
+            folder = Path(out_dir) / run.data.tags.get(schema.TAG_BUDGET, "untagged") / RUNS_DIRNAME
+            path = folder / file_name(doc)
+            text = dumps(doc)
+            if path.exists() and path.read_text(encoding="utf-8") == text:
+                result.unchanged.append(path)
+                continue
+            folder.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".json.tmp")
+            tmp.write_text(text, encoding="utf-8")
+            tmp.replace(path)
+            result.written.append(path)
+    return result
+
+
+# ---- validation -----------------------------------------------------------------------------------------
+
+
+def _str_map(value: Any, what: str, limit: int) -> dict[str, str]:
+    if not isinstance(value, dict):
+        raise TransferError(f"'{what}' must be an object of strings")
+    for k, v in value.items():
+        if not isinstance(v, str):
+            raise TransferError(f"{what} {k!r} must be a string, got {type(v).__name__}")
+        if not k or len(k) > MAX_KEY_LENGTH:
+            raise TransferError(f"{what} name {k[:40]!r} must have 1..{MAX_KEY_LENGTH} characters")
+        if len(v) > limit:
+            raise TransferError(f"{what} {k!r} is longer than MLflow's {limit} characters")
+    return value
+
+
+def _metrics(value: Any) -> dict[str, dict[str, list]]:
+    if not isinstance(value, dict):
+        raise TransferError("'metrics' must be an object")
+    for key, hist in value.items():
+        if not key or len(key) > MAX_KEY_LENGTH:
+            raise TransferError(f"metric name {key[:40]!r} must have 1..{MAX_KEY_LENGTH} characters")
+        if not isinstance(hist, dict) or set(hist) != {"step", "timestamp", "value"}:
+            raise TransferError(f"metric {key!r} must be an object with exactly 'step', 'timestamp', 'value'")
+        steps, stamps, values = hist["step"], hist["timestamp"], hist["value"]
+        if not all(isinstance(x, list) for x in (steps, stamps, values)):
+            raise TransferError(f"metric {key!r}: 'step', 'timestamp' and 'value' must be lists")
+        if not len(steps) == len(stamps) == len(values):
+            raise TransferError(f"metric {key!r}: 'step', 'timestamp' and 'value' differ in length "
+                                f"({len(steps)}, {len(stamps)}, {len(values)})")
+        if not all(_is_int(s) for s in steps) or not all(_is_int(t) and t >= 0 for t in stamps):
+            raise TransferError(f"metric {key!r}: steps and timestamps must be integers")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            raise TransferError(f"metric {key!r}: values must be numbers")
+    return value
+
+
+def validate(doc: Any) -> dict[str, Any]:
+    """A ``mask.run.v1`` document checked completely; raises ``TransferError`` naming the first problem."""
+    if not isinstance(doc, dict):
+        raise TransferError("not a run file (expected a JSON object)")
+    if doc.get("format") != FORMAT:
+        raise TransferError(f"not a {FORMAT} run file (format {doc.get('format')!r})")
+    missing, unknown = _KEYS - set(doc), set(doc) - _KEYS
+    if missing:
+        raise TransferError(f"missing key(s) {sorted(missing)}")
+    if unknown:
+        raise TransferError(f"unknown key(s) {sorted(unknown)}")
+    for key in ("experiment", "run_key"):
+        if not isinstance(doc[key], str) or not doc[key].strip():
+            raise TransferError(f"'{key}' must be a non-empty string")
+    if not isinstance(doc["run_name"], str):
+        raise TransferError("'run_name' must be a string")
+    if doc["status"] != _FINISHED:
+        raise TransferError(f"only FINISHED runs are imported, this one is {doc['status']!r}")
+    for key in ("start_time", "end_time"):
+        if doc[key] is not None and not (_is_int(doc[key]) and doc[key] >= 0):
+            raise TransferError(f"'{key}' must be milliseconds since the epoch or null")
+    tags = _str_map(doc["tags"], "tag", tracking.MAX_TAG_VAL_LENGTH)
+    _str_map(doc["params"], "param", tracking.MAX_PARAM_VAL_LENGTH)
+    _metrics(doc["metrics"])
+    if tags.get(schema.TAG_RUN_KEY) != doc["run_key"]:
+        raise TransferError(f"tag {schema.TAG_RUN_KEY} ({tags.get(schema.TAG_RUN_KEY)!r}) differs from "
+                            f"run_key {doc['run_key']!r}")
+    if tags.get(schema.TAG_EXPERIMENT, doc["experiment"]) != doc["experiment"]:
+        raise TransferError(f"tag {schema.TAG_EXPERIMENT} ({tags[schema.TAG_EXPERIMENT]!r}) differs from "
+                            f"experiment {doc['experiment']!r}")
+    artifacts = doc["artifacts"]
+    if not isinstance(artifacts, dict):
+        raise TransferError("'artifacts' must be an object")
+    for path, content in artifacts.items():
+        if path not in ARTIFACTS:
+            raise TransferError(f"artifact {path!r} is not one that travels ({', '.join(ARTIFACTS)})")
+        if not isinstance(content, dict):
+            raise TransferError(f"artifact {path!r} must be a JSON object")
+    return doc
+
+
+def read(path: str | Path) -> dict[str, Any]:
+    """Read and validate one run file; ``TransferError`` names the file and the problem."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise TransferError(f"{path}: cannot read: {exc}") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise TransferError(f"{path}: not valid JSON, truncated or damaged ({exc})") from None
+    try:
+        return validate(doc)
+    except TransferError as exc:
+        raise TransferError(f"{path}: {exc}") from None
+
+
+def expand_paths(paths: Iterable[str | Path]) -> list[Path]:
+    """Files as given; a folder gives its ``*.json`` files (sorted). A path that does not exist is an error."""
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            files.extend(sorted(f for f in p.glob("*.json") if f.is_file()))
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise TransferError(f"{p}: no such file or folder")
+    return list(dict.fromkeys(files))
+
+
+# ---- import ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ImportResult:
+    imported: list[Path]
+    present: list[Path]  # a FINISHED run with that key is already in the store
+    conflicts: list[str]  # a run in another state has that key: not imported (one line each)
+
+
+def load_all(paths: Sequence[str | Path]) -> list[tuple[Path, dict[str, Any]]]:
+    """Every file read and validated before anything is written; one error line naming every bad file."""
+    files = expand_paths(paths)
+    docs, errors = [], []
+    for f in files:
+        try:
+            docs.append((f, read(f)))
+        except TransferError as exc:
+            errors.append(str(exc))
+    if errors:
+        more = f" (and {len(errors) - 1} more bad file(s): " + ", ".join(
+            e.split(": ", 1)[0] for e in errors[1:]) + ")" if len(errors) > 1 else ""
+        raise TransferError(f"nothing imported: {errors[0]}{more}")
+    seen: dict[tuple[str, str], tuple[Path, dict]] = {}
+    unique = []
+    for f, doc in docs:
+        key = (doc["experiment"], doc["run_key"])
+        if key in seen:
+            if seen[key][1] != doc:
+                raise TransferError(f"nothing imported: {seen[key][0]} and {f} hold different runs with the same "
+                                    f"run key {doc['run_key']} in experiment {doc['experiment']}")
+            continue
+        seen[key] = (f, doc)
+        unique.append((f, doc))
+    return unique
+
+
+def _batches(tags: list, params: list, metrics: list):
+    """MLflow's batch limits: at most 100 tags, 100 params and 1000 entities in all per ``log_batch``."""
+    n, total = tracking.MAX_PARAMS_TAGS_PER_BATCH, tracking.MAX_METRICS_PER_BATCH
+    while tags or params or metrics:
+        t, tags, p, params = tags[:n], tags[n:], params[:n], params[n:]
+        room = total - len(t) - len(p)
+        m, metrics = metrics[:room], metrics[room:]
+        yield t, p, m
+
+
+def _create(c, experiment_id: str, doc: dict[str, Any]) -> str:
+    """One run with everything in the document; FINISHED last; deleted again if the store fails half-way."""
+    from mlflow.entities import Metric, Param, RunTag
+
+    run_name = doc["run_name"] or doc["tags"].get(_RUN_NAME_TAG) or None
+    tags = [RunTag(k, v) for k, v in sorted(doc["tags"].items()) if k != _RUN_NAME_TAG]
+    params = [Param(k, v) for k, v in sorted(doc["params"].items())]
+    metrics = [Metric(key, float(v), int(t), int(s)) for key, h in sorted(doc["metrics"].items())
+               for s, t, v in zip(h["step"], h["timestamp"], h["value"])]
+    run = tracking.retry(c.create_run, experiment_id, start_time=doc["start_time"], run_name=run_name)
+    run_id = run.info.run_id
+    try:
+        for t, p, m in _batches(tags, params, metrics):
+            tracking.retry(c.log_batch, run_id, metrics=m, params=p, tags=t)
+        for path, content in sorted(doc["artifacts"].items()):
+            tracking.retry(c.log_dict, run_id, content, path)
+        tracking.retry(c.set_terminated, run_id, _FINISHED, end_time=doc["end_time"])
+    except BaseException:
+        with contextlib.suppress(Exception):
+            tracking.retry(c.delete_run, run_id)
+        raise
+    return run_id
+
+
+def _existing(c, experiment_id: str) -> dict[str, Any]:
+    """run key -> the newest active run with that key (as ``tracking.find_run`` picks it), one query."""
+    out: dict[str, Any] = {}
+    for run in tracking.search_runs(experiment_id, c=c):  # newest first
+        out.setdefault(run.data.tags.get(schema.TAG_RUN_KEY, ""), run)
+    return out
+
+
+def import_runs(paths: Sequence[str | Path], uri: str | None = None) -> ImportResult:
+    """Load run files into the store (see the module docstring). Raises ``TransferError`` (nothing imported)
+    for a bad file."""
+    docs = load_all(paths)
+    result = ImportResult([], [], [])
+    if not docs:
+        return result
+    c = tracking.client(uri)
+    names = sorted({doc["experiment"] for _, doc in docs})
+    exp_ids = {name: tracking.get_or_create_experiment(name, c=c) for name in names}
+    runs = {name: _existing(c, exp_id) for name, exp_id in exp_ids.items()}
+    todo = []
+    for f, doc in docs:
+        existing = runs[doc["experiment"]].get(doc["run_key"])
+        if existing is None:
+            todo.append((f, doc))
+        elif existing.info.status == _FINISHED:
+            result.present.append(f)
+        else:
+            result.conflicts.append(f"{f}: a {existing.info.status} run with run key {doc['run_key']} is already "
+                                    f"in experiment {doc['experiment']} (run {existing.info.run_id}); not imported")
+    for f, doc in todo:
+        _create(c, exp_ids[doc["experiment"]], doc)
+        result.imported.append(f)
+    return result

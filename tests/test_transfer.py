@@ -1,0 +1,178 @@
+"""`mask export` / `mask import`: finished runs as text files and back, with identical reports.
+
+The source store is the synthetic one of `test_reports.py` (real tags, metrics, trace artifacts); the
+reports built from an imported copy must equal the original's byte for byte.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import mlflow
+import pytest
+from test_reports import Store, _populate
+
+from mask import config, schema, transfer
+from mask.reports.build import build_all
+
+
+def cli(*args: str, uri: str, cwd) -> subprocess.CompletedProcess:
+    env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "MASK_HOME": str(cwd)}
+    return subprocess.run([sys.executable, "-m", "mask.cli", *args], capture_output=True, text=True, env=env,
+                          cwd=cwd, timeout=300, check=False)
+
+
+def _active_runs(uri: str) -> list:
+    client = mlflow.MlflowClient(uri)
+    exps = [e.experiment_id for e in client.search_experiments()]
+    return client.search_runs(exps) if exps else []
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """Source store -> reports -> `mask export` (CLI) -> `mask import` (CLI) into an empty store -> reports."""
+    root = tmp_path_factory.mktemp("transfer")
+    src = f"sqlite:///{root / 'src.db'}"
+    store = Store(src, mlflow.MlflowClient(src), str(root / "src-artifacts"))
+    _populate(store)
+    assert build_all(root / "before", profile="paper", tracking_uri=src, echo=lambda _: None) == 0
+    out = cli("export", "--out", str(root / "export"), uri=src, cwd=root)
+    assert out.returncode == 0, out.stderr
+    dst = f"sqlite:///{root / 'dst.db'}"
+    imp = cli("import", *sorted(str(p) for p in (root / "export").glob("*/runs")), uri=dst, cwd=root)
+    assert imp.returncode == 0, imp.stderr
+    assert build_all(root / "after", profile="paper", tracking_uri=dst, echo=lambda _: None) == 0
+    return root, src, dst, out.stdout, imp.stdout
+
+
+def test_export_writes_one_small_file_per_finished_run(exported):
+    root, src, _, stdout, _ = exported
+    finished = [r for r in _active_runs(src) if r.info.status == "FINISHED"]
+    files = sorted((root / "export").glob("*/runs/*.json"))
+    assert len(files) == len(finished) and f"exported {len(finished)} finished run(s)" in stdout
+    assert {f.parent.parent.name for f in files} == {"paper", "quick"}  # one folder per budget tag
+    doc = json.loads(files[0].read_text())
+    assert doc["format"] == transfer.FORMAT and doc["status"] == "FINISHED"
+    assert doc["tags"][schema.TAG_RUN_KEY] == doc["run_key"] and files[0].name == transfer.file_name(doc)
+    traced = [json.loads(f.read_text()) for f in files if "traces/episode.json" in f.read_text()]
+    assert len(traced) == 2  # the schedule-raster and MACF runs carry their episode trace
+    assert max(f.stat().st_size for f in files) < 100_000
+
+
+def test_reports_from_imported_runs_are_identical(exported):
+    root, _, _, _, stdout = exported
+    before, after = root / "before" / "paper", root / "after" / "paper"
+    assert (after / "summary.csv").read_bytes() == (before / "summary.csv").read_bytes()
+    assert (after / "claims.json").read_bytes() == (before / "claims.json").read_bytes()
+    assert sorted(p.name for p in after.iterdir()) == sorted(p.name for p in before.iterdir())
+    assert "imported" in stdout and "0 already present" in stdout
+
+
+def test_a_second_export_of_the_imported_store_is_byte_identical(exported, tmp_path):
+    root, _, dst, _, _ = exported
+    transfer.export_runs(tmp_path, uri=dst)
+    original = {p.relative_to(root / "export"): p.read_bytes() for p in (root / "export").glob("*/runs/*.json")}
+    again = {p.relative_to(tmp_path): p.read_bytes() for p in tmp_path.glob("*/runs/*.json")}
+    assert again == original  # tags, params, steps, timestamps, values and artifacts all survived
+    unchanged = transfer.export_runs(tmp_path, uri=dst)
+    assert unchanged.written == [] and len(unchanged.unchanged) == len(original)
+
+
+def test_importing_twice_adds_nothing(exported):
+    root, _, dst, _, _ = exported
+    before = len(_active_runs(dst))
+    result = transfer.import_runs(sorted((root / "export").glob("*/runs")), uri=dst)
+    assert result.imported == [] and len(result.present) == before and result.conflicts == []
+    assert len(_active_runs(dst)) == before
+
+
+def test_an_imported_run_is_skipped_by_training(tmp_path, monkeypatch):
+    """`mask reproduce` / `train` skip a run whose run key is FINISHED in its experiment: true after import."""
+    from mask import train
+
+    cfg = config.resolve({"algo": "qmix", "env": "hallway_group", "seed": 3, "t_max": 400})
+    key = config.run_key(cfg)
+    src = f"sqlite:///{tmp_path / 'src.db'}"
+    client = mlflow.MlflowClient(src)
+    exp = client.create_experiment("fig2", artifact_location=str(tmp_path / "a"))
+    run = client.create_run(exp, tags={schema.TAG_RUN_KEY: key, schema.TAG_EXPERIMENT: "fig2",
+                                       schema.TAG_BUDGET: "paper"}, run_name="qmix-s3")
+    client.log_metric(run.info.run_id, schema.M_TEST_WIN_GROUP, 1.5, step=400)
+    client.set_terminated(run.info.run_id, "FINISHED")
+    transfer.export_runs(tmp_path / "out", uri=src)
+    dst = f"sqlite:///{tmp_path / 'dst.db'}"
+    assert len(transfer.import_runs([tmp_path / "out" / "paper" / "runs"], uri=dst).imported) == 1
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", dst)
+    monkeypatch.setenv("MASK_HOME", str(tmp_path))
+    result = train.train(cfg, experiment="fig2")
+    assert result.status == "SKIPPED" and result.metrics == {schema.M_TEST_WIN_GROUP: 1.5}
+
+
+def _damaged_copies(exported, tmp_path):
+    root = exported[0]
+    files = sorted((root / "export").glob("paper/runs/*.json"))
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    for f in files:
+        (folder / f.name).write_bytes(f.read_bytes())
+    return folder, sorted(folder.glob("*.json"))
+
+
+def test_a_truncated_file_is_refused_and_nothing_is_imported(exported, tmp_path):
+    folder, files = _damaged_copies(exported, tmp_path)
+    bad = files[len(files) // 2]
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    dst = f"sqlite:///{tmp_path / 'dst.db'}"
+    out = cli("import", str(folder), uri=dst, cwd=tmp_path)
+    assert out.returncode == 2
+    assert out.stderr.count("\n") == 1 and bad.name in out.stderr and "Traceback" not in out.stderr
+    assert "nothing imported" in out.stderr and "truncated" in out.stderr
+    assert _active_runs(dst) == []
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda d: d["metrics"][next(iter(d["metrics"]))]["value"].pop(), "differ in length"),
+    (lambda d: d.update(status="RUNNING"), "only FINISHED runs"),
+    (lambda d: d.update(format="mask.run.v0"), "not a mask.run.v1 run file"),
+    (lambda d: d["tags"].update({schema.TAG_RUN_KEY: "other"}), "differs from run_key"),
+    (lambda d: d.pop("params"), "missing key(s) ['params']"),
+    (lambda d: d["params"].update(lr=0.1), "must be a string"),
+])
+def test_a_malformed_file_is_refused_naming_it(exported, tmp_path, damage, message):
+    folder, files = _damaged_copies(exported, tmp_path)
+    bad = files[-1]
+    doc = json.loads(bad.read_text())
+    damage(doc)
+    bad.write_text(json.dumps(doc))
+    dst = f"sqlite:///{tmp_path / 'dst.db'}"
+    with pytest.raises(transfer.TransferError) as err:
+        transfer.import_runs([folder], uri=dst)
+    assert str(err.value).startswith("nothing imported: ") and bad.name in str(err.value)
+    assert message in str(err.value)
+    assert not (tmp_path / "dst.db").exists()  # validated before the store was even opened
+
+
+def test_a_missing_path_is_a_clear_error(tmp_path):
+    out = cli("import", str(tmp_path / "nope"), uri=f"sqlite:///{tmp_path / 'x.db'}", cwd=tmp_path)
+    assert out.returncode == 2 and "nope: no such file or folder" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_a_real_trained_run_round_trips_exactly(home, tiny, tmp_path):
+    """A run as the trainer logs it (params, ~30 metrics, config.json and the episode trace) survives
+    export -> import -> export byte for byte, and stays compact."""
+    from mask import tracking, train
+
+    cfg = config.resolve({"algo": "mask", "env": "hallway_group", "k": 4, "seed": 1, "budget": "quick", **tiny})
+    assert train.train(cfg, experiment="fig2").status == "FINISHED"
+    first = transfer.export_runs(tmp_path / "a", uri=tracking.tracking_uri())
+    assert len(first.files) == 1 and first.files[0].parent == tmp_path / "a" / "quick" / "runs"
+    doc = json.loads(first.files[0].read_text())
+    assert set(doc["artifacts"]) == {"config.json", "traces/episode.json"} and len(doc["metrics"]) > 20
+    assert doc["run_key"] == config.run_key(cfg) and doc["params"]
+    dst = f"sqlite:///{tmp_path / 'dst.db'}"
+    assert len(transfer.import_runs(first.files, uri=dst).imported) == 1
+    second = transfer.export_runs(tmp_path / "b", uri=dst)
+    assert second.files[0].read_bytes() == first.files[0].read_bytes()
