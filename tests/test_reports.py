@@ -16,7 +16,7 @@ import pytest
 from mlflow.entities import Metric
 from scipy import stats
 
-from mask import schema
+from mask import config, schema
 from mask.reports.build import build_all
 from mask.reports.traces import TRACE_ARTIFACT, make_trace
 
@@ -41,10 +41,12 @@ class Store:
         tags = {schema.TAG_ALGO: algo, schema.TAG_K: str(k), schema.TAG_ERASURE: erasure,
                 schema.TAG_SEED: str(seed), schema.TAG_BUDGET: budget, schema.TAG_SERIES: label,
                 schema.TAG_EXPERIMENT: experiment, schema.TAG_ROLE: "run",
-                schema.TAG_RUN_KEY: f"{algo}-k{k}-p{erasure}-s{seed}-{budget}-{status}"}
+                schema.TAG_RUN_KEY: f"{algo}-k{k}-p{erasure}-s{seed}-{budget}-{status}",
+                schema.TAG_RESULTS_VERSION: str(config.RESULTS_VERSION)}
         if status == "FAILED":
             tags[schema.TAG_FAILURE] = "NaN loss"
         tags.update(extra_tags or {})
+        tags = {k: v for k, v in tags.items() if v is not None}  # None removes a tag
         run = self.client.create_run(self.experiments[experiment], tags=tags, run_name=f"{label}-s{seed}")
         steps = STEPS + 3 * seed  # slightly different evaluation steps per seed
         batch = [Metric(key, float(v), 0, int(s)) for key, vals in metrics.items() for s, v in zip(steps, vals)]
@@ -305,7 +307,8 @@ def test_only_runs_of_the_current_results_version_are_reported(tmp_path, monkeyp
                   extra_tags=current)
     store.run("fig2", "QMIX", "qmix", 4, {schema.M_TEST_WIN_GROUP: 5 * np.ones(STEPS.size)},
               extra_tags={schema.TAG_RESULTS_VERSION: "6"})
-    store.run("fig2", "QMIX", "qmix", 5, {schema.M_TEST_WIN_GROUP: 5 * np.ones(STEPS.size)})  # before versions
+    store.run("fig2", "QMIX", "qmix", 5, {schema.M_TEST_WIN_GROUP: 5 * np.ones(STEPS.size)},
+              extra_tags={schema.TAG_RESULTS_VERSION: None})  # made before versions existed
     lines: list[str] = []
     assert build_all(tmp_path / "out", profile=PROFILE, tracking_uri=uri, echo=lines.append) == 0
     with (tmp_path / "out" / PROFILE / "summary.csv").open() as fh:
