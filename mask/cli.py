@@ -91,7 +91,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 def cmd_figures(args: argparse.Namespace) -> int:
     from mask import reports
 
-    return reports.build_all(out_dir=args.out, profile=args.profile)
+    return reports.build_all(out_dir=args.out, profile=args.profile, files=args.files or None)
 
 
 def cmd_study_ui(args: argparse.Namespace) -> int:
@@ -217,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("figures", help="rebuild the paper's figures, tables and claims check from MLflow")
     p.add_argument("--out", default="reports")
     p.add_argument("--profile", help="quick, short, paper or your own (default: every profile that has runs)")
+    p.add_argument("files", nargs="*", help="experiment files: only their generic figures and tables "
+                                            "(default: the paper's figures and every declared experiment)")
     p.set_defaults(func=cmd_figures)
 
     p = sub.add_parser("eval", help="evaluate a trained policy greedily (other channel or env settings), "

@@ -46,7 +46,7 @@ from typing import Any
 from mask import progress, schema, throughput, tracking
 
 PAPER_EXPERIMENTS = ("fig2_hallway_group.toml", "ablation_mask_losses.toml", "fig4_k_ablation.toml", "fig3_macf.toml")
-TOP_KEYS = {"experiment", "description", "env", "seeds", "common", "profiles", "series"}
+TOP_KEYS = {"experiment", "description", "env", "seeds", "common", "profiles", "series", "metrics"}
 SERIES_META = {"label", "seeds"}
 DEFAULT_MAX_RETRIES = 2
 RAY_NAMESPACE = "mask"
@@ -100,6 +100,7 @@ class Experiment:
     profiles: dict[str, dict[str, Any]]
     series: list[dict[str, Any]]
     description: str = ""
+    metrics: list[str] = field(default_factory=list)  # what the generic figures draw (default: env's tests)
 
 
 # ---- files --------------------------------------------------------------------------------------------
@@ -167,7 +168,15 @@ def load_experiment(path: str | os.PathLike) -> Experiment:
         profiles={k: _flatten(v) for k, v in profiles.items()},
         series=series,
         description=str(data.get("description", "")),
+        metrics=_metric_list(data.get("metrics", []), path),
     )
+
+
+def _metric_list(value: Any, path: Path) -> list[str]:
+    """The optional ``metrics = [...]`` an experiment's generic figures draw (test metrics of its runs)."""
+    if not isinstance(value, list) or not all(isinstance(m, str) and m.startswith(schema.TEST_PREFIX) for m in value):
+        raise ExperimentError(f"{path}: 'metrics' must be a list of test metrics ({schema.TEST_PREFIX}...)")
+    return list(value)
 
 
 def _flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -319,3 +319,34 @@ def test_only_runs_of_the_current_results_version_are_reported(tmp_path, monkeyp
     lines.clear()
     assert build_all(tmp_path / "out8", profile=PROFILE, tracking_uri=uri, echo=lines.append) == 0
     assert "No runs of the declared experiments" in lines[0]
+
+
+def test_a_users_experiment_gets_generic_figures_and_tables(tmp_path):
+    """An experiment file outside the paper's three: one figure per declared metric, the summary table with
+    t intervals (Markdown, LaTeX, CSV) and every per-step value as CSV, from `mask figures FILE`."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    store = Store(uri, mlflow.MlflowClient(uri), str(tmp_path / "artifacts"))
+    rng = np.random.default_rng(0)
+    for label, algo, final in (("MASK lr 1e-3", "mask", 1.5), ("MASK lr 1e-4", "mask", 0.5)):
+        for seed in (1, 2, 3):
+            store.run("my_exp", label, algo, seed, {schema.M_TEST_WIN_GROUP: _rise(final, 0.0, rng),
+                                                    schema.M_TEST_RETURN: _rise(final * 10, -5.0, rng)}, k=4)
+    f = tmp_path / "my_experiment.toml"
+    f.write_text('experiment = "my_exp"\nenv = "hallway_group"\nseeds = [1, 2, 3]\n'
+                 'metrics = ["test/win_group_mean", "test/return_mean"]\n'
+                 '[profiles.paper]\nt_max = 200_000\n[[series]]\nlabel = "MASK lr 1e-3"\nalgo = "mask"\nk = 4\n')
+    lines: list[str] = []
+    assert build_all(tmp_path / "out", profile=PROFILE, tracking_uri=uri, echo=lines.append, files=[f]) == 0
+    out = tmp_path / "out" / PROFILE / "my_exp"
+    for name in ("test_win_group_mean.png", "test_return_mean.pdf", "summary.md", "summary.tex", "summary.csv"):
+        assert (out / name).stat().st_size > 100, name
+    assert not (tmp_path / "out" / PROFILE / "fig2_hallway_group.png").exists()  # only the named file
+    md = (out / "summary.md").read_text()
+    assert "Student's t interval" in md and "| MASK lr 1e-3 | `test/win_group_mean` | 3 |" in md
+    with (out / "summary.csv").open() as fh:
+        rows = [r for r in csv.DictReader(fh) if r["metric"] == schema.M_TEST_WIN_GROUP and r["summary"] == "final"]
+    means = {r["series"]: float(r["mean"]) for r in rows}
+    assert means["MASK lr 1e-3"] == pytest.approx(1.5, abs=0.1) and means["MASK lr 1e-4"] == pytest.approx(0.5, abs=0.1)
+    with (out / "curves.csv").open() as fh:
+        curves = list(csv.DictReader(fh))
+    assert len(curves) == 2 * 3 * 2 * STEPS.size and {r["seed"] for r in curves} == {"1", "2", "3"}

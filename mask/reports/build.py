@@ -28,8 +28,19 @@ HOW_TO_MAKE_RUNS = ("Make them with `make reproduce PROFILE=quick` (short budget
                     "`make reproduce` (the paper's budget), then run `make figures` again.")
 
 
+def user_experiments(files=None) -> list:
+    """The declared experiments that get the generic figures (``generic.py``): ``files`` if given, else every
+    experiment file in ``studies/`` that is not one of the paper's three."""
+    from mask import sweep
+
+    paper = {s.name for s in EXPERIMENTS}
+    paths = list(files) if files else [sweep.studies_dir() / f for f, name, _ in sweep.list_experiments()
+                                       if name not in paper]
+    return [sweep.load_experiment(p) for p in paths]
+
+
 def build_all(out_dir: str | Path = "reports", profile: str | None = None, tracking_uri: str | None = None,
-              echo: Callable[[str], None] = print) -> int:
+              echo: Callable[[str], None] = print, files=None) -> int:
     """Build all figures, tables and the claims check into ``out_dir/<profile>/``; returns the exit code.
 
     ``profile``: the budget tag to report on ("quick", "paper", or any other budget); ``None`` builds every
@@ -41,9 +52,20 @@ def build_all(out_dir: str | Path = "reports", profile: str | None = None, track
     if store_missing(uri):
         echo(f"No MLflow store at {uri}: no runs of the declared experiments ({names}). {HOW_TO_MAKE_RUNS}")
         return 0
+    from mask import sweep
+    from mask.reports import generic
+    from mask.reports.catalog import ExperimentSpec
+
+    try:
+        users = user_experiments(files)
+    except sweep.ExperimentError as err:
+        echo(f"error: {err}")
+        return 2
+    user_specs = tuple(ExperimentSpec(e.name, e.env, generic.metrics_of(e), ()) for e in users)
     try:
         client = MlflowClient(uri)
-        counts = {p: count_runs(client, EXPERIMENTS, p) for p in ((profile,) if profile else PROFILES)}
+        counts = {p: count_runs(client, EXPERIMENTS if not files else (), p) + count_runs(client, user_specs, p)
+                  for p in ((profile,) if profile else PROFILES)}
     except MlflowException as err:
         echo(f"Cannot read the MLflow store at {uri}: {err}")
         return 1
@@ -53,7 +75,12 @@ def build_all(out_dir: str | Path = "reports", profile: str | None = None, track
         echo(f"No runs of the declared experiments ({names}) for profile {wanted} in {uri}. {HOW_TO_MAKE_RUNS}")
         return 0
     for p in chosen:
-        build_profile(client, p, Path(out_dir) / p, echo)
+        if not files:
+            build_profile(client, p, Path(out_dir) / p, echo)
+        for exp in users:
+            written = generic.build(client, exp, p, Path(out_dir) / p)
+            if written:
+                echo(f"  {exp.name}: wrote {len(written)} files to {Path(out_dir) / p / exp.name}/")
     return 0
 
 
