@@ -45,17 +45,23 @@ def lambda_returns(rewards: torch.Tensor, terminated: torch.Tensor, filled: torc
     recursion (built for time-outs treated as terminal) does not. lam = 0 gives one-step targets.
 
     rewards, terminated, filled [B, T]; target [B, T+1, Nq'] -> [B, T, Nq'].
+
+    Computed as G_t = a_t + c_t G_{t+1} with a_t = m_t [r_t + gamma (1 - term_t)(1 - lam m_{t+1}) Q_{t+1}] and
+    c_t = m_t gamma (1 - term_t) lam m_{t+1} prepared for all steps at once, so the backward scan is one fused
+    op per step into a preallocated time-major buffer (the same recursion; only the rounding order differs).
     """
-    steps = rewards.shape[1]
     r, term, m = (x.float().unsqueeze(-1) for x in (rewards, terminated, filled))
     m_next = torch.cat([m[:, 1:], torch.zeros_like(m[:, :1])], dim=1)
-    g = torch.zeros_like(target[:, 0])
-    out = []
-    for t in range(steps - 1, -1, -1):
-        nxt = (1 - lam * m_next[:, t]) * target[:, t + 1] + lam * m_next[:, t] * g
-        g = m[:, t] * (r[:, t] + gamma * (1 - term[:, t]) * nxt)
-        out.append(g)
-    return torch.stack(out[::-1], dim=1)
+    w = m * (gamma * (1 - term))  # [B, T, 1]
+    a = (m * r + w * (1 - lam * m_next) * target[:, 1:]).transpose(0, 1).contiguous()  # [T, B, Nq']
+    if lam == 0:
+        return a.transpose(0, 1)
+    c = (w * (lam * m_next)).transpose(0, 1).contiguous()  # [T, B, 1]
+    out = torch.empty_like(a)
+    out[-1] = a[-1]  # m_T = 0: the last step bootstraps from Q only
+    for t in range(a.shape[0] - 2, -1, -1):
+        torch.addcmul(a[t], c[t], out[t + 1], out=out[t])
+    return out.transpose(0, 1)
 
 
 class RunningMeanStd(nn.Module):
@@ -106,10 +112,13 @@ class Learner(nn.Module):
         self.reward_stats = RunningMeanStd()
         self.risk = make_risk(cfg.risk, cfg.risk_param)
         self.params = [p for m in (self.mac, self.mixer, self.repr) if m is not None for p in m.parameters()]
+        # One fused kernel (Adam) / multi-tensor ops (RMSprop) instead of ~10 ops per parameter tensor: the same
+        # update rule (foreach is bitwise equal to the per-tensor loop, fused Adam equal to ~1 ulp).
         if cfg.optimizer == "adam":
-            self.optimiser = torch.optim.Adam(self.params, lr=cfg.lr)
+            self.optimiser = torch.optim.Adam(self.params, lr=cfg.lr, fused=True)
         else:
-            self.optimiser = torch.optim.RMSprop(self.params, lr=cfg.lr, alpha=cfg.rmsprop_alpha, eps=cfg.optim_eps)
+            self.optimiser = torch.optim.RMSprop(self.params, lr=cfg.lr, alpha=cfg.rmsprop_alpha, eps=cfg.optim_eps,
+                                                 foreach=True)
         self.timings = {"forward": 0.0, "backward": 0.0, "total": 0.0}
 
     def update_targets(self) -> None:
@@ -137,7 +146,9 @@ class Learner(nn.Module):
             self.reward_stats.update(rewards[batch.filled])
             rewards = self.reward_stats.normalise(rewards)
 
-        online = self.mac(obs, noise, last_actions)
+        # the networks run on each episode's own steps only (observations 0..length; the rest is padding)
+        lengths = batch.filled.sum(1) + 1
+        online = self.mac(obs, noise, last_actions, lengths=lengths)
         head = self.mac.head
         # Quantile fractions shared by all agents (so that they can be mixed); drawn once per replayed episode
         # (tau_sample="episode": [B, 1, Nq], broadcast over time, T times cheaper) or per step ("step").
@@ -149,7 +160,7 @@ class Learner(nn.Module):
         theta_tot = self.mixer(theta, state[:, :-1], pred_taus)  # [B, T, Nq]
 
         with torch.no_grad():
-            target = self.target_mac(obs, noise, last_actions)
+            target = self.target_mac(obs, noise, last_actions, lengths=lengths)
             if cfg.double_q:
                 next_values = self.mac.risk_values(online.h.detach(), self.risk)
             else:
@@ -188,7 +199,7 @@ class Learner(nn.Module):
         self.optimiser.zero_grad(set_to_none=True)
         loss.backward()
         t2 = time.perf_counter()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip, foreach=True)
         self.optimiser.step()
         t3 = time.perf_counter()
         self.timings["forward"] += t1 - t0

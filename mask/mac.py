@@ -18,6 +18,7 @@ from mask.config import RunConfig
 from mask.parts.agent import AgentNet
 from mask.parts.channel import ChannelOut, make_channel
 from mask.parts.encoder import AttentionEncoder
+from mask.parts.gru import Packing
 from mask.parts.heads import IQNHead, QRHead, ScalarHead
 from mask.parts.risk import RiskMeasure
 
@@ -66,14 +67,27 @@ class Controller(nn.Module):
         self.uses_last_action = cfg.obs_last_action and self.encoder is None
 
     def forward(self, obs: torch.Tensor, noise: torch.Tensor, last_action: torch.Tensor | None = None,
-                hidden: Hidden | None = None) -> ControllerOut:
-        """obs [B, T, N, d_o], noise [B, T, N, 2], last_action one-hot [B, T, N, A] (or None)."""
+                hidden: Hidden | None = None, lengths: torch.Tensor | None = None) -> ControllerOut:
+        """obs [B, T, N, d_o], noise [B, T, N, 2], last_action one-hot [B, T, N, A] (or None).
+
+        ``lengths`` [B] (optional): only steps t < lengths[b] are valid. The networks then run on the valid
+        steps only (packed, ``mask.parts.gru.Packing``) and every output is zero (False) at the padding."""
         hidden = hidden or Hidden()
+        if lengths is None:
+            return self._forward(obs, noise, last_action, hidden, None)
+        packing = Packing(lengths, obs.shape[1])
+        out = self._forward(packing.pack(obs), packing.pack(noise), packing.pack(last_action), hidden, packing)
+        ch = out.channel
+        channel = ChannelOut(*(packing.unpack(x) for x in (ch.gate, ch.transmit, ch.scheduled, ch.scores,
+                                                           ch.delivered)))
+        return ControllerOut(packing.unpack(out.h), packing.unpack(out.z), channel, out.hidden)
+
+    def _forward(self, obs, noise, last_action, hidden: Hidden, packing: Packing | None) -> ControllerOut:
         ch = self.channel(obs, noise)
         z, enc_h = (None, None)
         if self.encoder is not None:
-            z, enc_h = self.encoder(obs, ch.gate, hidden.encoder)
-        h, agent_h = self.agent(obs, z, last_action if self.uses_last_action else None, hidden.agent)
+            z, enc_h = self.encoder(obs, ch.gate, hidden.encoder, packing)
+        h, agent_h = self.agent(obs, z, last_action if self.uses_last_action else None, hidden.agent, packing)
         return ControllerOut(h, z, ch, Hidden(agent_h, enc_h))
 
     def risk_values(self, h: torch.Tensor, risk: RiskMeasure) -> torch.Tensor:

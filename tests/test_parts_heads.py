@@ -34,8 +34,9 @@ def test_qr_head_layout_sort_and_fractions() -> None:
     with pytest.raises(ValueError, match="fixed fractions"):
         head.train_taus((B, T), 8, None)
     actions = torch.randint(0, A, (B, T, N))
-    assert torch.equal(head.forward_actions(h, None, actions), z.gather(-2, actions[..., None, None].expand(
-        B, T, N, 1, 4)).squeeze(-2))
+    # equal up to float rounding: forward_actions computes the chosen action's outputs by their own GEMM
+    assert torch.allclose(head.forward_actions(h, None, actions), z.gather(-2, actions[..., None, None].expand(
+        B, T, N, 1, 4)).squeeze(-2), rtol=1e-6, atol=1e-6)
     risk = make_risk("cvar", 0.5)
     assert torch.allclose(head.risk_value(h, risk), z[..., :2].mean(-1))  # weights 2 on taus < .5
 

@@ -7,14 +7,17 @@ Spec: /work/shared/specs/algorithms.md §1.1 (QMIX ``rnn_agent.py``, oxwhirl/pym
   activation, g_i = sigmoid(Linear(d_o + N, Dz)(concat(o_i, onehot(i)))) (MASIA's weighting vector);
 * without (QMIX, RiskQ): concat(o_i, [onehot(a_i^{t-1})], [onehot(i)]).
 
-The output layer lives in ``mask.parts.heads``. Deviation: pymarl's GRUCell loop is an ``nn.GRU`` over the whole
-sequence [B*N, T, .] (same equations); acting calls it with T = 1 and the carried hidden state.
+The output layer lives in ``mask.parts.heads``. Deviation: pymarl's GRUCell loop is one GRU over the whole
+sequence (the ``nn.GRU``'s parameters and equations, run by ``mask.parts.gru`` with a hand-written backward);
+acting calls it with T = 1 and the carried hidden state; the learner runs it on the packed valid steps.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import nn
+
+from mask.parts.gru import Packing, run_gru
 
 
 class AgentNet(nn.Module):
@@ -35,12 +38,14 @@ class AgentNet(nn.Module):
         self.register_buffer("ids", torch.eye(n_agents))
 
     def forward(self, obs: torch.Tensor, z: torch.Tensor | None = None,
-                last_action_onehot: torch.Tensor | None = None, hidden: torch.Tensor | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+                last_action_onehot: torch.Tensor | None = None, hidden: torch.Tensor | None = None,
+                packing: Packing | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """obs [B, T, N, d_o], z [B, T, Dz] | None, last_action_onehot [B, T, N, A] | None (zeros at t = 0),
-        hidden [B*N, H] | None -> (h [B, T, N, H], hidden_out [B*N, H])."""
-        b, t, n, _ = obs.shape
-        ids = self.ids.expand(b, t, n, n)
+        hidden [B*N, H] | None -> (h [B, T, N, H], hidden_out [B*N, H]).
+
+        With ``packing`` the inputs are packed valid steps ([P, N, d_o], [P, Dz], [P, N, A]) and h is [P, N, H]."""
+        n = obs.shape[-2]
+        ids = self.ids.expand(*obs.shape[:-1], n)
         if self.repr_dim is not None:
             if z is None:
                 raise ValueError("this agent consumes the encoder's z; pass z [B, T, Dz]")
@@ -55,6 +60,5 @@ class AgentNet(nn.Module):
             if self.obs_agent_id:
                 parts.append(ids)
         x = torch.relu(self.fc1(torch.cat(parts, dim=-1)))
-        seq = x.transpose(1, 2).reshape(b * n, t, self.hidden_dim)
-        out, h_out = self.rnn(seq, None if hidden is None else hidden.unsqueeze(0))
-        return out.reshape(b, n, t, self.hidden_dim).transpose(1, 2), h_out.squeeze(0)
+        return run_gru(self.rnn, x, hidden, packing)
+

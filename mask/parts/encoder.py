@@ -9,7 +9,8 @@ Deviations from MASIA, deliberate:
 * inputs are gated: x_i = concat(gate_i * o_i, onehot(i)); ``mask_ids=True`` also gates the id one-hot, and
   ``key_mask=True`` removes non-transmitting agents from the attention keys (MASIA has neither; both default
   off, so with gate = 1 this is exactly MASIA). With ``key_mask`` an all-silent step attends to nothing (U = 0).
-* the GRUCell loop is an ``nn.GRU`` over the whole sequence (same equations), so training unrolls in one call.
+* the GRUCell loop is one GRU over the whole sequence (``nn.GRU`` parameters and equations, run by
+  ``mask.parts.gru``), so training unrolls in one call (on the packed valid steps in the learner).
 * the reward term takes its own mask (``reward_mask``, default ``mask``) because the bootstrap step has no reward.
 """
 
@@ -20,6 +21,8 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from mask.parts.gru import Packing, run_gru
 
 
 def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
@@ -42,24 +45,24 @@ class AttentionEncoder(nn.Module):
         self.head = nn.Linear(hidden_dim, repr_dim)
         self.register_buffer("ids", torch.eye(n_agents))
 
-    def forward(self, obs: torch.Tensor, gate: torch.Tensor, hidden: torch.Tensor | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs [B, T, N, d_o], gate [B, T, N], hidden [B*N, hidden_dim] | None -> (z [B, T, Dz], hidden_out)."""
-        b, t, n, _ = obs.shape
+    def forward(self, obs: torch.Tensor, gate: torch.Tensor, hidden: torch.Tensor | None = None,
+                packing: Packing | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs [B, T, N, d_o], gate [B, T, N], hidden [B*N, hidden_dim] | None -> (z [B, T, Dz], hidden_out).
+        With ``packing``: packed valid steps obs [P, N, d_o], gate [P, N] -> z [P, Dz]."""
+        n = obs.shape[-2]
         g = gate.unsqueeze(-1)
-        ids = self.ids.expand(b, t, n, n)
+        ids = self.ids.expand(*obs.shape[:-1], n)
         x = torch.cat([g * obs, g * ids if self.mask_ids else ids], dim=-1)
-        logits = self.query(x) @ self.key(x).transpose(-1, -2) * self.scale  # [B, T, N(query), N(key)]
+        logits = self.query(x) @ self.key(x).transpose(-1, -2) * self.scale  # [..., N(query), N(key)]
         if self.key_mask:
             keep = (gate.detach() > 0.5).unsqueeze(-2)
             attn = torch.softmax(logits.masked_fill(~keep, torch.finfo(logits.dtype).min), -1) * keep
         else:
             attn = torch.softmax(logits, dim=-1)
-        u = attn @ self.value(x)  # [B, T, N, hidden]
-        seq = u.transpose(1, 2).reshape(b * n, t, self.hidden_dim)
-        e, h_out = self.rnn(seq, None if hidden is None else hidden.unsqueeze(0))
-        z = self.head(e.reshape(b, n, t, self.hidden_dim).transpose(1, 2))  # [B, T, N, repr_dim]
-        return z.flatten(-2), h_out.squeeze(0)
+        u = attn @ self.value(x)  # [..., N, hidden]
+        e, h_out = run_gru(self.rnn, u, hidden, packing)
+        z = self.head(e)  # [..., N, repr_dim]
+        return z.flatten(-2), h_out
 
 
 class ReprModel(nn.Module):

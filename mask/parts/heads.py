@@ -67,10 +67,20 @@ class QRHead(nn.Module):
         return z.sort(dim=-1).values if self.sort else z
 
     def forward_actions(self, h: torch.Tensor, taus: torch.Tensor | None, actions: torch.Tensor) -> torch.Tensor:
-        """Quantiles of the given actions: gather, then sort only those (sorting acts per action, so this equals
-        gathering the sorted forward, at 1/A of the sorting cost)."""
-        z = self.fc(h).unflatten(-1, (self.n_actions, self.n_quantiles))
-        z = z.gather(-2, actions[..., None, None].expand(*actions.shape, 1, self.n_quantiles)).squeeze(-2)
+        """Quantiles of the given actions: only the chosen action's Nq outputs are computed (rows grouped by
+        action, one Linear(H, Nq) per action: 1/A of the full layer's work, forward and backward), then sorted
+        (sorting acts per action, so this equals gathering the sorted forward)."""
+        hd, nq = h.shape[-1], self.n_quantiles
+        rows, acts = h.reshape(-1, hd), actions.reshape(-1)
+        order = torch.argsort(acts, stable=True)
+        counts = torch.bincount(acts, minlength=self.n_actions).tolist()
+        weight = self.fc.weight.view(self.n_actions, nq, hd)
+        bias = self.fc.bias.view(self.n_actions, nq)
+        chunks = rows.index_select(0, order).split(counts)
+        grouped = torch.cat([F.linear(x, weight[a], bias[a]) for a, x in enumerate(chunks) if counts[a]])
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(order.shape[0], device=order.device)
+        z = grouped.index_select(0, inverse).view(*actions.shape, nq)
         return z.sort(dim=-1).values if self.sort else z
 
     def train_taus(self, batch_shape: tuple[int, ...], n: int, generator: torch.Generator | None) -> torch.Tensor:

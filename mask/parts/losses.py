@@ -48,8 +48,12 @@ def quantile_huber_loss(pred: torch.Tensor, pred_taus: torch.Tensor, target: tor
     pred, pred_taus [B, T, N]; target [B, T, N']; mask [B, T]. ``weight_on="pred"`` is the standard (IQN/QR-DQN)
     weighting by the predicted quantile's fraction tau_k; ``"target"`` reproduces RiskQ-as-released, where the
     fractions broadcast over the target axis (tau_j; needs N = N'), spec §2.5.6.
+
+    Efficiency: the [B, T, N, N'] pairwise terms are built once, in one fused pass that also computes the
+    gradient with respect to pred (the loss is linear in each pair's term), instead of ~10 materialised
+    [B, T, N, N'] tensors forward and as many again backward. Gradients flow to ``pred`` only (targets and
+    fractions carry none).
     """
-    delta = target.detach().unsqueeze(-2) - pred.unsqueeze(-1)  # [B, T, N, N']
     if weight_on == "pred":
         tau = pred_taus.unsqueeze(-1)
     elif weight_on == "target":
@@ -58,10 +62,32 @@ def quantile_huber_loss(pred: torch.Tensor, pred_taus: torch.Tensor, target: tor
         tau = pred_taus.unsqueeze(-2)
     else:
         raise ValueError(f"weight_on must be 'pred' or 'target', got {weight_on!r}")
-    huber = F.huber_loss(delta, torch.zeros_like(delta), reduction="none", delta=kappa) / kappa
-    per_step = ((tau - (delta < 0).float()).abs() * huber).mean(-1).sum(-1)  # [B, T]
-    mask = mask.float()
-    return (per_step * mask).sum() / mask.sum().clamp_min(1.0)
+    return _QuantileHuber.apply(pred, tau.detach(), target.detach(), mask.float(), float(kappa))
+
+
+class _QuantileHuber(torch.autograd.Function):
+    """L = sum_{b,t} m_bt sum_k mean_j w_kj H(delta_kj) / kappa / sum(m), H(d) = c (d - c / 2), c = clamp(d, +-kappa)
+    (= d^2 / 2 for |d| <= kappa, kappa (|d| - kappa / 2) beyond), w = |tau - 1[delta < 0]|;
+    dL/dtheta_k = -sum_j w_kj c_kj / (N' kappa) * m_bt / sum(m)."""
+
+    @staticmethod
+    def forward(ctx, pred, tau, target, mask, kappa):
+        delta = target.unsqueeze(-2) - pred.unsqueeze(-1)  # [B, T, N, N']
+        w = torch.where(delta < 0, 1 - tau, tau)
+        c = delta.clamp(-kappa, kappa)
+        term = torch.add(delta, c, alpha=-0.5).mul_(c).mul_(w)  # w * H(delta)
+        n_target = delta.shape[-1]
+        per_step = term.sum(-1).div_(n_target * kappa).sum(-1)  # [B, T]
+        denom = mask.sum().clamp_min(1.0)
+        loss = (per_step * mask).sum() / denom
+        grad = c.mul_(w).sum(-1).mul_((mask / denom).unsqueeze(-1)).div_(-(n_target * kappa))  # dL/dpred
+        ctx.save_for_backward(grad)
+        return loss
+
+    @staticmethod
+    def backward(ctx, grad_loss):
+        (grad,) = ctx.saved_tensors
+        return grad * grad_loss, None, None, None, None
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
