@@ -82,19 +82,19 @@ def _recurrence(gi: torch.Tensor, h0: torch.Tensor, w_hh: torch.Tensor, b_hh: to
     n, ghn = gi.new_empty(total, hd), gi.new_empty(total, hd)
     w_rz, w_n = w_hh[: 2 * hd].t(), w_hh[2 * hd:].t()
     gi_rz = gi[:, : 2 * hd] + b_hh[: 2 * hd]  # so that gi_rz + b_hh_rz + h W_hh_rz^T is one addmm
-    gi_n, b_n = gi[:, 2 * hd:], b_hh[2 * hd:]
-    h, s = h0, 0
-    for r in rows:
-        e = s + r
+    b_n = b_hh[2 * hd:]
+    # per-step views made once (split) rather than sliced in the loop
+    steps = zip(gi_rz.split(rows), gi[:, 2 * hd:].split(rows), rz.split(rows), rz[:, :hd].split(rows),
+                rz[:, hd:].split(rows), n.split(rows), ghn.split(rows), out.split(rows), rows)
+    h = h0
+    for gi_rz_t, gi_n_t, rz_t, r_t, z_t, n_t, ghn_t, out_t, r in steps:
         hp = h if h.shape[0] == r else h[:r]
-        rz_t, n_t = rz[s:e], n[s:e]
-        torch.addmm(gi_rz[s:e], hp, w_rz, out=rz_t)
+        torch.addmm(gi_rz_t, hp, w_rz, out=rz_t)
         rz_t.sigmoid_()
-        torch.addmm(b_n, hp, w_n, out=ghn[s:e])
-        torch.addcmul(gi_n[s:e], rz_t[:, :hd], ghn[s:e], out=n_t)
+        torch.addmm(b_n, hp, w_n, out=ghn_t)
+        torch.addcmul(gi_n_t, r_t, ghn_t, out=n_t)
         n_t.tanh_()
-        h = torch.addcmul(n_t, hp - n_t, rz_t[:, hd:], out=out[s:e])
-        s = e
+        h = torch.addcmul(n_t, hp - n_t, z_t, out=out_t)
     return out, rz, n, ghn
 
 
@@ -132,22 +132,19 @@ class _GRUFunction(torch.autograd.Function):
         torch.mul(a, r, out=coef[:, 2])
         dgh = torch.empty_like(coef)  # gradient of gh = h W_hh^T + b_hh
         dh_all = torch.empty_like(out)  # total gradient reaching each packed output
-        starts = [0]
-        for r_ in rows[:-1]:
-            starts.append(starts[-1] + r_)
+        steps = list(zip(dh_all.split(rows), grad_out.split(rows), coef.split(rows), dgh.split(rows),
+                         z.split(rows), rows))
         carry = None
-        for s, r_ in zip(reversed(starts), reversed(rows)):
-            e = s + r_
-            dh = dh_all[s:e]
+        for dh, g_t, coef_t, dgh_t, z_t, r_ in reversed(steps):
             if carry is None:
-                dh.copy_(grad_out[s:e])
+                dh.copy_(g_t)
             elif carry.shape[0] == r_:
-                torch.add(carry, grad_out[s:e], out=dh)
+                torch.add(carry, g_t, out=dh)
             else:  # sequences that end at this step get no gradient from later steps
-                dh.copy_(grad_out[s:e])
+                dh.copy_(g_t)
                 dh[: carry.shape[0]] += carry
-            torch.mul(coef[s:e], dh.unsqueeze(1), out=dgh[s:e])
-            carry = torch.addmm(dh * z[s:e], dgh[s:e].view(r_, 3 * hd), w_hh)
+            torch.mul(coef_t, dh.unsqueeze(1), out=dgh_t)
+            carry = torch.addmm(dh * z_t, dgh_t.view(r_, 3 * hd), w_hh)
         dgh2 = dgh.view(total, 3 * hd)
         grad_w_hh = dgh2.t() @ h_prev
         grad_b_hh = dgh2.sum(0)

@@ -49,8 +49,9 @@ def quantile_huber_loss(pred: torch.Tensor, pred_taus: torch.Tensor, target: tor
     weighting by the predicted quantile's fraction tau_k; ``"target"`` reproduces RiskQ-as-released, where the
     fractions broadcast over the target axis (tau_j; needs N = N'), spec §2.5.6.
 
-    Efficiency: the [B, T, N, N'] pairwise terms are built once, in one fused pass that also computes the
-    gradient with respect to pred (the loss is linear in each pair's term), instead of ~10 materialised
+    Efficiency: the [B, T, N, N'] pairwise terms are built only for the steps with a non-zero mask (the others
+    contribute exactly 0), a chunk of steps at a time (temporaries stay in cache), in one pass that also computes
+    the gradient with respect to pred (the loss is a sum of per-pair terms), instead of ~10 materialised
     [B, T, N, N'] tensors forward and as many again backward. Gradients flow to ``pred`` only (targets and
     fractions carry none).
     """
@@ -62,7 +63,13 @@ def quantile_huber_loss(pred: torch.Tensor, pred_taus: torch.Tensor, target: tor
         tau = pred_taus.unsqueeze(-2)
     else:
         raise ValueError(f"weight_on must be 'pred' or 'target', got {weight_on!r}")
-    return _QuantileHuber.apply(pred, tau.detach(), target.detach(), mask.float(), float(kappa))
+    lead = pred.shape[:-1]
+    tau = tau.detach().expand(*lead, *tau.shape[-2:])
+    return _QuantileHuber.apply(pred, tau, target.detach().expand(*lead, target.shape[-1]),
+                                mask.float().expand(lead), float(kappa))
+
+
+_CHUNK_PAIRS = 1 << 17  # pairwise terms per chunk (512 KiB per float32 temporary)
 
 
 class _QuantileHuber(torch.autograd.Function):
@@ -72,22 +79,35 @@ class _QuantileHuber(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, pred, tau, target, mask, kappa):
-        delta = target.unsqueeze(-2) - pred.unsqueeze(-1)  # [B, T, N, N']
-        w = torch.where(delta < 0, 1 - tau, tau)
-        c = delta.clamp(-kappa, kappa)
-        term = torch.add(delta, c, alpha=-0.5).mul_(c).mul_(w)  # w * H(delta)
-        n_target = delta.shape[-1]
-        per_step = term.sum(-1).div_(n_target * kappa).sum(-1)  # [B, T]
-        denom = mask.sum().clamp_min(1.0)
-        loss = (per_step * mask).sum() / denom
-        grad = c.mul_(w).sum(-1).mul_((mask / denom).unsqueeze(-1)).div_(-(n_target * kappa))  # dL/dpred
+        nq, nt = pred.shape[-1], target.shape[-1]
+        m = mask.reshape(-1)
+        rows = m.nonzero().squeeze(-1)
+        p = pred.reshape(-1, nq).index_select(0, rows)
+        y = target.reshape(-1, nt).index_select(0, rows)
+        tw = tau.reshape(-1, *tau.shape[-2:]).index_select(0, rows)
+        per_row, grad_rows = p.new_empty(rows.shape[0]), torch.empty_like(p)
+        step = max(1, _CHUNK_PAIRS // (nq * nt))
+        for s in range(0, rows.shape[0], step):
+            e = s + step
+            delta = y[s:e].unsqueeze(-2) - p[s:e].unsqueeze(-1)  # [r, N, N']
+            t = tw[s:e]
+            w = torch.where(delta < 0, 1 - t, t)
+            c = delta.clamp(-kappa, kappa)
+            term = torch.add(delta, c, alpha=-0.5).mul_(c).mul_(w)  # w * H(delta)
+            torch.sum(term.sum(-1), -1, out=per_row[s:e])
+            torch.sum(c.mul_(w), -1, out=grad_rows[s:e])
+        weights = m.index_select(0, rows) / m.sum().clamp_min(1.0)
+        loss = (per_row * weights).sum() / (nt * kappa)
+        grad = pred.new_zeros(m.shape[0], nq)
+        grad.index_copy_(0, rows, grad_rows.mul_(weights.unsqueeze(-1)).div_(-(nt * kappa)))
         ctx.save_for_backward(grad)
+        ctx.shape = pred.shape
         return loss
 
     @staticmethod
     def backward(ctx, grad_loss):
         (grad,) = ctx.saved_tensors
-        return grad * grad_loss, None, None, None, None
+        return (grad * grad_loss).view(ctx.shape), None, None, None, None
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
