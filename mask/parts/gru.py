@@ -83,9 +83,9 @@ def _recurrence(gi: torch.Tensor, h0: torch.Tensor, w_hh: torch.Tensor, b_hh: to
     w_rz, w_n = w_hh[: 2 * hd].t(), w_hh[2 * hd:].t()
     gi_rz = gi[:, : 2 * hd] + b_hh[: 2 * hd]  # so that gi_rz + b_hh_rz + h W_hh_rz^T is one addmm
     b_n = b_hh[2 * hd:]
-    # per-step views made once (split) rather than sliced in the loop
-    steps = zip(gi_rz.split(rows), gi[:, 2 * hd:].split(rows), rz.split(rows), rz[:, :hd].split(rows),
-                rz[:, hd:].split(rows), n.split(rows), ghn.split(rows), out.split(rows), rows)
+    # per-step views made once (split) rather than sliced in the loop; one step (acting): the tensors themselves
+    tensors = (gi_rz, gi[:, 2 * hd:], rz, rz[:, :hd], rz[:, hd:], n, ghn, out)
+    steps = [tensors + (rows[0],)] if len(rows) == 1 else zip(*(x.split(rows) for x in tensors), rows)
     h = h0
     for gi_rz_t, gi_n_t, rz_t, r_t, z_t, n_t, ghn_t, out_t, r in steps:
         hp = h if h.shape[0] == r else h[:r]
