@@ -48,8 +48,13 @@ def quantile_huber_loss(pred: torch.Tensor, pred_taus: torch.Tensor, target: tor
     pred, pred_taus [B, T, N]; target [B, T, N']; mask [B, T]. ``weight_on="pred"`` is the standard (IQN/QR-DQN)
     weighting by the predicted quantile's fraction tau_k; ``"target"`` reproduces RiskQ-as-released, where the
     fractions broadcast over the target axis (tau_j; needs N = N'), spec §2.5.6.
+
+    Efficiency: the [B, T, N, N'] pairwise terms are built only for the steps with a non-zero mask (the others
+    contribute exactly 0), a chunk of steps at a time (temporaries stay in cache), in one pass that also computes
+    the gradient with respect to pred (the loss is a sum of per-pair terms), instead of ~10 materialised
+    [B, T, N, N'] tensors forward and as many again backward. Gradients flow to ``pred`` only (targets and
+    fractions carry none).
     """
-    delta = target.detach().unsqueeze(-2) - pred.unsqueeze(-1)  # [B, T, N, N']
     if weight_on == "pred":
         tau = pred_taus.unsqueeze(-1)
     elif weight_on == "target":
@@ -58,10 +63,51 @@ def quantile_huber_loss(pred: torch.Tensor, pred_taus: torch.Tensor, target: tor
         tau = pred_taus.unsqueeze(-2)
     else:
         raise ValueError(f"weight_on must be 'pred' or 'target', got {weight_on!r}")
-    huber = F.huber_loss(delta, torch.zeros_like(delta), reduction="none", delta=kappa) / kappa
-    per_step = ((tau - (delta < 0).float()).abs() * huber).mean(-1).sum(-1)  # [B, T]
-    mask = mask.float()
-    return (per_step * mask).sum() / mask.sum().clamp_min(1.0)
+    lead = pred.shape[:-1]
+    tau = tau.detach().expand(*lead, *tau.shape[-2:])
+    return _QuantileHuber.apply(pred, tau, target.detach().expand(*lead, target.shape[-1]),
+                                mask.float().expand(lead), float(kappa))
+
+
+_CHUNK_PAIRS = 1 << 17  # pairwise terms per chunk (512 KiB per float32 temporary)
+
+
+class _QuantileHuber(torch.autograd.Function):
+    """L = sum_{b,t} m_bt sum_k mean_j w_kj H(delta_kj) / kappa / sum(m), H(d) = c (d - c / 2), c = clamp(d, +-kappa)
+    (= d^2 / 2 for |d| <= kappa, kappa (|d| - kappa / 2) beyond), w = |tau - 1[delta < 0]|;
+    dL/dtheta_k = -sum_j w_kj c_kj / (N' kappa) * m_bt / sum(m)."""
+
+    @staticmethod
+    def forward(ctx, pred, tau, target, mask, kappa):
+        nq, nt = pred.shape[-1], target.shape[-1]
+        m = mask.reshape(-1)
+        rows = m.nonzero().squeeze(-1)
+        p = pred.reshape(-1, nq).index_select(0, rows)
+        y = target.reshape(-1, nt).index_select(0, rows)
+        tw = tau.reshape(-1, *tau.shape[-2:]).index_select(0, rows)
+        per_row, grad_rows = p.new_empty(rows.shape[0]), torch.empty_like(p)
+        step = max(1, _CHUNK_PAIRS // (nq * nt))
+        for s in range(0, rows.shape[0], step):
+            e = s + step
+            delta = y[s:e].unsqueeze(-2) - p[s:e].unsqueeze(-1)  # [r, N, N']
+            t = tw[s:e]
+            w = torch.where(delta < 0, 1 - t, t)
+            c = delta.clamp(-kappa, kappa)
+            term = torch.add(delta, c, alpha=-0.5).mul_(c).mul_(w)  # w * H(delta)
+            torch.sum(term.sum(-1), -1, out=per_row[s:e])
+            torch.sum(c.mul_(w), -1, out=grad_rows[s:e])
+        weights = m.index_select(0, rows) / m.sum().clamp_min(1.0)
+        loss = (per_row * weights).sum() / (nt * kappa)
+        grad = pred.new_zeros(m.shape[0], nq)
+        grad.index_copy_(0, rows, grad_rows.mul_(weights.unsqueeze(-1)).div_(-(nt * kappa)))
+        ctx.save_for_backward(grad)
+        ctx.shape = pred.shape
+        return loss
+
+    @staticmethod
+    def backward(ctx, grad_loss):
+        (grad,) = ctx.saved_tensors
+        return (grad * grad_loss).view(ctx.shape), None, None, None, None
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
