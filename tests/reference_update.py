@@ -143,13 +143,20 @@ def reference_update(learner, batch) -> dict[str, float]:
     stats = {"loss_rl": loss_rl}
     loss = loss_rl
     if self.repr is not None:
-        with torch.no_grad():
-            target_proj = self.target_repr.project(target_z)
-        obs_mask = torch.cat([torch.ones_like(filled[:, :1]), filled], dim=1)
-        reward_pad = torch.cat([batch.reward, torch.zeros_like(batch.reward[:, :1])], dim=1)
-        reward_mask = torch.cat([filled, torch.zeros_like(filled[:, :1])], dim=1)
-        repr_losses = self.repr.loss(online_z, target_proj, state, F.one_hot(actions, self.n_actions).float(),
-                                     reward_pad, obs_mask, cfg.pred_len, reward_mask=reward_mask)
+        # results version 2: MASIA's mask (the bootstrap observation after a terminal step left out) and the
+        # paper's literal L_repr as an option
+        alive = filled * (1 - batch.terminated.float())
+        obs_mask = torch.cat([torch.ones_like(filled[:, :1]), alive], dim=1)
+        actions_onehot = F.one_hot(actions, self.n_actions).float()
+        if cfg.repr_loss == "paper":
+            repr_losses = self.repr.loss_paper(online_z, state, actions_onehot, obs_mask, cfg.pred_len)
+        else:
+            with torch.no_grad():
+                target_proj = self.target_repr.project(target_z)
+            reward_pad = torch.cat([batch.reward, torch.zeros_like(batch.reward[:, :1])], dim=1)
+            reward_mask = torch.cat([filled, torch.zeros_like(filled[:, :1])], dim=1)
+            repr_losses = self.repr.loss(online_z, target_proj, state, actions_onehot, reward_pad, obs_mask,
+                                         cfg.pred_len, reward_mask=reward_mask)
         loss = loss + cfg.lambda_repr * repr_losses["total"]
         stats.update(loss_repr=repr_losses["total"], loss_ae=repr_losses["ae"], loss_pred=repr_losses["pred"],
                      loss_rew=repr_losses["rew"])

@@ -64,11 +64,12 @@ def test_update_matches_reference(algo, env, erasure_p):
         ref.generator = torch.Generator().manual_seed(100 + step)
         learner.generator = torch.Generator().manual_seed(100 + step)
         want = reference_update(ref, batch)
-        grads_ref = [p.grad.clone() for p in ref.params]
+        grads_ref = [None if p.grad is None else p.grad.clone() for p in ref.params]  # None: unused part
         ref.optimiser.step()
         step_fn = learner.optimiser.step
         captured = []
-        learner.optimiser.step = lambda: captured.extend(p.grad.clone() for p in learner.params)
+        learner.optimiser.step = lambda: captured.extend(None if p.grad is None else p.grad.clone()
+                                                         for p in learner.params)
         got = learner.update(batch)
         learner.optimiser.step = step_fn
         step_fn()
@@ -77,6 +78,9 @@ def test_update_matches_reference(algo, env, erasure_p):
         assert len(captured) == len(grads_ref)
         names = [n for m in (learner.mac, learner.mixer, learner.repr) if m is not None
                  for n, _ in m.named_parameters()]
-        floor = 1e-4 * float(torch.cat([r.flatten() for r in grads_ref]).norm())
+        floor = 1e-4 * float(torch.cat([r.flatten() for r in grads_ref if r is not None]).norm())
         for name, g, r in zip(names, captured, grads_ref):
+            if r is None or g is None:  # a part the loss does not use (mask_paper's projection, reward head)
+                assert (r is None or not r.any()) and (g is None or not g.any()), name
+                continue
             assert _rel(g, r, floor) <= TOL, (name, _rel(g, r, floor), float(r.norm()))
