@@ -22,7 +22,6 @@ class ProgressBoard:
 
     def __init__(self) -> None:
         self._runs: dict[str, dict[str, Any]] = {}
-        self._stop: dict[str, str] = {}
 
     def report(self, key: str, info: dict[str, Any]) -> None:
         entry = self._runs.setdefault(key, {})
@@ -38,13 +37,6 @@ class ProgressBoard:
     def snapshot(self) -> dict[str, dict[str, Any]]:
         return {k: {**v, "evals": dict(v.get("evals", {}))} for k, v in self._runs.items()}
 
-    def request_stop(self, key: str, reason: str) -> None:
-        """Ask the run's worker to stop (it checkpoints, ends its MLflow run KILLED with the reason, returns)."""
-        self._stop[key] = reason
-
-    def stop_requested(self, key: str) -> str | None:
-        return self._stop.get(key)
-
 
 def make_board():
     import ray
@@ -52,21 +44,16 @@ def make_board():
     return ray.remote(num_cpus=0)(ProgressBoard).remote()
 
 
-class RunStopped(Exception):
-    """Raised inside a worker's training loop when the driver asked the run to stop (e.g. a pruned trial)."""
-
-
 class Reporter:
     """The trainer's ``progress`` callback inside a worker. ``p`` has ``t_env``, ``t_max``, ``steps_per_s``.
 
-    It also forwards each greedy evaluation (``evaluation``, a trainer ``on_evaluation`` callback) and, at most
-    every ``stop_poll_s`` seconds, asks the board whether the driver wants the run stopped: then it raises
-    ``RunStopped`` from the training loop."""
+    It also forwards each greedy evaluation (``evaluation``, a trainer ``on_evaluation`` callback). Every call
+    to the board is fire-and-forget: a blocking ``ray.get`` (or ``ray.wait``) inside a task makes Ray release
+    the task's CPU and start another task on it (measured: three runs on two CPUs), so stop requests travel
+    by a file beside the run's checkpoint instead (``mask.train.request_stop``)."""
 
-    def __init__(self, board, key: str, attempt: int = 1, min_interval_s: float = 1.0,
-                 stop_poll_s: float = 2.0) -> None:
+    def __init__(self, board, key: str, attempt: int = 1, min_interval_s: float = 1.0) -> None:
         self.board, self.key, self.attempt, self.min_interval_s = board, key, attempt, min_interval_s
-        self.stop_poll_s, self._last_poll = stop_poll_s, 0.0
         self._last = 0.0
         self._first: tuple[float, int] | None = None
         self.started = time.time()
@@ -89,25 +76,8 @@ class Reporter:
             self.board.report_evaluation.remote(self.key, int(trainer.counters["t_env"]), numbers)
         except Exception:  # noqa: BLE001 - progress must never break a run
             pass
-        self.check_stop()
-
-    def check_stop(self) -> None:
-        """Raise RunStopped if the driver asked for it (polled at most every ``stop_poll_s``)."""
-        now = time.time()
-        if self.board is None or now - self._last_poll < self.stop_poll_s:
-            return
-        self._last_poll = now
-        import ray
-
-        try:
-            reason = ray.get(self.board.stop_requested.remote(self.key), timeout=10)
-        except Exception:  # noqa: BLE001 - an unreachable board never stops a run
-            return
-        if reason:
-            raise RunStopped(reason)
 
     def __call__(self, p: Any) -> None:
-        self.check_stop()
         now = time.time()
         t_env = int(getattr(p, "t_env", 0))
         if self._first is None and t_env > 0:

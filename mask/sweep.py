@@ -542,13 +542,18 @@ def run_specs(
                     full = ray.get(board.snapshot.remote(), timeout=10)
                 except Exception:  # noqa: BLE001
                     full = {}
+                from mask import train as _train
+
                 for uid, reason in (controller(full) or {}).items():
                     if uid in stopping:
                         continue
                     stopping[uid] = reason
-                    board.request_stop.remote(uid, reason)
                     for ref, (s, _, _) in list(inflight.items()):
-                        if s.uid == uid and full.get(uid, {}).get("state") != "running":
+                        if s.uid != uid:
+                            continue
+                        if full.get(uid, {}).get("state") == "running":
+                            _train.request_stop(s.experiment, s.run_key, reason)
+                        else:
                             ray.cancel(ref)  # not started yet: never starts
             if monitor is not None or now - last_line >= interval_s or not inflight:
                 try:

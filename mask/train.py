@@ -36,7 +36,6 @@ from mask.buffer import EpisodeBuffer, rng_from_state, rng_state
 from mask.config import RESULTS_VERSION, RunConfig, run_key
 from mask.learner import DivergenceError, Learner
 from mask.mac import Hidden, epsilon_greedy
-from mask.progress import RunStopped
 from mask.registry import get as get_algorithm
 
 CHECKPOINT_VERSION = 1
@@ -46,6 +45,49 @@ TRACE_EVAL_INDEX = 10**6  # evaluation index of the traced episode (its own seed
 
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be read or does not belong to this run."""
+
+
+class RunStopped(Exception):
+    """The driver asked the run to stop (e.g. the seeds of a pruned Optuna trial): see ``request_stop``."""
+
+
+STOP_NAME = "STOP"  # a stop request beside the run's checkpoint: its text is the reason
+STOP_POLL_S = 2.0
+
+
+def request_stop(experiment: str, key: str, reason: str) -> Path:
+    """Ask the run (experiment, run key) to stop: it checkpoints, ends its MLflow run KILLED with the reason
+    and returns STOPPED (resumable). A file beside its checkpoint (shared storage on a cluster, as retries
+    need) rather than a Ray call: a worker never blocks on Ray to learn about it. Requests older than the
+    run's start are ignored."""
+    path = checkpoint_dir(experiment, key) / STOP_NAME
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(reason)
+    os.replace(tmp, path)
+    return path
+
+
+def _stop_watch(path: Path, progress: Callable[[Progress], None] | None) -> Callable[[Progress], None]:
+    """The trainer's progress callback, raising RunStopped when a stop request newer than now appears."""
+    started, last = time.time(), [0.0]
+
+    def watch(p: Progress) -> None:
+        if progress is not None:
+            progress(p)
+        now = time.time()
+        if now - last[0] < STOP_POLL_S:
+            return
+        last[0] = now
+        try:
+            if path.stat().st_mtime >= started - 1.0:
+                reason = path.read_text().strip() or "stop requested"
+                path.unlink(missing_ok=True)
+                raise RunStopped(reason)
+        except FileNotFoundError:
+            return
+
+    return watch
 
 
 @dataclass
@@ -529,7 +571,7 @@ def train(cfg: RunConfig, experiment: str = schema.DEFAULT_EXPERIMENT, tags: dic
         _atomic_save(trainer.state_dict(), ckpt_path)
 
     try:
-        final = trainer.run(log, checkpoint, progress)
+        final = trainer.run(log, checkpoint, _stop_watch(ckpt_path.parent / STOP_NAME, progress))
         checkpoint()
         _log_final_artifacts(trainer, run_id, client)
     except DivergenceError as exc:

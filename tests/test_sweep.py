@@ -239,3 +239,27 @@ def test_a_run_declared_by_two_experiments_is_trained_once_and_copied(home, tmp_
     d = write_experiment(tmp_path / "d.toml", "exp_d", series, budget={**TINY, "seeds": [1]})
     assert sweep.sweep([d], "tiny", num_cpus=2) == 0
     assert "1 copied from an identical run, 0 to run" in capsys.readouterr().out
+
+
+def test_a_stop_request_stops_a_running_run_resumably(home):
+    """request_stop (what the sweep's controller uses for a pruned trial): the run checkpoints, ends KILLED
+    with the reason and returns STOPPED; a later train() resumes it to the end; stale requests are ignored."""
+    import threading
+
+    from mask import config, train
+
+    cfg = config.resolve({"algo": "qmix", "env": "hallway_group", "seed": 1, **TINY, "t_max": 20_000})
+    key = config.run_key(cfg)
+    stale = train.request_stop("stopme", key, "old request")
+    os.utime(stale, (time.time() - 3600, time.time() - 3600))  # older than the run: ignored
+    timer = threading.Timer(6.0, train.request_stop, ("stopme", key, "pruned by the test"))
+    timer.start()
+    res = train.train(cfg, experiment="stopme")
+    timer.join()
+    assert res.status == "STOPPED" and "pruned by the test" in res.reason
+    run = tracking.get_run(res.run_id)
+    stopped_at = int(run.data.tags[schema.TAG_STOPPED_AT])
+    assert run.info.status == "KILLED" and 0 < stopped_at < 20_000
+    again = train.train(cfg, experiment="stopme")
+    assert again.status == "FINISHED" and again.run_id == res.run_id
+
