@@ -47,7 +47,7 @@ def _progress_printer(prefix: str = ""):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from mask import config, schema
+    from mask import config, schema, tracking
     from mask.train import CheckpointError, train
 
     overrides = config.parse_set(args.set or [])
@@ -57,26 +57,26 @@ def cmd_train(args: argparse.Namespace) -> int:
             overrides[key] = value
     if args.budget:
         overrides["budget"] = args.budget
+    experiment = tracking.check_name(schema.DEFAULT_EXPERIMENT if args.experiment is None else args.experiment)
     cfg = config.resolve(overrides)
     key = config.run_key(cfg)
-    experiment = args.experiment or schema.DEFAULT_EXPERIMENT
     print(f"run {key}: {cfg.algo} on {cfg.env} (K={cfg.k_effective}, seed {cfg.seed}, t_max {cfg.t_max}, "
           f"budget {cfg.budget}) -> MLflow experiment '{experiment}'", flush=True)
     try:
-        result = train(cfg, experiment=experiment, progress=_progress_printer())
+        result = train(cfg, experiment=experiment, progress=_progress_printer(), retry_failed=args.retry_failed)
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     summary = " ".join(f"{k}={v:.4g}" for k, v in sorted(result.metrics.items()) if k.endswith("_mean"))
     print(f"{result.status}: run {result.run_id} ({result.reason or 'ok'}) {summary}")
-    return 0 if result.status in ("FINISHED", "SKIPPED") else EXIT_FAILED
+    return 0 if result.status in ("FINISHED", "SKIPPED", "HELD") else EXIT_FAILED
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from mask import sweep
 
     return sweep.reproduce(args.profile, address=args.address, max_retries=args.max_retries, files=args.files or None,
-                           num_cpus=args.num_cpus)
+                           num_cpus=args.num_cpus, retry_failed=args.retry_failed)
 
 
 def cmd_study(args: argparse.Namespace) -> int:
@@ -86,9 +86,9 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
-    from mask import reports
+    from mask import reports, tracking
 
-    return reports.build_all(out_dir=args.out, profile=args.profile)
+    return reports.build_all(out_dir=args.out or str(tracking.project_home() / "reports"), profile=args.profile)
 
 
 def cmd_ui(args: argparse.Namespace) -> int:
@@ -108,8 +108,15 @@ def cmd_algorithms(args: argparse.Namespace) -> int:
     return 0
 
 
+_RETRY_HELP = ("train runs that FAILED by diverging again (resumed from their last checkpoint into the same MLflow "
+               "run) instead of reporting them as failed; finished runs are still skipped")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from mask import __version__
+
     parser = argparse.ArgumentParser(prog="mask", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__} (mask-repro)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("train", help="train one run", epilog=_train_help(),
@@ -123,7 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--budget", choices=("quick", "paper"), help="quick = a short run, paper = the full t_max")
     g.add_argument("--t-max", type=int, dest="t_max", help="environment steps of training")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config key (repeatable)")
-    p.add_argument("--experiment", help="MLflow experiment name (default 'adhoc')")
+    p.add_argument("--experiment", help="MLflow experiment name (default 'adhoc'; letters, digits, _ - .)")
+    p.add_argument("--retry-failed", "--force", action="store_true", dest="retry_failed", help=_RETRY_HELP)
     p.add_argument("--threads", type=int, help="torch threads (default 1)")
     p.set_defaults(func=cmd_train)
 
@@ -134,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-retries", type=int, default=3, dest="max_retries",
                    help="retries of a run whose worker died (default 3)")
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
+    p.add_argument("--retry-failed", "--force", action="store_true", dest="retry_failed", help=_RETRY_HELP)
     p.add_argument("files", nargs="*", help="experiment files (default: studies/fig*.toml)")
     p.set_defaults(func=cmd_reproduce)
 
@@ -145,7 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("figures", help="rebuild the paper's figures, tables and claims check from MLflow")
-    p.add_argument("--out", default="reports")
+    p.add_argument("--out", help="output folder (default: $MASK_HOME/reports, MASK_HOME = the working directory "
+                                 "unless set)")
     p.add_argument("--profile", help="quick, short, paper or your own (default: every profile that has runs)")
     p.set_defaults(func=cmd_figures)
 
@@ -161,11 +171,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from mask.config import ConfigError
+    from mask.tracking import BadNameError, TrackingError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ConfigError as exc:
+    except (ConfigError, BadNameError, TrackingError) as exc:  # one line naming the problem, nothing changed
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

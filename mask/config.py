@@ -84,33 +84,33 @@ class RunConfig:
     buffer_size: int = 5000  # replay capacity in episodes (FIFO)
     batch_size: int = 32  # episodes per gradient step
     # -- exploration ---------------------------------------------------------------------------------
-    epsilon_start: float = 1.0
-    epsilon_end: float = 0.05
+    epsilon_start: float = 1.0  # exploration rate at step 0 (epsilon-greedy)
+    epsilon_end: float = 0.05  # exploration rate after epsilon_anneal_steps
     epsilon_anneal_steps: int = 50_000  # linear decay over this many environment steps
     # -- optimisation --------------------------------------------------------------------------------
     optimizer: str = "adam"  # adam | rmsprop
-    lr: float = 5e-4
-    rmsprop_alpha: float = 0.99
+    lr: float = 5e-4  # learning rate
+    rmsprop_alpha: float = 0.99  # RMSprop smoothing constant (optimizer=rmsprop only)
     optim_eps: float = 1e-5  # RMSprop eps (pymarl); Adam always uses torch's default 1e-8 (EPyMARL, MASIA)
-    gamma: float = 0.99
+    gamma: float = 0.99  # discount factor
     grad_clip: float = 10.0  # global L2 norm
     td_lambda: float = 0.0  # 0 = one-step targets; RiskQ uses 0.6 (pymarl2 TD(lambda))
     double_q: bool = True  # the (risk-sensitive) argmax is taken on the online network
-    target_update_interval: int = 200
+    target_update_interval: int = 200  # copy the online networks to the targets every this many units
     target_update_unit: str = "updates"  # updates | episodes (pymarl: episodes, EPyMARL: updates)
     standardise_rewards: bool = False  # EPyMARL running reward standardisation (MASIA, QMIX)
     bootstrap_on_truncation: bool = False  # the originals treat a time-out as terminal (no bootstrap)
     # -- agent network -------------------------------------------------------------------------------
     hidden_dim: int = 64  # GRU hidden size
-    obs_agent_id: bool = True
-    obs_last_action: bool = False
+    obs_agent_id: bool = True  # append the agent's one-hot id to its network input
+    obs_last_action: bool = False  # append the agent's previous action (one-hot, zeros at t=0) to its input
     # -- channel (who transmits) ---------------------------------------------------------------------
     channel: str = "asig"  # none | all | asig | random
     k: int = -1  # channel access constraint K (0..N); -1 = N (everybody may transmit)
     erasure_p: float = 1.0  # probability that a score reaches the arbiter (1 = perfect channel)
     ste: str = "sigmoid"  # straight-through variant: identity | sigmoid | gumbel
-    ste_temperature: float = 1.0
-    scorer_hidden: int = 64
+    ste_temperature: float = 1.0  # temperature of the straight-through surrogate (> 0)
+    scorer_hidden: int = 64  # hidden size of the A-SIG score network
     # -- encoder and representation loss -------------------------------------------------------------
     encoder: bool = True  # MASIA attention aggregator over the (gated) observations
     mask_ids: bool = False  # also gate the agent-id one-hot of silent agents
@@ -124,7 +124,7 @@ class RunConfig:
     # -- per-agent head ------------------------------------------------------------------------------
     head: str = "iqn"  # q | qr | iqn
     n_quantiles: int = 32  # quantiles of the online network per sample
-    n_target_quantiles: int = 32
+    n_target_quantiles: int = 32  # quantiles of the target network per sample
     n_approx_quantiles: int = 32  # quadrature points of the risk value (action selection)
     quantile_weight: str = "pred"  # pred (standard QR/IQN) | target (RiskQ as released)
     tau_sample: str = "episode"  # IQN fractions drawn per replayed episode (shared over its steps) | step
@@ -132,8 +132,8 @@ class RunConfig:
     # -- mixer ---------------------------------------------------------------------------------------
     mixer: str = "mask"  # qmix | riskq | mask
     mixer_tau_conditioned: bool = False  # MASK mixer: weights k_i(tau, s) instead of k_i(s)
-    mixing_embed_dim: int = 32
-    hypernet_embed: int = 64
+    mixing_embed_dim: int = 32  # hidden size of the mixing network
+    hypernet_embed: int = 64  # hidden size of the hypernetworks that produce the mixer's weights
     # -- risk ----------------------------------------------------------------------------------------
     risk: str = "cvar"  # neutral | cvar | wang | cpw
     risk_param: float = 0.25  # CVaR alpha in (0, 1], Wang eta (> 0 risk-averse), CPW eta
@@ -160,17 +160,25 @@ _TYPES = get_type_hints(RunConfig)
 
 
 def field_docs() -> dict[str, str]:
-    """The trailing comment of each field, for `mask train --help`."""
+    """The comment on each field's line of `RunConfig`, for `mask train --help` (every field has one:
+    tests/test_cli.py checks it)."""
     import inspect
+    import io
+    import tokenize
 
     docs: dict[str, str] = {}
-    for line in inspect.getsource(RunConfig).splitlines():
-        line = line.strip()
-        if ":" in line and "#" in line and not line.startswith("#"):
-            name = line.split(":", 1)[0].strip()
-            if name in _FIELDS:
-                docs[name] = line.split("#", 1)[1].strip()
-    return docs
+    line_field: dict[int, str] = {}
+    source = inspect.getsource(RunConfig)
+    tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
+    for i, tok in enumerate(tokens[:-1]):  # `name :` at the start of a logical line is a field
+        if (tok.type == tokenize.NAME and tok.string in _FIELDS and tokens[i + 1].string == ":"
+                and (i == 0 or tokens[i - 1].type in (tokenize.INDENT, tokenize.NEWLINE, tokenize.DEDENT,
+                                                       tokenize.COMMENT, tokenize.NL))):
+            line_field[tok.start[0]] = tok.string
+    for tok in tokens:
+        if tok.type == tokenize.COMMENT and tok.start[0] in line_field:
+            docs[line_field[tok.start[0]]] = tok.string.lstrip("#").strip()
+    return {name: docs.get(name, "") for name in _FIELDS}
 
 
 def _coerce(key: str, value: Any, typ: type) -> Any:

@@ -12,8 +12,10 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
-# Modules holding one declaration each (imported lazily so that `mask` does not import `baselines` at start).
-_MODULES = ("mask.algorithm", "baselines.qmix", "baselines.riskq", "baselines.masia", "baselines.random_k")
+# Modules holding one declaration each (imported lazily so that `import mask` does not import them at start).
+# The baselines are `mask.baselines` (the repository's baselines/ folder; see mask/__init__.py and pyproject).
+_MODULES = ("mask.algorithm", "mask.baselines.qmix", "mask.baselines.riskq", "mask.baselines.masia",
+            "mask.baselines.random_k")
 
 
 @dataclass(frozen=True)

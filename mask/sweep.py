@@ -105,15 +105,28 @@ class Experiment:
 # ---- files --------------------------------------------------------------------------------------------
 
 
+def source_root() -> Path | None:
+    """The repository checkout this package runs from (``pyproject.toml`` beside ``mask/``), or None for an
+    installed package."""
+    root = Path(__file__).resolve().parents[1]
+    return root if (root / "pyproject.toml").is_file() and (root / "studies").is_dir() else None
+
+
 def studies_dir() -> Path:
-    """The repository's ``studies/`` folder (beside the ``mask`` package)."""
-    return Path(__file__).resolve().parents[1] / "studies"
+    """The declared experiments: the repository's ``studies/`` folder in a source checkout, the package data
+    ``mask/studies/`` in an installed wheel (pyproject: package-dir ``mask.studies = "studies"``)."""
+    root = source_root()
+    return root / "studies" if root is not None else Path(__file__).resolve().parent / "studies"
 
 
 def find_file(name: str | os.PathLike) -> Path:
-    """A path as given (relative to the working directory), else a name inside ``studies/``."""
+    """A path as given (relative to the working directory), else a name inside ``studies_dir()``; a path
+    ``studies/<file>`` names the packaged file when there is no such file here (an installed package)."""
     p = Path(name).expanduser()
     candidates = [p, studies_dir() / p, studies_dir() / (str(p) + ".toml")]
+    if len(p.parts) > 1 and p.parts[0] == "studies":
+        rest = Path(*p.parts[1:])
+        candidates += [studies_dir() / rest, studies_dir() / (str(rest) + ".toml")]
     for c in candidates:
         if c.is_file():
             return c.resolve()
@@ -149,6 +162,10 @@ def load_experiment(path: str | os.PathLike) -> Experiment:
             raise ExperimentError(f"{path}: missing required key '{key}'")
     if not isinstance(data["experiment"], str) or not data["experiment"].strip():
         raise ExperimentError(f"{path}: 'experiment' must be a non-empty string")
+    try:
+        tracking.check_name(data["experiment"].strip(), "'experiment' name")
+    except tracking.BadNameError as exc:
+        raise ExperimentError(f"{path}: {exc}") from None
     series = data["series"]
     if not isinstance(series, list) or not series or not all(isinstance(s, dict) for s in series):
         raise ExperimentError(f"{path}: 'series' must be a non-empty array of tables ([[series]])")
@@ -271,9 +288,10 @@ def expand_files(files: Iterable[str | os.PathLike], profile: str) -> list[RunSp
 # ---- the Ray task ----------------------------------------------------------------------------------------
 
 
-def execute(spec: dict[str, Any], board=None, attempt: int = 1) -> dict[str, Any]:
+def execute(spec: dict[str, Any], board=None, attempt: int = 1, retry_failed: bool = False) -> dict[str, Any]:
     """Run one declared run in this process (the body of the Ray task). Never raises for a run's own failure:
-    the trainer marks divergence FAILED; any other exception is returned as status ERROR with its traceback."""
+    the trainer marks divergence FAILED; any other exception is returned as status ERROR with its traceback.
+    Status HELD: another process holds the run's lease (it is training that run key now)."""
     t0 = time.time()
     uid = f"{spec['experiment']}/{spec['run_key']}"
     out: dict[str, Any] = {"run_key": spec["run_key"], "pid": os.getpid(), "attempt": attempt}
@@ -286,7 +304,8 @@ def execute(spec: dict[str, Any], board=None, attempt: int = 1) -> dict[str, Any
         cfg = config.resolve(spec["overrides"])
         reporter = progress.Reporter(board, uid, attempt=attempt)
         reporter.send(t_max=int(cfg.t_max))
-        res = train.train(cfg, experiment=spec["experiment"], tags=dict(spec["tags"]), progress=reporter)
+        res = train.train(cfg, experiment=spec["experiment"], tags=dict(spec["tags"]), progress=reporter,
+                          retry_failed=retry_failed)
         out.update(run_id=res.run_id, status=res.status, reason=res.reason,
                    metrics={k: float(v) for k, v in (res.metrics or {}).items()})
         reporter.send(state="done", status=res.status, t_env=int(cfg.t_max))
@@ -316,11 +335,12 @@ def task_runtime_env() -> dict[str, Any]:
 
 
 def job_runtime_env() -> dict[str, Any]:
-    """On a cluster the project is shipped as the job's working_dir (Ray allows local directories only at the
-    job level) unless MASK_RAY_WORKING_DIR=0 (nodes share this checkout and virtualenv)."""
+    """On a cluster a source checkout is shipped as the job's working_dir (Ray allows local directories only at
+    the job level) unless MASK_RAY_WORKING_DIR=0 (nodes share this checkout and virtualenv); an installed
+    package is not shipped (the nodes need ``pip install mask-repro`` of the same version)."""
     renv = task_runtime_env()
-    if os.environ.get("MASK_RAY_WORKING_DIR", "1") not in ("0", "false", "no"):
-        root = Path(__file__).resolve().parents[1]
+    root = source_root()  # an installed package is not shipped (site-packages): the nodes must have it installed
+    if root is not None and os.environ.get("MASK_RAY_WORKING_DIR", "1") not in ("0", "false", "no"):
         renv["working_dir"] = str(root)
         renv["excludes"] = [".venv/", ".git/", "runs/", "reports/", "mlruns/", "*.db", "__pycache__/",
                             ".pytest_cache/", "*.egg-info/", "benchmarks/"]
@@ -341,7 +361,9 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> bool:
         ray.init(address=address, namespace=RAY_NAMESPACE, log_to_driver=log_to_driver,
                  runtime_env=job_runtime_env())
     else:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1",
+        # "local": always a new instance of our own, never a cluster some earlier `ray start` left running
+        # (ray.init() without an address would connect to the latter).
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1",
                  namespace=RAY_NAMESPACE, log_to_driver=log_to_driver)
     return True
 
@@ -352,7 +374,7 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> bool:
 @dataclass
 class Outcome:
     spec: RunSpec
-    status: str  # FINISHED | SKIPPED | COPIED | FAILED | ERROR | DIED
+    status: str  # FINISHED | SKIPPED | COPIED | HELD | FAILED | ERROR | DIED
     reason: str | None = None
     run_id: str | None = None
     attempts: int = 0
@@ -361,7 +383,9 @@ class Outcome:
 
     @property
     def ok(self) -> bool:
-        return self.status in ("FINISHED", "SKIPPED", "COPIED")
+        """Not a failure. HELD: another process (another sweep on this store) holds the run's lease and is
+        training it; this sweep leaves it alone."""
+        return self.status in ("FINISHED", "SKIPPED", "COPIED", "HELD")
 
 
 @dataclass
@@ -407,8 +431,12 @@ def run_specs(
     interval_s: float | None = None,
     monitor: Callable[[dict[str, dict[str, Any]]], None] | None = None,
     out=None,
+    retry_failed: bool = False,
 ) -> SweepResult:
     """Run ``specs`` (skipping finished ones) as Ray tasks; print progress; return every outcome.
+    Runs whose lease another process holds (another sweep on the same store is training them) are left to it
+    (status HELD), before submission and again by the task itself, so two sweeps on one store share the work and
+    never train a run twice. ``retry_failed``: runs that diverged are trained again (``train.train``).
     ``monitor(snapshot)`` is called on each poll with the progress board's entries of the runs in flight
     (key -> {t_env, t_max, steps_per_s, pid, node, attempt, ...}); tests use it to inject faults."""
     out = out or sys.stdout
@@ -426,14 +454,26 @@ def run_specs(
     primary: dict[str, RunSpec] = {}
     waiting: dict[str, list[RunSpec]] = {}
 
+    def held(s: RunSpec) -> Outcome:
+        return Outcome(s, "HELD", f"being trained by another process ({tracking.lease_holder(s.run_key) or '?'})")
+
     def copy_into(s: RunSpec, source_id: str) -> Outcome:
-        rid = tracking.copy_run(source_id, exp_ids[s.experiment], s.tags)
+        with tracking.lease(s.run_key, note=f"copy into {s.experiment}") as got:  # one copy, even with two sweeps
+            if not got:
+                return held(s)
+            run = tracking.find_run(exp_ids[s.experiment], s.run_key)
+            if run is not None and run.info.status == "FINISHED":
+                return Outcome(s, "SKIPPED", "already finished", run.info.run_id)
+            rid = tracking.copy_run(source_id, exp_ids[s.experiment], s.tags)
         return Outcome(s, "COPIED", f"identical run {source_id} (same run key) copied", rid)
 
     for s in specs:
         run = tracking.find_run(exp_ids[s.experiment], s.run_key)
         if run is not None and run.info.status == "FINISHED":
             outcomes[s.uid] = Outcome(s, "SKIPPED", "already finished", run.info.run_id)
+            continue
+        if not tracking.lease_free(s.run_key):
+            outcomes[s.uid] = held(s)
             continue
         source = tracking.find_finished_anywhere(s.run_key)
         if source is not None:
@@ -444,10 +484,13 @@ def run_specs(
             primary[s.run_key] = s
             todo.append(s)
     copied = sum(1 for o in outcomes.values() if o.status == "COPIED")
-    finished = len(outcomes) - copied
+    n_held = sum(1 for o in outcomes.values() if o.status == "HELD")
+    finished = len(outcomes) - copied - n_held
     dup = sum(len(v) for v in waiting.values())
     say(f"[{title}] {len(specs)} runs: {finished} already finished, "
-        + (f"{copied} copied from an identical run, " if copied else "") + f"{len(todo)} to run" + (f" ({dup} more copied from those when they finish)" if dup else "")
+        + (f"{copied} copied from an identical run, " if copied else "")
+        + (f"{n_held} being trained by another process, " if n_held else "")
+        + f"{len(todo)} to run" + (f" ({dup} more copied from those when they finish)" if dup else "")
         + f" (tracking: {tracking.tracking_uri()})")
     if not todo:
         return SweepResult([outcomes[s.uid] for s in specs], time.time() - t0)
@@ -470,7 +513,7 @@ def run_specs(
             attempts[s.uid] = attempts.get(s.uid, 0) + 1
             ref = remote.options(num_cpus=1, max_retries=0, retry_exceptions=False, runtime_env=renv,
                                  name=f"mask:{s.experiment}:{s.series}:s{s.seed}"[:100]).remote(
-                dataclasses.asdict(s), board, attempts[s.uid])
+                dataclasses.asdict(s), board, attempts[s.uid], retry_failed)
             inflight[ref] = (s, attempts[s.uid], time.time())
 
         for s in todo:
@@ -499,7 +542,11 @@ def run_specs(
                 oc = Outcome(s, status, res.get("reason"), res.get("run_id"), attempt, res.get("seconds", 0.0),
                              res.get("metrics") or {})
                 outcomes[s.uid] = oc
-                if oc.ok:
+                if status == "HELD":  # another sweep took it between our check and the task's start
+                    say(f"  held    {s.label}: {oc.reason}")
+                    for w in waiting.pop(s.run_key, []):
+                        outcomes[w.uid] = held(w)
+                elif oc.ok:
                     say(f"  done    {s.label}: {status} in {progress.fmt_duration(oc.seconds)}"
                         + (f" (attempt {attempt})" if attempt > 1 else ""))
                     for w in waiting.pop(s.run_key, []):
@@ -551,9 +598,13 @@ def print_summary(result: SweepResult, title: str, out=None) -> None:
     for o in result.failed:
         rid = f" (MLflow run {o.run_id})" if o.run_id else ""
         print(f"  {o.status:<8} {o.spec.label}{rid}: {o.reason}", file=out)
+    n_held = counts.get("HELD", 0)
+    if n_held:
+        print(f"[{title}] {n_held} run(s) were being trained by another process on this store and were left to "
+              "it; run the same command again once it is done to pick them up here", file=out)
     if result.failed:
         print(f"[{title}] {len(result.failed)} run(s) failed; fix the cause and run the same command again "
-              "(finished runs are skipped)", file=out)
+              "(finished runs are skipped; `--retry-failed` trains diverged runs again)", file=out)
     out.flush()
 
 
@@ -565,6 +616,7 @@ def sweep(
     max_retries: int = DEFAULT_MAX_RETRIES,
     num_cpus: int | None = None,
     title: str | None = None,
+    retry_failed: bool = False,
 ) -> int:
     """Run the declared experiment files under ``profile``; returns the exit code (0 ok, 1 a run failed,
     2 bad input)."""
@@ -575,7 +627,8 @@ def sweep(
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
-        result = run_specs(specs, title=title, address=address, max_retries=max_retries, num_cpus=num_cpus)
+        result = run_specs(specs, title=title, address=address, max_retries=max_retries, num_cpus=num_cpus,
+                           retry_failed=retry_failed)
     except KeyboardInterrupt:
         return 130
     except tracking.TrackingError as exc:
@@ -591,11 +644,12 @@ def reproduce(
     max_retries: int = DEFAULT_MAX_RETRIES,
     files: Sequence[str | os.PathLike] | None = None,
     num_cpus: int | None = None,
+    retry_failed: bool = False,
 ) -> int:
     """``mask reproduce``: every paper experiment (``PAPER_EXPERIMENTS``) under ``profile`` (quick | paper)."""
     files = list(files) if files else [studies_dir() / f for f in PAPER_EXPERIMENTS]
     return sweep(files, profile, address=address, max_retries=max_retries, num_cpus=num_cpus,
-                 title=f"reproduce {profile}")
+                 title=f"reproduce {profile}", retry_failed=retry_failed)
 
 
 def list_experiments() -> list[tuple[str, str, list[str]]]:
@@ -609,7 +663,24 @@ def list_experiments() -> list[tuple[str, str, list[str]]]:
 
 
 __all__ = [
-    "ExperimentError", "Experiment", "RunSpec", "Outcome", "SweepResult", "PAPER_EXPERIMENTS",
-    "load_experiment", "expand", "expand_files", "execute", "run_specs", "sweep", "reproduce",
-    "print_summary", "list_experiments", "connect", "task_runtime_env", "job_runtime_env", "studies_dir", "find_file",
+    "PAPER_EXPERIMENTS",
+    "Experiment",
+    "ExperimentError",
+    "Outcome",
+    "RunSpec",
+    "SweepResult",
+    "connect",
+    "execute",
+    "expand",
+    "expand_files",
+    "find_file",
+    "job_runtime_env",
+    "list_experiments",
+    "load_experiment",
+    "print_summary",
+    "reproduce",
+    "run_specs",
+    "studies_dir",
+    "sweep",
+    "task_runtime_env",
 ]

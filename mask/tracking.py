@@ -25,6 +25,8 @@ import contextlib
 import math
 import os
 import random
+import re
+import socket
 import subprocess
 import sys
 import threading
@@ -62,7 +64,38 @@ _ensured: set[str] = set()
 _clients: dict[str, Any] = {}
 
 
+class TrackingError(RuntimeError):
+    """The store cannot be used (bad URI, corrupt database, deleted experiment): the message is one line
+    naming the store and the problem; the CLI prints it and exits 2."""
+
+
+class BadNameError(ValueError):
+    """An experiment name that cannot be used as a folder name (it becomes runs/checkpoints/<name>/)."""
+
+
 # ---- where ------------------------------------------------------------------------------------------
+
+# An experiment name becomes a folder (runs/checkpoints/<experiment>/): letters, digits, '_', '-', '.', starting
+# with a letter or digit, at most 100 characters, no '..'.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
+
+
+def check_name(name: object, what: str = "experiment name") -> str:
+    """``name`` if it is a usable experiment name, else BadNameError saying what is allowed."""
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name) or ".." in name:
+        raise BadNameError(
+            f"bad {what} {name!r}: use 1-100 letters, digits, '_', '-' or '.', starting with a letter or digit "
+            "(no path separators, no '..'): it becomes a folder under runs/")
+    return name
+
+
+def home_path(*parts: str) -> Path:
+    """``runs_dir() / parts...``, refusing anything that would resolve outside ``runs_dir()``."""
+    base = runs_dir().resolve()
+    path = base.joinpath(*parts).resolve()
+    if not path.is_relative_to(base):
+        raise BadNameError(f"path {'/'.join(parts)!r} would leave {base}")
+    return path
 
 
 def project_home() -> Path:
@@ -144,7 +177,7 @@ def retry(fn: Callable[..., T], *args: Any, attempts: int = RETRY_ATTEMPTS, **kw
     for i in range(attempts):
         try:
             return fn(*args, **kwargs)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:
             if i == attempts - 1 or not is_transient(e):
                 raise
             STATS["retries"] += 1
@@ -186,6 +219,57 @@ def _enable_wal(engine) -> None:
             conn.execute(sqlalchemy.text("PRAGMA journal_mode=WAL"))
 
 
+SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+def _store_label(uri: str) -> str:
+    origin = " (MLFLOW_TRACKING_URI)" if os.environ.get("MLFLOW_TRACKING_URI", "").strip() == uri else ""
+    return f"MLflow store {uri}{origin}"
+
+
+def _one_line(exc: BaseException) -> str:
+    orig = getattr(exc, "orig", None)  # a SQLAlchemy error: the driver's own message, without the SQL
+    if isinstance(orig, BaseException):
+        exc = orig
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text[:300]}" if text else type(exc).__name__
+
+
+def _check_sqlite_file(db: Path, uri: str) -> None:
+    """A non-empty database file must start with SQLite's header; anything else is reported, not opened
+    (SQLite and MLflow's migrations must never write into it)."""
+    if db.is_dir():
+        raise TrackingError(f"{_store_label(uri)}: {db} is a directory, not an SQLite database file")
+    if not db.exists() or db.stat().st_size == 0:
+        return
+    try:
+        with open(db, "rb") as fh:
+            head = fh.read(len(SQLITE_MAGIC))
+    except OSError as exc:
+        raise TrackingError(f"{_store_label(uri)}: {db} cannot be read ({_one_line(exc)})") from None
+    if head != SQLITE_MAGIC:
+        raise TrackingError(f"{_store_label(uri)}: {db} is not an SQLite database (corrupt or another kind of "
+                            "file); move it aside (or restore a backup) to start a new store")
+    import sqlite3
+
+    try:  # read-only: nothing is written into (or beside) a file that is not a sound MLflow store
+        # immutable: no locks and no -wal / -shm files are created beside it (a WAL not yet checkpointed is
+        # not seen: at worst a table is missed, and MLflow itself reports the problem)
+        con = sqlite3.connect(f"{db.as_uri()}?mode=ro&immutable=1", uri=True)
+        try:
+            tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        finally:
+            con.close()
+    except sqlite3.DatabaseError as exc:
+        if "locked" in str(exc) or "busy" in str(exc):
+            return  # a writer at work: the store itself will wait for it
+        raise TrackingError(f"{_store_label(uri)}: {db} cannot be read ({_one_line(exc)}); move it aside (or "
+                            "restore a backup) to start a new store") from None
+    if tables and not tables & {"alembic_version", "experiments"}:
+        raise TrackingError(f"{_store_label(uri)}: {db} is an SQLite database but not an MLflow store (tables: "
+                            f"{', '.join(sorted(tables)[:5])}); point MASK_HOME or MLFLOW_TRACKING_URI elsewhere")
+
+
 def ensure_store(uri: str | None = None) -> str:
     """Create the SQLite database and run MLflow's schema migrations once, under an exclusive file lock
     (safe when several processes start at once). No-op for an MLflow server. Returns the URI."""
@@ -197,20 +281,89 @@ def ensure_store(uri: str | None = None) -> str:
     if db is not None:
         from mlflow.store.tracking.sqlalchemy_store import SqlAlchemyStore
 
-        (db.parent / ARTIFACTS_DIRNAME).mkdir(parents=True, exist_ok=True)
         with _file_lock(db.with_name(db.name + ".lock")):
             # Opening the store creates the tables and runs the migrations if needed, then verifies the
             # schema version; under the lock no other process is doing the same at this moment.
+            _check_sqlite_file(db, uri)  # before SQLite or MLflow opens it: a bad file stays as it was
+            (db.parent / ARTIFACTS_DIRNAME).mkdir(parents=True, exist_ok=True)
             if not (db.exists() and db.stat().st_size > 0):
                 STATS["created_store"] += 1
-            store = retry(SqlAlchemyStore, uri, artifact_root(uri))
-            if os.environ.get("MASK_SQLITE_WAL", "1") not in ("0", "false", "no"):
-                _enable_wal(store.engine)
+            try:
+                store = retry(SqlAlchemyStore, uri, artifact_root(uri))
+                if os.environ.get("MASK_SQLITE_WAL", "1") not in ("0", "false", "no"):
+                    _enable_wal(store.engine)
+            except Exception as exc:  # noqa: BLE001
+                raise TrackingError(f"{_store_label(uri)} cannot be opened: {_one_line(exc)}; move the file "
+                                    "aside (or restore a backup) to start a new store") from None
             with contextlib.suppress(Exception):
                 store.engine.dispose()
     with _lock:
         _ensured.add(uri)
     return uri
+
+
+# ---- run leases ---------------------------------------------------------------------------------------
+
+LEASES_DIRNAME = "leases"
+
+
+def lease_path(run_key: str) -> Path:
+    return home_path(LEASES_DIRNAME, check_name(run_key, "run key") + ".lock")
+
+
+@contextlib.contextmanager
+def lease(run_key: str, note: str = ""):
+    """Try to take the lease of ``run_key``: an exclusive, non-blocking lock on ``runs/leases/<run key>.lock``,
+    held until the block ends. Yields True if this process holds it, False if another process does (it is
+    training that run now). The OS releases the lock when the holding process dies, so a killed run can be
+    taken over at once; the files themselves stay (deleting a lock file races with its next user)."""
+    path = lease_path(run_key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        from filelock import FileLock, Timeout
+
+        fl = FileLock(str(path) + ".fl")
+        try:
+            fl.acquire(timeout=0)
+        except Timeout:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fl.release()
+        return
+    with open(path, "a+") as fh:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            fh.seek(0)
+            fh.truncate()
+            fh.write(f"pid {os.getpid()} on {socket.gethostname()} since "
+                     f"{time.strftime('%Y-%m-%d %H:%M:%S')} {note}".rstrip() + "\n")
+            fh.flush()
+            yield True
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def lease_holder(run_key: str) -> str:
+    """Who holds (or last held) the lease of ``run_key``, as its file says ("" if unknown)."""
+    try:
+        return lease_path(run_key).read_text().strip()
+    except OSError:
+        return ""
+
+
+def lease_free(run_key: str) -> bool:
+    """Whether nobody holds the lease of ``run_key`` at this moment (takes and releases it at once)."""
+    with lease(run_key) as got:
+        return got
 
 
 def client(uri: str | None = None):
@@ -221,8 +374,21 @@ def client(uri: str | None = None):
     with _lock:
         c = _clients.get(uri)
         if c is None:
-            c = _clients[uri] = MlflowClient(tracking_uri=uri)
+            try:
+                c = MlflowClient(tracking_uri=uri)
+            except Exception as exc:  # noqa: BLE001 - e.g. an unknown URI scheme
+                raise TrackingError(f"{_store_label(uri)} cannot be used: {_describe_uri_error(uri, exc)}") from None
+            _clients[uri] = c
         return c
+
+
+def _describe_uri_error(uri: str, exc: BaseException) -> str:
+    text = str(exc)
+    if "unsupported URI" in text or "Unexpected URI scheme" in text or "Could not find a registered" in text:
+        scheme = uri.split(":", 1)[0] if ":" in uri else ""
+        return (f"unsupported URI scheme {scheme!r}; use sqlite:///<path>, http(s)://<mlflow server>, "
+                "postgresql://..., mysql://... (or unset MLFLOW_TRACKING_URI for runs/mlflow.db)")
+    return _one_line(exc)
 
 
 def _c(c):
@@ -230,10 +396,6 @@ def _c(c):
 
 
 # ---- experiments and runs ------------------------------------------------------------------------------
-
-
-class TrackingError(RuntimeError):
-    pass
 
 
 def get_or_create_experiment(name: str, c=None) -> str:

@@ -2,7 +2,9 @@
 
 `train(cfg, ...)` is idempotent: a FINISHED run with the same run key in the experiment is skipped, an
 unfinished one resumes from its last checkpoint into the same MLflow run (metrics it had already logged are
-not logged twice), a deterministic failure (divergence) is reported again without rerunning.
+not logged twice), a deterministic failure (divergence) is reported again without rerunning (unless
+`retry_failed`). Only one process trains a run key at a time: the run's lease (`tracking.lease`) is held while it
+trains, and a second process asking for the same run key gets status HELD at once.
 
 Cadence (spec algorithms.md 1.3): B environment copies are stepped together (B = 1 is the original episode
 runner); each time B episodes have been completed, `updates_per_collect` gradient steps are taken on batches of
@@ -62,7 +64,7 @@ class Progress:
 class RunResult:
     run_id: str
     run_key: str
-    status: str  # FINISHED | FAILED | SKIPPED
+    status: str  # FINISHED | FAILED | SKIPPED | HELD (another process is training this run key)
     metrics: dict[str, float] = field(default_factory=dict)
     reason: str | None = None
 
@@ -416,6 +418,8 @@ class Trainer:
 
 def git_commit() -> str:
     root = Path(__file__).resolve().parent.parent
+    if not (root / "pyproject.toml").is_file():  # an installed package: not a checkout (site-packages)
+        return "unknown"
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
@@ -474,18 +478,35 @@ def flat_params(cfg: RunConfig) -> dict[str, str]:
 # ---- the entry point -----------------------------------------------------------------------------------
 
 def checkpoint_dir(experiment: str, key: str) -> Path:
-    return tracking.runs_dir() / "checkpoints" / experiment / key
+    """``runs/checkpoints/<experiment>/<run key>/``; a name that is not a plain folder name
+    (``tracking.check_name``) is refused, so nothing is ever written outside ``runs/``."""
+    return tracking.home_path("checkpoints", tracking.check_name(experiment),
+                              tracking.check_name(key, "run key"))
 
 
 def train(cfg: RunConfig, experiment: str = schema.DEFAULT_EXPERIMENT, tags: dict[str, str] | None = None,
           progress: Callable[[Progress], None] | None = None, callbacks: Callbacks | None = None,
           retry_failed: bool = False) -> RunResult:
-    """Run (or resume, or skip) one training run and record it in MLflow. See the module doc."""
+    """Run (or resume, or skip) one training run and record it in MLflow. See the module doc.
+
+    The run is trained under its lease (``tracking.lease``: an exclusive lock on ``runs/leases/<run key>.lock``):
+    if another process holds it (another sweep is training the same run key), nothing is done and the result
+    has status HELD. ``retry_failed``: a run that FAILED by diverging is trained again (resumed from its last
+    checkpoint into the same MLflow run, its failure tag removed) instead of being reported as failed."""
+    key = run_key(cfg)
+    ckpt_path = checkpoint_dir(experiment, key) / CHECKPOINT_NAME  # validates the experiment name first
     tracking.ensure_store()
     client = tracking.client()
     exp_id = tracking.get_or_create_experiment(experiment)
-    key = run_key(cfg)
-    ckpt_path = checkpoint_dir(experiment, key) / CHECKPOINT_NAME
+    with tracking.lease(key, note=f"experiment {experiment}") as held:
+        if not held:
+            return RunResult("", key, "HELD", {},
+                             f"being trained by another process ({tracking.lease_holder(key) or 'unknown'})")
+        return _train_leased(cfg, key, exp_id, ckpt_path, client, tags, progress, callbacks, retry_failed)
+
+
+def _train_leased(cfg: RunConfig, key: str, exp_id: str, ckpt_path: Path, client,
+                  tags: dict[str, str] | None, progress, callbacks, retry_failed: bool) -> RunResult:
     run = tracking.find_run(exp_id, key)
     if run is not None and run.info.status == "FINISHED":
         metrics = {k: v for k, v in run.data.metrics.items() if k.startswith(schema.TEST_PREFIX)}
@@ -505,6 +526,8 @@ def train(cfg: RunConfig, experiment: str = schema.DEFAULT_EXPERIMENT, tags: dic
             steps = tracking.metric_steps(run_id, k, c=client)
             if steps:
                 floor[k] = max(steps)
+        if schema.TAG_FAILURE in run.data.tags:  # a failed run tried again: the old reason no longer holds
+            tracking.retry(client.delete_tag, run_id, schema.TAG_FAILURE)
         tracking.retry(client.update_run, run_id, status="RUNNING")
     else:
         all_tags = run_tags(cfg, key)

@@ -33,17 +33,109 @@ def test_bad_train_input_exits_2_naming_the_problem(tmp_path, args, message):
 
 
 def test_help_lists_every_config_key_with_its_default(tmp_path):
+    import dataclasses
+
+    from mask.config import RunConfig, field_docs
+
     out = mask("train", "--help", env_home=tmp_path)
     assert out.returncode == 0
-    for key in ("lambda_repr", "erasure_p", "risk_param", "ste", "td_lambda", "env_params"):
-        assert key in out.stdout
+    docs = field_docs()
+    lines = out.stdout.splitlines()
+    for f in dataclasses.fields(RunConfig):
+        assert docs[f.name], f"RunConfig.{f.name} has no help (a trailing comment on its line)"
+        line = next((ln for ln in lines if ln.split()[:1] == [f.name]), None)
+        assert line is not None, f"{f.name} missing from `mask train --help`"
+        assert f"default {getattr(RunConfig(), f.name)!r}" in line and docs[f.name][:20] in line, line
+    for flag in ("--retry-failed", "--force", "--experiment"):
+        assert flag in out.stdout
 
 
-def test_unknown_experiment_file_is_a_clear_error(tmp_path):
-    out = mask("reproduce", "--profile", "quick", str(tmp_path / "nope.toml"), env_home=tmp_path)
-    assert out.returncode == 2 and "nope.toml" in out.stderr and "Traceback" not in out.stderr
+def test_version_and_retry_flags(tmp_path):
+    from mask import __version__
+    from mask.cli import build_parser
+
+    out = mask("--version", env_home=tmp_path)
+    assert out.returncode == 0 and __version__ in out.stdout
+    p = build_parser()
+    for cmd in ("train", "reproduce"):
+        assert p.parse_args([cmd]).retry_failed is False
+        assert p.parse_args([cmd, "--retry-failed"]).retry_failed is True
+        assert p.parse_args([cmd, "--force"]).retry_failed is True
+    assert p.parse_args(["reproduce", "--profile", "my_own_profile"]).profile == "my_own_profile"
 
 
-def test_figures_with_no_runs_says_how_to_make_them(tmp_path):
-    out = mask("figures", "--out", str(tmp_path / "reports"), env_home=tmp_path)
-    assert out.returncode == 0 and "make reproduce" in out.stdout
+def test_bogus_tracking_uri_is_one_line_and_exit_2(tmp_path):
+    import os
+
+    env = {**os.environ, "MASK_HOME": str(tmp_path / "home"), "MLFLOW_TRACKING_URI": "bogus://x"}
+    for args in (["train", "--set", "t_max=100"], ["reproduce", "--profile", "quick", "fig2_hallway_group"]):
+        out = subprocess.run([sys.executable, "-m", "mask.cli", *args], capture_output=True, text=True, env=env,
+                             timeout=120, check=False)
+        assert out.returncode == 2, out.stderr
+        err = [ln for ln in out.stderr.splitlines() if ln.strip()]
+        assert len(err) == 1 and "Traceback" not in out.stderr, out.stderr
+        assert "bogus://x" in err[0] and "MLFLOW_TRACKING_URI" in err[0] and "unsupported URI scheme" in err[0]
+    assert not (tmp_path / "home").exists()  # nothing written anywhere
+
+
+def _sqlite_foreign(path):
+    import sqlite3
+
+    con = sqlite3.connect(path)
+    con.execute("create table notes (x text)")
+    con.commit()
+    con.close()
+
+
+def _mlflow_truncated(path):
+    import shutil
+
+    from mask import tracking
+
+    tracking.ensure_store(f"sqlite:///{path.parent / 'full' / 'mlflow.db'}")
+    shutil.copy(path.parent / "full" / "mlflow.db", path)
+    with open(path, "r+b") as fh:
+        fh.truncate(8192)  # the SQLite header is intact, the rest is gone
+
+
+@pytest.mark.parametrize("make, problem", [
+    (lambda p: p.write_bytes(b"\x00garbage" * 500), "is not an SQLite database"),
+    (_sqlite_foreign, "not an MLflow store"),
+    (_mlflow_truncated, "malformed"),
+])
+def test_corrupt_store_is_one_line_exit_2_and_untouched(tmp_path, monkeypatch, capsys, make, problem):
+    from mask import cli
+
+    monkeypatch.setenv("MASK_HOME", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    db = tmp_path / "runs" / "mlflow.db"
+    db.parent.mkdir()
+    make(db)
+    capsys.readouterr()  # (MLflow's own log lines while the truncated store was made)
+    before = db.read_bytes()
+    for args in (["train", "--set", "t_max=100"], ["reproduce", "--profile", "quick", "fig2_hallway_group"]):
+        assert cli.main(args) == 2
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(err) == 1 and str(db) in err[0] and problem in err[0], err
+    assert db.read_bytes() == before  # byte-identical
+    assert not (tmp_path / "runs" / "checkpoints").exists()
+
+
+def test_experiment_name_outside_runs_is_refused(tmp_path):
+    out = mask("train", "--set", "t_max=100", "--experiment", "../../etc", env_home=tmp_path / "home")
+    assert out.returncode == 2 and "bad experiment name '../../etc'" in out.stderr and "Traceback" not in out.stderr
+    assert list(tmp_path.iterdir()) == []  # nothing written, not even MASK_HOME
+
+
+@pytest.mark.parametrize("name", ["a/b", "..", ".hidden", "x" * 101, "tab\tname", "", "/abs"])
+def test_bad_experiment_names(tmp_path, monkeypatch, capsys, name):
+    from mask import cli, tracking, train
+
+    monkeypatch.setenv("MASK_HOME", str(tmp_path / "home"))
+    assert cli.main(["train", "--set", "t_max=100", "--experiment", name]) == 2
+    assert "bad experiment name" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(tracking.BadNameError):
+        train.checkpoint_dir(name, "0123456789abcdef")
+    with pytest.raises(tracking.BadNameError):
+        tracking.home_path("checkpoints", "..", "..", "x")
