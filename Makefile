@@ -1,7 +1,14 @@
-# One Makefile; every target sets itself up from nothing (a fresh machine has only Python, pip and apt).
+# One Makefile; every target sets itself up from nothing. A bare Debian/Ubuntu machine needs
+#   apt install python3 python3-venv python3-pip make git          (Python >= 3.11; else PYTHON=python3.12 ...)
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
+# Extras installed by `make setup` (dev = test tools; cluster = Ray Client and dashboard).
+EXTRAS ?= dev
+# An extra package index for torch, e.g. TORCH_INDEX=https://download.pytorch.org/whl/cpu for the CPU-only build
+# (PyPI's Linux wheel of torch is the CUDA build, several GB). Empty: PyPI only.
+TORCH_INDEX ?=
+PIP_INDEX := $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX))
 PROFILE ?= paper
 STUDY  ?= lambda_repr
 # MLflow usage telemetry is off unless the user opts in (MASK_MLFLOW_TELEMETRY=1, see README).
@@ -13,7 +20,7 @@ setup: $(VENV)/.setup-stamp
 $(VENV)/.setup-stamp: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet $(PIP_INDEX) -e '.[$(EXTRAS)]'
 	touch $@
 
 test: setup

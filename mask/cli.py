@@ -88,6 +88,7 @@ def cmd_study(args: argparse.Namespace) -> int:
 def cmd_figures(args: argparse.Namespace) -> int:
     from mask import reports, tracking
 
+    tracking.check_store()  # a bad URI or a corrupt database: one line, exit 2, nothing touched
     return reports.build_all(out_dir=args.out or str(tracking.project_home() / "reports"), profile=args.profile)
 
 

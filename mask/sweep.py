@@ -342,7 +342,7 @@ def job_runtime_env() -> dict[str, Any]:
     root = source_root()  # an installed package is not shipped (site-packages): the nodes must have it installed
     if root is not None and os.environ.get("MASK_RAY_WORKING_DIR", "1") not in ("0", "false", "no"):
         renv["working_dir"] = str(root)
-        renv["excludes"] = [".venv/", ".git/", "runs/", "reports/", "mlruns/", "*.db", "__pycache__/",
+        renv["excludes"] = [".venv/", ".git/", "runs/", "reports/", "mlruns/", "*.db", "__pycache__/", ".ruff_cache/",
                             ".pytest_cache/", "*.egg-info/", "benchmarks/"]
     return renv
 

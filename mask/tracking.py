@@ -270,6 +270,23 @@ def _check_sqlite_file(db: Path, uri: str) -> None:
                             f"{', '.join(sorted(tables)[:5])}); point MASK_HOME or MLFLOW_TRACKING_URI elsewhere")
 
 
+def check_store(uri: str | None = None) -> str:
+    """Raise TrackingError (one line) if the store cannot be used, without creating or changing anything:
+    a SQLite file is checked read-only, any other URI by building MLflow's client. Returns the URI."""
+    from mlflow.tracking import MlflowClient
+
+    uri = uri or tracking_uri()
+    db = sqlite_path(uri)
+    if db is not None:
+        _check_sqlite_file(db, uri)
+        return uri
+    try:
+        MlflowClient(tracking_uri=uri)
+    except Exception as exc:  # noqa: BLE001
+        raise TrackingError(f"{_store_label(uri)} cannot be used: {_describe_uri_error(uri, exc)}") from None
+    return uri
+
+
 def ensure_store(uri: str | None = None) -> str:
     """Create the SQLite database and run MLflow's schema migrations once, under an exclusive file lock
     (safe when several processes start at once). No-op for an MLflow server. Returns the URI."""

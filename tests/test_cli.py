@@ -68,7 +68,8 @@ def test_bogus_tracking_uri_is_one_line_and_exit_2(tmp_path):
     import os
 
     env = {**os.environ, "MASK_HOME": str(tmp_path / "home"), "MLFLOW_TRACKING_URI": "bogus://x"}
-    for args in (["train", "--set", "t_max=100"], ["reproduce", "--profile", "quick", "fig2_hallway_group"]):
+    for args in (["train", "--set", "t_max=100"], ["reproduce", "--profile", "quick", "fig2_hallway_group"],
+                 ["figures", "--out", str(tmp_path / "home" / "reports")]):
         out = subprocess.run([sys.executable, "-m", "mask.cli", *args], capture_output=True, text=True, env=env,
                              timeout=120, check=False)
         assert out.returncode == 2, out.stderr
@@ -113,12 +114,13 @@ def test_corrupt_store_is_one_line_exit_2_and_untouched(tmp_path, monkeypatch, c
     make(db)
     capsys.readouterr()  # (MLflow's own log lines while the truncated store was made)
     before = db.read_bytes()
-    for args in (["train", "--set", "t_max=100"], ["reproduce", "--profile", "quick", "fig2_hallway_group"]):
+    for args in (["train", "--set", "t_max=100"], ["reproduce", "--profile", "quick", "fig2_hallway_group"],
+                 ["figures"]):
         assert cli.main(args) == 2
         err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
         assert len(err) == 1 and str(db) in err[0] and problem in err[0], err
     assert db.read_bytes() == before  # byte-identical
-    assert not (tmp_path / "runs" / "checkpoints").exists()
+    assert not (tmp_path / "runs" / "checkpoints").exists() and not (tmp_path / "reports").exists()
 
 
 def test_experiment_name_outside_runs_is_refused(tmp_path):

@@ -43,6 +43,14 @@ def test_package_list_matches_the_tree():
 
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
+    from importlib import metadata
+
+    try:
+        st = tuple(int(x) for x in metadata.version("setuptools").split(".")[:1])
+    except metadata.PackageNotFoundError:
+        st = (0,)
+    if st < (77,):  # the dev extra installs it (make setup); a build without isolation needs it here
+        pytest.skip("building the wheel offline needs setuptools>=77 in this environment (pip install -e '.[dev]')")
     tmp = tmp_path_factory.mktemp("pkg")
     src = tmp / "src"
     src.mkdir()

@@ -1,7 +1,9 @@
-"""The cluster path: a sweep by address on an existing Ray cluster, logging to an MLflow server.
+"""The cluster path: a sweep by address on an existing Ray cluster, logging to an MLflow server, and the
+README's recipe as written: `ray start --head --ray-client-server-port ...` and
+`RAY_ADDRESS=ray://<head>:<port> mask reproduce ...` (Ray Client, the `cluster` extra).
 
-Both services are started here on 127.0.0.1 (free ports, their own temp dirs) and always stopped in the
-fixture teardown, by their own process groups only.
+Both services are started here on 127.0.0.1 (free ports rather than the README's 10001, their own temp dirs),
+once for this module, and always stopped in the fixture teardown, by their own process groups only.
 """
 
 from __future__ import annotations
@@ -60,9 +62,10 @@ def wait_until(pred, timeout: float, what: str, proc: subprocess.Popen | None = 
     raise TimeoutError(f"{what} did not come up within {timeout}s")
 
 
-@pytest.fixture()
-def cluster(tmp_path):
-    ray_port, mlflow_port = free_port(), free_port()
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    tmp_path = tmp_path_factory.mktemp("cluster")
+    ray_port, mlflow_port, client_port = free_port(), free_port(), free_port()
     ray_tmp = tempfile.mkdtemp(prefix="rt", dir="/tmp")  # short: Ray's socket paths have a length limit
     logs = tmp_path / "logs"
     logs.mkdir()
@@ -73,6 +76,7 @@ def cluster(tmp_path):
         ray_head = subprocess.Popen(
             [str(BIN / "ray"), "start", "--head", f"--port={ray_port}", "--node-ip-address=127.0.0.1",
              "--num-cpus=2", "--include-dashboard=false", f"--temp-dir={ray_tmp}", "--block",
+             f"--ray-client-server-port={client_port}",
              "--disable-usage-stats"],
             stdout=open(logs / "ray.log", "w"), stderr=subprocess.STDOUT, env=env, start_new_session=True)
         procs.append(ray_head)
@@ -89,7 +93,8 @@ def cluster(tmp_path):
         wait_until(lambda: subprocess.run([str(BIN / "ray"), "status", f"--address=127.0.0.1:{ray_port}"],
                                           capture_output=True, env=env, timeout=30).returncode == 0,
                    90, "ray head", ray_head)
-        yield {"ray": f"127.0.0.1:{ray_port}", "mlflow": url, "logs": logs}
+        yield {"ray": f"127.0.0.1:{ray_port}", "client": f"ray://127.0.0.1:{client_port}", "mlflow": url,
+               "logs": logs}
     finally:
         for p in reversed(procs):
             stop_group(p)
@@ -124,3 +129,33 @@ def test_sweep_on_cluster_logs_to_server(cluster, tmp_path, monkeypatch, capsys)
     assert sweep.sweep([f], "tiny", address=cluster["ray"]) == 0
     assert "2 already finished, 0 to run" in capsys.readouterr().out
     assert TINY["t_max"] == 400
+
+
+def test_readme_cluster_recipe_ray_client(cluster, tmp_path):
+    """`RAY_ADDRESS=ray://host:port mask reproduce ...` as the README says, through the real CLI: the project is
+    shipped to the cluster as the job's working_dir, the runs log to the SQLite store in the (shared) MASK_HOME."""
+    pytest.importorskip("grpc", reason="Ray Client needs the `cluster` extra: pip install 'mask-repro[cluster]'")
+    home = tmp_path / "home"
+    f = write_experiment(tmp_path / "cli.toml", "cli_client", [{"label": "QMIX", "algo": "qmix"}], seeds=[1, 2])
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    env.update(RAY_ADDRESS=cluster["client"], MASK_HOME=str(home), MASK_PROGRESS_INTERVAL="5",
+               PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    cmd = [sys.executable, "-m", "mask.cli", "reproduce", "--profile", "tiny", str(f)]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, check=False)
+    print(out.stdout[-3000:], out.stderr[-3000:])
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert f"Connecting to the Ray cluster at {cluster['client']}" in out.stdout
+    assert "summary: 2 runs" in out.stdout and "2 finished" in out.stdout
+
+    from mask import tracking
+
+    uri = f"sqlite:///{home / 'runs' / 'mlflow.db'}"
+    c = tracking.client(uri)
+    runs = c.search_runs([c.get_experiment_by_name("cli_client").experiment_id])
+    assert sorted(r.data.tags[schema.TAG_SEED] for r in runs) == ["1", "2"]
+    for r in runs:
+        assert r.info.status == "FINISHED"
+        assert [m.step for m in c.get_metric_history(r.info.run_id, schema.M_TEST_RETURN)] == [0, 200, 400]
+    # the same command again: nothing to run (and Ray is not contacted)
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300, check=False)
+    assert out.returncode == 0 and "2 already finished, 0 to run" in out.stdout, out.stdout + out.stderr

@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from mask import schema, tracking
+from mask import schema, sweep, tracking
 from mask.config import resolve
 from mask.learner import DivergenceError, Learner
 from mask.train import CHECKPOINT_NAME, Callbacks, checkpoint_dir, train
@@ -57,9 +57,10 @@ def test_diverged_run_is_retried_only_on_request(home, tiny, monkeypatch):
     again = train(cfg, experiment="retry", callbacks=Callbacks(on_evaluation=[arm]))
     assert again.status == "FAILED" and again.run_id == first.run_id and state["evals"] == 0  # not trained
 
-    state["armed"] = False
-    retried = train(cfg, experiment="retry", retry_failed=True)
-    assert retried.status == "FINISHED" and retried.run_id == first.run_id
+    state["armed"] = False  # the cause is gone; retried through the sweep's task body, as `--retry-failed` does
+    spec = {"experiment": "retry", "run_key": first.run_key, "overrides": {"algo": "qmix", **tiny}, "tags": {}}
+    retried = sweep.execute(spec, None, 1, retry_failed=True)
+    assert retried["status"] == "FINISHED" and retried["run_id"] == first.run_id, retried
     run = tracking.get_run(first.run_id)
     assert run.info.status == "FINISHED" and schema.TAG_FAILURE not in run.data.tags
     exp = tracking.get_or_create_experiment("retry")
