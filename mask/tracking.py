@@ -90,10 +90,11 @@ def check_name(name: object, what: str = "experiment name") -> str:
 
 
 def home_path(*parts: str) -> Path:
-    """``runs_dir() / parts...``, refusing anything that would resolve outside ``runs_dir()``."""
-    base = runs_dir().resolve()
-    path = base.joinpath(*parts).resolve()
-    if not path.is_relative_to(base):
+    """``runs_dir() / parts...``, refusing anything that would lead outside ``runs_dir()`` (checked on the
+    normalised path, so that a symlink the user made inside runs/, e.g. checkpoints on another disk, still works)."""
+    base = runs_dir()
+    path = Path(os.path.normpath(base.joinpath(*parts)))
+    if not path.is_relative_to(base) or any(not p or p in (".", "..") for p in parts):
         raise BadNameError(f"path {'/'.join(parts)!r} would leave {base}")
     return path
 
