@@ -14,12 +14,15 @@ from typing import Any
 
 from mask.progress import fmt_duration
 
-# (algorithm, environment) -> env steps/s per core with training. Measured: see the table's source above.
+# (algorithm, environment) -> env steps/s per core with training. Estimated on 2026-12-14 from the previous
+# benchmark (Hallway Group 160-380, MACF 240-980 steps/s per core at commit ff80b6d) times the speed-up the
+# cheaper update measured by CPU time (`bench_train.py --vs-rev ff80b6d`, issue 9's closing note); re-measure
+# with `make bench-train` on an idle machine and update.
 STEPS_PER_S: dict[tuple[str, str], float] = {
-    ("qmix", "hallway_group"): 380.0, ("riskq", "hallway_group"): 240.0, ("masia", "hallway_group"): 210.0,
-    ("mask", "hallway_group"): 160.0, ("random_k", "hallway_group"): 160.0,
-    ("qmix", "macf"): 980.0, ("riskq", "macf"): 600.0, ("masia", "macf"): 400.0, ("mask", "macf"): 240.0,
-    ("random_k", "macf"): 240.0,
+    ("qmix", "hallway_group"): 460.0, ("riskq", "hallway_group"): 345.0, ("masia", "hallway_group"): 260.0,
+    ("mask", "hallway_group"): 215.0, ("random_k", "hallway_group"): 215.0,
+    ("qmix", "macf"): 1040.0, ("riskq", "macf"): 820.0, ("masia", "macf"): 435.0, ("mask", "macf"): 285.0,
+    ("random_k", "macf"): 285.0,
 }
 SAME_COST = {"mask_paper": "mask"}  # variants that cost what their base costs
 DEFAULT_STEPS_PER_S = 150.0  # an algorithm or environment not measured
