@@ -114,9 +114,8 @@ def _logged_config(run) -> dict:
 
 def build(source: Source, overrides: dict[str, Any]):
     """A Trainer for the evaluation config with the source's weights loaded; raises EvalError."""
-    from mask.train import Trainer
-
     from mask import envs
+    from mask.train import Trainer
 
     base = {k: v for k, v in source.config.items() if k in config.RunConfig.__dataclass_fields__}
     env, params = base.get("env", "hallway_group"), dict(base.get("env_params", {}))

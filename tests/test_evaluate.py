@@ -23,7 +23,7 @@ def _train(algo: str, env: str):
 @pytest.mark.parametrize("env", ["hallway_group", "macf"])
 @pytest.mark.parametrize("algo", registry.names())
 def test_eval_every_algorithm_by_run_id(home, algo, env, capsys):
-    cfg, res = _train(algo, env)
+    _, res = _train(algo, env)
     assert cli.main(["eval", res.run_id, "--episodes", "3", "--seed", "5"]) == 0
     out = capsys.readouterr().out
     assert "3 greedy episodes" in out and "test/return_mean" in out and "logged as evaluation run" in out
@@ -37,7 +37,7 @@ def test_eval_every_algorithm_by_run_id(home, algo, env, capsys):
 def test_eval_by_key_model_and_checkpoint_under_new_conditions(home, tmp_path, capsys):
     from mask.evaluate import evaluate
 
-    cfg, res = _train("mask", "hallway_group")
+    _, res = _train("mask", "hallway_group")
     by_id = evaluate(res.run_id, episodes=4, seed=1, log=False)
     by_key = evaluate(res.run_key, episodes=4, seed=1, log=False)
     ckpt = checkpoint_dir("evaltest", res.run_key) / CHECKPOINT_NAME
@@ -56,7 +56,7 @@ def test_eval_by_key_model_and_checkpoint_under_new_conditions(home, tmp_path, c
 
 @pytest.mark.parametrize("render,suffix", [("gif", ".gif"), ("ansi", ".txt")])
 def test_eval_renders_an_episode(home, tmp_path, render, suffix, capsys):
-    cfg, res = _train("mask", "hallway_group")
+    _, res = _train("mask", "hallway_group")
     assert cli.main(["eval", res.run_id, "--episodes", "2", "--render", render, "--out", str(tmp_path)]) == 0
     out = tmp_path / f"episode{suffix}"
     assert out.stat().st_size > 200
