@@ -515,7 +515,10 @@ def copy_run(source_run_id: str, experiment_id: str, tags: Mapping[str, Any] | N
         for chunk in _chunks(items, MAX_METRICS_PER_BATCH):
             retry(c.log_batch, run_id, metrics=chunk)
         if retry(c.list_artifacts, source_run_id):
-            with tempfile.TemporaryDirectory() as tmp:
+            from unittest import mock
+
+            quiet = mock.patch.dict(os.environ, {"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"})
+            with tempfile.TemporaryDirectory() as tmp, quiet:
                 local = retry(c.download_artifacts, source_run_id, "", tmp)
                 retry(c.log_artifacts, run_id, local)
     except BaseException:
