@@ -412,9 +412,8 @@ class SweepResult:
         return 1 if self.failed else 0
 
 
-def remaining_steps(experiment_id: str, s: RunSpec) -> int:
-    """Environment steps left for a run: its budget minus the last step an unfinished run logged."""
-    run = tracking.find_run(experiment_id, s.run_key)
+def remaining_steps(s: RunSpec, run) -> int:
+    """Environment steps left for a run: its budget minus the last step its unfinished MLflow run logged."""
     if run is None:
         return s.t_max
     done = max(tracking.metric_steps(run.info.run_id, schema.M_EPSILON) or {0})
@@ -481,8 +480,9 @@ def run_specs(
             rid = tracking.copy_run(source_id, exp_ids[s.experiment], s.tags)
         return Outcome(s, "COPIED", f"identical run {source_id} (same run key) copied", rid)
 
+    existing: dict[str, Any] = {}  # uid -> the run's MLflow run (None: not started), for the estimate
     for s in specs:
-        run = tracking.find_run(exp_ids[s.experiment], s.run_key)
+        run = existing[s.uid] = tracking.find_run(exp_ids[s.experiment], s.run_key)
         if run is not None and run.info.status == "FINISHED":
             outcomes[s.uid] = Outcome(s, "SKIPPED", "already finished", run.info.run_id)
             continue
@@ -514,7 +514,7 @@ def run_specs(
     started = connect(address, num_cpus)
     try:
         cpus = int(ray.cluster_resources().get("CPU", 1))
-        say(throughput.estimate_line(title, [(s.overrides, s.t_max, remaining_steps(exp_ids[s.experiment], s))
+        say(throughput.estimate_line(title, [(s.overrides, s.t_max, remaining_steps(s, existing[s.uid]))
                                              for s in todo], cpus, copies=sum(len(v) for v in waiting.values())))
         board = progress.make_board()
         renv = task_runtime_env()

@@ -14,6 +14,7 @@ import numpy as np
 
 from mask import schema
 from mask.reports import style
+from mask.reports.queries import history
 
 EXPERIMENT = "ablation_mask_losses"
 METRIC = schema.M_TEST_WIN_GROUP
@@ -32,10 +33,9 @@ def fetch(client, profile: str, results_version: str | None) -> dict[str, dict[s
     out: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
     for run in client.search_runs([exp.experiment_id], filt, max_results=1000):
         label = run.data.tags.get(schema.TAG_SERIES, run.data.tags.get(schema.TAG_ALGO, "?"))
-        hist = sorted((m.step, m.value) for m in client.get_metric_history(run.info.run_id, METRIC))
-        if hist:
-            out.setdefault(label, {})[run.data.tags.get(schema.TAG_SEED, "?")] = (
-                np.array([h[0] for h in hist]), np.array([h[1] for h in hist]))
+        steps, values = history(client, run.info.run_id, METRIC)
+        if steps.size:
+            out.setdefault(label, {})[run.data.tags.get(schema.TAG_SEED, "?")] = (steps, values)
     return out
 
 

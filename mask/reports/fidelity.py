@@ -23,6 +23,7 @@ import numpy as np
 
 from mask import schema
 from mask.reports import style
+from mask.reports.queries import history
 
 REFERENCE_DIR = Path(__file__).with_name("reference_curves")
 SMOOTH_STEPS = 50_000
@@ -125,8 +126,7 @@ def fetch_ours(client, ref: Reference, profile: str, results_version: str | None
         seed = run.data.tags.get(schema.TAG_SEED, "?")
         if seed in by_seed or ref.metric not in run.data.metrics:
             continue
-        hist = sorted((m.step, m.value) for m in client.get_metric_history(run.info.run_id, ref.metric))
-        by_seed[seed] = (f"ours seed {seed}", np.array([h[0] for h in hist]), np.array([h[1] for h in hist]))
+        by_seed[seed] = (f"ours seed {seed}", *history(client, run.info.run_id, ref.metric))
     return [by_seed[s] for s in sorted(by_seed, key=lambda x: (len(x), x))]
 
 

@@ -84,7 +84,7 @@ def is_current(tags: dict[str, str]) -> bool:
     return version is None or tags.get(schema.TAG_RESULTS_VERSION) == version
 
 
-def _history(client: MlflowClient, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
+def history(client: MlflowClient, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
     """Steps and values sorted by step; a step logged twice (a resumed run) keeps its latest value."""
     latest: dict[int, tuple[int, float]] = {}
     for m in client.get_metric_history(run_id, key):
@@ -134,7 +134,7 @@ def fetch_runs(client: MlflowClient, spec: ExperimentSpec, profile: str,
         if not rec.failed:  # failed runs are only named, so their histories are not needed
             for key in spec.metrics:
                 if key in run.data.metrics:
-                    rec.histories[key] = _history(client, rec.run_id, key)
+                    rec.histories[key] = history(client, rec.run_id, key)
         records.append(rec)
     return records
 
