@@ -143,8 +143,13 @@ def build(source: Source, overrides: dict[str, Any]):
 
 def evaluate(ref: str, *, episodes: int | None = None, seed: int = 0, erasure: float | None = None,
              env_overrides: dict[str, Any] | None = None, render: str = "none", log: bool = True,
-             out_dir: Path | None = None) -> dict[str, Any]:
-    """Evaluate ``ref`` greedily; returns {"metrics", "run_id" (the evaluation run), "artifact", "config"}."""
+             out_dir: Path | None = None, experiment: str | None = None,
+             tags: dict[str, str] | None = None) -> dict[str, Any]:
+    """Evaluate ``ref`` greedily; returns {"metrics", "run_id" (the evaluation run), "artifact", "config"}.
+
+    The evaluation run goes to the training run's experiment as its child, or to ``experiment`` when given
+    (then linked by the tag ``mask.eval_of`` only: MLflow's parent/child view does not cross experiments);
+    ``tags`` are set on it last (a robustness experiment's series, seed, budget and setting)."""
     if render not in RENDERS:
         raise EvalError(f"--render must be one of {', '.join(RENDERS)}, got {render!r}")
     for key in env_overrides or {}:
@@ -177,22 +182,28 @@ def evaluate(ref: str, *, episodes: int | None = None, seed: int = 0, erasure: f
         artifact = (render_gif if render == "gif" else render_ansi)(trace, out_dir)
     run_id = None
     if log:
-        run_id = _log(source, cfg, overrides, seed, metrics, artifact)
+        run_id = _log(source, cfg, overrides, seed, metrics, artifact, experiment, tags)
     return {"metrics": metrics, "run_id": run_id, "artifact": artifact, "config": cfg}
 
 
 def _log(source: Source, cfg, overrides: dict[str, Any], seed: int, metrics: dict[str, float],
-         artifact: Path | None) -> str:
+         artifact: Path | None, experiment: str | None = None, extra_tags: dict[str, str] | None = None) -> str:
     train_run = source.run
-    exp_id = train_run.info.experiment_id if train_run else tracking.get_or_create_experiment("eval")
+    if experiment is not None:
+        exp_id = tracking.get_or_create_experiment(experiment)
+    else:
+        exp_id = train_run.info.experiment_id if train_run else tracking.get_or_create_experiment("eval")
     tags = {schema.TAG_ROLE: "eval", schema.TAG_ALGO: cfg.algo, schema.TAG_ENV: cfg.env, schema.TAG_SEED: str(seed),
             schema.TAG_ERASURE: repr(float(cfg.erasure_p)), schema.TAG_RUN_KEY: config.run_key(cfg),
             schema.TAG_RESULTS_VERSION: str(config.RESULTS_VERSION), "mask.eval_source": source.where}
     if train_run is not None:
-        tags.update({"mlflow.parentRunId": train_run.info.run_id, schema.TAG_EVAL_OF: train_run.info.run_id})
+        tags[schema.TAG_EVAL_OF] = train_run.info.run_id
+        if exp_id == train_run.info.experiment_id:
+            tags["mlflow.parentRunId"] = train_run.info.run_id
         for k in (schema.TAG_SERIES, schema.TAG_EXPERIMENT, schema.TAG_BUDGET, schema.TAG_K):
             if k in train_run.data.tags:
                 tags[k] = train_run.data.tags[k]
+    tags.update(extra_tags or {})
     name = f"eval-{cfg.algo}-{cfg.env}-p{cfg.erasure_p:g}-s{seed}"
     run_id = tracking.create_run(exp_id, name, tags)
     tracking.log_params(run_id, {"eval.overrides": json.dumps(overrides, sort_keys=True), "eval.seed": seed,
@@ -208,8 +219,8 @@ def _log(source: Source, cfg, overrides: dict[str, Any], seed: int, metrics: dic
 
 def render_ansi(trace: dict, out_dir: Path) -> Path:
     """A text transcript: one line per step with each agent's observation, action, and channel flags."""
-    lines = [f"{trace['algo']} on {trace['env']}: {trace['n_steps']} steps, K={trace.get('k')}, "
-             f"erasure p={trace.get('erasure_p')}, return {sum(trace['rewards']):.3g}",
+    lines = [(f"{trace['algo']} on {trace['env']}: {trace['n_steps']} steps, K={trace.get('k')}, "
+             f"erasure p={trace.get('erasure_p')}, return {sum(trace['rewards']):.3g}"),
              "legend: agent i = obs / action; [T] transmitted, [s] scheduled but erased, [ ] silent"]
     for t in range(trace["n_steps"]):
         cells = []

@@ -46,6 +46,8 @@ from typing import Any
 from mask import progress, schema, throughput, tracking
 
 PAPER_EXPERIMENTS = ("fig2_hallway_group.toml", "ablation_mask_losses.toml", "fig4_k_ablation.toml", "fig3_macf.toml")
+# Evaluations of trained runs (``kind = "robustness"``, mask/robustness.py): made after the training files.
+PAPER_EVALUATIONS = ("robustness_erasure.toml",)
 TOP_KEYS = {"experiment", "description", "env", "seeds", "common", "profiles", "series", "metrics"}
 SERIES_META = {"label", "seeds"}
 DEFAULT_MAX_RETRIES = 2
@@ -660,22 +662,36 @@ def sweep(
 ) -> int:
     """Run the declared experiment files under ``profile``; returns the exit code (0 ok, 1 a run failed,
     2 bad input)."""
+    from mask import robustness
+
     title = title or f"{profile}"
     try:
-        specs = expand_files(files, profile)
+        kinds = {Path(f): robustness.file_kind(f) for f in files}
+        unknown = {str(f): k for f, k in kinds.items() if k not in ("training", robustness.KIND)}
+        if unknown:
+            raise ExperimentError(f"unknown experiment kind(s) {unknown}; known: training, {robustness.KIND}")
+        evaluations = [f for f, k in kinds.items() if k == robustness.KIND]
+        specs = expand_files([f for f, k in kinds.items() if k == "training"], profile)
+        for f in evaluations:  # every file is checked before the first run starts
+            robustness.plan(robustness.load(f), profile)
     except ExperimentError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    try:
-        result = run_specs(specs, title=title, address=address, max_retries=max_retries, num_cpus=num_cpus,
-                           retry_failed=retry_failed)
-    except KeyboardInterrupt:
-        return 130
-    except tracking.TrackingError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print_summary(result, title)
-    return result.exit_code
+    code = 0
+    if specs:
+        try:
+            result = run_specs(specs, title=title, address=address, max_retries=max_retries, num_cpus=num_cpus,
+                               retry_failed=retry_failed)
+        except KeyboardInterrupt:
+            return 130
+        except tracking.TrackingError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print_summary(result, title)
+        code = result.exit_code
+    if evaluations:
+        code = max(code, robustness.run_files(evaluations, profile))
+    return code
 
 
 def reproduce(
@@ -686,8 +702,9 @@ def reproduce(
     num_cpus: int | None = None,
     retry_failed: bool = False,
 ) -> int:
-    """``mask reproduce``: every paper experiment (``PAPER_EXPERIMENTS``) under ``profile`` (quick | paper)."""
-    files = list(files) if files else [studies_dir() / f for f in PAPER_EXPERIMENTS]
+    """``mask reproduce``: every paper experiment (``PAPER_EXPERIMENTS``, then the evaluations of their trained
+    runs, ``PAPER_EVALUATIONS``) under ``profile`` (quick | short | paper)."""
+    files = list(files) if files else [studies_dir() / f for f in (*PAPER_EXPERIMENTS, *PAPER_EVALUATIONS)]
     return sweep(files, profile, address=address, max_retries=max_retries, num_cpus=num_cpus,
                  title=f"reproduce {profile}", retry_failed=retry_failed)
 

@@ -31,12 +31,21 @@ HOW_TO_MAKE_RUNS = ("Make them with `make reproduce PROFILE=quick` (short budget
 def user_experiments(files=None) -> list:
     """The declared experiments that get the generic figures (``generic.py``): ``files`` if given, else every
     experiment file in ``studies/`` that is not one of the paper's three."""
-    from mask import sweep
+    from mask import robustness, sweep
 
     paper = {s.name for s in EXPERIMENTS}
-    paths = list(files) if files else [sweep.studies_dir() / f for f, name, _ in sweep.list_experiments()
-                                       if name not in paper]
+    paths = [f for f in files if not robustness.is_robustness(f)] if files else [
+        sweep.studies_dir() / f for f, name, _ in sweep.list_experiments() if name not in paper]
     return [sweep.load_experiment(p) for p in paths]
+
+
+def robustness_experiments(files=None) -> list:
+    """The declared robustness experiments (``mask/robustness.py``): those among ``files`` if given, else every
+    robustness file in ``studies/``."""
+    from mask import robustness
+
+    paths = [f for f in files if robustness.is_robustness(f)] if files else robustness.declared()
+    return [robustness.load(p) for p in paths]
 
 
 def build_all(out_dir: str | Path = "reports", profile: str | None = None, tracking_uri: str | None = None,
@@ -54,18 +63,21 @@ def build_all(out_dir: str | Path = "reports", profile: str | None = None, track
         return 0
     from mask import sweep
     from mask.reports import generic
+    from mask.reports import robustness as robustness_report
     from mask.reports.catalog import ExperimentSpec
 
     try:
         users = user_experiments(files)
+        robs = robustness_experiments(files)
     except sweep.ExperimentError as err:
         echo(f"error: {err}")
         return 2
     user_specs = tuple(ExperimentSpec(e.name, e.env, generic.metrics_of(e), ()) for e in users)
+    rob_specs = tuple(ExperimentSpec(r.name, r.env, tuple(r.metrics), ()) for r in robs)
     try:
         client = MlflowClient(uri)
         counts = {p: count_runs(client, EXPERIMENTS if not files else (), p) + count_runs(client, user_specs, p)
-                  for p in ((profile,) if profile else PROFILES)}
+                  + count_runs(client, rob_specs, p) for p in ((profile,) if profile else PROFILES)}
     except MlflowException as err:
         echo(f"Cannot read the MLflow store at {uri}: {err}")
         return 1
@@ -81,6 +93,10 @@ def build_all(out_dir: str | Path = "reports", profile: str | None = None, track
             written = generic.build(client, exp, p, Path(out_dir) / p)
             if written:
                 echo(f"  {exp.name}: wrote {len(written)} files to {Path(out_dir) / p / exp.name}/")
+        for rob in robs:
+            written = robustness_report.build(client, rob, p, Path(out_dir) / p)
+            if written:
+                echo(f"  {rob.name}: wrote {len(written)} files to {Path(out_dir) / p / rob.name}/")
     return 0
 
 

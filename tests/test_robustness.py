@@ -1,0 +1,141 @@
+"""Robustness experiments: trained runs x evaluation settings, resumable, reported by `make figures`."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from mask import cli, robustness, schema, sweep, tracking
+from mask.config import resolve
+from mask.reports.build import build_all
+from mask.train import train
+
+TINY = ('t_max = 200\nbatch_size = 2\nbuffer_size = 20\ntest_interval = 10_000\ntest_episodes = 2\n'
+        'log_interval = 10_000\ncheckpoint_interval = 10_000\nn_quantiles = 8\nn_target_quantiles = 8\n'
+        'n_approx_quantiles = 8\n')
+
+SOURCE = f'''experiment = "src_exp"
+env = "hallway_group"
+seeds = [1, 2]
+
+[profiles.tiny]
+{TINY}
+[[series]]
+label = "MASK (K=2)"
+algo = "mask"
+k = 2
+
+[[series]]
+label = "QMIX"
+algo = "qmix"
+'''
+
+ROB = '''kind = "robustness"
+experiment = "rob_exp"
+source = "src.toml"
+from_series = ["MASK (K=2)"]
+metrics = ["test/win_group_mean", "test/comm_rate"]
+
+[axis]
+erasure_p = [1.0, 0.0]
+
+[profiles.tiny]
+episodes = 3
+'''
+
+
+@pytest.fixture
+def files(home, tmp_path):
+    (tmp_path / "src.toml").write_text(SOURCE)
+    (tmp_path / "rob.toml").write_text(ROB)
+    return tmp_path / "src.toml", tmp_path / "rob.toml"
+
+
+def _train(src, seeds):
+    for spec in sweep.expand(sweep.load_experiment(src), "tiny"):
+        if spec.series == "MASK (K=2)" and spec.seed in seeds:
+            train(resolve(spec.overrides), experiment=spec.experiment, tags=dict(spec.tags))
+
+
+def _evals():
+    exp = tracking.client().get_experiment_by_name("rob_exp")
+    return tracking.search_runs([exp.experiment_id], "") if exp else []
+
+
+def test_robustness_evaluates_every_finished_run_once_and_resumes(files, tmp_path, capsys):
+    src, rob = files
+    _train(src, seeds={1})
+    first = robustness.run(rob, "tiny")
+    assert (first.done, first.skipped, len(first.waiting), first.exit_code) == (2, 0, 2, 1)  # seed 2 untrained
+    assert "incomplete" in capsys.readouterr().out
+    _train(src, seeds={2})
+    second = robustness.run(rob, "tiny")
+    assert (second.done, second.skipped, len(second.waiting), second.exit_code) == (2, 2, 0, 0)
+    assert cli.main(["reproduce", "--profile", "tiny", str(rob)]) == 0  # nothing left: no Ray, no new run
+    runs = _evals()
+    assert len(runs) == 4 and len({r.data.tags[robustness.TAG_EVAL_KEY] for r in runs}) == 4
+    by = {(r.data.tags[schema.TAG_SEED], json.loads(r.data.tags[robustness.TAG_VALUE])): r for r in runs}
+    assert set(by) == {("1", 1.0), ("1", 0.0), ("2", 1.0), ("2", 0.0)}
+    train_exp = tracking.client().get_experiment_by_name("src_exp").experiment_id
+    for (seed, p), r in by.items():
+        tags = r.data.tags
+        assert tags[schema.TAG_SERIES] == "MASK (K=2)" and tags[schema.TAG_BUDGET] == "tiny"
+        assert tags[schema.TAG_ROLE] == "eval" and float(tags[schema.TAG_ERASURE]) == p
+        parent = tracking.client().get_run(tags[schema.TAG_EVAL_OF])
+        assert parent.info.experiment_id == train_exp and parent.data.tags[schema.TAG_SEED] == seed
+        assert "mlflow.parentRunId" not in tags  # another experiment: linked by mask.eval_of only
+        # the axis really reached the channel: nobody transmits at p = 0, K of N may at p = 1
+        comm = r.data.metrics[schema.M_TEST_COMM_RATE]
+        assert comm == 0.0 if p == 0.0 else 0.0 < comm <= 2 / 5 + 1e-9
+
+    assert build_all(out_dir=tmp_path / "reports", profile="tiny", files=[rob]) == 0
+    out = tmp_path / "reports" / "tiny" / "rob_exp"
+    assert (out / "test_win_group_mean.png").stat().st_size > 0 and (out / "test_comm_rate.pdf").is_file()
+    summary = list(csv.DictReader((out / "summary.csv").open()))
+    assert len(summary) == 2 * 2  # 2 values x 2 metrics, one series
+    row = next(s for s in summary if s["erasure_p"] == "1.0" and s["metric"] == schema.M_TEST_COMM_RATE)
+    mean = sum(by[(s, 1.0)].data.metrics[schema.M_TEST_COMM_RATE] for s in ("1", "2")) / 2
+    assert row["n_seeds"] == "2" and float(row["mean"]) == pytest.approx(mean, rel=1e-5)
+    assert "MASK (K=2)" in (out / "summary.md").read_text()
+    assert len(list(csv.DictReader((out / "evaluations.csv").open()))) >= 4 * 2
+
+
+@pytest.mark.parametrize("edit,message", [
+    (("[axis]", "bogus = 1\n[axis]"), "unknown top-level key"),
+    (("erasure_p = [1.0, 0.0]", "erasure_p = [1.0, 1.5]"), "probabilities in [0, 1]"),
+    (("erasure_p = [1.0, 0.0]", "erasure_p = [1.0, 1.0]"), "duplicate values"),
+    (("erasure_p = [1.0, 0.0]", "erasure_p = [1.0]\nenv.lengths = [[2, 2, 2, 2, 2]]"), "exactly one key"),
+    (("erasure_p = [1.0, 0.0]", "lr = [0.1]"), "erasure_p or env.<param>"),
+    (('["MASK (K=2)"]', '["MASK (K=3)"]'), "does not declare"),
+    (('["MASK (K=2)"]', '["QMIX"]'), "erasure_p does not apply"),
+    (('"src.toml"', '"nope.toml"'), "bad 'source'"),
+    (("[profiles.tiny]", "[profiles.other]"), "no counterpart in the source"),
+    (("episodes = 3", "episodes = 0"), "positive integer"),
+])
+def test_bad_robustness_file_is_one_error_and_makes_nothing(files, edit, message, capsys):
+    _, rob = files
+    rob.write_text(ROB.replace(*edit))
+    assert cli.main(["reproduce", "--profile", "tiny", str(rob)]) == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and message in errors[0]
+    assert _evals() == []
+
+
+def test_unknown_profile_and_kind(files, capsys):
+    _src, rob = files
+    assert cli.main(["reproduce", "--profile", "paper", str(rob)]) == 2
+    assert "no profile 'paper'" in capsys.readouterr().err
+    rob.write_text(ROB.replace('kind = "robustness"', 'kind = "robustnes"'))
+    assert cli.main(["reproduce", "--profile", "tiny", str(rob)]) == 2
+    assert "unknown experiment kind" in capsys.readouterr().err
+
+
+def test_declared_robustness_file_plans_against_the_paper_source():
+    rob = robustness.load("robustness_erasure.toml")
+    assert rob.source.name == "fig2" and rob.axis == "erasure_p" and 0.0 in rob.values and 1.0 in rob.values
+    for profile in ("quick", "short", "paper"):
+        tasks = robustness.plan(rob, profile)
+        keys = {s.run_key for s in sweep.expand(rob.source, profile) if s.series in rob.from_series}
+        assert {t.run_key for t in tasks} == keys and len(tasks) == len(keys) * len(rob.values)
