@@ -14,7 +14,7 @@ STUDY  ?= lambda_repr
 STUDY_PROFILE ?= default
 # MLflow usage telemetry is off unless the user opts in (MASK_MLFLOW_TELEMETRY=1, see README).
 
-.PHONY: setup test reproduce figures export import study study-ui ui bench bench-env bench-train clean
+.PHONY: setup test reproduce figures export import study study-ui ui ui-check bench bench-env bench-train clean
 
 setup: $(VENV)/.setup-stamp
 
@@ -56,6 +56,12 @@ study-ui: setup
 
 ui: setup
 	$(PY) -m mask.cli ui
+
+# The MLflow UI in headless Chromium (Debian: apt-get install chromium; skipped with a message without it):
+# the runs table and a test/win_group_mean chart must render; screenshot in runs/ui-check/.
+ui-check: setup
+	$(PY) -m pip install --quiet -e '.[browser]'
+	$(PY) tests/browser/check_ui.py --out runs/ui-check
 
 bench: bench-env bench-train
 
