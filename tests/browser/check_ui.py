@@ -125,8 +125,8 @@ def check(browser: str, out: Path) -> list[str]:
                     try:
                         page.wait_for_function(one_chart, arg=[query, len(RUN_NAMES)], timeout=30_000)
                         break
-                    except Exception:  # noqa: BLE001
-                        continue
+                    except Exception as exc:  # noqa: BLE001
+                        print(f"ui-check: the search has not left one chart yet ({type(exc).__name__}); again")
                 else:
                     raise TimeoutError("the chart search never left one chart")
             except Exception as exc:  # noqa: BLE001
