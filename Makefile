@@ -24,8 +24,11 @@ $(VENV)/.setup-stamp: pyproject.toml
 	$(PY) -m pip install --quiet $(PIP_INDEX) -e '.[$(EXTRAS)]'
 	touch $@
 
+# One pytest worker per core (PYTEST_WORKERS=0: in this process); Ray-starting modules share one worker
+# (tests/conftest.py).
+PYTEST_WORKERS ?= auto
 test: setup
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup tests
 
 # The figures are built even when a run failed (they name it); the sweep's exit code is kept.
 reproduce: setup

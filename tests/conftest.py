@@ -28,3 +28,16 @@ TINY = {"t_max": 400, "batch_size": 3, "buffer_size": 50, "test_interval": 200, 
 @pytest.fixture
 def tiny():
     return dict(TINY)
+
+
+# `make test` runs the suite on every core (pytest-xdist, --dist loadgroup). The modules below start a local Ray
+# (or a `ray start --head` cluster, or a sweep from a built wheel): they run one after the other on one worker,
+# so that two Ray clusters never compete for the same two cores while their runs are timed or killed.
+RAY_MODULES = {"test_sweep.py", "test_sweep_cluster.py", "test_sweep_concurrent.py", "test_study.py", "test_cli.py",
+               "test_packaging.py"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in RAY_MODULES:
+            item.add_marker(pytest.mark.xdist_group("ray"))
