@@ -176,6 +176,16 @@ def test_experiments_are_tagged_as_model_training_for_the_ui(home):
     assert c.get_experiment(old).tags[tracking.EXPERIMENT_KIND_TAG] == "custom_model_development"
 
 
+def test_ui_links_open_each_experiment_on_its_runs_table(home):
+    exp_id = tracking.get_or_create_experiment("linked")
+    for name in ("a", "b"):
+        tracking.set_terminated(tracking.create_run(exp_id, name, {}))
+    lines = tracking.experiment_links("http://127.0.0.1:5000")
+    assert f"linked (2 runs): http://127.0.0.1:5000/#/experiments/{exp_id}/runs?workflowType=machine_learning" in \
+        "\n".join(lines)
+    assert tracking.experiment_url("http://h:1", "7", charts=True).endswith("&compareRunsMode=CHART")
+
+
 def test_ui_stops_its_server_on_sigterm(home):
     """`mask ui` under SIGTERM (not only Ctrl-C) stops the MLflow server and its workers: the port is free."""
     import signal
