@@ -1,9 +1,17 @@
 """Measured training throughput, for the wall-time estimate a sweep prints before it starts.
 
-Env steps/s per core with training at the paper cadence (B = 1, one update on 32 episodes per episode), as
-``make bench-train`` measured them on the 2-core reference machine (one run per core, both cores busy). Update
-the table when the learner's cost changes; the estimate is runs x remaining budget / these rates, scheduled
-first-come first-served on the available CPUs (Ray's order), plus the greedy evaluations.
+Env steps/s per run with training at the paper cadence (B = 1, one update on 32 episodes per episode) and the
+greedy tests, one run per core. Two sources, the first that knows the (algorithm, environment):
+
+1. **this store's finished runs** (``observed_rates``): every FINISHED training run of at least
+   ``MIN_OBSERVED_STEPS`` steps and the current results version logs ``perf/env_steps_per_s`` per log interval
+   (wall time of the interval, evaluations included); a run's rate is total steps / total time over its intervals
+   (``run_rate``: downtime between sessions excluded), and the estimate takes the median over runs.
+   It is what this machine, at the concurrency its sweeps ran with, actually did;
+2. the table ``STEPS_PER_S`` below, for pairs the store has not seen.
+
+The estimate is runs x remaining budget / these rates, scheduled first-come first-served on the available CPUs
+(Ray's order).
 """
 
 from __future__ import annotations
@@ -28,18 +36,76 @@ SAME_COST = {"mask_paper": "mask"}  # variants that cost what their base costs
 DEFAULT_STEPS_PER_S = 150.0  # an algorithm or environment not measured
 
 
-def steps_per_s(algo: str, env: str) -> float:
-    return STEPS_PER_S.get((SAME_COST.get(algo, algo), env), DEFAULT_STEPS_PER_S)
+MIN_OBSERVED_STEPS = 50_000  # shorter runs are dominated by the warm-up (no updates before 32 episodes)
 
 
-def estimate_seconds(runs: Sequence[tuple[dict[str, Any], int]], cpus: int) -> float:
+def steps_per_s(algo: str, env: str, observed: dict[tuple[str, str], float] | None = None) -> float:
+    key = (SAME_COST.get(algo, algo), env)
+    if observed and key in observed:
+        return observed[key]
+    return STEPS_PER_S.get(key, DEFAULT_STEPS_PER_S)
+
+
+MIN_INTERVAL_STEPS = 1_000  # a log a few steps after a (re)start measures the setup, not training
+
+
+def run_rate(points: Sequence[tuple[int, float]]) -> float | None:
+    """A run's env steps/s from its logged (step, steps/s of the interval ending there): total steps / total time
+    over the intervals of at least ``MIN_INTERVAL_STEPS`` steps (a step logged twice keeps its last value)."""
+    latest = dict(points)
+    steps = sorted(latest)
+    total_steps = total_time = 0.0
+    prev = 0
+    for step in steps:
+        span, rate = step - prev, latest[step]
+        prev = step
+        if span >= MIN_INTERVAL_STEPS and rate > 0:
+            total_steps += span
+            total_time += span / rate
+    return total_steps / total_time if total_time > 0 else None
+
+
+def observed_rates(client=None) -> dict[tuple[str, str], float]:
+    """(algorithm, environment) -> median env steps/s of this store's finished training runs (see module doc);
+    {} when the store cannot be read."""
+    import statistics
+
+    from mask import schema, tracking
+    from mask.config import RESULTS_VERSION
+
+    try:
+        c = client or tracking.client()
+        ids = [e.experiment_id for e in tracking.retry(c.search_experiments)]
+        runs = tracking.search_runs(ids, "attributes.status = 'FINISHED'", c=c) if ids else []
+        rates: dict[tuple[str, str], list[float]] = {}
+        for run in runs:
+            tags = run.data.tags
+            if (tags.get(schema.TAG_ROLE, "run") not in ("run", "trial") or schema.TAG_COPIED_FROM in tags
+                    or tags.get(schema.TAG_RESULTS_VERSION) != str(RESULTS_VERSION)):
+                continue
+            if run.data.metrics.get(schema.M_TEST_RETURN) is None:
+                continue
+            hist = tracking.retry(c.get_metric_history, run.info.run_id, schema.M_ENV_STEPS_PER_S)
+            if not hist or max(m.step for m in hist) < MIN_OBSERVED_STEPS:
+                continue
+            rate = run_rate([(m.step, m.value) for m in sorted(hist, key=lambda m: (m.step, m.timestamp))])
+            if rate is not None:
+                rates.setdefault((tags.get(schema.TAG_ALGO, "?"), tags.get(schema.TAG_ENV, "?")), []).append(rate)
+        return {k: float(statistics.median(v)) for k, v in rates.items()}
+    except Exception:  # noqa: BLE001 - an estimate must never stop a sweep
+        return {}
+
+
+def estimate_seconds(runs: Sequence[tuple[dict[str, Any], int]], cpus: int,
+                     observed: dict[tuple[str, str], float] | None = None) -> float:
     """Makespan of ``runs`` ((overrides with algo and env, remaining steps)) on ``cpus`` in submission order."""
     free = [0.0] * max(cpus, 1)
     heapq.heapify(free)
     end = 0.0
     for overrides, steps in runs:
         start = heapq.heappop(free)
-        finish = start + steps / steps_per_s(overrides.get("algo", "mask"), overrides.get("env", "hallway_group"))
+        rate = steps_per_s(overrides.get("algo", "mask"), overrides.get("env", "hallway_group"), observed)
+        finish = start + steps / rate
         end = max(end, finish)
         heapq.heappush(free, finish)
     return end
@@ -48,7 +114,14 @@ def estimate_seconds(runs: Sequence[tuple[dict[str, Any], int]], cpus: int) -> f
 def estimate_line(title: str, runs: Sequence[tuple[dict[str, Any], int, int]], cpus: int, copies: int = 0) -> str:
     """'[title] estimate: ...' for runs given as (overrides, t_max, remaining steps)."""
     total = sum(r for _, _, r in runs)
-    seconds = estimate_seconds([(o, r) for o, _, r in runs], cpus)
+    observed = observed_rates()
+    pairs = {(SAME_COST.get(o.get("algo", "mask"), o.get("algo", "mask")), o.get("env", "hallway_group"))
+             for o, _, _ in runs}
+    seen = sorted(pairs & set(observed))
+    seconds = estimate_seconds([(o, r) for o, _, r in runs], cpus, observed)
+    source = (f"this store's finished runs for {', '.join(f'{a}/{e}' for a, e in seen)}"
+              + (", mask/throughput.py for the rest" if len(seen) < len(pairs) else "")) if seen \
+        else "mask/throughput.py"
     return (f"[{title}] estimate: {len(runs)} runs, {total / 1e6:.2f}M env steps left, about "
-            f"{fmt_duration(seconds)} on {cpus} CPU(s) at the measured throughput (mask/throughput.py)"
+            f"{fmt_duration(seconds)} on {cpus} CPU(s) at the measured throughput ({source})"
             + (f"; {copies} identical runs are copied, not trained" if copies else ""))
