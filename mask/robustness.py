@@ -24,7 +24,7 @@ profile ``P`` (current results version) and every axis value, the run's final mo
 ``experiment``: tags ``mask.eval_of`` (the training run), ``mask.series`` / ``mask.seed`` (the training run's
 series and seed), ``mask.budget`` (``P``), ``mask.robustness.axis`` / ``mask.robustness.value`` and
 ``mask.eval_key`` (a hash of the training run key, the setting, the episode count, the evaluation seed and the
-results version). An evaluation whose key is already FINISHED is skipped, so the command resumes. Every value of
+results version; also its ``mask.run_key``, by which ``mask export`` / ``mask import`` know it). An evaluation whose key is already FINISHED is skipped, so the command resumes. Every value of
 the axis is evaluated on the same episode seeds (common random numbers): the differences between values are
 not diluted by different episode draws.
 
@@ -60,6 +60,7 @@ TAG_AXIS = "mask.robustness.axis"
 TAG_VALUE = "mask.robustness.value"
 TAG_EVAL_KEY = "mask.eval_key"
 TAG_EVAL_SEED = "mask.eval_seed"
+TAG_SOURCE_RUN_KEY = "mask.robustness.source_run_key"  # run key of the evaluated training run
 
 
 class RobustnessError(sweep.ExperimentError):
@@ -327,6 +328,8 @@ def run(path: str | os.PathLike, profile: str, echo: Callable[[str], None] = pri
             tags = {schema.TAG_EXPERIMENT: rob.name, schema.TAG_SERIES: t.series, schema.TAG_SEED: str(t.seed),
                     schema.TAG_BUDGET: profile, TAG_AXIS: rob.axis, TAG_VALUE: json.dumps(t.value),
                     TAG_EVAL_KEY: t.eval_key, TAG_EVAL_SEED: str(rob.eval_seed),
+                    # an evaluation's identity is its eval key (export files and imports key runs by run key)
+                    schema.TAG_RUN_KEY: t.eval_key, TAG_SOURCE_RUN_KEY: t.run_key,
                     "mask.robustness.source": rob.source.name}
             env_overrides = {k: v for k, v in t.overrides.items() if k.startswith("env.")}
             try:

@@ -68,11 +68,15 @@ class TransferError(ValueError):
 
 
 def declared_experiments() -> tuple[str, ...]:
-    """The paper's experiments and every other experiment file declared in ``studies/`` (e.g. the ablation)."""
+    """The paper's experiments and every other experiment file declared in ``studies/`` (e.g. the ablation, the
+    robustness evaluations)."""
     from mask import sweep
     from mask.reports.catalog import EXPERIMENTS
 
+    from mask import robustness
+
     names = [spec.name for spec in EXPERIMENTS] + [name for _, name, _ in sweep.list_experiments()]
+    names += [robustness.load(p).name for p in robustness.declared()]
     return tuple(dict.fromkeys(names))
 
 

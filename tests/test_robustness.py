@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from mask import cli, robustness, schema, sweep, tracking
+from mask import cli, robustness, schema, sweep, tracking, transfer
 from mask.config import resolve
 from mask.reports.build import build_all
 from mask.train import train
@@ -64,7 +64,7 @@ def _evals():
     return tracking.search_runs([exp.experiment_id], "") if exp else []
 
 
-def test_robustness_evaluates_every_finished_run_once_and_resumes(files, tmp_path, capsys):
+def test_robustness_evaluates_every_finished_run_once_and_resumes(files, tmp_path, capsys, monkeypatch):
     src, rob = files
     _train(src, seeds={1})
     first = robustness.run(rob, "tiny")
@@ -100,6 +100,16 @@ def test_robustness_evaluates_every_finished_run_once_and_resumes(files, tmp_pat
     assert row["n_seeds"] == "2" and float(row["mean"]) == pytest.approx(mean, rel=1e-5)
     assert "MASK (K=2)" in (out / "summary.md").read_text()
     assert len(list(csv.DictReader((out / "evaluations.csv").open()))) >= 4 * 2
+
+    # evaluations travel like training runs: exported, imported into an empty store, the same summary
+    assert {r.data.tags[schema.TAG_RUN_KEY] for r in runs} == {r.data.tags[robustness.TAG_EVAL_KEY] for r in runs}
+    c = tracking.client()
+    for r in runs:
+        (tmp_path / f"{r.info.run_id}.json").write_text(transfer.dumps(transfer.run_document(c, r)))
+    monkeypatch.setenv("MASK_HOME", str(tmp_path / "other"))
+    assert len(transfer.import_runs(sorted(tmp_path.glob("*.json"))).imported) == 4
+    assert build_all(out_dir=tmp_path / "again", profile="tiny", files=[rob]) == 0
+    assert (tmp_path / "again" / "tiny" / "rob_exp" / "summary.csv").read_text() == (out / "summary.csv").read_text()
 
 
 @pytest.mark.parametrize("edit,message", [
