@@ -70,10 +70,8 @@ class TransferError(ValueError):
 def declared_experiments() -> tuple[str, ...]:
     """The paper's experiments and every other experiment file declared in ``studies/`` (e.g. the ablation, the
     robustness evaluations)."""
-    from mask import sweep
+    from mask import robustness, sweep
     from mask.reports.catalog import EXPERIMENTS
-
-    from mask import robustness
 
     names = [spec.name for spec in EXPERIMENTS] + [name for _, name, _ in sweep.list_experiments()]
     names += [robustness.load(p).name for p in robustness.declared()]
