@@ -91,10 +91,23 @@ def _rows(rob, data):
     return rows
 
 
+def _series_algos(rob) -> dict[str, str]:
+    """series label -> algorithm, from the source experiment file."""
+    from mask import sweep
+
+    out = {}
+    for i, raw in enumerate(rob.source.series):
+        for e in sweep._series_variants(raw, f"{rob.source.path}: series[{i}]"):
+            out[e["label"].strip()] = str(e["algo"])
+    return out
+
+
 @style.styled
 def _figure(rob, rows, metric: str, profile: str, out: Path) -> list[Path]:
     fig, ax = style.new_figure(6.4, 3.6)
-    algo = rob.source.series[0].get("algo", "mask") if rob.source.series else "mask"
+    algos = _series_algos(rob)
+    used: set[str] = set()
+    spare = [style.OKABE_ITO[k] for k in ("blue", "bluish_green", "reddish_purple", "orange", "black")]
     dashes = ("-", "--", "-.", ":")
     counts = set()
     series_names = list(dict.fromkeys(r[0] for r in rows))
@@ -103,11 +116,16 @@ def _figure(rob, rows, metric: str, profile: str, out: Path) -> list[Path]:
         if not pts:
             continue
         xs = np.array([p[0] for p in pts])
+        span = float(np.ptp(xs)) if xs.size > 1 else 1.0
+        xs = xs + (i - (len(series_names) - 1) / 2) * 0.012 * span  # dodge: the bars of two series stay apart
         ys = np.array([p[1].value for p in pts])
         lo = np.array([p[1].lo for p in pts])
         hi = np.array([p[1].hi for p in pts])
         counts.update(p[1].n[0] for p in pts)
-        colour = style.color(algo) if i == 0 else list(style.OKABE_ITO.values())[(i + 2) % len(style.OKABE_ITO)]
+        colour = style.color(algos.get(series, "?"))  # the algorithm's colour; a second series of it: another
+        if colour in used:
+            colour = next((c for c in spare if c not in used), style.OTHER_COLOR)
+        used.add(colour)
         ax.plot(xs, ys, color=colour, linestyle=dashes[i % 4], marker="o", markersize=4, linewidth=1.4,
                 label=series)
         bar = ~np.isnan(lo)
