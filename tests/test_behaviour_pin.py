@@ -1,0 +1,46 @@
+"""Behaviour pinned across refactors: a fixed config and seed give the run key and the metric history recorded
+in ``tests/fixtures/behaviour_pin.json`` (recorded by ``tests/fixtures/record_behaviour.py`` before the issue-14
+refactor), and every declared experiment keeps the run keys of its series (they name runs already trained)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+sys.path.insert(0, str(FIXTURES))
+
+import record_behaviour  # noqa: E402
+
+PIN = json.loads((FIXTURES / "behaviour_pin.json").read_text())
+
+
+def _same_history(got: list, want: list) -> bool:
+    return len(got) == len(want) and all(
+        gs == ws and (gv == wv or (math.isnan(gv) and math.isnan(wv))
+                      or math.isclose(gv, wv, rel_tol=1e-6, abs_tol=1e-9))
+        for (gs, gv), (ws, wv) in zip(got, want))
+
+
+@pytest.mark.parametrize("name", sorted(PIN["runs"]))
+def test_a_pinned_config_gives_the_recorded_run_key_and_metric_history(home, name):
+    want = PIN["runs"][name]
+    got = record_behaviour.record_run(want["overrides"])
+    assert got["run_key"] == want["run_key"]
+    assert sorted(got["history"]) == sorted(want["history"])
+    for key, history in want["history"].items():
+        assert _same_history(got["history"][key], history), key
+    assert got["trace_sha256"] == want["trace_sha256"]
+
+
+def test_every_declared_experiment_keeps_its_run_keys():
+    got = record_behaviour.record_experiments()
+    for file, profiles in PIN["experiments"].items():  # new files or profiles may appear; none may change
+        assert file in got, file
+        for profile, rows in profiles.items():
+            assert profile in got[file], f"{file}: profile {profile} is gone"
+            assert got[file][profile] == rows, f"{file} [profiles.{profile}]"
