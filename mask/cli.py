@@ -177,7 +177,8 @@ _RETRY_HELP = ("train runs that FAILED by diverging again (resumed from their la
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mask import __version__
+    from mask import __version__, envs, registry
+    from mask.config import BUDGETS
 
     parser = argparse.ArgumentParser(prog="mask", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__} (mask-repro)")
@@ -185,13 +186,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train one run", epilog=_train_help(),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--algo", help="registered algorithm (mask, qmix, riskq, masia, random_k)")
-    p.add_argument("--env", help="environment (hallway_group, hallway, macf)")
+    p.add_argument("--algo", help=f"registered algorithm ({', '.join(registry.names())})")
+    p.add_argument("--env", help=f"environment ({', '.join(envs.names())})")
     p.add_argument("--k", type=int, help="channel access constraint K (0..N)")
     p.add_argument("--seed", type=int)
     p.add_argument("--erasure", type=float, help="probability that a score reaches the arbiter (default 1)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--budget", choices=("quick", "paper"), help="quick = a short run, paper = the full t_max")
+    g.add_argument("--budget", choices=[b for b in BUDGETS if b != "custom"],
+                   help="quick = a short run, paper = the full t_max")
     g.add_argument("--t-max", type=int, dest="t_max", help="environment steps of training")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config key (repeatable)")
     p.add_argument("--experiment", help="MLflow experiment name (default 'adhoc'; letters, digits, _ - .)")

@@ -31,14 +31,11 @@ class ConfigError(ValueError):
     """A configuration that cannot run: the message names the key and the problem."""
 
 
-CHANNELS = ("none", "all", "asig", "random")
-HEADS = ("q", "qr", "iqn")
-MIXERS = ("qmix", "riskq", "mask")
-RISKS = ("neutral", "cvar", "wang", "cpw")
-STE_VARIANTS = ("identity", "sigmoid", "gumbel")
 BUDGETS = ("custom", "quick", "paper")
-OPTIMIZERS = ("adam", "rmsprop")
-REPR_LOSSES = ("masia", "paper")
+# The allowed values of the keys that name a part are the keys of that slot's registry, beside the parts
+# (`choices()`): CHANNELS (mask/parts/channel.py), HEADS (heads.py), MIXERS (mixers.py), RISKS (risk.py),
+# REPR_LOSSES (encoder.py), OPTIMIZERS (mask/learner.py). Which parts go together is declared by the parts too
+# (a mixer's `accepts_heads`, a head's `distributional`, a channel's `needs_encoder`): `validate` reads it.
 
 # Paper budgets (spec: hallway_group.yaml t_max 2.05M, macf.yaml 2.01M) and test protocol of the MASK paper
 # (every 10k steps, 100 episodes on Hallway Group, 10 on MACF).
@@ -67,11 +64,11 @@ class RunConfig:
     """Every setting of one run. Field comments are the documentation `mask train --help` prints."""
 
     # -- identity ------------------------------------------------------------------------------------
-    algo: str = "mask"  # registered algorithm: mask, qmix, riskq, masia, random_k
-    env: str = "hallway_group"  # hallway_group, hallway, macf
+    algo: str = "mask"  # registered algorithm (mask.registry)
+    env: str = "hallway_group"  # environment (mask.envs, or one registered with mask.envs.register)
     env_params: dict = field(default_factory=dict)  # environment parameters (set with env.<name>=value)
     seed: int = 1  # seeds the environment, the networks, exploration and the channel noise
-    budget: str = "custom"  # custom | quick | paper (paper = the spec's full t_max)
+    budget: str = "custom"  # a single run's budget (paper = the spec's full t_max, quick = a short run)
     # -- budget and protocol -------------------------------------------------------------------------
     t_max: int = 2_050_000  # environment steps of training
     test_interval: int = 10_000  # environment steps between greedy evaluations
@@ -88,7 +85,7 @@ class RunConfig:
     epsilon_end: float = 0.05  # exploration rate after epsilon_anneal_steps
     epsilon_anneal_steps: int = 50_000  # linear decay over this many environment steps
     # -- optimisation --------------------------------------------------------------------------------
-    optimizer: str = "adam"  # adam | rmsprop
+    optimizer: str = "adam"  # optimiser (mask.learner.OPTIMIZERS)
     lr: float = 5e-4  # learning rate
     rmsprop_alpha: float = 0.99  # RMSprop smoothing constant (optimizer=rmsprop only)
     optim_eps: float = 1e-5  # RMSprop eps (pymarl); Adam always uses torch's default 1e-8 (EPyMARL, MASIA)
@@ -97,7 +94,7 @@ class RunConfig:
     td_lambda: float = 0.0  # 0 = one-step targets; RiskQ uses 0.6 (pymarl2 TD(lambda))
     double_q: bool = True  # the (risk-sensitive) argmax is taken on the online network
     target_update_interval: int = 200  # copy the online networks to the targets every this many units
-    target_update_unit: str = "updates"  # updates | episodes (pymarl: episodes, EPyMARL: updates)
+    target_update_unit: str = "updates"  # unit of target_update_interval (pymarl: episodes, EPyMARL: updates)
     standardise_rewards: bool = False  # EPyMARL running reward standardisation (MASIA, QMIX)
     bootstrap_on_truncation: bool = False  # the originals treat a time-out as terminal (no bootstrap)
     # -- agent network -------------------------------------------------------------------------------
@@ -105,10 +102,10 @@ class RunConfig:
     obs_agent_id: bool = True  # append the agent's one-hot id to its network input
     obs_last_action: bool = False  # append the agent's previous action (one-hot, zeros at t=0) to its input
     # -- channel (who transmits) ---------------------------------------------------------------------
-    channel: str = "asig"  # none | all | asig | random
+    channel: str = "asig"  # who transmits (mask.parts.channel.CHANNELS)
     k: int = -1  # channel access constraint K (0..N); -1 = N (everybody may transmit)
     erasure_p: float = 1.0  # probability that a score reaches the arbiter (1 = perfect channel)
-    ste: str = "sigmoid"  # straight-through variant: identity | sigmoid | gumbel
+    ste: str = "sigmoid"  # straight-through variant of the A-SIG gate (mask.parts.channel.STE_KINDS)
     ste_temperature: float = 1.0  # temperature of the straight-through surrogate (> 0)
     scorer_hidden: int = 64  # hidden size of the A-SIG score network
     # -- encoder and representation loss -------------------------------------------------------------
@@ -120,22 +117,22 @@ class RunConfig:
     lambda_pred: float = 1.0  # weight of the multi-step latent prediction in L_repr
     lambda_rew: float = 1.0  # weight of MASIA's reward prediction in L_repr (0 = paper's L_repr only)
     pred_len: int = 2  # prediction horizon H
-    repr_loss: str = "masia"  # masia (MASIA's L_pred, k = 0..H, + L_rew) | paper (latent-space L_pred, k = 1..H)
+    repr_loss: str = "masia"  # representation loss (mask.parts.encoder.REPR_LOSSES)
     # -- per-agent head ------------------------------------------------------------------------------
-    head: str = "iqn"  # q | qr | iqn
+    head: str = "iqn"  # per-agent output head (mask.parts.heads.HEADS)
     n_quantiles: int = 32  # quantiles of the online network per sample
     n_target_quantiles: int = 32  # quantiles of the target network per sample
     n_approx_quantiles: int = 32  # quadrature points of the risk value (action selection)
-    quantile_weight: str = "pred"  # pred (standard QR/IQN) | target (RiskQ as released)
-    tau_sample: str = "episode"  # IQN fractions drawn per replayed episode (shared over its steps) | step
+    quantile_weight: str = "pred"  # quantile Huber weighting: pred (standard QR/IQN) or target (RiskQ as released)
+    tau_sample: str = "episode"  # IQN fractions drawn per replayed episode (shared over its steps) or per step
     sort_quantiles: bool = True  # QR head: sort the quantile outputs (RiskQ)
     # -- mixer ---------------------------------------------------------------------------------------
-    mixer: str = "mask"  # qmix | riskq | mask
+    mixer: str = "mask"  # mixing network (mask.parts.mixers.MIXERS)
     mixer_tau_conditioned: bool = False  # MASK mixer: weights k_i(tau, s) instead of k_i(s)
     mixing_embed_dim: int = 32  # hidden size of the mixing network
     hypernet_embed: int = 64  # hidden size of the hypernetworks that produce the mixer's weights
     # -- risk ----------------------------------------------------------------------------------------
-    risk: str = "cvar"  # neutral | cvar | wang | cpw
+    risk: str = "cvar"  # risk measure the agents act on (mask.parts.risk.RISKS)
     risk_param: float = 0.25  # CVaR alpha in (0, 1], Wang eta (> 0 risk-averse), CPW eta
     # -- runtime -------------------------------------------------------------------------------------
     torch_threads: int = 1  # torch intra-op threads (results are reproducible for a fixed value)
@@ -159,9 +156,27 @@ _FIELDS = {f.name: f for f in fields(RunConfig)}
 _TYPES = get_type_hints(RunConfig)
 
 
+def choices() -> dict[str, tuple[str, ...]]:
+    """The allowed values of every enumerated key. A key that names a part takes the names of its slot's
+    registry, beside the parts (imported here, not at module import: they import torch)."""
+    from mask import registry
+    from mask.learner import OPTIMIZERS
+    from mask.parts.channel import CHANNELS, STE_KINDS
+    from mask.parts.encoder import REPR_LOSSES
+    from mask.parts.heads import HEADS
+    from mask.parts.losses import QUANTILE_WEIGHTS
+    from mask.parts.mixers import MIXERS
+    from mask.parts.risk import RISKS
+
+    return {"algo": registry.names(), "env": envs.names(), "budget": BUDGETS, "channel": tuple(CHANNELS),
+            "ste": STE_KINDS, "head": tuple(HEADS), "mixer": tuple(MIXERS), "risk": tuple(RISKS),
+            "repr_loss": tuple(REPR_LOSSES), "optimizer": tuple(OPTIMIZERS), "quantile_weight": QUANTILE_WEIGHTS,
+            "tau_sample": ("episode", "step"), "target_update_unit": ("updates", "episodes")}
+
+
 def field_docs() -> dict[str, str]:
     """The comment on each field's line of `RunConfig`, for `mask train --help` (every field has one:
-    tests/test_cli.py checks it)."""
+    tests/test_cli.py checks it), followed by the allowed values of an enumerated key (`choices()`)."""
     import inspect
     import io
     import tokenize
@@ -178,7 +193,9 @@ def field_docs() -> dict[str, str]:
     for tok in tokens:
         if tok.type == tokenize.COMMENT and tok.start[0] in line_field:
             docs[line_field[tok.start[0]]] = tok.string.lstrip("#").strip()
-    return {name: docs.get(name, "") for name in _FIELDS}
+    allowed = choices()
+    return {name: docs.get(name, "") + (f": {' | '.join(allowed[name])}" if name in allowed else "")
+            for name in _FIELDS}
 
 
 def _coerce(key: str, value: Any, typ: type) -> Any:
@@ -329,29 +346,15 @@ def validate(cfg: RunConfig) -> None:
         spec = envs.spec(cfg.env, **cfg.env_params)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"bad environment parameters for '{cfg.env}': {exc}") from None
-    for key, options in (("channel", CHANNELS), ("head", HEADS), ("mixer", MIXERS), ("risk", RISKS),
-                         ("ste", STE_VARIANTS), ("budget", BUDGETS), ("optimizer", OPTIMIZERS),
-                         ("quantile_weight", ("pred", "target")), ("tau_sample", ("episode", "step")),
-                         ("repr_loss", REPR_LOSSES),
-                         ("target_update_unit", ("updates", "episodes"))):
-        _choice(cfg, key, options)
+    for key, options in choices().items():
+        if key not in ("algo", "env"):  # checked above, with their own messages
+            _choice(cfg, key, options)
     n = spec.n_agents
     if not (cfg.k == -1 or 0 <= cfg.k <= n):
         raise ConfigError(f"config key 'k' must be in 0..N = 0..{n} for {cfg.env} (or -1 for N), got {cfg.k}")
     if not 0.0 <= cfg.erasure_p <= 1.0:
         raise ConfigError(f"config key 'erasure_p' is a probability in [0, 1], got {cfg.erasure_p}")
-    if cfg.risk == "cvar" and not 0.0 < cfg.risk_param <= 1.0:
-        raise ConfigError(f"config key 'risk_param' is the CVaR alpha and must lie in (0, 1], got {cfg.risk_param}")
-    if cfg.head == "q" and cfg.risk != "neutral":
-        raise ConfigError(f"a scalar Q head (head=q) has no distribution: risk must be 'neutral', got '{cfg.risk}'")
-    if cfg.head == "q" and cfg.mixer != "qmix":
-        raise ConfigError(f"head=q needs mixer=qmix (the {cfg.mixer} mixer mixes quantiles)")
-    if cfg.head != "q" and cfg.mixer == "qmix":
-        raise ConfigError(f"mixer=qmix is non-linear per quantile and only takes head=q, got head={cfg.head}")
-    if cfg.channel in ("asig", "random") and not cfg.encoder:
-        raise ConfigError(f"channel={cfg.channel} gates the encoder's input: it needs encoder=true")
-    if cfg.channel == "all" and not cfg.encoder:
-        raise ConfigError("channel=all broadcasts observations to the encoder: it needs encoder=true")
+    _check_parts(cfg)
     positive_ints = ("t_max", "test_interval", "test_episodes", "log_interval", "checkpoint_interval",
                      "num_envs", "updates_per_collect", "buffer_size", "batch_size", "epsilon_anneal_steps",
                      "target_update_interval", "hidden_dim", "state_repre_dim", "n_quantiles",
@@ -373,6 +376,30 @@ def validate(cfg: RunConfig) -> None:
     for key in ("lambda_repr", "lambda_pred", "lambda_rew", "grad_clip"):
         if getattr(cfg, key) < 0 or not math.isfinite(getattr(cfg, key)):
             raise ConfigError(f"config key '{key}' must be a finite number >= 0, got {getattr(cfg, key)}")
+
+
+def _check_parts(cfg: RunConfig) -> None:
+    """The compatibility rules the parts declare: the risk parameter (``RiskMeasure``), a head's
+    ``distributional``, a mixer's ``accepts_heads``, a channel's ``needs_encoder``."""
+    from mask.parts.channel import CHANNELS
+    from mask.parts.heads import HEADS
+    from mask.parts.mixers import MIXERS
+    from mask.parts.risk import make_risk
+
+    try:
+        make_risk(cfg.risk, cfg.risk_param)
+    except ValueError as exc:
+        raise ConfigError(f"config key 'risk_param' (risk={cfg.risk}): {exc}") from None
+    if not HEADS[cfg.head].distributional and cfg.risk != "neutral":
+        raise ConfigError(f"head={cfg.head} is a scalar Q head with no return distribution: risk must be "
+                          f"'neutral', got '{cfg.risk}'")
+    mixer = MIXERS[cfg.mixer]
+    if cfg.head not in mixer.accepts_heads:
+        raise ConfigError(f"mixer={cfg.mixer} takes head={' | '.join(mixer.accepts_heads)} ({mixer.accepts_reason}), "
+                          f"got head={cfg.head}")
+    channel = CHANNELS[cfg.channel]
+    if channel.needs_encoder and not cfg.encoder:
+        raise ConfigError(f"channel={cfg.channel} {channel.encoder_reason}: it needs encoder=true")
 
 
 def run_key(cfg: RunConfig) -> str:

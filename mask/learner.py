@@ -26,9 +26,11 @@ from torch import nn
 from mask.buffer import Batch
 from mask.config import RunConfig
 from mask.mac import Controller, masked_argmax
-from mask.parts.encoder import ReprModel
+from mask.parts import lookup
+from mask.parts.channel import rate
+from mask.parts.encoder import REPR_LOSSES, ReprModel
 from mask.parts.losses import masked_mse, quantile_huber_loss
-from mask.parts.mixers import MaskMixer, QMixer, RiskQMixer
+from mask.parts.mixers import make_mixer
 from mask.parts.risk import make_risk
 
 
@@ -88,12 +90,20 @@ class RunningMeanStd(nn.Module):
         return ((x - self.mean) / self.var.clamp_min(1e-8).sqrt()).to(x.dtype)
 
 
-def make_mixer(cfg: RunConfig, n_agents: int, state_dim: int) -> nn.Module:
-    if cfg.mixer == "qmix":
-        return QMixer(n_agents, state_dim, cfg.mixing_embed_dim, cfg.hypernet_embed)
-    if cfg.mixer == "riskq":
-        return RiskQMixer(n_agents, state_dim)
-    return MaskMixer(n_agents, state_dim, cfg.hypernet_embed, tau_conditioned=cfg.mixer_tau_conditioned)
+def _adam(params, cfg: RunConfig) -> torch.optim.Optimizer:
+    return torch.optim.Adam(params, lr=cfg.lr, fused=True)
+
+
+def _rmsprop(params, cfg: RunConfig) -> torch.optim.Optimizer:
+    return torch.optim.RMSprop(params, lr=cfg.lr, alpha=cfg.rmsprop_alpha, eps=cfg.optim_eps, foreach=True)
+
+
+# The optimiser setting: config value -> constructor. One fused kernel (Adam) / multi-tensor ops (RMSprop)
+# instead of ~10 ops per parameter tensor: the same update rule (foreach is bitwise equal to the per-tensor
+# loop, fused Adam equal to ~1 ulp).
+OPTIMIZERS = {"adam": _adam, "rmsprop": _rmsprop}
+
+__all__ = ["OPTIMIZERS", "DivergenceError", "Learner", "RunningMeanStd", "lambda_returns", "make_mixer"]
 
 
 class Learner(nn.Module):
@@ -114,13 +124,7 @@ class Learner(nn.Module):
         self.reward_stats = RunningMeanStd()
         self.risk = make_risk(cfg.risk, cfg.risk_param)
         self.params = [p for m in (self.mac, self.mixer, self.repr) if m is not None for p in m.parameters()]
-        # One fused kernel (Adam) / multi-tensor ops (RMSprop) instead of ~10 ops per parameter tensor: the same
-        # update rule (foreach is bitwise equal to the per-tensor loop, fused Adam equal to ~1 ulp).
-        if cfg.optimizer == "adam":
-            self.optimiser = torch.optim.Adam(self.params, lr=cfg.lr, fused=True)
-        else:
-            self.optimiser = torch.optim.RMSprop(self.params, lr=cfg.lr, alpha=cfg.rmsprop_alpha, eps=cfg.optim_eps,
-                                                 foreach=True)
+        self.optimiser = lookup(OPTIMIZERS, "optimizer", cfg.optimizer)(self.params, cfg)
         self.timings = {"forward": 0.0, "backward": 0.0, "total": 0.0}
 
     def update_targets(self) -> None:
@@ -188,9 +192,9 @@ class Learner(nn.Module):
             alive = filled * (1 - batch.terminated.float())
             obs_mask = torch.cat([torch.ones_like(filled[:, :1]), alive], dim=1)
             actions_onehot = F.one_hot(actions, self.n_actions).float()
-            if cfg.repr_loss == "paper":
+            if not lookup(REPR_LOSSES, "repr_loss", cfg.repr_loss).target_encoder:  # the paper's literal form
                 repr_losses = self.repr.loss_paper(online.z, state, actions_onehot, obs_mask, cfg.pred_len)
-            else:
+            else:  # MASIA's, against the target encoder's projection
                 with torch.no_grad():
                     target_proj = self.target_repr.project(target.z)
                 reward_pad = torch.cat([batch.reward, torch.zeros_like(batch.reward[:, :1])], dim=1)
@@ -217,6 +221,5 @@ class Learner(nn.Module):
         out = {k: float(v.detach()) for k, v in stats.items()}
         out["loss"] = float(loss.detach())
         out["grad_norm"] = float(grad_norm) if math.isfinite(float(grad_norm)) else float("nan")
-        out["scheduled_rate"] = float((online.channel.scheduled[:, :-1].float() * filled.unsqueeze(-1)).sum()
-                                      / (filled.sum() * self.n_agents).clamp_min(1))
+        out["scheduled_rate"] = float(rate(online.channel.scheduled[:, :-1], filled))
         return out

@@ -16,10 +16,11 @@ from torch import nn
 
 from mask.config import RunConfig
 from mask.parts.agent import AgentNet
-from mask.parts.channel import ChannelOut, make_channel
+from mask.parts import lookup
+from mask.parts.channel import CHANNELS, ChannelOut, channel_from_config
 from mask.parts.encoder import AttentionEncoder
 from mask.parts.gru import Packing
-from mask.parts.heads import IQNHead, QRHead, ScalarHead
+from mask.parts.heads import make_head
 from mask.parts.risk import RiskMeasure
 
 
@@ -40,24 +41,19 @@ class ControllerOut:
 
 
 def channel_k(cfg: RunConfig, n_agents: int) -> int:
-    """K for the channel: the constraint for scheduled channels, 0 for nobody, N for everybody."""
-    return {"none": 0, "all": n_agents}.get(cfg.channel, cfg.k_effective)
+    """K for the channel: the constraint for scheduled channels, 0 for nobody, N for everybody (the channel
+    class's ``access``)."""
+    return lookup(CHANNELS, "channel", cfg.channel).access(cfg.k_effective, n_agents)
 
 
-def make_head(cfg: RunConfig, n_actions: int) -> nn.Module:
-    if cfg.head == "q":
-        return ScalarHead(cfg.hidden_dim, n_actions)
-    if cfg.head == "qr":
-        return QRHead(cfg.hidden_dim, n_actions, cfg.n_quantiles, sort=cfg.sort_quantiles)
-    return IQNHead(cfg.hidden_dim, n_actions, n_approx=cfg.n_approx_quantiles)
+__all__ = ["Controller", "ControllerOut", "Hidden", "channel_k", "epsilon_greedy", "make_head", "masked_argmax"]
 
 
 class Controller(nn.Module):
     def __init__(self, cfg: RunConfig, n_agents: int, obs_dim: int, n_actions: int):
         super().__init__()
         self.n_agents, self.n_actions = n_agents, n_actions
-        self.channel = make_channel(cfg.channel, n_agents, obs_dim, channel_k(cfg, n_agents), cfg.erasure_p,
-                                    ste=cfg.ste, temperature=cfg.ste_temperature, scorer_hidden=cfg.scorer_hidden)
+        self.channel = channel_from_config(cfg, n_agents, obs_dim)
         self.encoder = (AttentionEncoder(n_agents, obs_dim, repr_dim=cfg.state_repre_dim, mask_ids=cfg.mask_ids,
                                          key_mask=cfg.key_mask) if cfg.encoder else None)
         self.agent = AgentNet(obs_dim, n_agents, n_actions, cfg.hidden_dim,

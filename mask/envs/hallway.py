@@ -1,6 +1,6 @@
 """Hallway (NDQ/MASIA ``join1``) and Hallway Group (MASIA ``hallway_group``, class ``JoinNEnv``).
 
-Rules follow /work/shared/specs/environments.md sections 1 and 2 (cited below as "spec 2.2" etc.).
+Rules follow ../shared/specs/environments.md sections 1 and 2 (cited below as "spec 2.2" etc.).
 Both envs share one core: the two-agent Hallway is Hallway Group with a single group and a position-only
 observation (spec 1.3 equals spec 2.2 with G = 1: the only group wins or fails, either of which ends the
 episode, and no simultaneous arrival is possible).

@@ -1,6 +1,6 @@
 """MACF: Multi-Agent Car Following (RiskQ ``macf``, class ``MultiAgentCar``, map ``macf_opt``).
 
-Rules follow /work/shared/specs/environments.md section 3 ("spec 3.3" etc.). Two cars on a line start at
+Rules follow ../shared/specs/environments.md section 3 ("spec 3.3" etc.). Two cars on a line start at
 rest at 0 and must both stop inside ``|x - 2.5| < 0.01``. Quirks reproduced as shipped:
 
 * the 21 accelerations ``(2/21)*k + (-1)`` have no zero and top out at 19/21 (spec 3.2);

@@ -1,10 +1,13 @@
 """The communication channel: who transmits its observation this step, the erasure model and the accounting.
 
-Spec: /work/shared/specs/algorithms.md §5 (straight-through estimators) and §6 (A-SIG: scorer, central arbiter,
+Spec: ../shared/specs/algorithms.md §5 (straight-through estimators) and §6 (A-SIG: scorer, central arbiter,
 top-K); paper §"Arbiter-Assisted Semantic Information Gating". New code: no public repository implements A-SIG.
 
-Kinds: "none" (nobody transmits; QMIX, RiskQ), "all" (everybody; MASIA), "asig" (learned scores, central top-K
-arbiter, straight-through gradient; MASK), "random" (K agents drawn uniformly each step; Random-K baseline).
+Kinds (the slot's registry ``CHANNELS``, name -> class, at the end of the module): "none" (nobody transmits;
+QMIX, RiskQ), "all" (everybody; MASIA), "asig" (learned scores, central top-K arbiter, straight-through gradient;
+MASK), "random" (K agents drawn uniformly each step; Random-K baseline). Each class declares ``needs_encoder``
+(its gate feeds the encoder; ``mask.config`` checks it), ``access(k, n_agents)`` (the K it schedules) and
+``from_config``.
 
 Erasure: each agent's control signal reaches the arbiter with probability ``erasure_p``; an erased score arrives
 as 0 and is ranked as 0 (so it can outrank a negative score), and an erased agent cannot transmit even if it is
@@ -26,12 +29,17 @@ the observations and the weights only, never on the batch shape or the BLAS path
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-KINDS = ("none", "all", "asig", "random")
+from mask.parts import lookup
+
+if TYPE_CHECKING:
+    from mask.config import RunConfig
+
 STE_KINDS = ("identity", "sigmoid", "gumbel")
 _EPS = 1e-6
 
@@ -59,6 +67,18 @@ def top_k_mask(values: torch.Tensor, k: int) -> torch.Tensor:
 class Channel(nn.Module):
     """Base: erasure draw and validation; subclasses decide ``scheduled`` (and asig the gate's gradient)."""
 
+    needs_encoder = True  # the gate selects what the encoder sees (why: ``encoder_reason``)
+    encoder_reason = "gates the encoder's input"
+
+    @classmethod
+    def access(cls, k: int, n_agents: int) -> int:
+        """The K this channel schedules, given the config's K (already resolved from -1 to N)."""
+        return k
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, n_agents: int, obs_dim: int) -> Channel:
+        return cls(n_agents, cls.access(cfg.k_effective, n_agents), cfg.erasure_p)
+
     def __init__(self, n_agents: int, k: int, erasure_p: float = 1.0) -> None:
         super().__init__()
         if not 0 <= k <= n_agents:
@@ -84,6 +104,12 @@ class Channel(nn.Module):
 class SilentChannel(Channel):
     """"none": nobody transmits (QMIX, RiskQ)."""
 
+    needs_encoder = False
+
+    @classmethod
+    def access(cls, k: int, n_agents: int) -> int:
+        return 0
+
     def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> ChannelOut:
         delivered = self.delivered(obs, noise)
         return self._out(torch.zeros_like(delivered), delivered)
@@ -91,6 +117,12 @@ class SilentChannel(Channel):
 
 class BroadcastChannel(Channel):
     """"all": every agent is scheduled; an erased agent's control signal is lost and it does not transmit."""
+
+    encoder_reason = "broadcasts observations to the encoder"
+
+    @classmethod
+    def access(cls, k: int, n_agents: int) -> int:
+        return n_agents
 
     def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> ChannelOut:
         delivered = self.delivered(obs, noise)
@@ -121,6 +153,11 @@ class ASIGChannel(Channel):
     For K = 0 and K = N the arbiter's decision does not depend on the scores at all, so every variant passes
     no gradient (s = 0) rather than an arbitrary surrogate. Erased agents' received score is the constant 0.
     """
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, n_agents: int, obs_dim: int) -> ASIGChannel:
+        return cls(n_agents, obs_dim, cls.access(cfg.k_effective, n_agents), cfg.erasure_p, ste=cfg.ste,
+                   temperature=cfg.ste_temperature, scorer_hidden=cfg.scorer_hidden)
 
     def __init__(self, n_agents: int, obs_dim: int, k: int, erasure_p: float = 1.0, ste: str = "sigmoid",
                  temperature: float = 1.0, scorer_hidden: int = 64) -> None:
@@ -181,28 +218,39 @@ class ASIGChannel(Channel):
         return soft
 
 
+# The channel slot: config value -> class (one line per channel; docs/ARCHITECTURE.md, "Adding a part").
+CHANNELS: dict[str, type[Channel]] = {"none": SilentChannel, "all": BroadcastChannel, "asig": ASIGChannel,
+                                      "random": RandomKChannel}
+KINDS = tuple(CHANNELS)
+
+
 def make_channel(kind: str, n_agents: int, obs_dim: int, k: int, erasure_p: float = 1.0, ste: str = "sigmoid",
                  temperature: float = 1.0, scorer_hidden: int = 64) -> Channel:
     """Build a channel; ``ste``, ``temperature`` and ``scorer_hidden`` only apply to "asig"."""
-    if kind == "asig":
+    cls = lookup(CHANNELS, "channel kind", kind)
+    if cls is ASIGChannel:
         return ASIGChannel(n_agents, obs_dim, k, erasure_p, ste, temperature, scorer_hidden)
-    classes = {"none": SilentChannel, "all": BroadcastChannel, "random": RandomKChannel}
-    if kind not in classes:
-        raise ValueError(f"unknown channel kind {kind!r}; expected one of {KINDS}")
-    return classes[kind](n_agents, k, erasure_p)
+    return cls(n_agents, k, erasure_p)
+
+
+def channel_from_config(cfg: RunConfig, n_agents: int, obs_dim: int) -> Channel:
+    """The channel ``cfg.channel`` names, with the K it schedules (``access``); an unknown name is an error."""
+    return lookup(CHANNELS, "channel", cfg.channel).from_config(cfg, n_agents, obs_dim)
 
 
 def scheduled_rate(out: ChannelOut, valid: torch.Tensor | None = None) -> torch.Tensor:
     """Fraction of (valid step, agent) pairs granted access by the arbiter; ``valid`` [...] masks steps."""
-    return _rate(out.scheduled, valid)
+    return rate(out.scheduled, valid)
 
 
 def communication_rate(out: ChannelOut, valid: torch.Tensor | None = None) -> torch.Tensor:
     """Post-erasure communication rate: fraction of (valid step, agent) pairs that actually transmitted."""
-    return _rate(out.transmit, valid)
+    return rate(out.transmit, valid)
 
 
-def _rate(flags: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+def rate(flags: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Fraction of the (valid step, agent) pairs of ``flags`` [..., N] that are set; ``valid`` [...] masks steps
+    (the learner's ``scheduled_rate`` over the replayed steps uses it)."""
     f = flags.float()
     if valid is None:
         return f.mean()

@@ -1,7 +1,7 @@
 """MASIA's attention aggregator over gated observations (``AttentionEncoder``) and its representation losses
 (``ReprModel``).
 
-Spec: /work/shared/specs/algorithms.md §3.2 (``ObAttnAEEnc``, chenf-ai/MASIA ``ob_attn_ae.py``) and §3.4
+Spec: ../shared/specs/algorithms.md §3.2 (``ObAttnAEEnc``, chenf-ai/MASIA ``ob_attn_ae.py``) and §3.4
 (``repr_train`` in ``masia_learner.py``, ``latent_models/mlp.py``); paper §"Self-Supervised Selective State
 Aggregation". Shapes: B batch, T time, N agents, d_o obs dim, Dz = N * repr_dim.
 
@@ -12,11 +12,15 @@ Deviations from MASIA, deliberate:
 * the GRUCell loop is one GRU over the whole sequence (``nn.GRU`` parameters and equations, run by
   ``mask.parts.gru``), so training unrolls in one call (on the packed valid steps in the learner).
 * the reward term takes its own mask (``reward_mask``, default ``mask``) because the bootstrap step has no reward.
+
+The representation-loss slot's registry is ``REPR_LOSSES`` (name -> ``ReprLoss``: whether it is trained against the
+target encoder's projection, ``ReprModel.loss``, or in latent space, ``ReprModel.loss_paper``).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -146,3 +150,20 @@ class ReprModel(nn.Module):
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+@dataclass(frozen=True)
+class ReprLoss:
+    """One representation loss of the registry: whether it is trained against the target encoder's projection
+    (``ReprModel.loss``: the learner passes ``target_proj`` and the reward) or in latent space
+    (``ReprModel.loss_paper``)."""
+
+    target_encoder: bool
+    doc: str
+
+
+# The representation-loss slot: config value ``repr_loss`` -> its declaration (one line per loss).
+REPR_LOSSES: dict[str, ReprLoss] = {
+    "masia": ReprLoss(True, "MASIA's L_pred (k = 0..H, against the target encoder) + L_rew"),
+    "paper": ReprLoss(False, "the paper's latent-space L_pred (k = 1..H)"),
+}

@@ -1,6 +1,6 @@
 """Per-agent output heads: GRU hidden h [..., N, H] (+ quantile fractions) -> quantiles [..., N, A, Nq].
 
-Spec: /work/shared/specs/algorithms.md §1.1 (QMIX fc2, oxwhirl/pymarl ``rnn_agent.py``), §2.1 (RiskQ
+Spec: ../shared/specs/algorithms.md §1.1 (QMIX fc2, oxwhirl/pymarl ``rnn_agent.py``), §2.1 (RiskQ
 ``riskq_agent_qrdqn.py`` "qrdqn_rnn" and ``iqn_rnn_agent.py``, xmu-rl-3dv/RiskQ) and §4 (IQN, google/dopamine).
 All three heads share one interface so the learner never branches on the head type:
 
@@ -10,6 +10,10 @@ All three heads share one interface so the learner never branches on the head ty
 
 Quantile fractions are shared by all agents of a sample (no agent axis, spec §4): theta_tot(tau_k) = sum_i k_i
 theta_i(tau_k) needs every agent evaluated at the same tau_k.
+
+The slot's registry is ``HEADS`` (name -> class) at the end of the module; ``make_head`` builds one from a run
+config. Each class declares ``distributional`` (whether a risk measure other than the mean means anything for it;
+``mask.config`` checks it) and ``from_config``.
 """
 
 from __future__ import annotations
@@ -20,13 +24,24 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from typing import TYPE_CHECKING
+
+from mask.parts import lookup
 from mask.parts.risk import RiskMeasure
+
+if TYPE_CHECKING:
+    from mask.config import RunConfig
 
 
 class ScalarHead(nn.Module):
     """QMIX/MASIA fc2: Linear(H, A), returned as one "quantile" (Nq = 1). Only the neutral risk is meaningful."""
 
     n_quantiles = 1
+    distributional = False
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, n_actions: int) -> ScalarHead:
+        return cls(cfg.hidden_dim, n_actions)
 
     def __init__(self, hidden_dim: int, n_actions: int) -> None:
         super().__init__()
@@ -55,6 +70,12 @@ class QRHead(nn.Module):
     ``sort=True`` (RiskQ ``sort_quantiles: True``) sorts the Nq outputs ascending so the quantile function is
     monotone. ``taus`` passed to ``forward`` are ignored: the fractions are fixed.
     """
+
+    distributional = True
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, n_actions: int) -> QRHead:
+        return cls(cfg.hidden_dim, n_actions, cfg.n_quantiles, sort=cfg.sort_quantiles)
 
     def __init__(self, hidden_dim: int, n_actions: int, n_quantiles: int = 32, sort: bool = True) -> None:
         super().__init__()
@@ -107,6 +128,12 @@ class IQNHead(nn.Module):
     Deviation from RiskQ: their controller's second agent call (which raises for iqn_rnn) does not exist here.
     """
 
+    distributional = True
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, n_actions: int) -> IQNHead:
+        return cls(cfg.hidden_dim, n_actions, n_approx=cfg.n_approx_quantiles)
+
     def __init__(self, hidden_dim: int, n_actions: int, n_cos: int = 64, n_approx: int = 32) -> None:
         super().__init__()
         self.n_actions, self.n_approx = n_actions, n_approx
@@ -154,3 +181,12 @@ class IQNHead(nn.Module):
         one Linear instead of Nq evaluations."""
         taus = risk.quadrature(n_approx or self.n_approx).to(h.device)
         return self.fc2(h * self.embed(taus).mean(-2))
+
+
+# The head slot: config value -> class (one line per head; docs/ARCHITECTURE.md, "Adding a part").
+HEADS: dict[str, type[nn.Module]] = {"q": ScalarHead, "qr": QRHead, "iqn": IQNHead}
+
+
+def make_head(cfg: RunConfig, n_actions: int) -> nn.Module:
+    """The per-agent head ``cfg.head`` names; an unknown name is an error."""
+    return lookup(HEADS, "head", cfg.head).from_config(cfg, n_actions)

@@ -1,6 +1,6 @@
 """Targets and losses: one-step and TD(lambda) targets, the quantile Huber loss, masked MSE.
 
-Spec: /work/shared/specs/algorithms.md §1.3-1.4 (pymarl ``q_learner.py``, hijkzzz/pymarl2
+Spec: ../shared/specs/algorithms.md §1.3-1.4 (pymarl ``q_learner.py``, hijkzzz/pymarl2
 ``utils/rl_utils.py`` ``build_td_lambda_targets``), §2.5 (RiskQ ``riskq_learner.py``) and §4 (IQN quantile Huber
 loss, google/dopamine). All targets broadcast over an optional trailing quantile axis.
 """
@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+
+QUANTILE_WEIGHTS = ("pred", "target")  # ``quantile_huber_loss(weight_on=...)``: the config's quantile_weight
 
 
 def _trail(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

@@ -1,9 +1,13 @@
 """Monotonic mixers: per-agent values/quantiles q [B, T, N, Nq] + state [B, T, d_s] (+ taus) -> [B, T, Nq].
 
-Spec: /work/shared/specs/algorithms.md §1.2 (QMIX, oxwhirl/pymarl ``qmix.py``), §2.4 (RiskQ ``riskq_mixer.py``,
+Spec: ../shared/specs/algorithms.md §1.2 (QMIX, oxwhirl/pymarl ``qmix.py``), §2.4 (RiskQ ``riskq_mixer.py``,
 xmu-rl-3dv/RiskQ, type "weighted"), §2.3 and §6 (why MASK's weights are tau-independent by default).
 Every mixer applies the same mixing to each quantile column k (a scalar Q is the case Nq = 1); all have
 dQ_tot / dq_i >= 0.
+
+The slot's registry is ``MIXERS`` (name -> class) at the end of the module; ``make_mixer`` builds one from a run
+config. Each class declares ``accepts_heads``, the per-agent heads it can mix (``mask.config`` checks it), and
+``from_config``, its constructor from a run config.
 """
 
 from __future__ import annotations
@@ -14,11 +18,24 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from typing import TYPE_CHECKING
+
+from mask.parts import lookup
 from mask.parts.encoder import mlp
+
+if TYPE_CHECKING:
+    from mask.config import RunConfig
 
 
 class QMixer(nn.Module):
     """QMIX hypernetwork mixer (2-layer hypernets, abs weights, ELU, V(s) bias), applied per quantile column."""
+
+    accepts_heads = ("q",)
+    accepts_reason = "it is non-linear per quantile column, so it mixes scalar values only"
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, n_agents: int, state_dim: int) -> QMixer:
+        return cls(n_agents, state_dim, cfg.mixing_embed_dim, cfg.hypernet_embed)
 
     def __init__(self, n_agents: int, state_dim: int, embed_dim: int = 32, hypernet_embed: int = 64) -> None:
         super().__init__()
@@ -43,6 +60,13 @@ class RiskQMixer(nn.Module):
     released, RiskQ.yaml's ``agent_own_state_size: True`` makes u_i one scalar, hence the default 1);
     w(s) = |Linear(d_s, 32)-ReLU-Linear(32, 1)|, c(s) = Linear(d_s, 16)-ReLU-Linear(16, 1). One attention head.
     """
+
+    accepts_heads = ("qr", "iqn")
+    accepts_reason = "it mixes quantiles"
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, n_agents: int, state_dim: int) -> RiskQMixer:
+        return cls(n_agents, state_dim)
 
     def __init__(self, n_agents: int, state_dim: int, agent_own_state_size: int = 1, query_hidden: int = 32,
                  key_dim: int = 16, head_hidden: int = 32, bias_hidden: int = 16) -> None:
@@ -80,6 +104,13 @@ class MaskMixer(nn.Module):
     (tau-independent, as in RiskQ / QMIX's V(s)) is added.
     """
 
+    accepts_heads = ("qr", "iqn")
+    accepts_reason = "it mixes quantiles"
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, n_agents: int, state_dim: int) -> MaskMixer:
+        return cls(n_agents, state_dim, cfg.hypernet_embed, tau_conditioned=cfg.mixer_tau_conditioned)
+
     def __init__(self, n_agents: int, state_dim: int, hypernet_embed: int = 64, tau_conditioned: bool = False,
                  n_cos: int = 64, tau_embed: int = 64) -> None:
         super().__init__()
@@ -110,3 +141,14 @@ class MaskMixer(nn.Module):
         else:
             mixed = (k.unsqueeze(-1) * q).sum(-2)
         return mixed + self.bias(state)
+
+
+# The mixer slot: config value -> class. Adding a mixer = its class (with ``accepts_heads`` and ``from_config``)
+# + one line here + its tests (docs/ARCHITECTURE.md, "Adding a part").
+MIXERS: dict[str, type[nn.Module]] = {"qmix": QMixer, "riskq": RiskQMixer, "mask": MaskMixer}
+
+
+def make_mixer(cfg: RunConfig, n_agents: int, state_dim: int) -> nn.Module:
+    """The mixer ``cfg.mixer`` names; an unknown name is an error."""
+    return lookup(MIXERS, "mixer", cfg.mixer).from_config(cfg, n_agents, state_dim)
+

@@ -1,6 +1,6 @@
 """Distortion risk measures in two equivalent forms: weights on quantile fractions and inverse-distortion quadrature.
 
-Spec: /work/shared/specs/algorithms.md §2.2 (RiskQ ``utils/risk.py``, xmu-rl-3dv/RiskQ) and §4 (IQN distortions,
+Spec: ../shared/specs/algorithms.md §2.2 (RiskQ ``utils/risk.py``, xmu-rl-3dv/RiskQ) and §4 (IQN distortions,
 Dabney et al. 2018). A distortion risk measure is rho(Z) = int_0^1 F_Z^{-1}(tau) dg(tau) with g: [0,1] -> [0,1]
 increasing. Two ways to evaluate it from quantiles:
 
@@ -30,7 +30,15 @@ from functools import lru_cache
 
 import torch
 
-KINDS = ("neutral", "cvar", "wang", "cpw")
+# The risk-measure slot: config value -> what ``risk_param`` means for it (one line per measure; the measure
+# itself is ``_distortion`` / ``_quadrature`` below, and ``RiskMeasure`` validates the parameter).
+RISKS: dict[str, str] = {
+    "neutral": "the mean (risk_param unused)",
+    "cvar": "CVaR, the mean of the lower alpha tail: risk_param = alpha in (0, 1]",
+    "wang": "Wang: risk_param = eta (> 0 risk-averse)",
+    "cpw": "CPW: risk_param = eta >= 0.28",
+}
+KINDS = tuple(RISKS)
 WEIGHT_CLAMP = 5.0  # RiskQ's clamp of g' (utils/risk.py)
 CPW_MIN_ETA = 0.28  # CPW's g is increasing only for eta above ~0.279 (Ingersoll 2008)
 _TAU_EPS = 1e-6
@@ -45,7 +53,7 @@ class RiskMeasure:
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
-            raise ValueError(f"unknown risk measure kind {self.kind!r}; expected one of {KINDS}")
+            raise ValueError(f"unknown risk measure {self.kind!r}; registered: {', '.join(KINDS)}")
         p = self.param
         if not isinstance(p, (int, float)) or isinstance(p, bool) or not math.isfinite(p):
             raise ValueError(f"risk parameter for {self.kind!r} must be a finite number, got {p!r}")
