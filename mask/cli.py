@@ -50,7 +50,8 @@ def _progress_printer(prefix: str = ""):
 
 def cmd_train(args: argparse.Namespace) -> int:
     from mask import config, schema, tracking
-    from mask.train import CheckpointError, train
+    from mask.checkpoint import CheckpointError
+    from mask.tracked_run import train
 
     overrides = config.parse_set(args.set or [])
     for key, value in (("algo", args.algo), ("env", args.env), ("k", args.k), ("seed", args.seed),

@@ -50,7 +50,7 @@ class Reporter:
     It also forwards each greedy evaluation (``evaluation``, a trainer ``on_evaluation`` callback). Every call
     to the board is fire-and-forget: a blocking ``ray.get`` (or ``ray.wait``) inside a task makes Ray release
     the task's CPU and start another task on it (measured: three runs on two CPUs), so stop requests travel
-    by a file beside the run's checkpoint instead (``mask.train.request_stop``)."""
+    by a file beside the run's checkpoint instead (``mask.tracked_run.request_stop``)."""
 
     def __init__(self, board, key: str, attempt: int = 1, min_interval_s: float = 1.0) -> None:
         self.board, self.key, self.attempt, self.min_interval_s = board, key, attempt, min_interval_s
@@ -73,7 +73,7 @@ class Reporter:
             return
         numbers = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
         try:
-            self.board.report_evaluation.remote(self.key, int(trainer.counters["t_env"]), numbers)
+            self.board.report_evaluation.remote(self.key, int(trainer.counters.t_env), numbers)
         except Exception:  # noqa: BLE001 - progress must never break a run
             pass
 

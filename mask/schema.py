@@ -22,7 +22,6 @@ TAG_EXPERIMENT = "mask.experiment"  # declared experiment name (e.g. "fig2"), ""
 TAG_SERIES = "mask.series"  # the curve a run belongs to in its declared experiment, e.g. "MASK (K=4)"
 TAG_GIT_COMMIT = "mask.git_commit"
 TAG_COPIED_FROM = "mask.copied_from"  # a run copied from an identical run (same run key) of another experiment
-TAG_RESULTS_VERSION = "mask.results_version"  # mask.config.RESULTS_VERSION of the code that made the run
 TAG_VERSIONS_PREFIX = "mask.version."  # + package name, e.g. "mask.version.torch"
 TAG_EVAL_OF = "mask.eval_of"  # on an evaluation run (`mask eval`): the training run it evaluated
 TAG_PRUNED = "mask.pruned"  # the reason, on the runs of a trial Optuna pruned
@@ -49,7 +48,11 @@ M_TEST_LENGTH = "test/length_mean"
 M_TEST_SCHEDULED_RATE = "test/scheduled_rate"  # fraction of agent-steps granted by the arbiter
 M_TEST_COMM_RATE = "test/comm_rate"  # fraction of agent-steps that actually transmitted (post-erasure)
 
-# Training-side metrics (logged every log_interval environment steps).
+# Training-side metrics (logged every log_interval environment steps). Every value the learner's update returns
+# is logged as train_metric(<its name>), the interval's mean over the updates (the M_LOSS... names below, and
+# "train/scheduled_rate", the arbiter's grant rate over the replayed steps).
+TRAIN_PREFIX = "train/"
+PERF_PREFIX = "perf/"  # wall-clock timings: not a function of the config and seed
 M_TRAIN_RETURN = "train/return_mean"
 M_SCHEDULED_RATE = "comm/scheduled_rate"
 M_COMM_RATE = "comm/comm_rate"
@@ -63,8 +66,16 @@ M_GRAD_NORM = "train/grad_norm"
 M_EPSILON = "train/epsilon"
 M_ENV_STEPS_PER_S = "perf/env_steps_per_s"
 M_UPDATES_PER_S = "perf/updates_per_s"
+M_COLLECT_S = "perf/collect_s"  # seconds spent collecting in the log interval
+M_UPDATE_S = "perf/update_s"  # seconds spent in gradient steps in the log interval
 M_EPISODES = "train/episodes"
 M_UPDATES = "train/updates"
+
+
+def train_metric(name: str) -> str:
+    """The metric name of a value of the learner's update (``loss_rl`` -> ``train/loss_rl``)."""
+    return TRAIN_PREFIX + name
+
 
 # Experiment (MLflow experiment name) used by `mask train` when none is given.
 DEFAULT_EXPERIMENT = "adhoc"

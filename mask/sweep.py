@@ -21,7 +21,7 @@ is a known budget (``quick``, ``paper``), else ``custom``; the tag ``mask.budget
 
 Running (``run_specs``): the MLflow store and experiments are created first; runs whose run key already has a
 FINISHED run in their experiment are skipped without starting anything; the others fan out as Ray tasks
-(``num_cpus=1``) that call ``mask.train.train`` (which resumes an unfinished run from its checkpoint into the
+(``num_cpus=1``) that call ``mask.tracked_run.train`` (which resumes an unfinished run from its checkpoint into the
 same MLflow run). A task whose worker dies (killed, out of memory, node lost) is submitted again, up to
 ``max_retries`` times, and resumes from its checkpoint. A run that diverges is marked FAILED by the trainer and
 the sweep goes on. At the end a summary lists what failed and why; the exit code is 1 if anything failed.
@@ -308,13 +308,13 @@ def execute(spec: dict[str, Any], board=None, attempt: int = 1, retry_failed: bo
         import torch
 
         torch.set_num_threads(1)  # Ray sets OMP_NUM_THREADS per task; torch needs it explicitly
-        from mask import config, train
+        from mask import config, tracked_run, train
 
         cfg = config.resolve(spec["overrides"])
         reporter = progress.Reporter(board, uid, attempt=attempt)
         reporter.send(t_max=int(cfg.t_max))
         callbacks = train.Callbacks(on_evaluation=[reporter.evaluation])
-        res = train.train(cfg, experiment=spec["experiment"], tags=dict(spec["tags"]), progress=reporter,
+        res = tracked_run.train(cfg, experiment=spec["experiment"], tags=dict(spec["tags"]), progress=reporter,
                           callbacks=callbacks, retry_failed=retry_failed)
         out.update(run_id=res.run_id, status=res.status, reason=res.reason,
                    metrics={k: float(v) for k, v in (res.metrics or {}).items()})
@@ -446,7 +446,7 @@ def run_specs(
     """Run ``specs`` (skipping finished ones) as Ray tasks; print progress; return every outcome.
     Runs whose lease another process holds (another sweep on the same store is training them) are left to it
     (status HELD), before submission and again by the task itself, so two sweeps on one store share the work and
-    never train a run twice. ``retry_failed``: runs that diverged are trained again (``train.train``).
+    never train a run twice. ``retry_failed``: runs that diverged are trained again (``tracked_run.train``).
     ``monitor(snapshot)`` is called on each poll with the progress board's entries of the runs in flight
     (key -> {t_env, t_max, steps_per_s, pid, node, attempt, ...}); tests use it to inject faults.
     ``controller(snapshot)`` is called on each poll with the board's entries of every run of the sweep
@@ -588,7 +588,7 @@ def run_specs(
                     full = ray.get(board.snapshot.remote(), timeout=10)
                 except Exception:  # noqa: BLE001
                     full = {}
-                from mask import train as _train
+                from mask.tracked_run import request_stop
 
                 for uid, reason in (controller(full) or {}).items():
                     if uid in stopping:
@@ -598,7 +598,7 @@ def run_specs(
                         if s.uid != uid:
                             continue
                         if full.get(uid, {}).get("state") == "running":
-                            _train.request_stop(s.experiment, s.run_key, reason)
+                            request_stop(s.experiment, s.run_key, reason)
                         else:
                             ray.cancel(ref)  # not started yet: never starts
             if monitor is not None or now - last_line >= interval_s or not inflight:

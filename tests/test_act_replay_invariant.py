@@ -57,7 +57,7 @@ def _collect(cfg, episodes: int):
 
     mac.forward, mac.risk_values, tr._act = rec_forward, rec_risk_values, rec_act
     try:
-        while tr.counters["episodes"] < episodes:
+        while tr.counters.episodes < episodes:
             tr.collect_step()
             tr.maybe_update()
     finally:  # unpatch, so that copies of the controller are plain controllers
@@ -74,7 +74,7 @@ def test_acting_equals_replay(algo, env, extra):
                    "n_quantiles": 8, "n_target_quantiles": 8, "n_approx_quantiles": 8, "epsilon_anneal_steps": 200,
                    "target_update_interval": 2, **extra})
     tr, steps, snapshots = _collect(cfg, episodes)
-    assert tr.counters["updates"] >= 1, "the weights should change between episodes"
+    assert tr.counters.updates >= 1, "the weights should change between episodes"
     buf, learner = tr.buffer, tr.learner
     replay_mac = copy.deepcopy(learner.mac)
     shared_obs = 0

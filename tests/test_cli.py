@@ -131,13 +131,13 @@ def test_experiment_name_outside_runs_is_refused(tmp_path):
 
 @pytest.mark.parametrize("name", ["a/b", "..", ".hidden", "x" * 101, "tab\tname", "", "/abs"])
 def test_bad_experiment_names(tmp_path, monkeypatch, capsys, name):
-    from mask import cli, tracking, train
+    from mask import checkpoint, cli, tracking
 
     monkeypatch.setenv("MASK_HOME", str(tmp_path / "home"))
     assert cli.main(["train", "--set", "t_max=100", "--experiment", name]) == 2
     assert "bad experiment name" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(tracking.BadNameError):
-        train.checkpoint_dir(name, "0123456789abcdef")
+        checkpoint.checkpoint_dir(name, "0123456789abcdef")
     with pytest.raises(tracking.BadNameError):
         tracking.home_path("checkpoints", "..", "..", "x")

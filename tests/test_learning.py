@@ -12,7 +12,7 @@ import pytest
 
 from mask import envs, schema, tracking
 from mask.config import resolve
-from mask.train import train
+from mask.tracked_run import train
 
 SMALL = {"env": "hallway", "seed": 1, "test_interval": 1000, "test_episodes": 50, "epsilon_anneal_steps": 3000,
          "target_update_interval": 50, "target_update_unit": "updates", "batch_size": 16, "buffer_size": 500,

@@ -169,7 +169,7 @@ def test_sweep_survives_killed_worker_and_divergence(home, tmp_path):
     """Run A's worker is SIGKILLed mid-run (after a checkpoint): it is retried, resumes from the checkpoint
     and its curves stay continuous. Run B diverges (injected NaN): FAILED in MLflow with the reason, the
     sweep completes, reports it, and exits 1."""
-    from mask import train
+    from mask import checkpoint
 
     budget = dict(TINY, t_max=4000, checkpoint_interval=400)
     f = write_experiment(tmp_path / "faults.toml", "faults",
@@ -177,7 +177,7 @@ def test_sweep_survives_killed_worker_and_divergence(home, tmp_path):
                           {"label": "B", "algo": "qmix", "debug_nan_at_step": 300}], seeds=[1], budget=budget)
     specs = sweep.expand(sweep.load_experiment(f), "tiny")
     a, b = specs
-    ckpt = train.checkpoint_dir("faults", a.run_key) / train.CHECKPOINT_NAME
+    ckpt = checkpoint.checkpoint_dir("faults", a.run_key) / checkpoint.CHECKPOINT_NAME
     killed: list[dict] = []
 
     def monitor(running):
@@ -246,7 +246,8 @@ def test_a_stop_request_stops_a_running_run_resumably(home):
     with the reason and returns STOPPED; a later train() resumes it to the end; stale requests are ignored."""
     import threading
 
-    from mask import config, train
+    from mask import config
+    from mask import tracked_run as train
 
     cfg = config.resolve({"algo": "qmix", "env": "hallway_group", "seed": 1, **TINY, "t_max": 20_000})
     key = config.run_key(cfg)

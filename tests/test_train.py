@@ -10,7 +10,8 @@ from mask import registry, schema, tracking
 from mask.config import resolve
 from mask.learner import lambda_returns
 from mask.parts.losses import td_lambda_targets
-from mask.train import CHECKPOINT_NAME, CheckpointError, checkpoint_dir, train
+from mask.checkpoint import CHECKPOINT_NAME, CheckpointError, checkpoint_dir
+from mask.tracked_run import train
 
 ENVS = ("hallway_group", "hallway", "macf")
 
@@ -79,7 +80,7 @@ def test_a_killed_run_resumes_into_the_same_mlflow_run_without_gaps_or_duplicate
     original = train_module.Trainer.collect_step
 
     def dying(self):
-        if self.counters["t_env"] == 730:  # after the checkpoint at 600, between evaluations
+        if self.counters.t_env == 730:  # after the checkpoint at 600, between evaluations
             raise _Stop()
         original(self)
 

@@ -8,7 +8,8 @@ from test_envs_adapter import ToyEnv
 
 from mask import envs, schema, tracking
 from mask.config import ConfigError, resolve
-from mask.train import Trainer, train
+from mask.tracked_run import train
+from mask.train import Trainer
 
 TOY = {"env": "toy_adapter", "t_max": 300, "batch_size": 3, "buffer_size": 50, "test_interval": 100,
        "test_episodes": 3, "log_interval": 100, "checkpoint_interval": 100, "n_quantiles": 8,

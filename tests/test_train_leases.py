@@ -10,7 +10,9 @@ import pytest
 from mask import schema, sweep, tracking
 from mask.config import resolve
 from mask.learner import DivergenceError, Learner
-from mask.train import CHECKPOINT_NAME, Callbacks, checkpoint_dir, train
+from mask.checkpoint import CHECKPOINT_NAME, checkpoint_dir
+from mask.tracked_run import train
+from mask.train import Callbacks
 
 
 def test_a_held_run_is_left_alone(home, tiny):
@@ -39,7 +41,7 @@ def test_diverged_run_is_retried_only_on_request(home, tiny, monkeypatch):
 
     def arm(trainer, metrics):
         state["evals"] += 1
-        if trainer.counters["t_env"] >= 200:
+        if trainer.counters.t_env >= 200:
             state["armed"] = True
 
     def update(self, batch, inject_nan=False):

@@ -48,7 +48,7 @@ def test_update_matches_reference(algo, env, erasure_p):
     cfg = resolve({"algo": algo, "env": env, "k": k, "seed": 7, "erasure_p": erasure_p, "batch_size": episodes,
                    "buffer_size": 50})
     tr = Trainer(cfg)
-    while tr.counters["episodes"] < 2 * episodes:
+    while tr.counters.episodes < 2 * episodes:
         tr.collect_step()
     learner = tr.learner
     # make the target networks differ from the online ones, as they do between target updates

@@ -83,6 +83,11 @@ class BatchedEnv(abc.ABC):
     def set_state(self, state: dict[str, np.ndarray]) -> None:
         """Restore a dict produced by :meth:`get_state` on an environment with the same parameters."""
 
+    def trace_fields(self, states: np.ndarray) -> dict[str, Any]:
+        """What this environment adds to an episode trace (``mask.reports.traces``: ``positions``,
+        ``velocities``, ``dt``, ``env_params``), from the episode's states ``[T, d_s]``: nothing by default."""
+        return {}
+
     @property
     def spec(self) -> EnvSpec:
         return EnvSpec(
