@@ -86,7 +86,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     from mask import study
 
     return study.run_study(args.file, address=args.address, n_trials=args.n_trials, num_cpus=args.num_cpus,
-                           profile=args.profile)
+                           profile=args.profile, max_retries=args.max_retries)
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
@@ -180,6 +180,7 @@ _RETRY_HELP = ("train runs that FAILED by diverging again (resumed from their la
 def build_parser() -> argparse.ArgumentParser:
     from mask import __version__, envs, registry
     from mask.config import BUDGETS
+    from mask.sweep import DEFAULT_MAX_RETRIES
 
     parser = argparse.ArgumentParser(prog="mask", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__} (mask-repro)")
@@ -206,8 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default="paper",
                    help="a profile the experiment files declare: quick, short, paper, or your own (default paper)")
     p.add_argument("--address", help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
-    p.add_argument("--max-retries", type=int, default=3, dest="max_retries",
-                   help="retries of a run whose worker died (default 3)")
+    p.add_argument("--max-retries", type=int, default=DEFAULT_MAX_RETRIES, dest="max_retries",
+                   help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})")
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
     p.add_argument("--retry-failed", "--force", action="store_true", dest="retry_failed", help=_RETRY_HELP)
     p.add_argument("files", nargs="*", help="experiment files (default: studies/fig*.toml)")
@@ -217,6 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file")
     p.add_argument("--address", help="Ray cluster address")
     p.add_argument("--n-trials", type=int, dest="n_trials", help="override the study file's n_trials")
+    p.add_argument("--max-retries", type=int, default=DEFAULT_MAX_RETRIES, dest="max_retries",
+                   help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})")
     p.add_argument("--profile", default="default",
                    help="default (the file's budget) or a declared [profiles.<name>], e.g. quick")
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")

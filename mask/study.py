@@ -42,13 +42,12 @@ import math
 import os
 import re
 import sys
-import tomllib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import progress, schema, sweep, tracking
+from mask import experiments, progress, schema, sweep, tracking
 
 TOP_KEYS = {"study", "description", "experiment", "env", "algo", "seeds", "n_trials", "metric", "direction",
             "objective", "sampler_seed", "n_startup_trials", "pruner", "fixed", "params", "storage", "profiles",
@@ -97,14 +96,10 @@ def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> Study
     from mask import config
 
     try:
-        p = sweep.find_file(path)
-    except sweep.ExperimentError as exc:
+        p = experiments.find_file(path)
+        d = experiments.read_toml(p)
+    except experiments.ExperimentError as exc:
         raise StudyError(str(exc).replace("experiment file", "study file")) from None
-    try:
-        with open(p, "rb") as fh:
-            d = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise StudyError(f"{p}: not valid TOML: {exc}") from None
     unknown = set(d) - TOP_KEYS
     if unknown:
         raise StudyError(f"{p}: unknown key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}")
@@ -128,7 +123,10 @@ def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> Study
         d = {**d, **{k: v for k, v in prof.items() if k != "fixed"},
              "fixed": {**d.get("fixed", {}), **prof.get("fixed", {})}}
         name, experiment = f"{name}-{profile}", f"{experiment}_{profile}"
-    seeds = sweep._int_list(d["seeds"], str(p))
+    try:
+        seeds = experiments.int_list(d["seeds"], str(p))
+    except experiments.ExperimentError as exc:
+        raise StudyError(str(exc)) from None
     direction = d.get("direction", "maximize")
     if direction not in ("maximize", "minimize"):
         raise StudyError(f"{p}: 'direction' must be maximize or minimize, got {direction!r}")
@@ -158,7 +156,7 @@ def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> Study
             raise StudyError(f"{where}: needs low < high (or choices)")
         elif spec.get("log") and spec["low"] <= 0:
             raise StudyError(f"{where}: a log-scale range needs low > 0")
-    fixed = sweep._flatten(d.get("fixed", {}))
+    fixed = experiments.flatten(d.get("fixed", {}))
     pruner = d.get("pruner")
     late = d.get("late_metrics", [])
     if not isinstance(late, list) or not all(isinstance(m, str) and m.startswith(schema.TEST_PREFIX) for m in late):
@@ -254,7 +252,7 @@ def parent_run(study: StudySpec, exp_id: str, storage: str) -> str:
     import optuna
 
     flt = (f"tags.`{schema.TAG_ROLE}` = 'study_parent' and "
-           f"tags.`{schema.TAG_STUDY}` = {tracking._q(study.name)}")
+           f"tags.`{schema.TAG_STUDY}` = {tracking.quote(study.name)}")
     runs = tracking.search_runs(exp_id, flt, max_results=1)
     tags = {
         schema.TAG_STUDY: study.name, schema.TAG_ROLE: "study_parent", schema.TAG_EXPERIMENT: study.experiment,

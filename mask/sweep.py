@@ -1,23 +1,7 @@
 """Declared experiments (TOML files in ``studies/``) -> run configs -> Ray tasks, one CPU each.
 
-An experiment file declares a grid (see ``studies/fig2_hallway_group.toml``)::
-
-    experiment = "fig2"            # MLflow experiment name
-    env = "hallway_group"
-    seeds = [1, 2, 3]
-    [common]                       # config overrides for every series (optional)
-    [profiles.paper]               # budget overrides per profile; a profile may also set `seeds`
-    t_max = 2_050_000
-    [profiles.quick]
-    t_max = 20_000
-    [[series]]                     # one curve; any config key; a list value for k gives one series per K
-    label = "MASK (K={k})"
-    algo = "mask"
-    k = [0, 1, 2]
-
-Expansion: file x profile -> one ``RunSpec`` (series label, resolved config, run key, tags) per series and
-seed. Layers (later wins): file ``env``, ``[common]``, profile, series. ``budget`` is the profile name when it
-is a known budget (``quick``, ``paper``), else ``custom``; the tag ``mask.budget`` is the profile name.
+Reading, validating and expanding the experiment files (``studies/*.toml``, budgets in
+``studies/profiles.toml``) is ``mask.experiments``; its names are importable from here as well.
 
 Running (``run_specs``): the MLflow store and experiments are created first; runs whose run key already has a
 FINISHED run in their experiment are skipped without starting anything; the others fan out as Ray tasks
@@ -36,19 +20,27 @@ import dataclasses
 import os
 import sys
 import time
-import tomllib
 import traceback
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from mask import progress, schema, throughput, tracking
+from mask.experiments import (
+    PAPER_EXPERIMENTS,
+    Experiment,
+    ExperimentError,
+    RunSpec,
+    expand,
+    expand_files,
+    find_file,
+    list_experiments,
+    load_experiment,
+    source_root,
+    studies_dir,
+)
 
-PAPER_EXPERIMENTS = ("fig2_hallway_group.toml", "ablation_mask_losses.toml", "fig4_k_ablation.toml", "fig3_macf.toml")
-TOP_KEYS = {"experiment", "description", "env", "seeds", "common", "profiles", "series", "metrics"}
-SERIES_META = {"label", "seeds"}
-DEFAULT_MAX_RETRIES = 2
+DEFAULT_MAX_RETRIES = 3  # retries of a run whose worker died: `mask reproduce`, `mask study` and the API
 RAY_NAMESPACE = "mask"
 
 # Worker failures that are worth a retry from the checkpoint (the process or node died, not the code).
@@ -61,237 +53,6 @@ _RETRYABLE = (
     "LocalRayletDiedError",
     "RaySystemError",
 )
-
-
-class ExperimentError(ValueError):
-    """A bad experiment file or request: the message names the file and the offending entry."""
-
-
-@dataclass
-class RunSpec:
-    experiment: str  # MLflow experiment name
-    file: str
-    profile: str
-    series: str
-    seed: int
-    overrides: dict[str, Any]  # what resolve() gets (reproducible from the file)
-    run_key: str
-    t_max: int
-    tags: dict[str, str] = field(default_factory=dict)
-
-    @property
-    def label(self) -> str:
-        return f"{self.experiment} | {self.series} | seed {self.seed}"
-
-    @property
-    def uid(self) -> str:
-        """Unique within a sweep: the same config may appear in two experiments (e.g. MASK K=4 in fig2 and
-        fig4), and each experiment gets its own MLflow run and checkpoint."""
-        return f"{self.experiment}/{self.run_key}"
-
-
-@dataclass
-class Experiment:
-    name: str
-    path: Path
-    env: str
-    seeds: list[int]
-    common: dict[str, Any]
-    profiles: dict[str, dict[str, Any]]
-    series: list[dict[str, Any]]
-    description: str = ""
-    metrics: list[str] = field(default_factory=list)  # what the generic figures draw (default: env's tests)
-
-
-# ---- files --------------------------------------------------------------------------------------------
-
-
-def source_root() -> Path | None:
-    """The repository checkout this package runs from (``pyproject.toml`` beside ``mask/``), or None for an
-    installed package."""
-    root = Path(__file__).resolve().parents[1]
-    return root if (root / "pyproject.toml").is_file() and (root / "studies").is_dir() else None
-
-
-def studies_dir() -> Path:
-    """The declared experiments: the repository's ``studies/`` folder in a source checkout, the package data
-    ``mask/studies/`` in an installed wheel (pyproject: package-dir ``mask.studies = "studies"``)."""
-    root = source_root()
-    return root / "studies" if root is not None else Path(__file__).resolve().parent / "studies"
-
-
-def find_file(name: str | os.PathLike) -> Path:
-    """A path as given (relative to the working directory), else a name inside ``studies_dir()``; a path
-    ``studies/<file>`` names the packaged file when there is no such file here (an installed package)."""
-    p = Path(name).expanduser()
-    candidates = [p, studies_dir() / p, studies_dir() / (str(p) + ".toml")]
-    if len(p.parts) > 1 and p.parts[0] == "studies":
-        rest = Path(*p.parts[1:])
-        candidates += [studies_dir() / rest, studies_dir() / (str(rest) + ".toml")]
-    for c in candidates:
-        if c.is_file():
-            return c.resolve()
-    known = ", ".join(sorted(f.name for f in studies_dir().glob("*.toml")))
-    raise ExperimentError(f"no such experiment file: {str(name)!r} (looked in . and {studies_dir()}; known: {known})")
-
-
-def _read_toml(path: Path) -> dict[str, Any]:
-    try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ExperimentError(f"{path}: not valid TOML: {exc}") from None
-
-
-def _int_list(value: Any, where: str) -> list[int]:
-    vals = value if isinstance(value, list) else [value]
-    if not vals or not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
-        raise ExperimentError(f"{where}: 'seeds' must be an integer or a non-empty list of integers, got {value!r}")
-    if len(set(vals)) != len(vals):
-        raise ExperimentError(f"{where}: 'seeds' has duplicates: {value!r}")
-    return list(vals)
-
-
-def load_experiment(path: str | os.PathLike) -> Experiment:
-    path = find_file(path)
-    data = _read_toml(path)
-    unknown = set(data) - TOP_KEYS
-    if unknown:
-        raise ExperimentError(f"{path}: unknown top-level key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}")
-    for key in ("experiment", "env", "seeds", "series"):
-        if key not in data:
-            raise ExperimentError(f"{path}: missing required key '{key}'")
-    if not isinstance(data["experiment"], str) or not data["experiment"].strip():
-        raise ExperimentError(f"{path}: 'experiment' must be a non-empty string")
-    try:
-        tracking.check_name(data["experiment"].strip(), "'experiment' name")
-    except tracking.BadNameError as exc:
-        raise ExperimentError(f"{path}: {exc}") from None
-    series = data["series"]
-    if not isinstance(series, list) or not series or not all(isinstance(s, dict) for s in series):
-        raise ExperimentError(f"{path}: 'series' must be a non-empty array of tables ([[series]])")
-    profiles = data.get("profiles", {})
-    if not isinstance(profiles, dict) or not all(isinstance(v, dict) for v in profiles.values()):
-        raise ExperimentError(f"{path}: 'profiles' must be tables ([profiles.<name>])")
-    common = data.get("common", {})
-    if not isinstance(common, dict):
-        raise ExperimentError(f"{path}: 'common' must be a table")
-    return Experiment(
-        name=data["experiment"].strip(),
-        path=path,
-        env=str(data["env"]),
-        seeds=_int_list(data["seeds"], str(path)),
-        common=_flatten(common),
-        profiles={k: _flatten(v) for k, v in profiles.items()},
-        series=series,
-        description=str(data.get("description", "")),
-        metrics=_metric_list(data.get("metrics", []), path),
-    )
-
-
-def _metric_list(value: Any, path: Path) -> list[str]:
-    """The optional ``metrics = [...]`` an experiment's generic figures draw (test metrics of its runs)."""
-    if not isinstance(value, list) or not all(isinstance(m, str) and m.startswith(schema.TEST_PREFIX) for m in value):
-        raise ExperimentError(f"{path}: 'metrics' must be a list of test metrics ({schema.TEST_PREFIX}...)")
-    return list(value)
-
-
-def _flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """TOML dotted keys (``env.n_groups = 3``) parse as nested tables: flatten them back to ``env.n_groups``
-    (a table under ``env_params`` stays a table)."""
-    out: dict[str, Any] = {}
-    for k, v in table.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict) and key != "env_params":
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
-def _series_variants(entry: dict[str, Any], where: str) -> list[dict[str, Any]]:
-    """A series entry -> one or more concrete entries (a list value for ``k`` expands)."""
-    entry = _flatten(entry)
-    if "label" not in entry or not isinstance(entry["label"], str) or not entry["label"].strip():
-        raise ExperimentError(f"{where}: every series needs a non-empty 'label'")
-    if "algo" not in entry:
-        raise ExperimentError(f"{where} '{entry['label']}': missing 'algo'")
-    list_keys = [k for k, v in entry.items() if isinstance(v, list) and k != "seeds"]
-    bad = [k for k in list_keys if k != "k"]
-    if bad:
-        raise ExperimentError(
-            f"{where} '{entry['label']}': only 'k' (and 'seeds') may be a list, got a list for {bad}")
-    ks = entry["k"] if "k" in list_keys else [None]
-    if not ks:
-        raise ExperimentError(f"{where} '{entry['label']}': 'k' is an empty list")
-    out = []
-    for k in ks:
-        e = dict(entry)
-        if k is not None:
-            e["k"] = k
-        label = e["label"]
-        try:
-            e["label"] = label.format_map({kk: vv for kk, vv in e.items() if kk != "label"})
-        except (KeyError, IndexError, ValueError) as exc:
-            raise ExperimentError(f"{where} '{label}': bad placeholder in label: {exc}") from None
-        if k is not None and e["label"] == label and len(ks) > 1:
-            e["label"] = f"{label} (K={k})"
-        out.append(e)
-    return out
-
-
-def expand(exp: Experiment, profile: str) -> list[RunSpec]:
-    """All runs of ``exp`` under ``profile``: one per series and seed, each config resolved and validated."""
-    from mask import config
-
-    if profile not in exp.profiles:
-        raise ExperimentError(
-            f"{exp.path}: no profile '{profile}' (declared: {', '.join(sorted(exp.profiles)) or 'none'})")
-    prof = dict(exp.profiles[profile])
-    seeds = _int_list(prof.pop("seeds"), f"{exp.path} [profiles.{profile}]") if "seeds" in prof else exp.seeds
-    budget = profile if profile in config.BUDGETS else "custom"
-    specs: list[RunSpec] = []
-    seen_labels: dict[str, str] = {}
-    seen_keys: dict[str, str] = {}
-    for i, raw in enumerate(exp.series):
-        where = f"{exp.path}: series[{i}]"
-        for entry in _series_variants(raw, where):
-            label = entry.pop("label").strip()
-            if label in seen_labels:
-                raise ExperimentError(f"{where} '{label}': duplicate series label (also {seen_labels[label]})")
-            seen_labels[label] = where
-            series_seeds = _int_list(entry.pop("seeds"), f"{where} '{label}'") if "seeds" in entry else seeds
-            for seed in series_seeds:
-                overrides = {"env": exp.env, "budget": budget, **exp.common, **prof, **entry, "seed": seed}
-                try:
-                    cfg = config.resolve(overrides)
-                except config.ConfigError as exc:
-                    raise ExperimentError(f"{where} '{label}' (profile {profile}, seed {seed}): {exc}") from None
-                key = config.run_key(cfg)
-                if key in seen_keys:
-                    raise ExperimentError(
-                        f"{where} '{label}' seed {seed}: same resolved config as {seen_keys[key]} (run key {key})")
-                seen_keys[key] = f"'{label}' seed {seed}"
-                tags = {
-                    schema.TAG_EXPERIMENT: exp.name,
-                    schema.TAG_SERIES: label,
-                    schema.TAG_BUDGET: profile,
-                }
-                specs.append(RunSpec(exp.name, str(exp.path), profile, label, seed, overrides, key,
-                                     int(cfg.t_max), tags))
-    return specs
-
-
-def expand_files(files: Iterable[str | os.PathLike], profile: str) -> list[RunSpec]:
-    specs: list[RunSpec] = []
-    names: dict[str, Path] = {}
-    for f in files:
-        exp = load_experiment(f)
-        if exp.name in names and names[exp.name] != exp.path:
-            raise ExperimentError(f"{exp.path}: experiment name '{exp.name}' is also used by {names[exp.name]}")
-        names[exp.name] = exp.path
-        specs.extend(expand(exp, profile))
-    return specs
 
 
 # ---- the Ray task ----------------------------------------------------------------------------------------
@@ -692,16 +453,6 @@ def reproduce(
                  title=f"reproduce {profile}", retry_failed=retry_failed)
 
 
-def list_experiments() -> list[tuple[str, str, list[str]]]:
-    """(file, experiment name, profiles) of every experiment file in ``studies/``."""
-    out = []
-    for f in sorted(studies_dir().glob("*.toml")):
-        data = _read_toml(f)
-        if "series" in data:
-            out.append((f.name, str(data.get("experiment", "?")), sorted(data.get("profiles", {}))))
-    return out
-
-
 __all__ = [
     "PAPER_EXPERIMENTS",
     "Experiment",
@@ -720,6 +471,7 @@ __all__ = [
     "print_summary",
     "reproduce",
     "run_specs",
+    "source_root",
     "studies_dir",
     "sweep",
     "task_runtime_env",

@@ -452,8 +452,12 @@ def get_or_create_experiment(name: str, c=None) -> str:
     return exp.experiment_id
 
 
-def _q(value: str) -> str:
+def quote(value: str) -> str:
+    """``value`` as a quoted string literal of an MLflow search filter."""
     return "'" + str(value).replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+_q = quote  # the former private name
 
 
 def search_runs(experiment_ids: str | Iterable[str], filter_string: str = "", c=None, max_results=None):
@@ -478,7 +482,7 @@ def search_runs(experiment_ids: str | Iterable[str], filter_string: str = "", c=
 
 def find_run(experiment_id: str, run_key: str, c=None):
     """The (newest) active run tagged ``schema.TAG_RUN_KEY == run_key`` in the experiment, or None."""
-    runs = search_runs(experiment_id, f"tags.`{schema.TAG_RUN_KEY}` = {_q(run_key)}", c=c, max_results=1)
+    runs = search_runs(experiment_id, f"tags.`{schema.TAG_RUN_KEY}` = {quote(run_key)}", c=c, max_results=1)
     return runs[0] if runs else None
 
 
@@ -488,7 +492,7 @@ def find_finished_anywhere(run_key: str, c=None):
     ids = [e.experiment_id for e in retry(c.search_experiments)]
     if not ids:
         return None
-    runs = search_runs(ids, f"tags.`{schema.TAG_RUN_KEY}` = {_q(run_key)} and attributes.status = 'FINISHED'",
+    runs = search_runs(ids, f"tags.`{schema.TAG_RUN_KEY}` = {quote(run_key)} and attributes.status = 'FINISHED'",
                        c=c, max_results=1)
     return runs[0] if runs else None
 

@@ -179,7 +179,7 @@ def export_runs(out_dir: str | Path = "reports", profile: str | None = None, uri
     result = ExportResult([], [])
     query = f"attributes.status = '{_FINISHED}'"
     if profile:
-        query += f" and tags.`{schema.TAG_BUDGET}` = {tracking._q(profile)}"
+        query += f" and tags.`{schema.TAG_BUDGET}` = {tracking.quote(profile)}"
     for name in declared_experiments():
         exp = tracking.retry(c.get_experiment_by_name, name)
         if exp is None or exp.lifecycle_stage != "active":
