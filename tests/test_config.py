@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import pytest
 
-from mask import config, registry
+from mask import config, envs, registry
 from mask.config import ConfigError, resolve
 
 
 def test_every_registered_algorithm_resolves_on_every_environment():
     for name in registry.names():
         spec = registry.get(name)
-        for env in ("hallway_group", "hallway", "macf"):
+        for env in envs.ENV_NAMES:
             cfg = resolve({"algo": name, "env": env})
             # the declaration's slots and defaults are what the resolved config holds
             for slot, value in spec.slots().items():

@@ -3,7 +3,9 @@
 import pytest
 import torch
 
-from mask.parts.losses import masked_mse, one_step_targets, quantile_huber_loss, td_lambda_targets
+from reference_targets import one_step_targets, td_lambda_targets
+
+from mask.parts.losses import masked_mse, quantile_huber_loss
 
 torch.set_num_threads(1)
 

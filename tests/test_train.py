@@ -6,26 +6,27 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mask import registry, schema, tracking
+from reference_targets import td_lambda_targets
+
+from mask import envs, registry, schema, tracking
 from mask.config import resolve
 from mask.learner import lambda_returns
-from mask.parts.losses import td_lambda_targets
 from mask.checkpoint import CHECKPOINT_NAME, CheckpointError, checkpoint_dir
 from mask.tracked_run import train
 
-ENVS = ("hallway_group", "hallway", "macf")
 
 
 def _history(run_id: str, key: str) -> list[tuple[int, float]]:
     return [(m.step, m.value) for m in tracking.metric_history(run_id, key)]
 
 
-@pytest.mark.parametrize("env", ENVS)
+@pytest.mark.parametrize("env", envs.ENV_NAMES)
 @pytest.mark.parametrize("algo", registry.names())
 def test_smoke_every_algorithm_on_every_environment(home, tiny, algo, env):
-    k = {"hallway_group": 2, "hallway": 1, "macf": 1}[env]
-    macf = {"t_max": 600, "batch_size": 1} if env == "macf" else {}  # 200-step episodes
-    cfg = resolve({"algo": algo, "env": env, "k": k, "seed": 3, **tiny, **macf})
+    spec = envs.spec(env)
+    k = max(1, spec.n_agents // 2)
+    long = {"t_max": 600, "batch_size": 1} if spec.episode_limit >= 100 else {}  # MACF: 200-step episodes
+    cfg = resolve({"algo": algo, "env": env, "k": k, "seed": 3, **tiny, **long})
     result = train(cfg, experiment="smoke")
     assert result.status == "FINISHED", result.reason
     run = tracking.get_run(result.run_id)

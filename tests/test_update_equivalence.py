@@ -10,13 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from mask import registry
+from reference_update import reference_update
+
+from mask import experiments, registry
 from mask.buffer import _FIELDS, Batch
 from mask.config import resolve
 from mask.train import Trainer
-from reference_update import reference_update
 
-PAPER_ENVS = ("hallway_group", "macf")
+# the environments of the paper's experiments
+PAPER_ENVS = tuple(sorted({experiments.load_experiment(f).env for f in experiments.PAPER_EXPERIMENTS}))
 TOL = 1e-5
 
 

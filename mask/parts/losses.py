@@ -1,4 +1,5 @@
-"""Targets and losses: one-step and TD(lambda) targets, the quantile Huber loss, masked MSE.
+"""Losses: the quantile Huber loss and the masked MSE (the TD(lambda) targets the learner trains on are
+``mask.learner.lambda_returns``; pymarl2's recursion they are tested against is ``tests/reference_targets.py``).
 
 Spec: ../shared/specs/algorithms.md §1.3-1.4 (pymarl ``q_learner.py``, hijkzzz/pymarl2
 ``utils/rl_utils.py`` ``build_td_lambda_targets``), §2.5 (RiskQ ``riskq_learner.py``) and §4 (IQN quantile Huber
@@ -11,35 +12,6 @@ import torch
 import torch.nn.functional as F
 
 QUANTILE_WEIGHTS = ("pred", "target")  # ``quantile_huber_loss(weight_on=...)``: the config's quantile_weight
-
-
-def _trail(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    """Append singleton axes to x [B, T] so it broadcasts against like [B, T, ...]."""
-    return x.reshape(x.shape + (1,) * (like.dim() - x.dim()))
-
-
-def one_step_targets(rewards: torch.Tensor, terminated: torch.Tensor, target: torch.Tensor,
-                     gamma: float) -> torch.Tensor:
-    """y_t = r_t + gamma (1 - term_t) target_{t+1}: rewards, terminated [B, T], target [B, T+1, (Nq')]."""
-    nxt = target[:, 1:]
-    return _trail(rewards, nxt) + gamma * (1 - _trail(terminated.float(), nxt)) * nxt
-
-
-def td_lambda_targets(rewards: torch.Tensor, terminated: torch.Tensor, mask: torch.Tensor, target: torch.Tensor,
-                      gamma: float, lam: float) -> torch.Tensor:
-    """pymarl2 ``build_td_lambda_targets``: G_T = target_T (1 - sum_t term_t); for t = T-1..0:
-    G_t = lam gamma G_{t+1} + mask_t [r_t + (1 - lam) gamma (1 - term_t) target_{t+1}]. Returns G_{0..T-1}.
-
-    rewards, terminated, mask [B, T]; target [B, T+1, (Nq')] -> [B, T, (Nq')].
-    """
-    steps = rewards.shape[1]
-    r, term, m = (_trail(x.float(), target) for x in (rewards, terminated, mask))
-    g = target[:, steps] * (1 - term.sum(1))
-    out = []
-    for t in range(steps - 1, -1, -1):
-        g = lam * gamma * g + m[:, t] * (r[:, t] + (1 - lam) * gamma * (1 - term[:, t]) * target[:, t + 1])
-        out.append(g)
-    return torch.stack(out[::-1], dim=1)
 
 
 def quantile_huber_loss(pred: torch.Tensor, pred_taus: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
