@@ -1,0 +1,95 @@
+"""mask.experiments: the shared reading of the TOML files, the budget profiles declared once
+(studies/profiles.toml), and the reports' catalog derived from the experiment files."""
+
+from __future__ import annotations
+
+import inspect
+
+import pytest
+
+from mask import experiments, study, sweep
+from mask.reports import catalog
+
+
+def _write(path, body: str):
+    path.write_text(body)
+    return path
+
+
+def test_every_experiment_file_gets_the_shared_profiles_and_declares_none_itself():
+    shared = experiments.load_profiles()
+    assert {"paper", "short", "quick", "smoke"} <= set(shared)
+    for f in experiments.studies_dir().glob("*.toml"):
+        data = experiments.read_toml(f)
+        if "series" not in data:
+            continue
+        assert "profiles" not in data, f"{f.name}: budgets belong in studies/profiles.toml"
+        exp = experiments.load_experiment(f)
+        for name, prof in shared.items():
+            assert (name in exp.profiles) == (prof.for_env(exp.env) is not None), (f.name, name)
+
+
+def test_paper_profile_is_the_run_configs_defaults():
+    from mask import config
+
+    assert experiments.load_profiles()["paper"].for_env("macf") == {}
+    spec = next(s for s in experiments.expand(experiments.load_experiment("fig3_macf.toml"), "paper"))
+    assert spec.t_max == config.PAPER_T_MAX["macf"]
+
+
+def test_a_profile_that_declares_environments_does_not_exist_for_others(tmp_path):
+    profiles = experiments.load_profiles()
+    assert profiles["short"].for_env("hallway") is None
+    assert profiles["short"].for_env("macf")["t_max"] == 500_000
+    f = _write(tmp_path / "h.toml", 'experiment = "h"\nenv = "hallway"\nseeds = [1]\n'
+                                    '[[series]]\nlabel = "QMIX"\nalgo = "qmix"\n')
+    exp = experiments.load_experiment(f)
+    assert "short" not in exp.profiles and "paper" in exp.profiles
+    with pytest.raises(experiments.ExperimentError, match="no profile 'short'"):
+        experiments.expand(exp, "short")
+
+
+def test_a_file_may_override_a_shared_profile_or_add_its_own(tmp_path):
+    f = _write(tmp_path / "e.toml", 'experiment = "e"\nenv = "hallway_group"\nseeds = [1]\n'
+                                    '[profiles.short]\nt_max = 1_000\n[profiles.mine]\nt_max = 500\n'
+                                    '[[series]]\nlabel = "QMIX"\nalgo = "qmix"\n')
+    exp = experiments.load_experiment(f)
+    assert exp.profiles["short"]["t_max"] == 1_000 and exp.profiles["short"]["checkpoint_interval"] == 20_000
+    assert exp.profiles["mine"] == {"t_max": 500}
+    assert "quick" in exp.profiles
+
+
+def test_a_new_shared_profile_is_one_table(tmp_path, monkeypatch):
+    _write(tmp_path / experiments.PROFILES_FILE, "[tiny]\nt_max = 300\n[long]\nseeds = [4]\n[long.macf]\nt_max = 900\n")
+    monkeypatch.setattr(experiments, "studies_dir", lambda: tmp_path)
+    profiles = experiments.load_profiles()
+    assert profiles["tiny"].for_env("hallway_group") == {"t_max": 300} == profiles["tiny"].for_env("macf")
+    assert profiles["long"].for_env("macf") == {"seeds": [4], "t_max": 900}
+    assert profiles["long"].for_env("hallway_group") is None
+
+
+def test_sweep_and_study_read_files_through_the_shared_module():
+    assert sweep.load_experiment is experiments.load_experiment and sweep.expand is experiments.expand
+    src = inspect.getsource(study)
+    assert "sweep._" not in src and "tracking._" not in src and "tomllib" not in src
+
+
+def test_catalog_holds_no_series_list_and_follows_the_files():
+    src = inspect.getsource(catalog)
+    assert "SeriesSpec(\"" not in src and "label=" not in src
+    for fig, spec in zip(catalog.FIGURES, catalog.EXPERIMENTS):
+        labels = [s.series for s in experiments.expand(experiments.load_experiment(fig.file), "paper")]
+        assert [s.label for s in spec.series] == list(dict.fromkeys(labels))
+
+
+def test_series_keys_from_a_file(tmp_path):
+    f = _write(tmp_path / "s.toml", 'experiment = "s"\nenv = "hallway_group"\nseeds = [1]\n'
+                                    '[[series]]\nlabel = "MASIA"\nalgo = "masia"\n'
+                                    '[[series]]\nlabel = "MASK (K={k})"\nalgo = "mask"\nk = [2, 3]\n'
+                                    '[[series]]\nlabel = "MASK (K=3, p=0.5)"\nalgo = "mask"\nk = 3\nerasure_p = 0.5\n'
+                                    '[[series]]\nlabel = "MASK (K=N)"\nalgo = "mask"\n')
+    name, series = catalog.series_of(str(f))
+    assert name == "s"
+    assert [(s.algo, s.label, s.k, s.erasure) for s in series] == [
+        ("masia", "MASIA", None, None), ("mask", "MASK (K=2)", 2, None), ("mask", "MASK (K=3)", 3, 1.0),
+        ("mask", "MASK (K=3, p=0.5)", 3, 0.5), ("mask", "MASK (K=N)", 5, None)]
