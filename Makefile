@@ -14,7 +14,7 @@ STUDY  ?= lambda_repr
 STUDY_PROFILE ?= default
 # MLflow usage telemetry is off unless the user opts in (MASK_MLFLOW_TELEMETRY=1, see README).
 
-.PHONY: setup test reproduce figures export import study study-ui ui bench bench-env bench-train clean
+.PHONY: setup test lint reproduce figures export import study study-ui ui bench bench-env bench-train clean
 
 setup: $(VENV)/.setup-stamp
 
@@ -26,6 +26,11 @@ $(VENV)/.setup-stamp: pyproject.toml
 
 test: setup
 	$(PY) -m pytest -q tests
+
+# The rule set is [tool.ruff.lint] in pyproject.toml; CI (.ci/run) runs this beside `make test`.
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 # The figures are built even when a run failed (they name it); the sweep's exit code is kept.
 reproduce: setup

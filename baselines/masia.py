@@ -24,8 +24,8 @@ SPEC = register(AlgorithmSpec(
     # setting), so that Figure 3's comparison does not rest on different exploration.
     env_defaults={"macf": {"epsilon_anneal_steps": 100_000}},
     source="Guan et al. 2022; chenf-ai/MASIA@0106fea masia.yaml",
-    deviations=("the L_pred target encoder is the target controller's encoder (same weights as the released "
-                "momentum copy with momentum_tau 1)",
-                "on MACF (no MASIA config exists) epsilon anneals over 100k steps, the schedule of every other "
-                "algorithm there"),
+    deviations=(("the L_pred target encoder is the target controller's encoder (same weights as the released "
+                "momentum copy with momentum_tau 1)"),
+                ("on MACF (no MASIA config exists) epsilon anneals over 100k steps, the schedule of every other "
+                "algorithm there")),
 ))

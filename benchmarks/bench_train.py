@@ -59,7 +59,7 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
         tr.collect_step()
         tr.maybe_update()
     learner, buffer = tr.learner, tr.buffer
-    learner.timings = {k: 0.0 for k in learner.timings}
+    learner.timings = dict.fromkeys(learner.timings, 0.0)
     sample_s = 0.0
     original_sample = buffer.sample
 
@@ -113,7 +113,7 @@ def _run_one(algo: str, env: str, args, pythonpath: str) -> dict:
     """One measurement in a fresh process whose ``mask`` comes from ``pythonpath`` (this harness either way)."""
     environ = {**os.environ, "PYTHONPATH": pythonpath}
     out = subprocess.run([sys.executable, __file__, "--one", algo, env, "--episodes", str(args.episodes),
-                          "--warmup", str(args.warmup)], capture_output=True, text=True, env=environ)
+                          "--warmup", str(args.warmup)], capture_output=True, text=True, env=environ, check=False)
     if out.returncode != 0:
         raise RuntimeError(out.stderr)
     return json.loads(out.stdout.strip().splitlines()[-1])

@@ -44,21 +44,21 @@ SPEC = register(AlgorithmSpec(
     source="Aydin & Ceran, MASK (this paper); parts from MASIA (chenf-ai/MASIA@0106fea) and RiskQ "
            "(xmu-rl-3dv/RiskQ@5d7bcc1)",
     deviations=(
-        "hyperparameters not given by the paper are MASIA's (encoder, Adam 5e-4, cadence) and RiskQ's "
-        "(32 quantiles, TD(lambda=0.6))",
-        "RL target: RiskQ's distributional TD(lambda = 0.6) lambda-returns (paper: the one-step target y = r + "
-        "gamma theta_tot'); `td_lambda=0` or algo mask_paper for the paper's form",
-        "RL target: risk-sensitive double-Q, the CVaR argmax taken on the online network as RiskQ does (paper: on "
-        "the target network, 'the prime notation denotes the target network'); `double_q=false` or mask_paper",
-        "L_pred: MASIA's form, projection P and predictor Q_h against the target encoder's projection, summed over "
-        "k = 0..H (paper: ||L_xi(zhat, A) - z||^2 in latent space, k = 1..H); `repr_loss=paper` or mask_paper",
-        "L_repr includes MASIA's reward-prediction term L_rew (lambda_rew = 1; the paper has L_AE + lambda_pred "
-        "L_pred only); `repr_loss=paper` drops it",
-        "mixer weights k_i(s) do not depend on tau by default (paper: k_i(tau, s, omega)); "
-        "`mixer_tau_conditioned=true`",
+        ("hyperparameters not given by the paper are MASIA's (encoder, Adam 5e-4, cadence) and RiskQ's "
+        "(32 quantiles, TD(lambda=0.6))"),
+        ("RL target: RiskQ's distributional TD(lambda = 0.6) lambda-returns (paper: the one-step target y = r + "
+        "gamma theta_tot'); `td_lambda=0` or algo mask_paper for the paper's form"),
+        ("RL target: risk-sensitive double-Q, the CVaR argmax taken on the online network as RiskQ does (paper: on "
+        "the target network, 'the prime notation denotes the target network'); `double_q=false` or mask_paper"),
+        ("L_pred: MASIA's form, projection P and predictor Q_h against the target encoder's projection, summed over "
+        "k = 0..H (paper: ||L_xi(zhat, A) - z||^2 in latent space, k = 1..H); `repr_loss=paper` or mask_paper"),
+        ("L_repr includes MASIA's reward-prediction term L_rew (lambda_rew = 1; the paper has L_AE + lambda_pred "
+        "L_pred only); `repr_loss=paper` drops it"),
+        ("mixer weights k_i(s) do not depend on tau by default (paper: k_i(tau, s, omega)); "
+        "`mixer_tau_conditioned=true`"),
         "mixer adds a state bias c(s) (paper: sum_i k_i theta_i only)",
-        "exactly K agents transmit: ties in the arbiter's ranking go to the lower index (paper: "
-        "b_i = 1[c_i >= Rank_K(c)], which grants more than K on ties)",
+        ("exactly K agents transmit: ties in the arbiter's ranking go to the lower index (paper: "
+        "b_i = 1[c_i >= Rank_K(c)], which grants more than K on ties)"),
         "CVaR alpha = 0.25 by default (not stated in the paper)",
     ),
 ))
@@ -77,7 +77,7 @@ PAPER_SPEC = register(AlgorithmSpec(
         "hyperparameters not given by the paper are MASK's defaults (MASIA's and RiskQ's values)",
         "mixer weights k_i(s) independent of tau, plus a state bias c(s), as the default MASK",
         "exactly K agents transmit (ties to the lower index)",
-        "L_pred's target latent is the online encoder's z with the gradient stopped (the paper names no target "
-        "encoder there)",
+        ("L_pred's target latent is the online encoder's z with the gradient stopped (the paper names no target "
+        "encoder there)"),
     ),
 ))

@@ -208,8 +208,8 @@ def _log(source: Source, cfg, overrides: dict[str, Any], seed: int, metrics: dic
 
 def render_ansi(trace: dict, out_dir: Path) -> Path:
     """A text transcript: one line per step with each agent's observation, action, and channel flags."""
-    lines = [f"{trace['algo']} on {trace['env']}: {trace['n_steps']} steps, K={trace.get('k')}, "
-             f"erasure p={trace.get('erasure_p')}, return {sum(trace['rewards']):.3g}",
+    lines = [(f"{trace['algo']} on {trace['env']}: {trace['n_steps']} steps, K={trace.get('k')}, "
+             f"erasure p={trace.get('erasure_p')}, return {sum(trace['rewards']):.3g}"),
              "legend: agent i = obs / action; [T] transmitted, [s] scheduled but erased, [ ] silent"]
     for t in range(trace["n_steps"]):
         cells = []

@@ -15,8 +15,8 @@ import torch
 from torch import nn
 
 from mask.config import RunConfig
-from mask.parts.agent import AgentNet
 from mask.parts import lookup
+from mask.parts.agent import AgentNet
 from mask.parts.channel import CHANNELS, ChannelOut, channel_from_config
 from mask.parts.encoder import AttentionEncoder
 from mask.parts.gru import Packing

@@ -9,6 +9,8 @@ needed, so the same code works on a laptop and on a cluster.
 
 from __future__ import annotations
 
+import contextlib
+import math
 import os
 import socket
 import sys
@@ -63,19 +65,15 @@ class Reporter:
     def send(self, **info: Any) -> None:
         if self.board is None:
             return
-        try:
+        with contextlib.suppress(Exception):  # progress must never break a run
             self.board.report.remote(self.key, info)
-        except Exception:  # noqa: BLE001 - progress must never break a run
-            pass
 
     def evaluation(self, trainer: Any, metrics: dict[str, Any]) -> None:
         if self.board is None:
             return
         numbers = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
-        try:
+        with contextlib.suppress(Exception):  # progress must never break a run
             self.board.report_evaluation.remote(self.key, int(trainer.counters.t_env), numbers)
-        except Exception:  # noqa: BLE001 - progress must never break a run
-            pass
 
     def __call__(self, p: Any) -> None:
         now = time.time()
@@ -98,9 +96,9 @@ class Reporter:
 
 
 def fmt_duration(seconds: float | None) -> str:
-    if seconds is None or seconds != seconds or seconds == float("inf"):
+    if seconds is None or math.isnan(seconds) or seconds == float("inf"):
         return "?"
-    seconds = int(round(max(0.0, seconds)))
+    seconds = round(max(0.0, seconds))
     h, rem = divmod(seconds, 3600)
     m, s = divmod(rem, 60)
     if h:

@@ -393,7 +393,7 @@ class TrialMonitor:
                 self.steps_saved = sum(max(0, self.t_max - int(snapshot.get(u, {}).get("t_env", 0)))
                                        for u in self.uids)
                 reason = f"pruned by Optuna (trial {self.trial.number}) at t_env={step}"
-                return {u: reason for u in self.uids}
+                return dict.fromkeys(self.uids, reason)
         return None
 
 

@@ -259,8 +259,8 @@ class Trainer:
                                   "scores": None if ch.scores is None else ch.scores[0, 0].numpy(),
                                   "scheduled": ch.scheduled[0, 0].numpy(), "transmit": ch.transmit[0, 0].numpy()})
                 finished = (res.terminated | res.truncated) & active
-                for name in results:
-                    results[name][finished] = res.episode[name][finished]
+                for name, values in results.items():
+                    values[finished] = res.episode[name][finished]
                 active &= ~finished
                 obs, state, last = res.obs, res.state, actions
         finally:

@@ -14,7 +14,7 @@ def mask(*args: str, env_home) -> subprocess.CompletedProcess:
     env = {**os.environ, "MASK_HOME": str(env_home)}
     env.pop("MLFLOW_TRACKING_URI", None)
     return subprocess.run([sys.executable, "-m", "mask.cli", *args], capture_output=True, text=True, env=env,
-                          timeout=120)
+                          timeout=120, check=False)
 
 
 @pytest.mark.parametrize("args, message", [

@@ -106,7 +106,7 @@ def open_loop_action(t, lengths, group_ids, arrival):
     """Spec 2.7 plan at step t (1-based): a group steps away max(L_g)-1 steps, then each member waits and
     walks L_i steps toward the goal so that the whole group arrives at step arrival[g]."""
     acts = []
-    for i, (L, g) in enumerate(zip(lengths, group_ids)):
+    for _i, (L, g) in enumerate(zip(lengths, group_ids)):
         far = max(lengths[j] for j in range(len(lengths)) if group_ids[j] == g)
         if t <= far - 1:
             acts.append(2)
@@ -161,7 +161,7 @@ def test_one_group_wins_other_fails_idles_to_the_limit():
     edit(core, pos=[[1, 1, 1, 3, 3]])
     res = step1(core, 1, 1, 1, 0, 0)  # group 0 wins, group 1 fails in the same step
     assert res.reward[0] == 1.0 and not res.terminated[0]
-    for t in range(2, 21):
+    for _t in range(2, 21):
         res = step1(core, 1, 1, 1, 1, 1)
         assert res.reward[0] == 0.0
     assert res.truncated[0] and not res.terminated[0]
@@ -272,7 +272,7 @@ def test_hallway_open_loop_plan_and_failure():
     assert res.terminated[0] and res.reward[0] == 0 and res.episode["battle_won"][0] == 0
     assert res.final_obs[0].tolist() == [[0.0], [3.0]] and res.obs[0, :, 0].min() >= 1  # auto-reset
     core.reset(seed=0)
-    for t in range(16):
+    for _t in range(16):
         res = step1(core, 2, 2)
     assert res.truncated[0] and not res.terminated[0] and res.episode["length"][0] == 16
 

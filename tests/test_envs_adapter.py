@@ -73,8 +73,8 @@ class ToyEnv(ParallelEnv):
         assert set(actions) == set(self.agents), f"actions for {set(actions)} but live agents {self.agents}"
         self.t += 1
         rewards = {a: (1.0 if a == "scout" else 3.0) for a in self.agents}
-        term = {a: False for a in self.agents}
-        trunc = {a: False for a in self.agents}
+        term = dict.fromkeys(self.agents, False)
+        trunc = dict.fromkeys(self.agents, False)
         if "scout" in self.agents and self.t == 2:
             term["scout"] = True
         if "runner" in self.agents and self.t >= 3 and actions["runner"] == 0:

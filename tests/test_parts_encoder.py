@@ -72,7 +72,9 @@ def test_repr_loss_by_hand_terms() -> None:
     mask = torch.ones(B, T + 1)
     mask[0, 3:] = 0
     out = model.loss(z, y, state, actions, reward, mask, pred_len=2)
-    mm = lambda x, m: (x * m).sum() / m.sum()
+    def mm(x, m):
+        return (x * m).sum() / m.sum()
+
     ae = mm((model.decoder(z) - state).pow(2).mean(-1), mask)
     pred, rew, zhat = 0.0, 0.0, z
     for k in range(3):

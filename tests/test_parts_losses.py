@@ -2,7 +2,6 @@
 
 import pytest
 import torch
-
 from reference_targets import one_step_targets, td_lambda_targets
 
 from mask.parts.losses import masked_mse, quantile_huber_loss

@@ -48,7 +48,7 @@ def test_unknown_part_names_are_errors_not_fallbacks():
     for make, cfg in ((lambda c: mixers.make_mixer(c, N, STATE), _cfg(mixer="nope")),
                       (lambda c: heads.make_head(c, ACTIONS), _cfg(head="nope")),
                       (lambda c: channel.channel_from_config(c, N, OBS), _cfg(channel="nope"))):
-        with pytest.raises(ValueError, match="unknown .*'nope'; registered: "):
+        with pytest.raises(ValueError, match=r"unknown .*'nope'; registered: "):
             make(cfg)
     with pytest.raises(ValueError, match="unknown risk measure"):
         risk.make_risk("nope", 0.5)
@@ -102,7 +102,7 @@ def test_compatibility_rules_come_from_the_parts():
         resolve({"algo": "mask", "head": "q", "risk": "neutral"})
     for name, cls in channel.CHANNELS.items():
         if cls.needs_encoder:
-            with pytest.raises(ConfigError, match=f"channel={name} .*needs encoder=true"):
+            with pytest.raises(ConfigError, match=rf"channel={name} .*needs encoder=true"):
                 resolve({"algo": "masia", "channel": name, "encoder": False})
-    with pytest.raises(ConfigError, match="CPW eta must be >= 0.28"):
+    with pytest.raises(ConfigError, match=r"CPW eta must be >= 0\.28"):
         resolve({"risk": "cpw", "risk_param": 0.1})

@@ -35,7 +35,9 @@ def test_wang_matches_numeric_integration_and_is_risk_averse() -> None:
     # Z ~ N(mu, sigma): Wang(eta) in the weighting convention has the closed form mu - eta * sigma.
     mu, sigma, eta = 1.0, 2.0, 0.75
     risk = make_risk("wang", eta)
-    quantile = lambda t: mu + sigma * NORMAL.icdf(t.double())
+    def quantile(t):
+        return mu + sigma * NORMAL.icdf(t.double())
+
     assert quantile(risk.quadrature(4000)).mean().item() == pytest.approx(mu - eta * sigma, abs=2e-3)
     edges = torch.linspace(0, 1, 200001, dtype=torch.float64)
     dg = risk.distortion(edges[1:]) - risk.distortion(edges[:-1])  # int F^{-1}(tau) dg(tau), midpoint rule

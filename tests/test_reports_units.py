@@ -37,7 +37,7 @@ def test_trace_shapes_are_checked():
     with pytest.raises(ValueError, match="transmit must have shape \\[5, 3\\]"):
         make_trace(env="hallway_group", algo="mask", obs=np.zeros((5, 3, 2)), actions=np.zeros((5, 3)),
                    rewards=np.zeros(5), transmit=np.zeros((5, 2)))
-    with pytest.raises(ValueError, match="not a mask.trace.v1 trace"):
+    with pytest.raises(ValueError, match=r"not a mask\.trace\.v1 trace"):
         parse_trace({"format": "something else"})
 
 
@@ -115,7 +115,7 @@ def test_a_percentile_bootstrap_would_not_cover_at_three_seeds():
     idx = rng.integers(0, n, (reps, resamples, n))
     boot = np.take_along_axis(data[:, None, :].repeat(resamples, 1), idx, 2).mean(axis=2)
     lo, hi = np.percentile(boot, [2.5, 97.5], axis=1)
-    assert np.mean((lo <= 0) & (0 <= hi)) < 0.85
+    assert np.mean((lo <= 0) & (hi >= 0)) < 0.85
 
 
 def test_zero_spread_gives_the_point_itself():
@@ -141,7 +141,7 @@ def _results(level_by_series: dict, experiment, n_seeds=3, profile="paper", nois
             tags = {schema.TAG_ALGO: spec.algo, schema.TAG_K: str(spec.k if spec.k is not None else "n/a"),
                     schema.TAG_ERASURE: str(spec.erasure or 1.0), schema.TAG_SEED: str(seed)}
             runs.append(RunRecord(f"{spec.label}{seed}", spec.label, "FINISHED", tags,
-                                  {m: (steps, values) for m in experiment.metrics}))
+                                  dict.fromkeys(experiment.metrics, (steps, values))))
     return {experiment.name: group(experiment, profile, runs)}
 
 

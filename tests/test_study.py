@@ -48,7 +48,7 @@ def home(tmp_path, monkeypatch):
 def test_shipped_studies_load():
     a = study.load_study("study_alpha.toml")
     assert a.fixed["risk"] == "cvar" and set(a.params) == {"risk_param"}
-    assert 0 < a.params["risk_param"]["low"] and a.params["risk_param"]["high"] == 1.0
+    assert a.params["risk_param"]["low"] > 0 and a.params["risk_param"]["high"] == 1.0
     lr = study.load_study("study_lambda_repr.toml")
     assert lr.params["lambda_repr"]["log"] is True and lr.metric == schema.M_TEST_WIN_GROUP
 

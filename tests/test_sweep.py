@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import os
 import signal
-import textwrap
 import time
 from pathlib import Path
 
@@ -15,8 +14,8 @@ from mask import schema, sweep, tracking
 from mask.reports import catalog
 
 # A budget the real trainer finishes in seconds: tiny replay and batch so that updates start at once.
-TINY = dict(t_max=400, test_interval=200, test_episodes=2, log_interval=200, checkpoint_interval=200,
-            batch_size=4, buffer_size=50)
+TINY = {"t_max": 400, "test_interval": 200, "test_episodes": 2, "log_interval": 200, "checkpoint_interval": 200,
+        "batch_size": 4, "buffer_size": 50}
 
 
 def _toml_table(d: dict) -> str:

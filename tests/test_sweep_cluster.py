@@ -8,6 +8,7 @@ once for this module, and always stopped in the fixture teardown, by their own p
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -19,10 +20,9 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from test_sweep import TINY, write_experiment
 
 from mask import schema, sweep
-
-from test_sweep import TINY, write_experiment
 
 BIN = Path(sys.executable).parent
 
@@ -53,11 +53,9 @@ def wait_until(pred, timeout: float, what: str, proc: subprocess.Popen | None = 
     while time.time() < deadline:
         if proc is not None and proc.poll() is not None:
             raise RuntimeError(f"{what}: process exited with {proc.returncode}")
-        try:
+        with contextlib.suppress(Exception):  # not up yet
             if pred():
                 return
-        except Exception:  # noqa: BLE001
-            pass
         time.sleep(0.5)
     raise TimeoutError(f"{what} did not come up within {timeout}s")
 
@@ -78,20 +76,21 @@ def cluster(tmp_path_factory):
              "--num-cpus=2", "--include-dashboard=false", f"--temp-dir={ray_tmp}", "--block",
              f"--ray-client-server-port={client_port}",
              "--disable-usage-stats"],
-            stdout=open(logs / "ray.log", "w"), stderr=subprocess.STDOUT, env=env, start_new_session=True)
+            stdout=open(logs / "ray.log", "w"),  # noqa: SIM115 - the server's log, open as long as it runs
+            stderr=subprocess.STDOUT, env=env, start_new_session=True)
         procs.append(ray_head)
         server = subprocess.Popen(
             [str(BIN / "mlflow"), "server", "--host", "127.0.0.1", "--port", str(mlflow_port),
              "--backend-store-uri", f"sqlite:///{tmp_path}/server.db",
              "--artifacts-destination", str(tmp_path / "server-artifacts"), "--workers", "1"],
-            stdout=open(logs / "mlflow.log", "w"), stderr=subprocess.STDOUT, env=env, start_new_session=True,
-            cwd=tmp_path)
+            stdout=open(logs / "mlflow.log", "w"),  # noqa: SIM115 - the server's log, open as long as it runs
+            stderr=subprocess.STDOUT, env=env, start_new_session=True, cwd=tmp_path)
         procs.append(server)
         url = f"http://127.0.0.1:{mlflow_port}"
         wait_until(lambda: urllib.request.urlopen(url + "/health", timeout=2).status == 200, 90, "mlflow server",
                    server)
         wait_until(lambda: subprocess.run([str(BIN / "ray"), "status", f"--address=127.0.0.1:{ray_port}"],
-                                          capture_output=True, env=env, timeout=30).returncode == 0,
+                                          capture_output=True, env=env, timeout=30, check=False).returncode == 0,
                    90, "ray head", ray_head)
         yield {"ray": f"127.0.0.1:{ray_port}", "client": f"ray://127.0.0.1:{client_port}", "mlflow": url,
                "logs": logs}

@@ -112,14 +112,13 @@ WORKER = textwrap.dedent(
     t0 = time.time()
     exp = tracking.get_or_create_experiment("concurrent")   # creates the store too (fresh, racing)
     rid = tracking.create_run(exp, f"w{idx}", {schema.TAG_RUN_KEY: f"key{idx}"})
-    tracking.log_params(rid, {f"p{i}": i for i in range(%(N_PARAMS)d)})
-    for s in range(%(N_STEPS)d):
+    tracking.log_params(rid, {f"p{i}": i for i in range(N_PARAMS)})
+    for s in range(N_STEPS):
         tracking.log_metrics(rid, {"m/a": s * 1.0, "m/b": idx + s}, step=s)
     tracking.set_terminated(rid, "FINISHED")
     print(json.dumps({"run_id": rid, "exp": exp, "s": time.time() - t0, **tracking.STATS}))
     """
-    % {"N_PARAMS": N_PARAMS, "N_STEPS": N_STEPS}
-)
+).replace("N_PARAMS", str(N_PARAMS)).replace("N_STEPS", str(N_STEPS))
 
 
 def test_concurrent_logging_fresh_store(home):

@@ -5,15 +5,13 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from reference_targets import td_lambda_targets
 
 from mask import envs, registry, schema, tracking
+from mask.checkpoint import CHECKPOINT_NAME, CheckpointError, checkpoint_dir
 from mask.config import resolve
 from mask.learner import lambda_returns
-from mask.checkpoint import CHECKPOINT_NAME, CheckpointError, checkpoint_dir
 from mask.tracked_run import train
-
 
 
 def _history(run_id: str, key: str) -> list[tuple[int, float]]:

@@ -18,7 +18,7 @@ TOY = {"env": "toy_adapter", "t_max": 300, "batch_size": 3, "buffer_size": 50, "
 
 @pytest.fixture(autouse=True, scope="module")
 def toy_registered():
-    envs.register("toy_adapter", lambda **params: ToyEnv(**params))
+    envs.register("toy_adapter", ToyEnv)
     yield
 
 

@@ -8,9 +8,9 @@ import os
 import pytest
 
 from mask import schema, sweep, tracking
+from mask.checkpoint import CHECKPOINT_NAME, checkpoint_dir
 from mask.config import resolve
 from mask.learner import DivergenceError, Learner
-from mask.checkpoint import CHECKPOINT_NAME, checkpoint_dir
 from mask.tracked_run import train
 from mask.train import Callbacks
 

@@ -9,7 +9,6 @@ import copy
 import numpy as np
 import pytest
 import torch
-
 from reference_update import reference_update
 
 from mask import experiments, registry
@@ -69,9 +68,12 @@ def test_update_matches_reference(algo, env, erasure_p):
         grads_ref = [None if p.grad is None else p.grad.clone() for p in ref.params]  # None: unused part
         ref.optimiser.step()
         step_fn = learner.optimiser.step
-        captured = []
-        learner.optimiser.step = lambda: captured.extend(None if p.grad is None else p.grad.clone()
-                                                         for p in learner.params)
+        captured: list = []
+
+        def capture(captured=captured):
+            captured.extend(None if p.grad is None else p.grad.clone() for p in learner.params)
+
+        learner.optimiser.step = capture
         got = learner.update(batch)
         learner.optimiser.step = step_fn
         step_fn()

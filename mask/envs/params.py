@@ -31,7 +31,7 @@ def positive_int(env: str, name: str, value: Any) -> int:
 
 
 def int_list(env: str, name: str, value: Any, minimum: int) -> list[int]:
-    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) and not hasattr(value, "tolist"):
+    if isinstance(value, (str, bytes)) or (not isinstance(value, Sequence) and not hasattr(value, "tolist")):
         raise ValueError(f"{env}: parameter '{name}' must be a list of ints, got {value!r}")
     items = list(value.tolist() if hasattr(value, "tolist") else value)
     if not items:

@@ -20,6 +20,8 @@ with zeros gives the same losses and gradients.
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 from torch import nn
 
@@ -44,7 +46,7 @@ class Packing:
         self.full = self.size == self.b * steps
 
     @staticmethod
-    def from_mask(filled: torch.Tensor, extra: int = 0) -> "Packing":
+    def from_mask(filled: torch.Tensor, extra: int = 0) -> Packing:
         """From a prefix mask filled [B, T] (episode steps), plus ``extra`` steps (e.g. 1: the bootstrap obs)."""
         return Packing(filled.sum(1) + extra, filled.shape[1] + extra)
 
@@ -101,7 +103,7 @@ def _recurrence(gi: torch.Tensor, h0: torch.Tensor, w_hh: torch.Tensor, b_hh: to
 def _previous_rows(h0: torch.Tensor, out: torch.Tensor, rows: list[int]) -> torch.Tensor:
     """The hidden state each packed row started from: [R, H]."""
     parts, s = [h0[: rows[0]]], 0
-    for r_prev, r in zip(rows[:-1], rows[1:]):
+    for r_prev, r in itertools.pairwise(rows):
         parts.append(out[s:s + r])
         s += r_prev
     return torch.cat(parts, 0)

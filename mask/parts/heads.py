@@ -19,12 +19,11 @@ config. Each class declares ``distributional`` (whether a risk measure other tha
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import nn
-
-from typing import TYPE_CHECKING
 
 from mask.parts import lookup
 from mask.parts.risk import RiskMeasure

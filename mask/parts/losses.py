@@ -9,7 +9,6 @@ loss, google/dopamine). All targets broadcast over an optional trailing quantile
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 QUANTILE_WEIGHTS = ("pred", "target")  # ``quantile_huber_loss(weight_on=...)``: the config's quantile_weight
 

@@ -13,12 +13,11 @@ config. Each class declares ``accepts_heads``, the per-agent heads it can mix (`
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import nn
-
-from typing import TYPE_CHECKING
 
 from mask.parts import lookup
 from mask.parts.encoder import mlp
@@ -136,10 +135,7 @@ class MaskMixer(nn.Module):
 
     def forward(self, q: torch.Tensor, state: torch.Tensor, taus: torch.Tensor | None = None) -> torch.Tensor:
         k = self.agent_weights(state, taus)
-        if self.tau_conditioned:
-            mixed = (k * q.transpose(-1, -2)).sum(-1)
-        else:
-            mixed = (k.unsqueeze(-1) * q).sum(-2)
+        mixed = (k * q.transpose(-1, -2)).sum(-1) if self.tau_conditioned else (k.unsqueeze(-1) * q).sum(-2)
         return mixed + self.bias(state)
 
 

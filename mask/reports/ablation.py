@@ -70,11 +70,11 @@ def write(client, profile: str, out_dir: Path, results_version: str | None) -> l
     written = style.save(fig, out_dir, "ablation_mask_losses")
     text = "\n".join([
         f"# MASK's default losses vs the paper's literal equations [profile: {profile}]", "",
-        "Default: RiskQ's TD(lambda = 0.6) target with the CVaR argmax on the online network, MASIA's L_repr. "
+        ("Default: RiskQ's TD(lambda = 0.6) target with the CVaR argmax on the online network, MASIA's L_repr. "
         "Literal (`mask_paper`): one-step target, argmax on the target network, L_AE + latent-space L_pred "
-        "(k = 1..H), no reward term. Hallway Group, K = 4, greedy test of 100 episodes every 10k steps.", "",
-        f"| series | seed | first step with test group-win >= {THRESHOLD} | value at the end | "
-        f"mean of the last {LAST_EVALS} evaluations |",
+        "(k = 1..H), no reward term. Hallway Group, K = 4, greedy test of 100 episodes every 10k steps."), "",
+        (f"| series | seed | first step with test group-win >= {THRESHOLD} | value at the end | "
+        f"mean of the last {LAST_EVALS} evaluations |"),
         "|---|---|---|---|---|", *rows, ""])
     path = out_dir / "ablation_mask_losses.md"
     path.write_text(text)

@@ -163,11 +163,11 @@ def write(client, profile: str, out_dir: Path, results_version: str | None) -> l
     text = "\n".join([
         f"# Baselines against the original codes [profile: {profile}]", "",
         __doc__.split("\n\n", 2)[2].strip(), "",
-        "| baseline | env | metric | original seeds | our seeds | compared steps | separated | verdict | "
-        "separated at |",
+        ("| baseline | env | metric | original seeds | our seeds | compared steps | separated | verdict | "
+        "separated at |"),
         "|---|---|---|---|---|---|---|---|---|", *rows, "",
-        "Figures: `fidelity_<algo>_<env>.png`. The original curves: "
-        "`mask/reports/reference_curves/README.md`.", ""])
+        ("Figures: `fidelity_<algo>_<env>.png`. The original curves: "
+        "`mask/reports/reference_curves/README.md`."), ""])
     path = out_dir / "fidelity.md"
     path.write_text(text)
     return [*written, path]

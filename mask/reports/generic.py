@@ -100,8 +100,8 @@ def build(client, exp, profile: str, out_root: Path) -> list[Path]:
             rows.append((s.label, metric, ests))
     head = "| series | metric | seeds | final | average over training |"
     md = [f"# {exp.name} [profile: {profile}]", "", exp.description, "",
-          f"Mean over seeds with a 95% interval ({INTERVAL_METHOD}); final = the last "
-          "10% of training steps, average = every evaluation.", "", head, "|---|---|---|---|---|"]
+          (f"Mean over seeds with a 95% interval ({INTERVAL_METHOD}); final = the last "
+          "10% of training steps, average = every evaluation."), "", head, "|---|---|---|---|---|"]
     tex = ["\\begin{tabular}{llrll}", "series & metric & seeds & final & average \\\\", "\\hline"]
     for label, metric, e in rows:
         md.append(f"| {label} | `{metric}` | {e['final'].n[0]} | {_fmt(e['final'])} | {_fmt(e['average'])} |")

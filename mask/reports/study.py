@@ -95,7 +95,7 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
     from mask import config
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    trials = [t for t in ostudy.get_trials(deepcopy=False)]
+    trials = list(ostudy.get_trials(deepcopy=False))
     paths: list[Path] = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # optuna's matplotlib backend is marked experimental
@@ -124,14 +124,14 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
     md = out_dir / f"study_{study.name}.md"
     lines = [f"# Study `{study.name}`", "", study.description, "",
              f"- file: `{study.path.name}` (profile `{study.profile}`); env `{study.env}`, algo `{study.algo}`",
-             f"- budget: {cfg.t_max:,} env steps per run, greedy test every {cfg.test_interval:,} steps over "
-             f"{cfg.test_episodes} episodes; {len(study.seeds)} seeds per trial ({study.seeds})",
+             (f"- budget: {cfg.t_max:,} env steps per run, greedy test every {cfg.test_interval:,} steps over "
+             f"{cfg.test_episodes} episodes; {len(study.seeds)} seeds per trial ({study.seeds})"),
              f"- objective: {study.direction} {study.objective} of `{study.metric}` (mean over seeds)",
-             f"- Optuna {optuna.__version__}, TPESampler(seed={study.sampler_seed}, "
+             (f"- Optuna {optuna.__version__}, TPESampler(seed={study.sampler_seed}, "
              f"n_startup_trials={study.n_startup_trials}, multivariate=True); pruner {study.pruner or 'none'}; "
-             f"storage `{storage}`",
-             f"- trials: {outcome.n_complete} complete, {outcome.n_pruned} pruned "
-             f"({outcome.steps_saved:,} env steps saved by stopping their seeds), {outcome.n_failed} failed", "",
+             f"storage `{storage}`"),
+             (f"- trials: {outcome.n_complete} complete, {outcome.n_pruned} pruned "
+             f"({outcome.steps_saved:,} env steps saved by stopping their seeds), {outcome.n_failed} failed"), "",
              f"Separation (rule in `mask/reports/study.py`): {sep_text}.", ""]
     if outcome.best_params is not None and separates:
         lines += [f"Best value: **{outcome.best_value:.4g}** (trial {ostudy.best_trial.number})", "",
@@ -140,8 +140,8 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
                   for k, v in outcome.best_params.items()]
         lines.append("")
     elif outcome.best_params is not None:
-        lines += [f"Highest trial mean: {outcome.best_value:.4g} (trial {ostudy.best_trial.number}), not named "
-                  "a best value: see the separation above.", ""]
+        lines += [(f"Highest trial mean: {outcome.best_value:.4g} (trial {ostudy.best_trial.number}), not named "
+                  "a best value: see the separation above."), ""]
     if outcome.importances:
         lines += ["| parameter | importance |", "|---|---|"]
         lines += [f"| `{k}` | {v:.3f} |" for k, v in outcome.importances.items()]
