@@ -50,7 +50,8 @@ def _progress_printer(prefix: str = ""):
 
 def cmd_train(args: argparse.Namespace) -> int:
     from mask import config, schema, tracking
-    from mask.train import CheckpointError, train
+    from mask.checkpoint import CheckpointError
+    from mask.tracked_run import train
 
     overrides = config.parse_set(args.set or [])
     for key, value in (("algo", args.algo), ("env", args.env), ("k", args.k), ("seed", args.seed),
@@ -85,7 +86,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     from mask import study
 
     return study.run_study(args.file, address=args.address, n_trials=args.n_trials, num_cpus=args.num_cpus,
-                           profile=args.profile)
+                           profile=args.profile, max_retries=args.max_retries)
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
@@ -177,7 +178,9 @@ _RETRY_HELP = ("train runs that FAILED by diverging again (resumed from their la
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mask import __version__
+    from mask import __version__, envs, registry
+    from mask.config import BUDGETS
+    from mask.sweep import DEFAULT_MAX_RETRIES
 
     parser = argparse.ArgumentParser(prog="mask", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__} (mask-repro)")
@@ -185,13 +188,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train one run", epilog=_train_help(),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--algo", help="registered algorithm (mask, qmix, riskq, masia, random_k)")
-    p.add_argument("--env", help="environment (hallway_group, hallway, macf)")
+    p.add_argument("--algo", help=f"registered algorithm ({', '.join(registry.names())})")
+    p.add_argument("--env", help=f"environment ({', '.join(envs.names())})")
     p.add_argument("--k", type=int, help="channel access constraint K (0..N)")
     p.add_argument("--seed", type=int)
     p.add_argument("--erasure", type=float, help="probability that a score reaches the arbiter (default 1)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--budget", choices=("quick", "paper"), help="quick = a short run, paper = the full t_max")
+    g.add_argument("--budget", choices=[b for b in BUDGETS if b != "custom"],
+                   help="quick = a short run, paper = the full t_max")
     g.add_argument("--t-max", type=int, dest="t_max", help="environment steps of training")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config key (repeatable)")
     p.add_argument("--experiment", help="MLflow experiment name (default 'adhoc'; letters, digits, _ - .)")
@@ -203,8 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default="paper",
                    help="a profile the experiment files declare: quick, short, paper, or your own (default paper)")
     p.add_argument("--address", help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
-    p.add_argument("--max-retries", type=int, default=3, dest="max_retries",
-                   help="retries of a run whose worker died (default 3)")
+    p.add_argument("--max-retries", type=int, default=DEFAULT_MAX_RETRIES, dest="max_retries",
+                   help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})")
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
     p.add_argument("--retry-failed", "--force", action="store_true", dest="retry_failed", help=_RETRY_HELP)
     p.add_argument("files", nargs="*", help="experiment files (default: studies/fig*.toml)")
@@ -214,6 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file")
     p.add_argument("--address", help="Ray cluster address")
     p.add_argument("--n-trials", type=int, dest="n_trials", help="override the study file's n_trials")
+    p.add_argument("--max-retries", type=int, default=DEFAULT_MAX_RETRIES, dest="max_retries",
+                   help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})")
     p.add_argument("--profile", default="default",
                    help="default (the file's budget) or a declared [profiles.<name>], e.g. quick")
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")

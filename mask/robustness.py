@@ -15,7 +15,7 @@ arbiter) or one environment parameter ``env.<name>`` (for example a Hallway Grou
     [axis]
     erasure_p = [1.0, 0.9, 0.7, 0.5, 0.3]
 
-    [profiles.short]        # one per source profile the evaluations exist for
+    [profiles.short]        # optional: the file runs under every profile of its source (studies/profiles.toml)
     episodes = 100          # greedy episodes per evaluation (default: the source run's test_episodes)
 
 ``mask reproduce --profile P FILE`` evaluates, for every FINISHED training run of the source experiment at
@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import schema, sweep, tracking
+from mask import experiments, schema, tracking
 
 KIND = "robustness"
 TOP_KEYS = {"kind", "experiment", "description", "source", "from_series", "metrics", "eval_seed", "axis",
@@ -63,7 +63,7 @@ TAG_EVAL_SEED = "mask.eval_seed"
 TAG_SOURCE_RUN_KEY = "mask.robustness.source_run_key"  # run key of the evaluated training run
 
 
-class RobustnessError(sweep.ExperimentError):
+class RobustnessError(experiments.ExperimentError):
     """A bad robustness file or request: the message names the file and the offending entry."""
 
 
@@ -71,7 +71,7 @@ class RobustnessError(sweep.ExperimentError):
 class Robustness:
     name: str
     path: Path
-    source: sweep.Experiment
+    source: experiments.Experiment
     from_series: list[str]
     axis: str  # "erasure_p" or "env.<param>"
     values: list[Any]
@@ -119,7 +119,7 @@ class Result:
 
 def file_kind(path: str | os.PathLike) -> str:
     """``kind`` of a declared experiment file: "training" (the default) or "robustness"."""
-    data = sweep._read_toml(sweep.find_file(path))
+    data = experiments.read_toml(experiments.find_file(path))
     return str(data.get("kind", "training"))
 
 
@@ -129,12 +129,12 @@ def is_robustness(path: str | os.PathLike) -> bool:
 
 def declared() -> list[Path]:
     """Every robustness file in ``studies/``."""
-    return [p for p in sorted(sweep.studies_dir().glob("*.toml")) if is_robustness(p)]
+    return [p for p in sorted(experiments.studies_dir().glob("*.toml")) if is_robustness(p)]
 
 
 def load(path: str | os.PathLike) -> Robustness:
-    path = sweep.find_file(path)
-    data = sweep._read_toml(path)
+    path = experiments.find_file(path)
+    data = experiments.read_toml(path)
     where = str(path)
     if data.get("kind") != KIND:
         raise RobustnessError(f"{where}: not a robustness file (kind = {data.get('kind')!r}, expected {KIND!r})")
@@ -150,14 +150,14 @@ def load(path: str | os.PathLike) -> Robustness:
         raise RobustnessError(f"{where}: {exc}") from None
     try:
         beside = path.parent / str(data["source"])  # a source beside the file, else a declared experiment
-        source_path = beside.resolve() if beside.is_file() else sweep.find_file(str(data["source"]))
+        source_path = beside.resolve() if beside.is_file() else experiments.find_file(str(data["source"]))
         if is_robustness(source_path):
             raise RobustnessError(f"{where}: 'source' must be a training experiment file, {source_path} is a "
                                   "robustness file")
-        source = sweep.load_experiment(source_path)
+        source = experiments.load_experiment(source_path)
     except RobustnessError:
         raise
-    except sweep.ExperimentError as exc:
+    except experiments.ExperimentError as exc:
         raise RobustnessError(f"{where}: bad 'source': {exc}") from None
     if source.name == name:
         raise RobustnessError(f"{where}: 'experiment' must differ from the source's experiment name ({name!r})")
@@ -172,7 +172,7 @@ def load(path: str | os.PathLike) -> Robustness:
     axis_table = data["axis"]
     if not isinstance(axis_table, dict):
         raise RobustnessError(f"{where}: 'axis' must be a table ([axis] with one key: erasure_p or env.<param>)")
-    axis_flat = sweep._flatten(axis_table)
+    axis_flat = experiments.flatten(axis_table)
     if len(axis_flat) != 1:
         raise RobustnessError(f"{where}: [axis] must have exactly one key (erasure_p or env.<param>), got "
                               f"{sorted(axis_flat) or 'none'}")
@@ -190,8 +190,8 @@ def load(path: str | os.PathLike) -> Robustness:
         values = [float(v) for v in values]
     metrics = data.get("metrics", [])
     try:
-        metrics = sweep._metric_list(metrics, path)
-    except sweep.ExperimentError as exc:
+        metrics = experiments.metric_list(metrics, path)
+    except experiments.ExperimentError as exc:
         raise RobustnessError(str(exc)) from None
     if not metrics:
         from mask.reports.generic import DEFAULT_METRICS
@@ -218,11 +218,11 @@ def load(path: str | os.PathLike) -> Robustness:
                       {k: dict(v) for k, v in profiles.items()}, str(data.get("description", "")))
 
 
-def source_labels(source: sweep.Experiment) -> list[str]:
+def source_labels(source: experiments.Experiment) -> list[str]:
     """The series labels the source file declares (after ``k`` lists expand)."""
     labels = []
     for i, raw in enumerate(source.series):
-        labels += [e["label"].strip() for e in sweep._series_variants(raw, f"{source.path}: series[{i}]")]
+        labels += [e["label"].strip() for e in experiments.series_variants(raw, f"{source.path}: series[{i}]")]
     return labels
 
 
@@ -239,11 +239,11 @@ def plan(rob: Robustness, profile: str) -> list[Task]:
     """Every evaluation of ``rob`` at ``profile``; each evaluation config is resolved (and so validated) now."""
     from mask import config
 
-    if profile not in rob.profiles:
-        raise RobustnessError(f"{rob.path}: no profile '{profile}' (declared: "
-                              f"{', '.join(sorted(rob.profiles)) or 'none'})")
-    episodes = rob.profiles[profile].get("episodes")
-    specs = [s for s in sweep.expand(rob.source, profile) if s.series in rob.from_series]
+    if profile not in rob.source.profiles:
+        raise RobustnessError(f"{rob.path}: no profile '{profile}' (the source {rob.source.path.name} runs under: "
+                              f"{', '.join(sorted(rob.source.profiles)) or 'none'})")
+    episodes = rob.profiles.get(profile, {}).get("episodes")
+    specs = [s for s in experiments.expand(rob.source, profile) if s.series in rob.from_series]
     tasks = []
     for spec in specs:
         for value in rob.values:
@@ -255,8 +255,9 @@ def plan(rob: Robustness, profile: str) -> list[Task]:
             if rob.axis == "erasure_p" and cfg.channel not in ("asig", "random"):
                 raise RobustnessError(f"{rob.path}: series '{spec.series}' ({cfg.algo}, channel {cfg.channel}) has no "
                                       "scheduled channel: erasure_p does not apply to it")
-            tasks.append(Task(spec.series, spec.seed, spec.run_key, value, overrides, episodes,
-                              eval_key(spec.run_key, rob.axis, value, episodes, rob.eval_seed)))
+            n = int(episodes or cfg.test_episodes)  # the key holds the effective count, however it was given
+            tasks.append(Task(spec.series, spec.seed, spec.run_key, value, overrides, n,
+                              eval_key(spec.run_key, rob.axis, value, n, rob.eval_seed)))
     return tasks
 
 
@@ -362,7 +363,7 @@ def run_files(files: Sequence[str | os.PathLike], profile: str) -> int:
         robs = [load(f) for f in files]
         for rob in robs:
             plan(rob, profile)  # validate every file before the first evaluation
-    except sweep.ExperimentError as exc:
+    except experiments.ExperimentError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for rob in robs:

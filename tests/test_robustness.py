@@ -135,8 +135,8 @@ def test_bad_robustness_file_is_one_error_and_makes_nothing(files, edit, message
 
 def test_unknown_profile_and_kind(files, capsys):
     _src, rob = files
-    assert cli.main(["reproduce", "--profile", "paper", str(rob)]) == 2
-    assert "no profile 'paper'" in capsys.readouterr().err
+    assert cli.main(["reproduce", "--profile", "nope", str(rob)]) == 2
+    assert "no profile 'nope'" in capsys.readouterr().err
     rob.write_text(ROB.replace('kind = "robustness"', 'kind = "robustnes"'))
     assert cli.main(["reproduce", "--profile", "tiny", str(rob)]) == 2
     assert "unknown experiment kind" in capsys.readouterr().err

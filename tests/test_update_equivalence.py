@@ -9,14 +9,15 @@ import copy
 import numpy as np
 import pytest
 import torch
+from reference_update import reference_update
 
-from mask import registry
+from mask import experiments, registry
 from mask.buffer import _FIELDS, Batch
 from mask.config import resolve
 from mask.train import Trainer
-from reference_update import reference_update
 
-PAPER_ENVS = ("hallway_group", "macf")
+# the environments of the paper's experiments
+PAPER_ENVS = tuple(sorted({experiments.load_experiment(f).env for f in experiments.PAPER_EXPERIMENTS}))
 TOL = 1e-5
 
 
@@ -48,7 +49,7 @@ def test_update_matches_reference(algo, env, erasure_p):
     cfg = resolve({"algo": algo, "env": env, "k": k, "seed": 7, "erasure_p": erasure_p, "batch_size": episodes,
                    "buffer_size": 50})
     tr = Trainer(cfg)
-    while tr.counters["episodes"] < 2 * episodes:
+    while tr.counters.episodes < 2 * episodes:
         tr.collect_step()
     learner = tr.learner
     # make the target networks differ from the online ones, as they do between target updates
@@ -67,9 +68,12 @@ def test_update_matches_reference(algo, env, erasure_p):
         grads_ref = [None if p.grad is None else p.grad.clone() for p in ref.params]  # None: unused part
         ref.optimiser.step()
         step_fn = learner.optimiser.step
-        captured = []
-        learner.optimiser.step = lambda: captured.extend(None if p.grad is None else p.grad.clone()
-                                                         for p in learner.params)
+        captured: list = []
+
+        def capture(captured=captured):
+            captured.extend(None if p.grad is None else p.grad.clone() for p in learner.params)
+
+        learner.optimiser.step = capture
         got = learner.update(batch)
         learner.optimiser.step = step_fn
         step_fn()

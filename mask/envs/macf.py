@@ -1,6 +1,6 @@
 """MACF: Multi-Agent Car Following (RiskQ ``macf``, class ``MultiAgentCar``, map ``macf_opt``).
 
-Rules follow /work/shared/specs/environments.md section 3 ("spec 3.3" etc.). Two cars on a line start at
+Rules follow ../shared/specs/environments.md section 3 ("spec 3.3" etc.). Two cars on a line start at
 rest at 0 and must both stop inside ``|x - 2.5| < 0.01``. Quirks reproduced as shipped:
 
 * the 21 accelerations ``(2/21)*k + (-1)`` have no zero and top out at 19/21 (spec 3.2);
@@ -62,6 +62,12 @@ class MACFCore(ArrayCore):
     def spec_for(cls, **params) -> EnvSpec:
         p = macf_params(**params)
         return EnvSpec(cls.name, 2, N_ACTIONS, 4, 4, p["episode_limit"], cls.metric_names, p)
+
+    def trace_fields(self, states: np.ndarray) -> dict:
+        """Positions and speeds of the cars (state ``[x0, v0, x1, v1]``), the step length and the constants the
+        trajectory figure draws (goal, speed limit)."""
+        return {"positions": states[:, [0, 2]], "velocities": states[:, [1, 3]], "dt": DT,
+                "env_params": {"goal": TARGET, "speed_limit": SPEED_LIMIT}}
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.full((2, 4), -np.inf), np.full((2, 4), np.inf)

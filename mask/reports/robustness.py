@@ -93,11 +93,11 @@ def _rows(rob, data):
 
 def _series_algos(rob) -> dict[str, str]:
     """series label -> algorithm, from the source experiment file."""
-    from mask import sweep
+    from mask import experiments
 
     out = {}
     for i, raw in enumerate(rob.source.series):
-        for e in sweep._series_variants(raw, f"{rob.source.path}: series[{i}]"):
+        for e in experiments.series_variants(raw, f"{rob.source.path}: series[{i}]"):
             out[e["label"].strip()] = str(e["algo"])
     return out
 
