@@ -12,20 +12,28 @@ released code keeps a separate momentum copy, hard-copied at the same moments: t
 
 from mask.registry import EPYMARL_DEFAULTS, AlgorithmSpec, register
 
-SPEC = register(AlgorithmSpec(
-    name="masia",
-    channel="all",
-    encoder=True,
-    head="q",
-    mixer="qmix",
-    risk="neutral",
-    defaults={**EPYMARL_DEFAULTS, "lambda_repr": 1.0, "lambda_pred": 1.0, "lambda_rew": 1.0},
-    # No MASIA config for MACF exists; every algorithm anneals epsilon over 100k steps there (RiskQ's
-    # setting), so that Figure 3's comparison does not rest on different exploration.
-    env_defaults={"macf": {"epsilon_anneal_steps": 100_000}},
-    source="Guan et al. 2022; chenf-ai/MASIA@0106fea masia.yaml",
-    deviations=(("the L_pred target encoder is the target controller's encoder (same weights as the released "
-                "momentum copy with momentum_tau 1)"),
-                ("on MACF (no MASIA config exists) epsilon anneals over 100k steps, the schedule of every other "
-                "algorithm there")),
-))
+SPEC = register(
+    AlgorithmSpec(
+        name="masia",
+        channel="all",
+        encoder=True,
+        head="q",
+        mixer="qmix",
+        risk="neutral",
+        defaults={**EPYMARL_DEFAULTS, "lambda_repr": 1.0, "lambda_pred": 1.0, "lambda_rew": 1.0},
+        # No MASIA config for MACF exists; every algorithm anneals epsilon over 100k steps there (RiskQ's
+        # setting), so that Figure 3's comparison does not rest on different exploration.
+        env_defaults={"macf": {"epsilon_anneal_steps": 100_000}},
+        source="Guan et al. 2022; chenf-ai/MASIA@0106fea masia.yaml",
+        deviations=(
+            (
+                "the L_pred target encoder is the target controller's encoder (same weights as the released "
+                "momentum copy with momentum_tau 1)"
+            ),
+            (
+                "on MACF (no MASIA config exists) epsilon anneals over 100k steps, the schedule of every other "
+                "algorithm there"
+            ),
+        ),
+    )
+)

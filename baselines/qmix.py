@@ -13,18 +13,26 @@ Deliberate deviations:
 
 from mask.registry import EPYMARL_DEFAULTS, AlgorithmSpec, register
 
-SPEC = register(AlgorithmSpec(
-    name="qmix",
-    channel="none",
-    encoder=False,
-    head="q",
-    mixer="qmix",
-    risk="neutral",
-    defaults=EPYMARL_DEFAULTS,
-    env_defaults={"macf": {
-        "optimizer": "rmsprop", "lr": 1e-3, "standardise_rewards": False, "epsilon_anneal_steps": 100_000,
-        "target_update_unit": "episodes", "obs_last_action": True,
-    }},
-    source="Rashid et al. 2018; uoe-agents/epymarl@cbc38c0 qmix.yaml (GRU agent), RiskQ@5d7bcc1 on MACF",
-    deviations=("recurrent agent (EPyMARL's yaml has use_rnn False)",),
-))
+SPEC = register(
+    AlgorithmSpec(
+        name="qmix",
+        channel="none",
+        encoder=False,
+        head="q",
+        mixer="qmix",
+        risk="neutral",
+        defaults=EPYMARL_DEFAULTS,
+        env_defaults={
+            "macf": {
+                "optimizer": "rmsprop",
+                "lr": 1e-3,
+                "standardise_rewards": False,
+                "epsilon_anneal_steps": 100_000,
+                "target_update_unit": "episodes",
+                "obs_last_action": True,
+            }
+        },
+        source="Rashid et al. 2018; uoe-agents/epymarl@cbc38c0 qmix.yaml (GRU agent), RiskQ@5d7bcc1 on MACF",
+        deviations=("recurrent agent (EPyMARL's yaml has use_rnn False)",),
+    )
+)

@@ -9,10 +9,12 @@ from dataclasses import replace
 from mask.algorithm import SPEC as MASK
 from mask.registry import register
 
-SPEC = register(replace(
-    MASK,
-    name="random_k",
-    channel="random",
-    source="Aydin & Ceran, MASK, Section IV-B (random baseline)",
-    deviations=MASK.deviations + ("the K transmitting agents are drawn uniformly at random each step",),
-))
+SPEC = register(
+    replace(
+        MASK,
+        name="random_k",
+        channel="random",
+        source="Aydin & Ceran, MASK, Section IV-B (random baseline)",
+        deviations=MASK.deviations + ("the K transmitting agents are drawn uniformly at random each step",),
+    )
+)

@@ -14,20 +14,30 @@ Deliberate deviations:
 
 from mask.registry import AlgorithmSpec, register
 
-SPEC = register(AlgorithmSpec(
-    name="riskq",
-    channel="none",
-    encoder=False,
-    head="qr",
-    mixer="riskq",
-    risk="wang",
-    risk_param=0.75,
-    defaults={
-        "optimizer": "rmsprop", "lr": 1e-3, "td_lambda": 0.6, "standardise_rewards": False,
-        "epsilon_anneal_steps": 100_000, "target_update_interval": 200, "target_update_unit": "episodes",
-        "obs_last_action": True, "n_quantiles": 32, "n_target_quantiles": 32, "sort_quantiles": True,
-        "quantile_weight": "pred",
-    },
-    source="Shen et al. 2023; xmu-rl-3dv/RiskQ@5d7bcc1 RiskQ.yaml (qrdqn_rnn agent, riskq mixer)",
-    deviations=("quantile Huber weighting by the predicted fraction (released code: the target's)",),
-))
+SPEC = register(
+    AlgorithmSpec(
+        name="riskq",
+        channel="none",
+        encoder=False,
+        head="qr",
+        mixer="riskq",
+        risk="wang",
+        risk_param=0.75,
+        defaults={
+            "optimizer": "rmsprop",
+            "lr": 1e-3,
+            "td_lambda": 0.6,
+            "standardise_rewards": False,
+            "epsilon_anneal_steps": 100_000,
+            "target_update_interval": 200,
+            "target_update_unit": "episodes",
+            "obs_last_action": True,
+            "n_quantiles": 32,
+            "n_target_quantiles": 32,
+            "sort_quantiles": True,
+            "quantile_weight": "pred",
+        },
+        source="Shen et al. 2023; xmu-rl-3dv/RiskQ@5d7bcc1 RiskQ.yaml (qrdqn_rnn agent, riskq mixer)",
+        deviations=("quantile Huber weighting by the predicted fraction (released code: the target's)",),
+    )
+)

@@ -39,8 +39,12 @@ ROOT = Path(__file__).resolve().parent.parent
 
 ALGOS = ("qmix", "riskq", "masia", "mask", "random_k")
 ENVS = ("hallway_group", "macf")
-REFERENCE = {("masia", "hallway_group"): 133.6, ("riskq", "macf"): 127.8, ("qmix", "hallway_group"): 362.7,
-             ("qmix", "macf"): 566.4}
+REFERENCE = {
+    ("masia", "hallway_group"): 133.6,
+    ("riskq", "macf"): 127.8,
+    ("qmix", "hallway_group"): 362.7,
+    ("qmix", "macf"): 566.4,
+}
 
 
 def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
@@ -93,7 +97,8 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
     n_up = max(tr.counters.updates - upd0, 1)
     full_buffer = sum(a.nbytes for a in buffer.data.values())
     return {
-        "algo": algo, "env": env,
+        "algo": algo,
+        "env": env,
         "env_steps_per_s": (tr.counters.t_env - t_env0) / wall,
         "updates_per_s": (tr.counters.updates - upd0) / wall,
         "update_ms": 1000 * update_s / n_up,
@@ -112,8 +117,23 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
 def _run_one(algo: str, env: str, args, pythonpath: str) -> dict:
     """One measurement in a fresh process whose ``mask`` comes from ``pythonpath`` (this harness either way)."""
     environ = {**os.environ, "PYTHONPATH": pythonpath}
-    out = subprocess.run([sys.executable, __file__, "--one", algo, env, "--episodes", str(args.episodes),
-                          "--warmup", str(args.warmup)], capture_output=True, text=True, env=environ, check=False)
+    out = subprocess.run(
+        [
+            sys.executable,
+            __file__,
+            "--one",
+            algo,
+            env,
+            "--episodes",
+            str(args.episodes),
+            "--warmup",
+            str(args.warmup),
+        ],
+        capture_output=True,
+        text=True,
+        env=environ,
+        check=False,
+    )
     if out.returncode != 0:
         raise RuntimeError(out.stderr)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -121,10 +141,12 @@ def _run_one(algo: str, env: str, args, pythonpath: str) -> dict:
 
 def _export(rev: str, into: str) -> str:
     """``git archive`` a revision of this repository into a folder; returns the folder (a PYTHONPATH root)."""
-    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", rev], capture_output=True, text=True,
-                         check=True).stdout.strip()
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", sha], capture_output=True,
-                             check=True).stdout
+    sha = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "--short", rev], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    archive = subprocess.run(
+        ["git", "-C", str(ROOT), "archive", "--format=tar", sha], capture_output=True, check=True
+    ).stdout
     subprocess.run(["tar", "-x", "-C", into], input=archive, check=True)
     return sha
 
@@ -145,11 +167,13 @@ def _merge(runs: list[dict]) -> dict:
 def _print_row(label: str, r: dict, ratio: str, cpu_ratio: str) -> None:
     ref = REFERENCE.get((r["algo"], r["env"]))
     vs_orig = f"{r['env_steps_per_s'] / ref:.1f}x" if ref else "-"
-    print(f"{r['algo']:<9} {r['env']:<14} {label:<9} {r['env_steps_per_s']:>9.0f} {ratio:>7} "
-          f"{r['env_steps_per_cpu_s']:>9.0f} {cpu_ratio:>7} {vs_orig:>8} "
-          f"{r['update_ms']:>9.1f} {r['forward_ms']:>7.1f} {r['backward_ms']:>7.1f} {r['outside_ms']:>7.1f} "
-          f"{r['update_cpu_ms']:>9.1f} {100 * r['update_share_of_wall']:>6.0f}% {r['peak_rss_mb']:>8.0f} "
-          f"{r['full_buffer_mb']:>8.0f}")
+    print(
+        f"{r['algo']:<9} {r['env']:<14} {label:<9} {r['env_steps_per_s']:>9.0f} {ratio:>7} "
+        f"{r['env_steps_per_cpu_s']:>9.0f} {cpu_ratio:>7} {vs_orig:>8} "
+        f"{r['update_ms']:>9.1f} {r['forward_ms']:>7.1f} {r['backward_ms']:>7.1f} {r['outside_ms']:>7.1f} "
+        f"{r['update_cpu_ms']:>9.1f} {100 * r['update_share_of_wall']:>6.0f}% {r['peak_rss_mb']:>8.0f} "
+        f"{r['full_buffer_mb']:>8.0f}"
+    )
 
 
 def main() -> int:
@@ -158,8 +182,12 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=34, help="episodes collected before measuring")
     parser.add_argument("--algos", default=",".join(ALGOS))
     parser.add_argument("--envs", default=",".join(ENVS))
-    parser.add_argument("--vs-rev", metavar="REV", help="also measure git revision REV of this repository "
-                        "(exported to a temporary folder), alternating with this checkout, and print the ratio")
+    parser.add_argument(
+        "--vs-rev",
+        metavar="REV",
+        help="also measure git revision REV of this repository "
+        "(exported to a temporary folder), alternating with this checkout, and print the ratio",
+    )
     parser.add_argument("--repeats", type=int, default=1, help="measurements per pair and revision (medians)")
     parser.add_argument("--one", nargs=2, metavar=("ALGO", "ENV"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -180,37 +208,54 @@ def main() -> int:
                     runs["this"].append(_run_one(algo, env, args, here))
                     if sha:
                         runs["rev"].append(_run_one(algo, env, args, tmp))
-                        ratios.append(runs["this"][-1]["env_steps_per_s"] / runs["rev"][-1]["env_steps_per_s"])
-                        cpu_ratios.append(runs["this"][-1]["env_steps_per_cpu_s"]
-                                          / runs["rev"][-1]["env_steps_per_cpu_s"])
+                        ratios.append(
+                            runs["this"][-1]["env_steps_per_s"] / runs["rev"][-1]["env_steps_per_s"]
+                        )
+                        cpu_ratios.append(
+                            runs["this"][-1]["env_steps_per_cpu_s"] / runs["rev"][-1]["env_steps_per_cpu_s"]
+                        )
             except RuntimeError as err:
                 print(err, file=sys.stderr)
                 return 1
-            rows.append((_merge(runs["this"]), _merge(runs["rev"]) if sha else None,
-                         _median(ratios) if ratios else None, _median(cpu_ratios) if cpu_ratios else None))
-    print(f"this checkout vs {f'revision {sha}' if sha else '(no --vs-rev)'}; {args.episodes} measured episodes per "
-          f"pair after {args.warmup} warm-up episodes, {args.repeats} alternating measurement(s) each (medians)")
-    head = (f"{'algorithm':<9} {'env':<14} {'code':<9} {'steps/s':>9} {'vs rev':>7} {'steps/cpu':>9} {'vs rev':>7} "
-            f"{'vs orig':>8} {'ms/update':>9} "
-            f"{'fwd ms':>7} {'bwd ms':>7} {'out ms':>7} {'cpu ms/up':>9} {'upd %':>7} {'peak MB':>8} {'buf MB':>8}")
+            rows.append(
+                (
+                    _merge(runs["this"]),
+                    _merge(runs["rev"]) if sha else None,
+                    _median(ratios) if ratios else None,
+                    _median(cpu_ratios) if cpu_ratios else None,
+                )
+            )
+    print(
+        f"this checkout vs {f'revision {sha}' if sha else '(no --vs-rev)'}; {args.episodes} measured episodes per "
+        f"pair after {args.warmup} warm-up episodes, {args.repeats} alternating measurement(s) each (medians)"
+    )
+    head = (
+        f"{'algorithm':<9} {'env':<14} {'code':<9} {'steps/s':>9} {'vs rev':>7} {'steps/cpu':>9} {'vs rev':>7} "
+        f"{'vs orig':>8} {'ms/update':>9} "
+        f"{'fwd ms':>7} {'bwd ms':>7} {'out ms':>7} {'cpu ms/up':>9} {'upd %':>7} {'peak MB':>8} {'buf MB':>8}"
+    )
     print(head)
     print("-" * len(head))
     for this, rev, ratio, cpu_ratio in rows:
         _print_row("this", this, f"{ratio:.2f}x" if ratio else "-", f"{cpu_ratio:.2f}x" if cpu_ratio else "-")
         if rev is not None:
             _print_row(sha, rev, "1.00x", "1.00x")
-            print(f"{'':<24} {'cheaper':<9} {'':>9} {'':>7} {'':>9} {'':>7} {'':>8} "
-                  f"{rev['update_ms'] / this['update_ms']:>8.2f}x "
-                  f"{rev['forward_ms'] / this['forward_ms']:>6.2f}x {rev['backward_ms'] / this['backward_ms']:>6.2f}x "
-                  f"{rev['outside_ms'] / max(this['outside_ms'], 1e-9):>6.2f}x "
-                  f"{rev['update_cpu_ms'] / this['update_cpu_ms']:>8.2f}x")
-    print("\nsteps/s: env steps per wall second with training; steps/cpu: per CPU second of the process (less "
-          "sensitive to other load on the machine). vs rev: this checkout over the revision (median of the paired "
-          "ratios). 'cheaper' row: "
-          "how many times cheaper this checkout's update is (ms/update, forward, backward, outside = sampling, "
-          "clipping, optimiser step; cpu = process CPU time per update). vs orig: against the original code's "
-          "throughput with training on this kind of machine (../shared/reference-curves/README.md); '-' where no "
-          "reference was measured.")
+            print(
+                f"{'':<24} {'cheaper':<9} {'':>9} {'':>7} {'':>9} {'':>7} {'':>8} "
+                f"{rev['update_ms'] / this['update_ms']:>8.2f}x "
+                f"{rev['forward_ms'] / this['forward_ms']:>6.2f}x {rev['backward_ms'] / this['backward_ms']:>6.2f}x "
+                f"{rev['outside_ms'] / max(this['outside_ms'], 1e-9):>6.2f}x "
+                f"{rev['update_cpu_ms'] / this['update_cpu_ms']:>8.2f}x"
+            )
+    print(
+        "\nsteps/s: env steps per wall second with training; steps/cpu: per CPU second of the process (less "
+        "sensitive to other load on the machine). vs rev: this checkout over the revision (median of the paired "
+        "ratios). 'cheaper' row: "
+        "how many times cheaper this checkout's update is (ms/update, forward, backward, outside = sampling, "
+        "clipping, optimiser step; cpu = process CPU time per update). vs orig: against the original code's "
+        "throughput with training on this kind of machine (../shared/reference-curves/README.md); '-' where no "
+        "reference was measured."
+    )
     return 0
 
 

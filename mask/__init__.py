@@ -29,7 +29,9 @@ def _source_checkout_baselines() -> None:
     src = here.parent / "baselines"
     if not (src / "__init__.py").is_file():
         return
-    spec = importlib.util.spec_from_file_location(name, src / "__init__.py", submodule_search_locations=[str(src)])
+    spec = importlib.util.spec_from_file_location(
+        name, src / "__init__.py", submodule_search_locations=[str(src)]
+    )
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
     spec.loader.exec_module(module)

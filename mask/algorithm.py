@@ -26,58 +26,90 @@ latent-space L_pred without the k = 0 and reward terms), measured against the de
 
 from mask.registry import AlgorithmSpec, register
 
-SPEC = register(AlgorithmSpec(
-    name="mask",
-    channel="asig",
-    encoder=True,
-    head="iqn",
-    mixer="mask",
-    risk="cvar",
-    risk_param=0.25,
-    uses_k=True,
-    defaults={
-        "optimizer": "adam", "lr": 5e-4, "td_lambda": 0.6, "double_q": True, "repr_loss": "masia",
-        "standardise_rewards": False, "epsilon_anneal_steps": 50_000, "target_update_unit": "updates",
-        "obs_last_action": False, "ste": "sigmoid",
-    },
-    env_defaults={"macf": {"epsilon_anneal_steps": 100_000}},
-    source="Aydin & Ceran, MASK (this paper); parts from MASIA (chenf-ai/MASIA@0106fea) and RiskQ "
-           "(xmu-rl-3dv/RiskQ@5d7bcc1)",
-    deviations=(
-        ("hyperparameters not given by the paper are MASIA's (encoder, Adam 5e-4, cadence) and RiskQ's "
-        "(32 quantiles, TD(lambda=0.6))"),
-        ("RL target: RiskQ's distributional TD(lambda = 0.6) lambda-returns (paper: the one-step target y = r + "
-        "gamma theta_tot'); `td_lambda=0` or algo mask_paper for the paper's form"),
-        ("RL target: risk-sensitive double-Q, the CVaR argmax taken on the online network as RiskQ does (paper: on "
-        "the target network, 'the prime notation denotes the target network'); `double_q=false` or mask_paper"),
-        ("L_pred: MASIA's form, projection P and predictor Q_h against the target encoder's projection, summed over "
-        "k = 0..H (paper: ||L_xi(zhat, A) - z||^2 in latent space, k = 1..H); `repr_loss=paper` or mask_paper"),
-        ("L_repr includes MASIA's reward-prediction term L_rew (lambda_rew = 1; the paper has L_AE + lambda_pred "
-        "L_pred only); `repr_loss=paper` drops it"),
-        ("mixer weights k_i(s) do not depend on tau by default (paper: k_i(tau, s, omega)); "
-        "`mixer_tau_conditioned=true`"),
-        "mixer adds a state bias c(s) (paper: sum_i k_i theta_i only)",
-        ("exactly K agents transmit: ties in the arbiter's ranking go to the lower index (paper: "
-        "b_i = 1[c_i >= Rank_K(c)], which grants more than K on ties)"),
-        "CVaR alpha = 0.25 by default (not stated in the paper)",
-    ),
-))
+SPEC = register(
+    AlgorithmSpec(
+        name="mask",
+        channel="asig",
+        encoder=True,
+        head="iqn",
+        mixer="mask",
+        risk="cvar",
+        risk_param=0.25,
+        uses_k=True,
+        defaults={
+            "optimizer": "adam",
+            "lr": 5e-4,
+            "td_lambda": 0.6,
+            "double_q": True,
+            "repr_loss": "masia",
+            "standardise_rewards": False,
+            "epsilon_anneal_steps": 50_000,
+            "target_update_unit": "updates",
+            "obs_last_action": False,
+            "ste": "sigmoid",
+        },
+        env_defaults={"macf": {"epsilon_anneal_steps": 100_000}},
+        source="Aydin & Ceran, MASK (this paper); parts from MASIA (chenf-ai/MASIA@0106fea) and RiskQ "
+        "(xmu-rl-3dv/RiskQ@5d7bcc1)",
+        deviations=(
+            (
+                "hyperparameters not given by the paper are MASIA's (encoder, Adam 5e-4, cadence) and RiskQ's "
+                "(32 quantiles, TD(lambda=0.6))"
+            ),
+            (
+                "RL target: RiskQ's distributional TD(lambda = 0.6) lambda-returns (paper: the one-step target y = r + "
+                "gamma theta_tot'); `td_lambda=0` or algo mask_paper for the paper's form"
+            ),
+            (
+                "RL target: risk-sensitive double-Q, the CVaR argmax taken on the online network as RiskQ does (paper: on "
+                "the target network, 'the prime notation denotes the target network'); `double_q=false` or mask_paper"
+            ),
+            (
+                "L_pred: MASIA's form, projection P and predictor Q_h against the target encoder's projection, summed over "
+                "k = 0..H (paper: ||L_xi(zhat, A) - z||^2 in latent space, k = 1..H); `repr_loss=paper` or mask_paper"
+            ),
+            (
+                "L_repr includes MASIA's reward-prediction term L_rew (lambda_rew = 1; the paper has L_AE + lambda_pred "
+                "L_pred only); `repr_loss=paper` drops it"
+            ),
+            (
+                "mixer weights k_i(s) do not depend on tau by default (paper: k_i(tau, s, omega)); "
+                "`mixer_tau_conditioned=true`"
+            ),
+            "mixer adds a state bias c(s) (paper: sum_i k_i theta_i only)",
+            (
+                "exactly K agents transmit: ties in the arbiter's ranking go to the lower index (paper: "
+                "b_i = 1[c_i >= Rank_K(c)], which grants more than K on ties)"
+            ),
+            "CVaR alpha = 0.25 by default (not stated in the paper)",
+        ),
+    )
+)
 
 # The paper's literal equations (Section III): one-step target with the argmax on the target network, and
 # L_repr = L_AE + lambda_pred * latent-space L_pred (k = 1..H, no reward term). Declared so that the default's
 # deviations above are measured (studies/ablation_mask_losses.toml), not tuned.
-PAPER_SPEC = register(AlgorithmSpec(
-    name="mask_paper",
-    channel=SPEC.channel, encoder=SPEC.encoder, head=SPEC.head, mixer=SPEC.mixer, risk=SPEC.risk,
-    risk_param=SPEC.risk_param, uses_k=True,
-    defaults={**SPEC.defaults, "td_lambda": 0.0, "double_q": False, "repr_loss": "paper"},
-    env_defaults=SPEC.env_defaults,
-    source="Aydin & Ceran, MASK, Section III equations taken literally",
-    deviations=(
-        "hyperparameters not given by the paper are MASK's defaults (MASIA's and RiskQ's values)",
-        "mixer weights k_i(s) independent of tau, plus a state bias c(s), as the default MASK",
-        "exactly K agents transmit (ties to the lower index)",
-        ("L_pred's target latent is the online encoder's z with the gradient stopped (the paper names no target "
-        "encoder there)"),
-    ),
-))
+PAPER_SPEC = register(
+    AlgorithmSpec(
+        name="mask_paper",
+        channel=SPEC.channel,
+        encoder=SPEC.encoder,
+        head=SPEC.head,
+        mixer=SPEC.mixer,
+        risk=SPEC.risk,
+        risk_param=SPEC.risk_param,
+        uses_k=True,
+        defaults={**SPEC.defaults, "td_lambda": 0.0, "double_q": False, "repr_loss": "paper"},
+        env_defaults=SPEC.env_defaults,
+        source="Aydin & Ceran, MASK, Section III equations taken literally",
+        deviations=(
+            "hyperparameters not given by the paper are MASK's defaults (MASIA's and RiskQ's values)",
+            "mixer weights k_i(s) independent of tau, plus a state bias c(s), as the default MASK",
+            "exactly K agents transmit (ties to the lower index)",
+            (
+                "L_pred's target latent is the online encoder's z with the gradient stopped (the paper names no target "
+                "encoder there)"
+            ),
+        ),
+    )
+)

@@ -40,11 +40,27 @@ class Batch:
 
 
 class EpisodeBuffer:
-    def __init__(self, capacity: int, episode_limit: int, n_agents: int, obs_dim: int, state_dim: int,
-                 n_actions: int, seed: int):
+    def __init__(
+        self,
+        capacity: int,
+        episode_limit: int,
+        n_agents: int,
+        obs_dim: int,
+        state_dim: int,
+        n_actions: int,
+        seed: int,
+    ):
         self.capacity, self.limit = capacity, episode_limit
-        shapes = {"obs": (n_agents, obs_dim), "state": (state_dim,), "avail": (n_agents, n_actions),
-                  "noise": (n_agents, 2), "actions": (n_agents,), "reward": (), "terminated": (), "filled": ()}
+        shapes = {
+            "obs": (n_agents, obs_dim),
+            "state": (state_dim,),
+            "avail": (n_agents, n_actions),
+            "noise": (n_agents, 2),
+            "actions": (n_agents,),
+            "reward": (),
+            "terminated": (),
+            "filled": (),
+        }
         self.data = {
             name: np.zeros((capacity, episode_limit + (1 if steps == "obs" else 0), *shapes[name]), dtype)
             for name, (steps, dtype) in _FIELDS.items()
@@ -85,9 +101,13 @@ class EpisodeBuffer:
     def state_dict(self) -> dict:
         n = self.size
         # Store the occupied slots only; slot order is kept so FIFO replacement continues identically.
-        return {"data": {k: torch.from_numpy(v[:n].copy()) for k, v in self.data.items()},
-                "lengths": torch.from_numpy(self.lengths[:n].copy()), "size": n, "next": self.next,
-                "rng": rng_state(self.rng)}
+        return {
+            "data": {k: torch.from_numpy(v[:n].copy()) for k, v in self.data.items()},
+            "lengths": torch.from_numpy(self.lengths[:n].copy()),
+            "size": n,
+            "next": self.next,
+            "rng": rng_state(self.rng),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         n = int(state["size"])
@@ -101,14 +121,21 @@ class EpisodeBuffer:
 def rng_state(rng: np.random.Generator) -> dict:
     """A NumPy generator's state as plain ints/strings (PCG64 state ints exceed int64: kept as strings)."""
     s = rng.bit_generator.state
-    return {"bit_generator": s["bit_generator"], "state": str(s["state"]["state"]), "inc": str(s["state"]["inc"]),
-            "has_uint32": int(s["has_uint32"]), "uinteger": int(s["uinteger"])}
+    return {
+        "bit_generator": s["bit_generator"],
+        "state": str(s["state"]["state"]),
+        "inc": str(s["state"]["inc"]),
+        "has_uint32": int(s["has_uint32"]),
+        "uinteger": int(s["uinteger"]),
+    }
 
 
 def rng_from_state(d: dict) -> np.random.Generator:
     rng = np.random.default_rng()
-    rng.bit_generator.state = {"bit_generator": d["bit_generator"],
-                               "state": {"state": int(d["state"]), "inc": int(d["inc"])},
-                               "has_uint32": int(d["has_uint32"]), "uinteger": int(d["uinteger"])}
+    rng.bit_generator.state = {
+        "bit_generator": d["bit_generator"],
+        "state": {"state": int(d["state"]), "inc": int(d["inc"])},
+        "has_uint32": int(d["has_uint32"]),
+        "uinteger": int(d["uinteger"]),
+    }
     return rng
-

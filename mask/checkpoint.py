@@ -29,8 +29,9 @@ class CheckpointError(RuntimeError):
 def checkpoint_dir(experiment: str, key: str) -> Path:
     """``runs/checkpoints/<experiment>/<run key>/``; a name that is not a plain folder name
     (``tracking.check_name``) is refused, so nothing is ever written outside ``runs/``."""
-    return tracking.home_path("checkpoints", tracking.check_name(experiment),
-                              tracking.check_name(key, "run key"))
+    return tracking.home_path(
+        "checkpoints", tracking.check_name(experiment), tracking.check_name(key, "run key")
+    )
 
 
 def to_tensor(a: np.ndarray) -> dict:
@@ -52,10 +53,14 @@ def load_checkpoint(path: Path) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - torch raises several types for truncated / garbage files
-        raise CheckpointError(f"checkpoint {path} is corrupt or unreadable ({type(exc).__name__}: {exc}); "
-                              f"delete it to restart the run from scratch") from None
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or unreadable ({type(exc).__name__}: {exc}); "
+            f"delete it to restart the run from scratch"
+        ) from None
     if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"checkpoint {path} has an unknown format (expected version {CHECKPOINT_VERSION})")
+        raise CheckpointError(
+            f"checkpoint {path} has an unknown format (expected version {CHECKPOINT_VERSION})"
+        )
     return state
 
 

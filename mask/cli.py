@@ -27,8 +27,10 @@ def _train_help() -> str:
     lines += ["", "algorithms (their declarations override the defaults above):"]
     for name in registry.names():
         spec = registry.get(name)
-        lines.append(f"  {name:<10} channel={spec.channel} encoder={spec.encoder} head={spec.head} "
-                     f"mixer={spec.mixer} risk={spec.risk}({spec.risk_param:g})")
+        lines.append(
+            f"  {name:<10} channel={spec.channel} encoder={spec.encoder} head={spec.head} "
+            f"mixer={spec.mixer} risk={spec.risk}({spec.risk_param:g})"
+        )
     return "\n".join(lines)
 
 
@@ -41,10 +43,17 @@ def _progress_printer(prefix: str = ""):
             return
         state["last"] = now
         eta = (p.t_max - p.t_env) / p.steps_per_s if p.steps_per_s > 0 else float("inf")
-        test = " ".join(f"{k.split('/')[-1]}={v:.3g}" for k, v in p.last_test.items()
-                        if k.endswith(("win_group_mean", "return_mean", "crashes_mean", "comm_rate")))
-        print(f"{prefix}t_env {p.t_env}/{p.t_max} ({100 * p.t_env / p.t_max:.0f}%)  {p.steps_per_s:.0f} steps/s  "
-              f"ETA {eta:.0f}s  episodes {p.episodes}  updates {p.updates}  {test}", flush=True)
+        test = " ".join(
+            f"{k.split('/')[-1]}={v:.3g}"
+            for k, v in p.last_test.items()
+            if k.endswith(("win_group_mean", "return_mean", "crashes_mean", "comm_rate"))
+        )
+        print(
+            f"{prefix}t_env {p.t_env}/{p.t_max} ({100 * p.t_env / p.t_max:.0f}%)  {p.steps_per_s:.0f} steps/s  "
+            f"ETA {eta:.0f}s  episodes {p.episodes}  updates {p.updates}  {test}",
+            flush=True,
+        )
+
     return show
 
 
@@ -54,19 +63,33 @@ def cmd_train(args: argparse.Namespace) -> int:
     from mask.tracked_run import train
 
     overrides = config.parse_set(args.set or [])
-    for key, value in (("algo", args.algo), ("env", args.env), ("k", args.k), ("seed", args.seed),
-                       ("erasure_p", args.erasure), ("t_max", args.t_max), ("torch_threads", args.threads)):
+    for key, value in (
+        ("algo", args.algo),
+        ("env", args.env),
+        ("k", args.k),
+        ("seed", args.seed),
+        ("erasure_p", args.erasure),
+        ("t_max", args.t_max),
+        ("torch_threads", args.threads),
+    ):
         if value is not None:
             overrides[key] = value
     if args.budget:
         overrides["budget"] = args.budget
-    experiment = tracking.check_name(schema.DEFAULT_EXPERIMENT if args.experiment is None else args.experiment)
+    experiment = tracking.check_name(
+        schema.DEFAULT_EXPERIMENT if args.experiment is None else args.experiment
+    )
     cfg = config.resolve(overrides)
     key = config.run_key(cfg)
-    print(f"run {key}: {cfg.algo} on {cfg.env} (K={cfg.k_effective}, seed {cfg.seed}, t_max {cfg.t_max}, "
-          f"budget {cfg.budget}) -> MLflow experiment '{experiment}'", flush=True)
+    print(
+        f"run {key}: {cfg.algo} on {cfg.env} (K={cfg.k_effective}, seed {cfg.seed}, t_max {cfg.t_max}, "
+        f"budget {cfg.budget}) -> MLflow experiment '{experiment}'",
+        flush=True,
+    )
     try:
-        result = train(cfg, experiment=experiment, progress=_progress_printer(), retry_failed=args.retry_failed)
+        result = train(
+            cfg, experiment=experiment, progress=_progress_printer(), retry_failed=args.retry_failed
+        )
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -78,23 +101,38 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from mask import sweep
 
-    return sweep.reproduce(args.profile, address=args.address, max_retries=args.max_retries, files=args.files or None,
-                           num_cpus=args.num_cpus, retry_failed=args.retry_failed)
+    return sweep.reproduce(
+        args.profile,
+        address=args.address,
+        max_retries=args.max_retries,
+        files=args.files or None,
+        num_cpus=args.num_cpus,
+        retry_failed=args.retry_failed,
+    )
 
 
 def cmd_study(args: argparse.Namespace) -> int:
     from mask import study
 
-    return study.run_study(args.file, address=args.address, n_trials=args.n_trials, num_cpus=args.num_cpus,
-                           profile=args.profile, max_retries=args.max_retries)
+    return study.run_study(
+        args.file,
+        address=args.address,
+        n_trials=args.n_trials,
+        num_cpus=args.num_cpus,
+        profile=args.profile,
+        max_retries=args.max_retries,
+    )
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
     from mask import reports, tracking
 
     tracking.check_store()  # a bad URI or a corrupt database: one line, exit 2, nothing touched
-    return reports.build_all(out_dir=args.out or str(tracking.project_home() / "reports"), profile=args.profile,
-                             files=args.files or None)
+    return reports.build_all(
+        out_dir=args.out or str(tracking.project_home() / "reports"),
+        profile=args.profile,
+        files=args.files or None,
+    )
 
 
 def cmd_study_ui(args: argparse.Namespace) -> int:
@@ -108,15 +146,24 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from mask.evaluate import EvalError, evaluate
 
     try:
-        res = evaluate(args.run, episodes=args.episodes, seed=args.seed, erasure=args.erasure,
-                       env_overrides=config.parse_set(args.set or []), render=args.render, log=not args.no_log,
-                       out_dir=args.out)
+        res = evaluate(
+            args.run,
+            episodes=args.episodes,
+            seed=args.seed,
+            erasure=args.erasure,
+            env_overrides=config.parse_set(args.set or []),
+            render=args.render,
+            log=not args.no_log,
+            out_dir=args.out,
+        )
     except (EvalError, config.ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     cfg = res["config"]
-    print(f"{cfg.algo} on {cfg.env} (K={cfg.k_effective}, erasure p={cfg.erasure_p:g}), "
-          f"{cfg.test_episodes} greedy episodes:")
+    print(
+        f"{cfg.algo} on {cfg.env} (K={cfg.k_effective}, erasure p={cfg.erasure_p:g}), "
+        f"{cfg.test_episodes} greedy episodes:"
+    )
     for k, v in sorted(res["metrics"].items()):
         print(f"  {k:<28} {v:.4g}")
     if res["artifact"]:
@@ -136,8 +183,10 @@ def cmd_export(args: argparse.Namespace) -> int:
         return 0
     result = transfer.export_runs(args.out, profile=args.profile)
     folders = sorted({str(f.parent) for f in result.files})
-    print(f"exported {len(result.files)} finished run(s) ({len(result.written)} written, "
-          f"{len(result.unchanged)} unchanged) to {', '.join(folders) or 'nowhere (no finished runs)'}")
+    print(
+        f"exported {len(result.files)} finished run(s) ({len(result.written)} written, "
+        f"{len(result.unchanged)} unchanged) to {', '.join(folders) or 'nowhere (no finished runs)'}"
+    )
     return 0
 
 
@@ -151,8 +200,10 @@ def cmd_import(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     for line in result.conflicts:
         print(f"warning: {line}", file=sys.stderr)
-    print(f"imported {len(result.imported)} run(s); {len(result.present)} already present"
-          + (f"; {len(result.conflicts)} not imported (see warnings)" if result.conflicts else ""))
+    print(
+        f"imported {len(result.imported)} run(s); {len(result.present)} already present"
+        + (f"; {len(result.conflicts)} not imported (see warnings)" if result.conflicts else "")
+    )
     return 0
 
 
@@ -173,8 +224,10 @@ def cmd_algorithms(args: argparse.Namespace) -> int:
     return 0
 
 
-_RETRY_HELP = ("train runs that FAILED by diverging again (resumed from their last checkpoint into the same MLflow "
-               "run) instead of reporting them as failed; finished runs are still skipped")
+_RETRY_HELP = (
+    "train runs that FAILED by diverging again (resumed from their last checkpoint into the same MLflow "
+    "run) instead of reporting them as failed; finished runs are still skipped"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -186,16 +239,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__} (mask-repro)")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("train", help="train one run", epilog=_train_help(),
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "train",
+        help="train one run",
+        epilog=_train_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--algo", help=f"registered algorithm ({', '.join(registry.names())})")
     p.add_argument("--env", help=f"environment ({', '.join(envs.names())})")
     p.add_argument("--k", type=int, help="channel access constraint K (0..N)")
     p.add_argument("--seed", type=int)
     p.add_argument("--erasure", type=float, help="probability that a score reaches the arbiter (default 1)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--budget", choices=[b for b in BUDGETS if b != "custom"],
-                   help="quick = a short run, paper = the full t_max")
+    g.add_argument(
+        "--budget",
+        choices=[b for b in BUDGETS if b != "custom"],
+        help="quick = a short run, paper = the full t_max",
+    )
     g.add_argument("--t-max", type=int, dest="t_max", help="environment steps of training")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config key (repeatable)")
     p.add_argument("--experiment", help="MLflow experiment name (default 'adhoc'; letters, digits, _ - .)")
@@ -204,11 +264,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("reproduce", help="run every declared paper experiment through Ray")
-    p.add_argument("--profile", default="paper",
-                   help="a profile the experiment files declare: quick, short, paper, or your own (default paper)")
+    p.add_argument(
+        "--profile",
+        default="paper",
+        help="a profile the experiment files declare: quick, short, paper, or your own (default paper)",
+    )
     p.add_argument("--address", help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
-    p.add_argument("--max-retries", type=int, default=DEFAULT_MAX_RETRIES, dest="max_retries",
-                   help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})")
+    p.add_argument(
+        "--max-retries",
+        type=int,
+        default=DEFAULT_MAX_RETRIES,
+        dest="max_retries",
+        help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})",
+    )
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
     p.add_argument("--retry-failed", "--force", action="store_true", dest="retry_failed", help=_RETRY_HELP)
     p.add_argument("files", nargs="*", help="experiment files (default: studies/fig*.toml)")
@@ -218,10 +286,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file")
     p.add_argument("--address", help="Ray cluster address")
     p.add_argument("--n-trials", type=int, dest="n_trials", help="override the study file's n_trials")
-    p.add_argument("--max-retries", type=int, default=DEFAULT_MAX_RETRIES, dest="max_retries",
-                   help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})")
-    p.add_argument("--profile", default="default",
-                   help="default (the file's budget) or a declared [profiles.<name>], e.g. quick")
+    p.add_argument(
+        "--max-retries",
+        type=int,
+        default=DEFAULT_MAX_RETRIES,
+        dest="max_retries",
+        help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})",
+    )
+    p.add_argument(
+        "--profile",
+        default="default",
+        help="default (the file's budget) or a declared [profiles.<name>], e.g. quick",
+    )
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
     p.set_defaults(func=cmd_study)
 
@@ -232,20 +308,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_study_ui)
 
     p = sub.add_parser("figures", help="rebuild the paper's figures, tables and claims check from MLflow")
-    p.add_argument("--out", help="output folder (default: $MASK_HOME/reports, MASK_HOME = the working directory "
-                                 "unless set)")
+    p.add_argument(
+        "--out",
+        help="output folder (default: $MASK_HOME/reports, MASK_HOME = the working directory unless set)",
+    )
     p.add_argument("--profile", help="quick, short, paper or your own (default: every profile that has runs)")
-    p.add_argument("files", nargs="*", help="experiment files: only their generic figures and tables "
-                                            "(default: the paper's figures and every declared experiment)")
+    p.add_argument(
+        "files",
+        nargs="*",
+        help="experiment files: only their generic figures and tables "
+        "(default: the paper's figures and every declared experiment)",
+    )
     p.set_defaults(func=cmd_figures)
 
-    p = sub.add_parser("eval", help="evaluate a trained policy greedily (other channel or env settings), "
-                                    "render an episode")
-    p.add_argument("run", metavar="RUN", help="an MLflow run id, a run key, or a model.pt / checkpoint.pt path")
+    p = sub.add_parser(
+        "eval", help="evaluate a trained policy greedily (other channel or env settings), render an episode"
+    )
+    p.add_argument(
+        "run", metavar="RUN", help="an MLflow run id, a run key, or a model.pt / checkpoint.pt path"
+    )
     p.add_argument("--episodes", type=int, help="greedy episodes (default: the paper's test protocol)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
     p.add_argument("--erasure", type=float, help="probability that a score reaches the arbiter")
-    p.add_argument("--set", action="append", metavar="env.KEY=VALUE", help="an environment parameter (repeatable)")
+    p.add_argument(
+        "--set", action="append", metavar="env.KEY=VALUE", help="an environment parameter (repeatable)"
+    )
     p.add_argument("--render", default="none", choices=("none", "ansi", "gif"), help="render one episode")
     p.add_argument("--out", type=Path, help="folder for the rendered episode (default: a temporary folder)")
     p.add_argument("--no-log", action="store_true", dest="no_log", help="do not log an evaluation run")

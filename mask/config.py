@@ -123,8 +123,12 @@ class RunConfig:
     n_quantiles: int = 32  # quantiles of the online network per sample
     n_target_quantiles: int = 32  # quantiles of the target network per sample
     n_approx_quantiles: int = 32  # quadrature points of the risk value (action selection)
-    quantile_weight: str = "pred"  # quantile Huber weighting: pred (standard QR/IQN) or target (RiskQ as released)
-    tau_sample: str = "episode"  # IQN fractions drawn per replayed episode (shared over its steps) or per step
+    quantile_weight: str = (
+        "pred"  # quantile Huber weighting: pred (standard QR/IQN) or target (RiskQ as released)
+    )
+    tau_sample: str = (
+        "episode"  # IQN fractions drawn per replayed episode (shared over its steps) or per step
+    )
     sort_quantiles: bool = True  # QR head: sort the quantile outputs (RiskQ)
     # -- mixer ---------------------------------------------------------------------------------------
     mixer: str = "mask"  # mixing network (mask.parts.mixers.MIXERS)
@@ -168,10 +172,21 @@ def choices() -> dict[str, tuple[str, ...]]:
     from mask.parts.mixers import MIXERS
     from mask.parts.risk import RISKS
 
-    return {"algo": registry.names(), "env": envs.names(), "budget": BUDGETS, "channel": tuple(CHANNELS),
-            "ste": STE_KINDS, "head": tuple(HEADS), "mixer": tuple(MIXERS), "risk": tuple(RISKS),
-            "repr_loss": tuple(REPR_LOSSES), "optimizer": tuple(OPTIMIZERS), "quantile_weight": QUANTILE_WEIGHTS,
-            "tau_sample": ("episode", "step"), "target_update_unit": ("updates", "episodes")}
+    return {
+        "algo": registry.names(),
+        "env": envs.names(),
+        "budget": BUDGETS,
+        "channel": tuple(CHANNELS),
+        "ste": STE_KINDS,
+        "head": tuple(HEADS),
+        "mixer": tuple(MIXERS),
+        "risk": tuple(RISKS),
+        "repr_loss": tuple(REPR_LOSSES),
+        "optimizer": tuple(OPTIMIZERS),
+        "quantile_weight": QUANTILE_WEIGHTS,
+        "tau_sample": ("episode", "step"),
+        "target_update_unit": ("updates", "episodes"),
+    }
 
 
 def field_docs() -> dict[str, str]:
@@ -186,16 +201,25 @@ def field_docs() -> dict[str, str]:
     source = inspect.getsource(RunConfig)
     tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
     for i, tok in enumerate(tokens[:-1]):  # `name :` at the start of a logical line is a field
-        if (tok.type == tokenize.NAME and tok.string in _FIELDS and tokens[i + 1].string == ":"
-                and (i == 0 or tokens[i - 1].type in (tokenize.INDENT, tokenize.NEWLINE, tokenize.DEDENT,
-                                                       tokenize.COMMENT, tokenize.NL))):
+        if (
+            tok.type == tokenize.NAME
+            and tok.string in _FIELDS
+            and tokens[i + 1].string == ":"
+            and (
+                i == 0
+                or tokens[i - 1].type
+                in (tokenize.INDENT, tokenize.NEWLINE, tokenize.DEDENT, tokenize.COMMENT, tokenize.NL)
+            )
+        ):
             line_field[tok.start[0]] = tok.string
     for tok in tokens:
         if tok.type == tokenize.COMMENT and tok.start[0] in line_field:
             docs[line_field[tok.start[0]]] = tok.string.lstrip("#").strip()
     allowed = choices()
-    return {name: docs.get(name, "") + (f": {' | '.join(allowed[name])}" if name in allowed else "")
-            for name in _FIELDS}
+    return {
+        name: docs.get(name, "") + (f": {' | '.join(allowed[name])}" if name in allowed else "")
+        for name in _FIELDS
+    }
 
 
 def _coerce(key: str, value: Any, typ: type) -> Any:
@@ -306,8 +330,10 @@ def resolve(overrides: dict[str, Any] | None = None) -> RunConfig:
 
     env_name = values["env"]
     if env_name not in envs.names():
-        raise ConfigError(f"unknown environment '{env_name}'; known: {', '.join(envs.names())} "
-                          f"(register your own with mask.envs.register)")
+        raise ConfigError(
+            f"unknown environment '{env_name}'; known: {', '.join(envs.names())} "
+            f"(register your own with mask.envs.register)"
+        )
     values["t_max"] = PAPER_T_MAX.get(env_name, values["t_max"])
     try:
         spec = registry.get(values["algo"])
@@ -355,11 +381,28 @@ def validate(cfg: RunConfig) -> None:
     if not 0.0 <= cfg.erasure_p <= 1.0:
         raise ConfigError(f"config key 'erasure_p' is a probability in [0, 1], got {cfg.erasure_p}")
     _check_parts(cfg)
-    positive_ints = ("t_max", "test_interval", "test_episodes", "log_interval", "checkpoint_interval",
-                     "num_envs", "updates_per_collect", "buffer_size", "batch_size", "epsilon_anneal_steps",
-                     "target_update_interval", "hidden_dim", "state_repre_dim", "n_quantiles",
-                     "n_target_quantiles", "n_approx_quantiles", "mixing_embed_dim", "hypernet_embed",
-                     "torch_threads", "scorer_hidden")
+    positive_ints = (
+        "t_max",
+        "test_interval",
+        "test_episodes",
+        "log_interval",
+        "checkpoint_interval",
+        "num_envs",
+        "updates_per_collect",
+        "buffer_size",
+        "batch_size",
+        "epsilon_anneal_steps",
+        "target_update_interval",
+        "hidden_dim",
+        "state_repre_dim",
+        "n_quantiles",
+        "n_target_quantiles",
+        "n_approx_quantiles",
+        "mixing_embed_dim",
+        "hypernet_embed",
+        "torch_threads",
+        "scorer_hidden",
+    )
     for key in positive_ints:
         if getattr(cfg, key) < 1:
             raise ConfigError(f"config key '{key}' must be >= 1, got {getattr(cfg, key)}")
@@ -391,12 +434,16 @@ def _check_parts(cfg: RunConfig) -> None:
     except ValueError as exc:
         raise ConfigError(f"config key 'risk_param' (risk={cfg.risk}): {exc}") from None
     if not HEADS[cfg.head].distributional and cfg.risk != "neutral":
-        raise ConfigError(f"head={cfg.head} is a scalar Q head with no return distribution: risk must be "
-                          f"'neutral', got '{cfg.risk}'")
+        raise ConfigError(
+            f"head={cfg.head} is a scalar Q head with no return distribution: risk must be "
+            f"'neutral', got '{cfg.risk}'"
+        )
     mixer = MIXERS[cfg.mixer]
     if cfg.head not in mixer.accepts_heads:
-        raise ConfigError(f"mixer={cfg.mixer} takes head={' | '.join(mixer.accepts_heads)} ({mixer.accepts_reason}), "
-                          f"got head={cfg.head}")
+        raise ConfigError(
+            f"mixer={cfg.mixer} takes head={' | '.join(mixer.accepts_heads)} ({mixer.accepts_reason}), "
+            f"got head={cfg.head}"
+        )
     channel = CHANNELS[cfg.channel]
     if channel.needs_encoder and not cfg.encoder:
         raise ConfigError(f"channel={cfg.channel} {channel.encoder_reason}: it needs encoder=true")

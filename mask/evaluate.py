@@ -57,8 +57,15 @@ def _load_torch(path: Path) -> dict:
 def _run_by_key(run_key: str):
     c = tracking.client()
     ids = [e.experiment_id for e in tracking.retry(c.search_experiments)]
-    runs = tracking.search_runs(ids, f"tags.`{schema.TAG_RUN_KEY}` = '{run_key}' and "
-                                     f"tags.`{schema.TAG_ROLE}` != 'eval'", max_results=50) if ids else []
+    runs = (
+        tracking.search_runs(
+            ids,
+            f"tags.`{schema.TAG_RUN_KEY}` = '{run_key}' and tags.`{schema.TAG_ROLE}` != 'eval'",
+            max_results=50,
+        )
+        if ids
+        else []
+    )
     finished = [r for r in runs if r.info.status == "FINISHED"]
     return (finished or runs or [None])[0]
 
@@ -75,8 +82,10 @@ def load_source(ref: str) -> Source:
         if cfg is None:  # a training checkpoint: the config is the run's (its folder is the run key)
             run = _run_by_key(str(state.get("run_key", path.parent.name)))
             if run is None:
-                raise EvalError(f"{path} is a checkpoint of run key {state.get('run_key')!r}, which no MLflow run "
-                                "in this store has: its config is unknown")
+                raise EvalError(
+                    f"{path} is a checkpoint of run key {state.get('run_key')!r}, which no MLflow run "
+                    "in this store has: its config is unknown"
+                )
             cfg = _logged_config(run)
         return Source(cfg, state["learner"], run, str(path))
     c = tracking.client()
@@ -91,11 +100,15 @@ def load_source(ref: str) -> Source:
     if run is None and re.fullmatch(r"[0-9a-f]{16}", ref):
         run = _run_by_key(ref)
     if run is None:
-        raise EvalError(f"unknown run {ref!r}: not an MLflow run id, a run key or a model file in {tracking.tracking_uri()}")
+        raise EvalError(
+            f"unknown run {ref!r}: not an MLflow run id, a run key or a model file in {tracking.tracking_uri()}"
+        )
     names = {f.path for f in tracking.retry(c.list_artifacts, run.info.run_id)}
     if "model.pt" not in names:
-        raise EvalError(f"run {run.info.run_id} ({run.info.run_name}, {run.info.status}) has no model.pt: "
-                        "it has not finished training")
+        raise EvalError(
+            f"run {run.info.run_id} ({run.info.run_name}, {run.info.status}) has no model.pt: "
+            "it has not finished training"
+        )
     with tempfile.TemporaryDirectory() as tmp:
         local = Path(tracking.retry(c.download_artifacts, run.info.run_id, "model.pt", tmp))
         state = _load_torch(local)
@@ -126,8 +139,10 @@ def build(source: Source, overrides: dict[str, Any]):
         raise EvalError(f"bad environment parameters for '{env}': {exc}") from None
     for what in ("n_agents", "obs_dim", "n_actions", "state_dim"):
         if getattr(a, what) != getattr(b, what):
-            raise EvalError(f"the evaluation environment changes {what} ({getattr(a, what)} -> {getattr(b, what)}): "
-                            "the trained networks cannot act in it")
+            raise EvalError(
+                f"the evaluation environment changes {what} ({getattr(a, what)} -> {getattr(b, what)}): "
+                "the trained networks cannot act in it"
+            )
     try:
         cfg = config.resolve({**base, **overrides})
     except config.ConfigError as exc:
@@ -141,10 +156,19 @@ def build(source: Source, overrides: dict[str, Any]):
     return trainer
 
 
-def evaluate(ref: str, *, episodes: int | None = None, seed: int = 0, erasure: float | None = None,
-             env_overrides: dict[str, Any] | None = None, render: str = "none", log: bool = True,
-             out_dir: Path | None = None, experiment: str | None = None,
-             tags: dict[str, str] | None = None) -> dict[str, Any]:
+def evaluate(
+    ref: str,
+    *,
+    episodes: int | None = None,
+    seed: int = 0,
+    erasure: float | None = None,
+    env_overrides: dict[str, Any] | None = None,
+    render: str = "none",
+    log: bool = True,
+    out_dir: Path | None = None,
+    experiment: str | None = None,
+    tags: dict[str, str] | None = None,
+) -> dict[str, Any]:
     """Evaluate ``ref`` greedily; returns {"metrics", "run_id" (the evaluation run), "artifact", "config"}.
 
     The evaluation run goes to the training run's experiment as its child, or to ``experiment`` when given
@@ -186,16 +210,31 @@ def evaluate(ref: str, *, episodes: int | None = None, seed: int = 0, erasure: f
     return {"metrics": metrics, "run_id": run_id, "artifact": artifact, "config": cfg}
 
 
-def _log(source: Source, cfg, overrides: dict[str, Any], seed: int, metrics: dict[str, float],
-         artifact: Path | None, experiment: str | None = None, extra_tags: dict[str, str] | None = None) -> str:
+def _log(
+    source: Source,
+    cfg,
+    overrides: dict[str, Any],
+    seed: int,
+    metrics: dict[str, float],
+    artifact: Path | None,
+    experiment: str | None = None,
+    extra_tags: dict[str, str] | None = None,
+) -> str:
     train_run = source.run
     if experiment is not None:
         exp_id = tracking.get_or_create_experiment(experiment)
     else:
         exp_id = train_run.info.experiment_id if train_run else tracking.get_or_create_experiment("eval")
-    tags = {schema.TAG_ROLE: "eval", schema.TAG_ALGO: cfg.algo, schema.TAG_ENV: cfg.env, schema.TAG_SEED: str(seed),
-            schema.TAG_ERASURE: repr(float(cfg.erasure_p)), schema.TAG_RUN_KEY: config.run_key(cfg),
-            schema.TAG_RESULTS_VERSION: str(config.RESULTS_VERSION), "mask.eval_source": source.where}
+    tags = {
+        schema.TAG_ROLE: "eval",
+        schema.TAG_ALGO: cfg.algo,
+        schema.TAG_ENV: cfg.env,
+        schema.TAG_SEED: str(seed),
+        schema.TAG_ERASURE: repr(float(cfg.erasure_p)),
+        schema.TAG_RUN_KEY: config.run_key(cfg),
+        schema.TAG_RESULTS_VERSION: str(config.RESULTS_VERSION),
+        "mask.eval_source": source.where,
+    }
     if train_run is not None:
         tags[schema.TAG_EVAL_OF] = train_run.info.run_id
         if exp_id == train_run.info.experiment_id:
@@ -206,8 +245,14 @@ def _log(source: Source, cfg, overrides: dict[str, Any], seed: int, metrics: dic
     tags.update(extra_tags or {})
     name = f"eval-{cfg.algo}-{cfg.env}-p{cfg.erasure_p:g}-s{seed}"
     run_id = tracking.create_run(exp_id, name, tags)
-    tracking.log_params(run_id, {"eval.overrides": json.dumps(overrides, sort_keys=True), "eval.seed": seed,
-                                 "eval.episodes": cfg.test_episodes})
+    tracking.log_params(
+        run_id,
+        {
+            "eval.overrides": json.dumps(overrides, sort_keys=True),
+            "eval.seed": seed,
+            "eval.episodes": cfg.test_episodes,
+        },
+    )
     tracking.log_metrics(run_id, metrics, step=0)
     if artifact is not None:
         tracking.log_artifact(run_id, artifact, "render")
@@ -217,11 +262,16 @@ def _log(source: Source, cfg, overrides: dict[str, Any], seed: int, metrics: dic
 
 # ---- rendering ------------------------------------------------------------------------------------------
 
+
 def render_ansi(trace: dict, out_dir: Path) -> Path:
     """A text transcript: one line per step with each agent's observation, action, and channel flags."""
-    lines = [(f"{trace['algo']} on {trace['env']}: {trace['n_steps']} steps, K={trace.get('k')}, "
-             f"erasure p={trace.get('erasure_p')}, return {sum(trace['rewards']):.3g}"),
-             "legend: agent i = obs / action; [T] transmitted, [s] scheduled but erased, [ ] silent"]
+    lines = [
+        (
+            f"{trace['algo']} on {trace['env']}: {trace['n_steps']} steps, K={trace.get('k')}, "
+            f"erasure p={trace.get('erasure_p')}, return {sum(trace['rewards']):.3g}"
+        ),
+        "legend: agent i = obs / action; [T] transmitted, [s] scheduled but erased, [ ] silent",
+    ]
     for t in range(trace["n_steps"]):
         cells = []
         for i in range(trace["n_agents"]):
@@ -268,8 +318,10 @@ def render_gif(trace: dict, out_dir: Path, fps: int = 4) -> Path:
         dots.set_offsets(np.column_stack([xs[t], np.arange(n)]))
         dots.set_facecolors(face)
         sent = sum(bool(x) for x in trace["transmit"][t]) if trace.get("transmit") is not None else 0
-        title.set_text(f"{trace['algo']} on {trace['env']}  t={t}  transmitted {sent}/{n}  "
-                       f"reward {trace['rewards'][t]:.3g}")
+        title.set_text(
+            f"{trace['algo']} on {trace['env']}  t={t}  transmitted {sent}/{n}  "
+            f"reward {trace['rewards'][t]:.3g}"
+        )
         return dots, title
 
     anim = FuncAnimation(fig, frame, frames=steps, blit=False)

@@ -33,7 +33,12 @@ from typing import Any
 
 from mask import schema, tracking
 
-PAPER_EXPERIMENTS = ("fig2_hallway_group.toml", "ablation_mask_losses.toml", "fig4_k_ablation.toml", "fig3_macf.toml")
+PAPER_EXPERIMENTS = (
+    "fig2_hallway_group.toml",
+    "ablation_mask_losses.toml",
+    "fig4_k_ablation.toml",
+    "fig3_macf.toml",
+)
 # Evaluations of trained runs (``kind = "robustness"``, mask/robustness.py): made after the training files.
 PAPER_EVALUATIONS = ("robustness_erasure.toml",)
 PROFILES_FILE = "profiles.toml"
@@ -110,7 +115,9 @@ def find_file(name: str | os.PathLike) -> Path:
         if c.is_file():
             return c.resolve()
     known = ", ".join(sorted(f.name for f in studies_dir().glob("*.toml")))
-    raise ExperimentError(f"no such experiment file: {str(name)!r} (looked in . and {studies_dir()}; known: {known})")
+    raise ExperimentError(
+        f"no such experiment file: {str(name)!r} (looked in . and {studies_dir()}; known: {known})"
+    )
 
 
 def read_toml(path: Path) -> dict[str, Any]:
@@ -124,7 +131,9 @@ def read_toml(path: Path) -> dict[str, Any]:
 def int_list(value: Any, where: str) -> list[int]:
     vals = value if isinstance(value, list) else [value]
     if not vals or not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
-        raise ExperimentError(f"{where}: 'seeds' must be an integer or a non-empty list of integers, got {value!r}")
+        raise ExperimentError(
+            f"{where}: 'seeds' must be an integer or a non-empty list of integers, got {value!r}"
+        )
     if len(set(vals)) != len(vals):
         raise ExperimentError(f"{where}: 'seeds' has duplicates: {value!r}")
     return list(vals)
@@ -135,7 +144,9 @@ def load_experiment(path: str | os.PathLike) -> Experiment:
     data = read_toml(path)
     unknown = set(data) - TOP_KEYS
     if unknown:
-        raise ExperimentError(f"{path}: unknown top-level key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}")
+        raise ExperimentError(
+            f"{path}: unknown top-level key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}"
+        )
     for key in ("experiment", "env", "seeds", "series"):
         if key not in data:
             raise ExperimentError(f"{path}: missing required key '{key}'")
@@ -209,7 +220,9 @@ def load_profiles(path: str | os.PathLike | None = None) -> dict[str, Profile]:
 
 def metric_list(value: Any, path: Path) -> list[str]:
     """The optional ``metrics = [...]`` an experiment's generic figures draw (test metrics of its runs)."""
-    if not isinstance(value, list) or not all(isinstance(m, str) and m.startswith(schema.TEST_PREFIX) for m in value):
+    if not isinstance(value, list) or not all(
+        isinstance(m, str) and m.startswith(schema.TEST_PREFIX) for m in value
+    ):
         raise ExperimentError(f"{path}: 'metrics' must be a list of test metrics ({schema.TEST_PREFIX}...)")
     return list(value)
 
@@ -238,7 +251,8 @@ def series_variants(entry: dict[str, Any], where: str) -> list[dict[str, Any]]:
     bad = [k for k in list_keys if k != "k"]
     if bad:
         raise ExperimentError(
-            f"{where} '{entry['label']}': only 'k' (and 'seeds') may be a list, got a list for {bad}")
+            f"{where} '{entry['label']}': only 'k' (and 'seeds') may be a list, got a list for {bad}"
+        )
     ks = entry["k"] if "k" in list_keys else [None]
     if not ks:
         raise ExperimentError(f"{where} '{entry['label']}': 'k' is an empty list")
@@ -264,7 +278,8 @@ def expand(exp: Experiment, profile: str) -> list[RunSpec]:
 
     if profile not in exp.profiles:
         raise ExperimentError(
-            f"{exp.path}: no profile '{profile}' (declared: {', '.join(sorted(exp.profiles)) or 'none'})")
+            f"{exp.path}: no profile '{profile}' (declared: {', '.join(sorted(exp.profiles)) or 'none'})"
+        )
     prof = dict(exp.profiles[profile])
     seeds = int_list(prof.pop("seeds"), f"{exp.path} [profiles.{profile}]") if "seeds" in prof else exp.seeds
     budget = profile if profile in config.BUDGETS else "custom"
@@ -276,7 +291,9 @@ def expand(exp: Experiment, profile: str) -> list[RunSpec]:
         for entry in series_variants(raw, where):
             label = entry.pop("label").strip()
             if label in seen_labels:
-                raise ExperimentError(f"{where} '{label}': duplicate series label (also {seen_labels[label]})")
+                raise ExperimentError(
+                    f"{where} '{label}': duplicate series label (also {seen_labels[label]})"
+                )
             seen_labels[label] = where
             series_seeds = int_list(entry.pop("seeds"), f"{where} '{label}'") if "seeds" in entry else seeds
             for seed in series_seeds:
@@ -284,19 +301,25 @@ def expand(exp: Experiment, profile: str) -> list[RunSpec]:
                 try:
                     cfg = config.resolve(overrides)
                 except config.ConfigError as exc:
-                    raise ExperimentError(f"{where} '{label}' (profile {profile}, seed {seed}): {exc}") from None
+                    raise ExperimentError(
+                        f"{where} '{label}' (profile {profile}, seed {seed}): {exc}"
+                    ) from None
                 key = config.run_key(cfg)
                 if key in seen_keys:
                     raise ExperimentError(
-                        f"{where} '{label}' seed {seed}: same resolved config as {seen_keys[key]} (run key {key})")
+                        f"{where} '{label}' seed {seed}: same resolved config as {seen_keys[key]} (run key {key})"
+                    )
                 seen_keys[key] = f"'{label}' seed {seed}"
                 tags = {
                     schema.TAG_EXPERIMENT: exp.name,
                     schema.TAG_SERIES: label,
                     schema.TAG_BUDGET: profile,
                 }
-                specs.append(RunSpec(exp.name, str(exp.path), profile, label, seed, overrides, key,
-                                     int(cfg.t_max), tags))
+                specs.append(
+                    RunSpec(
+                        exp.name, str(exp.path), profile, label, seed, overrides, key, int(cfg.t_max), tags
+                    )
+                )
     return specs
 
 
@@ -306,7 +329,9 @@ def expand_files(files: Iterable[str | os.PathLike], profile: str) -> list[RunSp
     for f in files:
         exp = load_experiment(f)
         if exp.name in names and names[exp.name] != exp.path:
-            raise ExperimentError(f"{exp.path}: experiment name '{exp.name}' is also used by {names[exp.name]}")
+            raise ExperimentError(
+                f"{exp.path}: experiment name '{exp.name}' is also used by {names[exp.name]}"
+            )
         names[exp.name] = exp.path
         specs.extend(expand(exp, profile))
     return specs

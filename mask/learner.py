@@ -38,8 +38,14 @@ class DivergenceError(RuntimeError):
     """The loss became NaN or infinite."""
 
 
-def lambda_returns(rewards: torch.Tensor, terminated: torch.Tensor, filled: torch.Tensor, target: torch.Tensor,
-                   gamma: float, lam: float) -> torch.Tensor:
+def lambda_returns(
+    rewards: torch.Tensor,
+    terminated: torch.Tensor,
+    filled: torch.Tensor,
+    target: torch.Tensor,
+    gamma: float,
+    lam: float,
+) -> torch.Tensor:
     """TD(lambda) targets over padded episodes, bootstrapping correctly at each episode's own last step.
 
     G_t = m_t [r_t + gamma (1 - term_t) ((1 - lam m_{t+1}) Q_{t+1} + lam m_{t+1} G_{t+1})], with m the filled
@@ -109,15 +115,32 @@ __all__ = ["OPTIMIZERS", "DivergenceError", "Learner", "RunningMeanStd", "lambda
 class Learner(nn.Module):
     """Online and target networks, the optimiser and the update rule of one run."""
 
-    def __init__(self, cfg: RunConfig, n_agents: int, obs_dim: int, state_dim: int, n_actions: int,
-                 generator: torch.Generator):
+    def __init__(
+        self,
+        cfg: RunConfig,
+        n_agents: int,
+        obs_dim: int,
+        state_dim: int,
+        n_actions: int,
+        generator: torch.Generator,
+    ):
         super().__init__()
         self.cfg, self.n_agents, self.n_actions = cfg, n_agents, n_actions
         self.generator = generator  # quantile fractions of the updates (the training stream)
         self.mac = Controller(cfg, n_agents, obs_dim, n_actions)
         self.mixer = make_mixer(cfg, n_agents, state_dim)
-        self.repr = (ReprModel(n_agents, n_actions, state_dim, cfg.state_repre_dim, lambda_pred=cfg.lambda_pred,
-                               lambda_rew=cfg.lambda_rew) if cfg.encoder else None)
+        self.repr = (
+            ReprModel(
+                n_agents,
+                n_actions,
+                state_dim,
+                cfg.state_repre_dim,
+                lambda_pred=cfg.lambda_pred,
+                lambda_rew=cfg.lambda_rew,
+            )
+            if cfg.encoder
+            else None
+        )
         self.target_mac = copy.deepcopy(self.mac).requires_grad_(False)
         self.target_mixer = copy.deepcopy(self.mixer).requires_grad_(False)
         self.target_repr = copy.deepcopy(self.repr).requires_grad_(False) if self.repr else None
@@ -172,8 +195,9 @@ class Learner(nn.Module):
             else:
                 next_values = self.target_mac.risk_values(target.h, self.risk)
             best = masked_argmax(next_values, avail)  # [B, T+1, N]
-            target_taus = head.train_taus((b, 1 if cfg.tau_sample == "episode" else t + 1),
-                                          cfg.n_target_quantiles, self.generator)
+            target_taus = head.train_taus(
+                (b, 1 if cfg.tau_sample == "episode" else t + 1), cfg.n_target_quantiles, self.generator
+            )
             target_theta = self.target_mac.head.forward_actions(target.h, target_taus, best)
             if target_taus is not None:
                 target_taus = target_taus.expand(b, t + 1, -1)
@@ -183,7 +207,9 @@ class Learner(nn.Module):
         if cfg.head == "q":
             loss_rl = masked_mse(theta_tot, targets, filled)
         else:
-            loss_rl = quantile_huber_loss(theta_tot, pred_taus, targets, filled, weight_on=cfg.quantile_weight)
+            loss_rl = quantile_huber_loss(
+                theta_tot, pred_taus, targets, filled, weight_on=cfg.quantile_weight
+            )
         stats = {"loss_rl": loss_rl}
         loss = loss_rl
         if self.repr is not None:
@@ -199,11 +225,23 @@ class Learner(nn.Module):
                     target_proj = self.target_repr.project(target.z)
                 reward_pad = torch.cat([batch.reward, torch.zeros_like(batch.reward[:, :1])], dim=1)
                 reward_mask = torch.cat([filled, torch.zeros_like(filled[:, :1])], dim=1)
-                repr_losses = self.repr.loss(online.z, target_proj, state, actions_onehot, reward_pad, obs_mask,
-                                             cfg.pred_len, reward_mask=reward_mask)
+                repr_losses = self.repr.loss(
+                    online.z,
+                    target_proj,
+                    state,
+                    actions_onehot,
+                    reward_pad,
+                    obs_mask,
+                    cfg.pred_len,
+                    reward_mask=reward_mask,
+                )
             loss = loss + cfg.lambda_repr * repr_losses["total"]
-            stats.update(loss_repr=repr_losses["total"], loss_ae=repr_losses["ae"], loss_pred=repr_losses["pred"],
-                         loss_rew=repr_losses["rew"])
+            stats.update(
+                loss_repr=repr_losses["total"],
+                loss_ae=repr_losses["ae"],
+                loss_pred=repr_losses["pred"],
+                loss_rew=repr_losses["rew"],
+            )
         if inject_nan:
             loss = loss * torch.nan
         t1 = time.perf_counter()

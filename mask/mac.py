@@ -46,7 +46,15 @@ def channel_k(cfg: RunConfig, n_agents: int) -> int:
     return lookup(CHANNELS, "channel", cfg.channel).access(cfg.k_effective, n_agents)
 
 
-__all__ = ["Controller", "ControllerOut", "Hidden", "channel_k", "epsilon_greedy", "make_head", "masked_argmax"]
+__all__ = [
+    "Controller",
+    "ControllerOut",
+    "Hidden",
+    "channel_k",
+    "epsilon_greedy",
+    "make_head",
+    "masked_argmax",
+]
 
 
 class Controller(nn.Module):
@@ -54,16 +62,33 @@ class Controller(nn.Module):
         super().__init__()
         self.n_agents, self.n_actions = n_agents, n_actions
         self.channel = channel_from_config(cfg, n_agents, obs_dim)
-        self.encoder = (AttentionEncoder(n_agents, obs_dim, repr_dim=cfg.state_repre_dim, mask_ids=cfg.mask_ids,
-                                         key_mask=cfg.key_mask) if cfg.encoder else None)
-        self.agent = AgentNet(obs_dim, n_agents, n_actions, cfg.hidden_dim,
-                              repr_dim=self.encoder.out_dim if self.encoder else None,
-                              obs_last_action=cfg.obs_last_action, obs_agent_id=cfg.obs_agent_id)
+        self.encoder = (
+            AttentionEncoder(
+                n_agents, obs_dim, repr_dim=cfg.state_repre_dim, mask_ids=cfg.mask_ids, key_mask=cfg.key_mask
+            )
+            if cfg.encoder
+            else None
+        )
+        self.agent = AgentNet(
+            obs_dim,
+            n_agents,
+            n_actions,
+            cfg.hidden_dim,
+            repr_dim=self.encoder.out_dim if self.encoder else None,
+            obs_last_action=cfg.obs_last_action,
+            obs_agent_id=cfg.obs_agent_id,
+        )
         self.head = make_head(cfg, n_actions)
         self.uses_last_action = cfg.obs_last_action and self.encoder is None
 
-    def forward(self, obs: torch.Tensor, noise: torch.Tensor, last_action: torch.Tensor | None = None,
-                hidden: Hidden | None = None, lengths: torch.Tensor | None = None) -> ControllerOut:
+    def forward(
+        self,
+        obs: torch.Tensor,
+        noise: torch.Tensor,
+        last_action: torch.Tensor | None = None,
+        hidden: Hidden | None = None,
+        lengths: torch.Tensor | None = None,
+    ) -> ControllerOut:
         """obs [B, T, N, d_o], noise [B, T, N, 2], last_action one-hot [B, T, N, A] (or None).
 
         ``lengths`` [B] (optional): only steps t < lengths[b] are valid. The networks then run on the valid
@@ -72,10 +97,13 @@ class Controller(nn.Module):
         if lengths is None:
             return self._forward(obs, noise, last_action, hidden, None)
         packing = Packing(lengths, obs.shape[1])
-        out = self._forward(packing.pack(obs), packing.pack(noise), packing.pack(last_action), hidden, packing)
+        out = self._forward(
+            packing.pack(obs), packing.pack(noise), packing.pack(last_action), hidden, packing
+        )
         ch = out.channel
-        channel = ChannelOut(*(packing.unpack(x) for x in (ch.gate, ch.transmit, ch.scheduled, ch.scores,
-                                                           ch.delivered)))
+        channel = ChannelOut(
+            *(packing.unpack(x) for x in (ch.gate, ch.transmit, ch.scheduled, ch.scores, ch.delivered))
+        )
         return ControllerOut(packing.unpack(out.h), packing.unpack(out.z), channel, out.hidden)
 
     def _forward(self, obs, noise, last_action, hidden: Hidden, packing: Packing | None) -> ControllerOut:
@@ -96,8 +124,9 @@ def masked_argmax(values: torch.Tensor, avail: torch.Tensor) -> torch.Tensor:
     return values.masked_fill(~avail, -torch.inf).argmax(-1)
 
 
-def epsilon_greedy(values: torch.Tensor, avail: torch.Tensor, epsilon: float,
-                   explore_u: torch.Tensor, random_u: torch.Tensor) -> torch.Tensor:
+def epsilon_greedy(
+    values: torch.Tensor, avail: torch.Tensor, epsilon: float, explore_u: torch.Tensor, random_u: torch.Tensor
+) -> torch.Tensor:
     """values, avail [B, N, A]; explore_u, random_u [B, N] uniform draws -> actions [B, N].
 
     A random action is drawn uniformly among the available ones (pymarl's EpsilonGreedyActionSelector)."""

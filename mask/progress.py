@@ -59,8 +59,14 @@ class Reporter:
         self._last = 0.0
         self._first: tuple[float, int] | None = None
         self.started = time.time()
-        self.send(state="running", t_env=0, pid=os.getpid(), node=socket.gethostname(), attempt=attempt,
-                  started=self.started)
+        self.send(
+            state="running",
+            t_env=0,
+            pid=os.getpid(),
+            node=socket.gethostname(),
+            attempt=attempt,
+            started=self.started,
+        )
 
     def send(self, **info: Any) -> None:
         if self.board is None:
@@ -88,8 +94,14 @@ class Reporter:
         rate = None
         if self._first is not None and now - self._first[0] >= 2.0:
             rate = (t_env - self._first[1]) / (now - self._first[0])
-        self.send(state="running", t_env=t_env, t_max=int(getattr(p, "t_max", 0) or 0), steps_per_s=rate,
-                  inst_steps_per_s=float(getattr(p, "steps_per_s", 0.0) or 0.0), pid=os.getpid())
+        self.send(
+            state="running",
+            t_env=t_env,
+            t_max=int(getattr(p, "t_max", 0) or 0),
+            steps_per_s=rate,
+            inst_steps_per_s=float(getattr(p, "steps_per_s", 0.0) or 0.0),
+            pid=os.getpid(),
+        )
 
 
 # ---- formatting ------------------------------------------------------------------------------------------
@@ -169,8 +181,10 @@ def summarize(
         sps = info.get("steps_per_s")
         att = info.get("attempt", 1)
         retry = f" attempt {att}" if att and att > 1 else ""
-        line += (f" | slowest: {labels.get(slowest_key, slowest_key)} {fmt_steps(t_env)}/{fmt_steps(t_max)}"
-                 f"{pct} {f'{sps:.0f}' if sps else '?'} steps/s{retry}")
+        line += (
+            f" | slowest: {labels.get(slowest_key, slowest_key)} {fmt_steps(t_env)}/{fmt_steps(t_max)}"
+            f"{pct} {f'{sps:.0f}' if sps else '?'} steps/s{retry}"
+        )
     eta = None
     if rate > 0:
         eta = remaining / rate

@@ -14,8 +14,13 @@ from typing import Any
 
 # Modules holding one declaration each (imported lazily so that `import mask` does not import them at start).
 # The baselines are `mask.baselines` (the repository's baselines/ folder; see mask/__init__.py and pyproject).
-_MODULES = ("mask.algorithm", "mask.baselines.qmix", "mask.baselines.riskq", "mask.baselines.masia",
-            "mask.baselines.random_k")
+_MODULES = (
+    "mask.algorithm",
+    "mask.baselines.qmix",
+    "mask.baselines.riskq",
+    "mask.baselines.masia",
+    "mask.baselines.random_k",
+)
 
 
 @dataclass(frozen=True)
@@ -36,14 +41,26 @@ class AlgorithmSpec:
     uses_k: bool = False  # whether K (the channel access constraint) means anything for it
 
     def slots(self) -> dict[str, Any]:
-        return {"channel": self.channel, "encoder": self.encoder, "head": self.head, "mixer": self.mixer,
-                "risk": self.risk, "risk_param": self.risk_param}
+        return {
+            "channel": self.channel,
+            "encoder": self.encoder,
+            "head": self.head,
+            "mixer": self.mixer,
+            "risk": self.risk,
+            "risk_param": self.risk_param,
+        }
 
 
 # The settings EPyMARL's qmix.yaml and MASIA's masia.yaml share (spec algorithms.md 1.5 and 3.6).
 EPYMARL_DEFAULTS: dict[str, Any] = {
-    "optimizer": "adam", "lr": 5e-4, "td_lambda": 0.0, "standardise_rewards": True, "epsilon_anneal_steps": 50_000,
-    "target_update_interval": 200, "target_update_unit": "updates", "obs_last_action": False,
+    "optimizer": "adam",
+    "lr": 5e-4,
+    "td_lambda": 0.0,
+    "standardise_rewards": True,
+    "epsilon_anneal_steps": 50_000,
+    "target_update_interval": 200,
+    "target_update_unit": "updates",
+    "obs_last_action": False,
 }
 
 _REGISTRY: dict[str, AlgorithmSpec] = {}

@@ -53,8 +53,17 @@ from typing import Any
 from mask import experiments, schema, tracking
 
 KIND = "robustness"
-TOP_KEYS = {"kind", "experiment", "description", "source", "from_series", "metrics", "eval_seed", "axis",
-            "profiles"}
+TOP_KEYS = {
+    "kind",
+    "experiment",
+    "description",
+    "source",
+    "from_series",
+    "metrics",
+    "eval_seed",
+    "axis",
+    "profiles",
+}
 PROFILE_KEYS = {"episodes"}
 TAG_AXIS = "mask.robustness.axis"
 TAG_VALUE = "mask.robustness.value"
@@ -137,10 +146,14 @@ def load(path: str | os.PathLike) -> Robustness:
     data = experiments.read_toml(path)
     where = str(path)
     if data.get("kind") != KIND:
-        raise RobustnessError(f"{where}: not a robustness file (kind = {data.get('kind')!r}, expected {KIND!r})")
+        raise RobustnessError(
+            f"{where}: not a robustness file (kind = {data.get('kind')!r}, expected {KIND!r})"
+        )
     unknown = set(data) - TOP_KEYS
     if unknown:
-        raise RobustnessError(f"{where}: unknown top-level key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}")
+        raise RobustnessError(
+            f"{where}: unknown top-level key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}"
+        )
     for key in ("experiment", "source", "axis"):
         if key not in data:
             raise RobustnessError(f"{where}: missing required key '{key}'")
@@ -152,31 +165,42 @@ def load(path: str | os.PathLike) -> Robustness:
         beside = path.parent / str(data["source"])  # a source beside the file, else a declared experiment
         source_path = beside.resolve() if beside.is_file() else experiments.find_file(str(data["source"]))
         if is_robustness(source_path):
-            raise RobustnessError(f"{where}: 'source' must be a training experiment file, {source_path} is a "
-                                  "robustness file")
+            raise RobustnessError(
+                f"{where}: 'source' must be a training experiment file, {source_path} is a robustness file"
+            )
         source = experiments.load_experiment(source_path)
     except RobustnessError:
         raise
     except experiments.ExperimentError as exc:
         raise RobustnessError(f"{where}: bad 'source': {exc}") from None
     if source.name == name:
-        raise RobustnessError(f"{where}: 'experiment' must differ from the source's experiment name ({name!r})")
+        raise RobustnessError(
+            f"{where}: 'experiment' must differ from the source's experiment name ({name!r})"
+        )
     labels = source_labels(source)
     chosen = data.get("from_series", labels)
     if not isinstance(chosen, list) or not chosen or not all(isinstance(s, str) for s in chosen):
-        raise RobustnessError(f"{where}: 'from_series' must be a non-empty list of series labels of the source")
+        raise RobustnessError(
+            f"{where}: 'from_series' must be a non-empty list of series labels of the source"
+        )
     missing = [s for s in chosen if s not in labels]
     if missing:
-        raise RobustnessError(f"{where}: 'from_series' names series the source {source.path.name} does not declare: "
-                              f"{missing}; declared: {labels}")
+        raise RobustnessError(
+            f"{where}: 'from_series' names series the source {source.path.name} does not declare: "
+            f"{missing}; declared: {labels}"
+        )
     axis_table = data["axis"]
     if not isinstance(axis_table, dict):
-        raise RobustnessError(f"{where}: 'axis' must be a table ([axis] with one key: erasure_p or env.<param>)")
+        raise RobustnessError(
+            f"{where}: 'axis' must be a table ([axis] with one key: erasure_p or env.<param>)"
+        )
     axis_flat = experiments.flatten(axis_table)
     if len(axis_flat) != 1:
-        raise RobustnessError(f"{where}: [axis] must have exactly one key (erasure_p or env.<param>), got "
-                              f"{sorted(axis_flat) or 'none'}")
-    (axis, values), = axis_flat.items()
+        raise RobustnessError(
+            f"{where}: [axis] must have exactly one key (erasure_p or env.<param>), got "
+            f"{sorted(axis_flat) or 'none'}"
+        )
+    ((axis, values),) = axis_flat.items()
     if axis != "erasure_p" and not axis.startswith("env."):
         raise RobustnessError(f"{where}: [axis] key must be erasure_p or env.<param>, got {axis!r}")
     if not isinstance(values, list) or not values:
@@ -184,7 +208,9 @@ def load(path: str | os.PathLike) -> Robustness:
     if len({json.dumps(v, sort_keys=True) for v in values}) != len(values):
         raise RobustnessError(f"{where}: [axis] {axis} has duplicate values: {values}")
     if axis == "erasure_p":
-        bad = [v for v in values if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0]
+        bad = [
+            v for v in values if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0
+        ]
         if bad:
             raise RobustnessError(f"{where}: [axis] erasure_p values are probabilities in [0, 1], got {bad}")
         values = [float(v) for v in values]
@@ -206,31 +232,54 @@ def load(path: str | os.PathLike) -> Robustness:
     for pname, prof in profiles.items():
         bad = set(prof) - PROFILE_KEYS
         if bad:
-            raise RobustnessError(f"{where}: [profiles.{pname}] unknown key(s) {sorted(bad)}; allowed: "
-                                  f"{sorted(PROFILE_KEYS)}")
+            raise RobustnessError(
+                f"{where}: [profiles.{pname}] unknown key(s) {sorted(bad)}; allowed: {sorted(PROFILE_KEYS)}"
+            )
         eps = prof.get("episodes")
         if eps is not None and (isinstance(eps, bool) or not isinstance(eps, int) or eps < 1):
-            raise RobustnessError(f"{where}: [profiles.{pname}] episodes must be a positive integer, got {eps!r}")
+            raise RobustnessError(
+                f"{where}: [profiles.{pname}] episodes must be a positive integer, got {eps!r}"
+            )
         if pname not in source.profiles:
-            raise RobustnessError(f"{where}: [profiles.{pname}] has no counterpart in the source {source.path.name} "
-                                  f"(declared: {', '.join(sorted(source.profiles))})")
-    return Robustness(name, path, source, list(chosen), axis, list(values), metrics, int(eval_seed),
-                      {k: dict(v) for k, v in profiles.items()}, str(data.get("description", "")))
+            raise RobustnessError(
+                f"{where}: [profiles.{pname}] has no counterpart in the source {source.path.name} "
+                f"(declared: {', '.join(sorted(source.profiles))})"
+            )
+    return Robustness(
+        name,
+        path,
+        source,
+        list(chosen),
+        axis,
+        list(values),
+        metrics,
+        int(eval_seed),
+        {k: dict(v) for k, v in profiles.items()},
+        str(data.get("description", "")),
+    )
 
 
 def source_labels(source: experiments.Experiment) -> list[str]:
     """The series labels the source file declares (after ``k`` lists expand)."""
     labels = []
     for i, raw in enumerate(source.series):
-        labels += [e["label"].strip() for e in experiments.series_variants(raw, f"{source.path}: series[{i}]")]
+        labels += [
+            e["label"].strip() for e in experiments.series_variants(raw, f"{source.path}: series[{i}]")
+        ]
     return labels
 
 
 def eval_key(run_key: str, axis: str, value: Any, episodes: int | None, eval_seed: int) -> str:
     from mask import config
 
-    payload = {"run_key": run_key, "axis": axis, "value": value, "episodes": episodes, "eval_seed": eval_seed,
-               "results_version": config.RESULTS_VERSION}
+    payload = {
+        "run_key": run_key,
+        "axis": axis,
+        "value": value,
+        "episodes": episodes,
+        "eval_seed": eval_seed,
+        "results_version": config.RESULTS_VERSION,
+    }
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -240,8 +289,10 @@ def plan(rob: Robustness, profile: str) -> list[Task]:
     from mask import config
 
     if profile not in rob.source.profiles:
-        raise RobustnessError(f"{rob.path}: no profile '{profile}' (the source {rob.source.path.name} runs under: "
-                              f"{', '.join(sorted(rob.source.profiles)) or 'none'})")
+        raise RobustnessError(
+            f"{rob.path}: no profile '{profile}' (the source {rob.source.path.name} runs under: "
+            f"{', '.join(sorted(rob.source.profiles)) or 'none'})"
+        )
     episodes = rob.profiles.get(profile, {}).get("episodes")
     specs = [s for s in experiments.expand(rob.source, profile) if s.series in rob.from_series]
     tasks = []
@@ -251,13 +302,26 @@ def plan(rob: Robustness, profile: str) -> list[Task]:
             try:
                 cfg = config.resolve({**spec.overrides, **overrides})
             except config.ConfigError as exc:
-                raise RobustnessError(f"{rob.path}: series '{spec.series}' at {rob.axis} = {value!r}: {exc}") from None
+                raise RobustnessError(
+                    f"{rob.path}: series '{spec.series}' at {rob.axis} = {value!r}: {exc}"
+                ) from None
             if rob.axis == "erasure_p" and cfg.channel not in ("asig", "random"):
-                raise RobustnessError(f"{rob.path}: series '{spec.series}' ({cfg.algo}, channel {cfg.channel}) has no "
-                                      "scheduled channel: erasure_p does not apply to it")
+                raise RobustnessError(
+                    f"{rob.path}: series '{spec.series}' ({cfg.algo}, channel {cfg.channel}) has no "
+                    "scheduled channel: erasure_p does not apply to it"
+                )
             n = int(episodes or cfg.test_episodes)  # the key holds the effective count, however it was given
-            tasks.append(Task(spec.series, spec.seed, spec.run_key, value, overrides, n,
-                              eval_key(spec.run_key, rob.axis, value, n, rob.eval_seed)))
+            tasks.append(
+                Task(
+                    spec.series,
+                    spec.seed,
+                    spec.run_key,
+                    value,
+                    overrides,
+                    n,
+                    eval_key(spec.run_key, rob.axis, value, n, rob.eval_seed),
+                )
+            )
     return tasks
 
 
@@ -272,8 +336,9 @@ def _finished_sources(rob: Robustness, profile: str) -> dict[str, Any]:
     exp = tracking.retry(c.get_experiment_by_name, rob.source.name)
     if exp is None:
         return {}
-    runs = tracking.search_runs([exp.experiment_id], f"tags.`{schema.TAG_BUDGET}` = '{profile}' and "
-                                                     "attributes.status = 'FINISHED'")
+    runs = tracking.search_runs(
+        [exp.experiment_id], f"tags.`{schema.TAG_BUDGET}` = '{profile}' and attributes.status = 'FINISHED'"
+    )
     out = {}
     for run in runs:
         tags = run.data.tags
@@ -317,33 +382,50 @@ def run(path: str | os.PathLike, profile: str, echo: Callable[[str], None] = pri
         else:
             todo.append(t)
     title = f"[robustness {rob.name} {profile}]"
-    echo(f"{title} {len(tasks)} evaluations ({len(rob.from_series)} series x seeds x {len(rob.values)} values of "
-         f"{rob.axis}): {result.skipped} already made, {len(todo)} to make, {len(result.waiting)} wait for "
-         "training runs not finished")
+    echo(
+        f"{title} {len(tasks)} evaluations ({len(rob.from_series)} series x seeds x {len(rob.values)} values of "
+        f"{rob.axis}): {result.skipped} already made, {len(todo)} to make, {len(result.waiting)} wait for "
+        "training runs not finished"
+    )
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     t0 = time.time()
     try:
         for i, t in enumerate(todo):
             src = sources[t.run_key]
-            tags = {schema.TAG_EXPERIMENT: rob.name, schema.TAG_SERIES: t.series, schema.TAG_SEED: str(t.seed),
-                    schema.TAG_BUDGET: profile, TAG_AXIS: rob.axis, TAG_VALUE: json.dumps(t.value),
-                    TAG_EVAL_KEY: t.eval_key, TAG_EVAL_SEED: str(rob.eval_seed),
-                    # an evaluation's identity is its eval key (export files and imports key runs by run key)
-                    schema.TAG_RUN_KEY: t.eval_key, TAG_SOURCE_RUN_KEY: t.run_key,
-                    "mask.robustness.source": rob.source.name}
+            tags = {
+                schema.TAG_EXPERIMENT: rob.name,
+                schema.TAG_SERIES: t.series,
+                schema.TAG_SEED: str(t.seed),
+                schema.TAG_BUDGET: profile,
+                TAG_AXIS: rob.axis,
+                TAG_VALUE: json.dumps(t.value),
+                TAG_EVAL_KEY: t.eval_key,
+                TAG_EVAL_SEED: str(rob.eval_seed),
+                # an evaluation's identity is its eval key (export files and imports key runs by run key)
+                schema.TAG_RUN_KEY: t.eval_key,
+                TAG_SOURCE_RUN_KEY: t.run_key,
+                "mask.robustness.source": rob.source.name,
+            }
             env_overrides = {k: v for k, v in t.overrides.items() if k.startswith("env.")}
             try:
-                res = evaluate.evaluate(src.info.run_id, episodes=t.episodes, seed=rob.eval_seed,
-                                        erasure=t.overrides.get("erasure_p"), env_overrides=env_overrides,
-                                        experiment=rob.name, tags=tags)
+                res = evaluate.evaluate(
+                    src.info.run_id,
+                    episodes=t.episodes,
+                    seed=rob.eval_seed,
+                    erasure=t.overrides.get("erasure_p"),
+                    env_overrides=env_overrides,
+                    experiment=rob.name,
+                    tags=tags,
+                )
             except evaluate.EvalError as exc:
                 result.errors.append((t, str(exc)))
                 echo(f"{title} error: {t.label}: {exc}")
                 continue
             result.done += 1
-            shown = ", ".join(f"{m.split('/', 1)[1]} {res['metrics'][m]:.3g}" for m in rob.metrics
-                              if m in res["metrics"])
+            shown = ", ".join(
+                f"{m.split('/', 1)[1]} {res['metrics'][m]:.3g}" for m in rob.metrics if m in res["metrics"]
+            )
             elapsed = time.time() - t0
             eta = elapsed / (i + 1) * (len(todo) - i - 1)
             echo(f"{title} {i + 1}/{len(todo)} {t.label}: {shown} | {elapsed:.0f}s elapsed, ETA {eta:.0f}s")
@@ -351,8 +433,10 @@ def run(path: str | os.PathLike, profile: str, echo: Callable[[str], None] = pri
         torch.set_num_threads(threads)
     if result.waiting:
         runs = sorted({f"{t.series} seed {t.seed} (run key {t.run_key})" for t in result.waiting})
-        echo(f"{title} incomplete: {len(result.waiting)} evaluations wait for training runs of "
-             f"{rob.source.name} [{profile}] that have not finished: {'; '.join(runs)}")
+        echo(
+            f"{title} incomplete: {len(result.waiting)} evaluations wait for training runs of "
+            f"{rob.source.name} [{profile}] that have not finished: {'; '.join(runs)}"
+        )
     return result
 
 
@@ -383,5 +467,19 @@ def value_of(tags: dict[str, str]) -> Any:
         return math.nan
 
 
-__all__ = ["KIND", "Result", "Robustness", "RobustnessError", "Task", "declared", "eval_key", "file_kind",
-           "is_robustness", "load", "plan", "run", "run_files", "value_of"]
+__all__ = [
+    "KIND",
+    "Result",
+    "Robustness",
+    "RobustnessError",
+    "Task",
+    "declared",
+    "eval_key",
+    "file_kind",
+    "is_robustness",
+    "load",
+    "plan",
+    "run",
+    "run_files",
+    "value_of",
+]

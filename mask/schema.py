@@ -21,7 +21,9 @@ TAG_RESULTS_VERSION = "mask.results_version"  # mask.config.RESULTS_VERSION of t
 TAG_EXPERIMENT = "mask.experiment"  # declared experiment name (e.g. "fig2"), "" for ad-hoc runs
 TAG_SERIES = "mask.series"  # the curve a run belongs to in its declared experiment, e.g. "MASK (K=4)"
 TAG_GIT_COMMIT = "mask.git_commit"
-TAG_COPIED_FROM = "mask.copied_from"  # a run copied from an identical run (same run key) of another experiment
+TAG_COPIED_FROM = (
+    "mask.copied_from"  # a run copied from an identical run (same run key) of another experiment
+)
 TAG_VERSIONS_PREFIX = "mask.version."  # + package name, e.g. "mask.version.torch"
 TAG_EVAL_OF = "mask.eval_of"  # on an evaluation run (`mask eval`): the training run it evaluated
 TAG_PRUNED = "mask.pruned"  # the reason, on the runs of a trial Optuna pruned

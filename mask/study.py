@@ -49,9 +49,26 @@ from typing import Any
 
 from mask import experiments, progress, schema, sweep, tracking
 
-TOP_KEYS = {"study", "description", "experiment", "env", "algo", "seeds", "n_trials", "metric", "direction",
-            "objective", "sampler_seed", "n_startup_trials", "pruner", "fixed", "params", "storage", "profiles",
-            "late_metrics"}
+TOP_KEYS = {
+    "study",
+    "description",
+    "experiment",
+    "env",
+    "algo",
+    "seeds",
+    "n_trials",
+    "metric",
+    "direction",
+    "objective",
+    "sampler_seed",
+    "n_startup_trials",
+    "pruner",
+    "fixed",
+    "params",
+    "storage",
+    "profiles",
+    "late_metrics",
+}
 PROFILE_KEYS = {"n_trials", "seeds", "fixed", "pruner"}
 DEFAULT_PROFILE = "default"
 LATE_FRACTION = 0.25  # "late training": the last quarter of a run's evaluations
@@ -115,13 +132,20 @@ def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> Study
     experiment = str(d.get("experiment", f"study_{name}"))
     if profile != DEFAULT_PROFILE:
         if profile not in profiles:
-            raise StudyError(f"{p}: no profile '{profile}' (declared: {', '.join([DEFAULT_PROFILE, *profiles])})")
+            raise StudyError(
+                f"{p}: no profile '{profile}' (declared: {', '.join([DEFAULT_PROFILE, *profiles])})"
+            )
         prof = profiles[profile]
         bad = set(prof) - PROFILE_KEYS
         if bad:
-            raise StudyError(f"{p}: [profiles.{profile}] unknown key(s) {sorted(bad)}; allowed: {sorted(PROFILE_KEYS)}")
-        d = {**d, **{k: v for k, v in prof.items() if k != "fixed"},
-             "fixed": {**d.get("fixed", {}), **prof.get("fixed", {})}}
+            raise StudyError(
+                f"{p}: [profiles.{profile}] unknown key(s) {sorted(bad)}; allowed: {sorted(PROFILE_KEYS)}"
+            )
+        d = {
+            **d,
+            **{k: v for k, v in prof.items() if k != "fixed"},
+            "fixed": {**d.get("fixed", {}), **prof.get("fixed", {})},
+        }
         name, experiment = f"{name}-{profile}", f"{experiment}_{profile}"
     try:
         seeds = experiments.int_list(d["seeds"], str(p))
@@ -159,15 +183,31 @@ def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> Study
     fixed = experiments.flatten(d.get("fixed", {}))
     pruner = d.get("pruner")
     late = d.get("late_metrics", [])
-    if not isinstance(late, list) or not all(isinstance(m, str) and m.startswith(schema.TEST_PREFIX) for m in late):
+    if not isinstance(late, list) or not all(
+        isinstance(m, str) and m.startswith(schema.TEST_PREFIX) for m in late
+    ):
         raise StudyError(f"{p}: 'late_metrics' must be a list of test metrics ({schema.TEST_PREFIX}...)")
     study = StudySpec(
-        name=name, path=p, experiment=experiment, env=str(d["env"]), profile=profile, late_metrics=list(late),
+        name=name,
+        path=p,
+        experiment=experiment,
+        env=str(d["env"]),
+        profile=profile,
+        late_metrics=list(late),
         profiles=(DEFAULT_PROFILE, *profiles),
-        algo=str(d["algo"]), seeds=seeds, n_trials=n_trials, metric=metric, direction=direction,
-        objective=objective, sampler_seed=int(d.get("sampler_seed", 0)),
-        n_startup_trials=int(d.get("n_startup_trials", 5)), pruner=pruner, fixed=fixed, params=params,
-        storage=d.get("storage"), description=str(d.get("description", "")),
+        algo=str(d["algo"]),
+        seeds=seeds,
+        n_trials=n_trials,
+        metric=metric,
+        direction=direction,
+        objective=objective,
+        sampler_seed=int(d.get("sampler_seed", 0)),
+        n_startup_trials=int(d.get("n_startup_trials", 5)),
+        pruner=pruner,
+        fixed=fixed,
+        params=params,
+        storage=d.get("storage"),
+        description=str(d.get("description", "")),
     )
     # Validate the whole space now: the bounds of every parameter must resolve to a valid config.
     for corner in ("low", "high"):
@@ -175,8 +215,9 @@ def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> Study
         try:
             config.resolve(trial_overrides(study, values, seeds[0]))
         except config.ConfigError as exc:
-            raise StudyError(f"{p}: the search space at its '{corner}' corner {values} is not a valid run: {exc}") \
-                from None
+            raise StudyError(
+                f"{p}: the search space at its '{corner}' corner {values} is not a valid run: {exc}"
+            ) from None
     return study
 
 
@@ -204,13 +245,16 @@ def suggest(trial, params: dict[str, dict[str, Any]]) -> dict[str, Any]:
     for key, s in params.items():
         if "choices" in s:
             out[key] = trial.suggest_categorical(key, s["choices"])
-        elif s.get("type") == "int" or (isinstance(s["low"], int) and isinstance(s["high"], int)
-                                        and s.get("type") != "float"):
-            out[key] = trial.suggest_int(key, int(s["low"]), int(s["high"]), step=int(s.get("step", 1)),
-                                         log=bool(s.get("log", False)))
+        elif s.get("type") == "int" or (
+            isinstance(s["low"], int) and isinstance(s["high"], int) and s.get("type") != "float"
+        ):
+            out[key] = trial.suggest_int(
+                key, int(s["low"]), int(s["high"]), step=int(s.get("step", 1)), log=bool(s.get("log", False))
+            )
         else:
-            out[key] = trial.suggest_float(key, float(s["low"]), float(s["high"]), step=s.get("step"),
-                                           log=bool(s.get("log", False)))
+            out[key] = trial.suggest_float(
+                key, float(s["low"]), float(s["high"]), step=s.get("step"), log=bool(s.get("log", False))
+            )
     return out
 
 
@@ -251,14 +295,20 @@ def objective_value(curves: list[dict[int, float]], objective: str) -> float:
 def parent_run(study: StudySpec, exp_id: str, storage: str) -> str:
     import optuna
 
-    flt = (f"tags.`{schema.TAG_ROLE}` = 'study_parent' and "
-           f"tags.`{schema.TAG_STUDY}` = {tracking.quote(study.name)}")
+    flt = (
+        f"tags.`{schema.TAG_ROLE}` = 'study_parent' and "
+        f"tags.`{schema.TAG_STUDY}` = {tracking.quote(study.name)}"
+    )
     runs = tracking.search_runs(exp_id, flt, max_results=1)
     tags = {
-        schema.TAG_STUDY: study.name, schema.TAG_ROLE: "study_parent", schema.TAG_EXPERIMENT: study.experiment,
-        schema.TAG_ENV: study.env, schema.TAG_ALGO: study.algo,
+        schema.TAG_STUDY: study.name,
+        schema.TAG_ROLE: "study_parent",
+        schema.TAG_EXPERIMENT: study.experiment,
+        schema.TAG_ENV: study.env,
+        schema.TAG_ALGO: study.algo,
         schema.TAG_VERSIONS_PREFIX + "optuna": optuna.__version__,
-        "mask.optuna.storage": _redact(storage), "mask.study_file": str(study.path),
+        "mask.optuna.storage": _redact(storage),
+        "mask.study_file": str(study.path),
     }
     if runs:
         rid = runs[0].info.run_id
@@ -266,14 +316,21 @@ def parent_run(study: StudySpec, exp_id: str, storage: str) -> str:
         tracking.set_tags(rid, tags)
         return rid
     rid = tracking.create_run(exp_id, f"study {study.name}", tags)
-    tracking.log_params(rid, {
-        "study.metric": study.metric, "study.direction": study.direction, "study.objective": study.objective,
-        "study.n_trials": study.n_trials, "study.seeds": json.dumps(study.seeds),
-        "study.sampler": f"TPESampler(seed={study.sampler_seed}, n_startup_trials={study.n_startup_trials}, "
-                         "multivariate=True)",
-        "study.pruner": json.dumps(study.pruner) if study.pruner is not None else "none",
-        "study.space": json.dumps(study.params, sort_keys=True), "study.fixed": json.dumps(study.fixed, sort_keys=True),
-    })
+    tracking.log_params(
+        rid,
+        {
+            "study.metric": study.metric,
+            "study.direction": study.direction,
+            "study.objective": study.objective,
+            "study.n_trials": study.n_trials,
+            "study.seeds": json.dumps(study.seeds),
+            "study.sampler": f"TPESampler(seed={study.sampler_seed}, n_startup_trials={study.n_startup_trials}, "
+            "multivariate=True)",
+            "study.pruner": json.dumps(study.pruner) if study.pruner is not None else "none",
+            "study.space": json.dumps(study.params, sort_keys=True),
+            "study.fixed": json.dumps(study.fixed, sort_keys=True),
+        },
+    )
     return rid
 
 
@@ -306,19 +363,31 @@ def _make_study(study: StudySpec, storage: str):
     re-runs it (its runs resume from their checkpoints)."""
     import optuna
 
-    sampler = optuna.samplers.TPESampler(seed=study.sampler_seed, n_startup_trials=study.n_startup_trials,
-                                         multivariate=True)
+    sampler = optuna.samplers.TPESampler(
+        seed=study.sampler_seed, n_startup_trials=study.n_startup_trials, multivariate=True
+    )
     if study.pruner is None or study.pruner is False:
         pruner = optuna.pruners.NopPruner()
     else:
         pr = dict(study.pruner) if isinstance(study.pruner, dict) else {}
-        pruner = optuna.pruners.MedianPruner(n_startup_trials=int(pr.get("n_startup_trials", 3)),
-                                             n_warmup_steps=int(pr.get("n_warmup_steps", 0)))
+        pruner = optuna.pruners.MedianPruner(
+            n_startup_trials=int(pr.get("n_startup_trials", 3)),
+            n_warmup_steps=int(pr.get("n_warmup_steps", 0)),
+        )
     rdb = optuna.storages.RDBStorage(
-        storage, heartbeat_interval=HEARTBEAT_S, grace_period=3 * HEARTBEAT_S,
-        heartbeat_stale_trial_callback=optuna.storages.RetryFailedTrialCallback(max_retry=3))
-    return optuna.create_study(study_name=study.name, storage=rdb, sampler=sampler, pruner=pruner,
-                               direction=study.direction, load_if_exists=True)
+        storage,
+        heartbeat_interval=HEARTBEAT_S,
+        grace_period=3 * HEARTBEAT_S,
+        heartbeat_stale_trial_callback=optuna.storages.RetryFailedTrialCallback(max_retry=3),
+    )
+    return optuna.create_study(
+        study_name=study.name,
+        storage=rdb,
+        sampler=sampler,
+        pruner=pruner,
+        direction=study.direction,
+        load_if_exists=True,
+    )
 
 
 def _recover_stale(ostudy) -> int:
@@ -350,22 +419,34 @@ def _counted(ostudy) -> int:
     from optuna.trial import TrialState
 
     retried = _retried(ostudy)
-    return sum(1 for t in ostudy.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED,
-                                                                     TrialState.FAIL))
-               if t.number not in retried)
+    return sum(
+        1
+        for t in ostudy.get_trials(
+            deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
+        )
+        if t.number not in retried
+    )
 
 
 def estimate_line(study: StudySpec, remaining: int, cpus: int) -> str:
     """The wall-time bound of the trials left (no pruning), from the measured throughput."""
     from mask import config, throughput
 
-    cfg = config.resolve(trial_overrides(study, {k: (s["choices"][0] if "choices" in s else s["low"])
-                                                 for k, s in study.params.items()}, study.seeds[0]))
-    per_trial = throughput.estimate_seconds([({"algo": study.algo, "env": study.env}, cfg.t_max)] * len(study.seeds),
-                                            cpus)
-    return (f"[study {study.name}] estimate: {remaining} trial(s) x {len(study.seeds)} seed(s) x "
-            f"{cfg.t_max / 1e3:g}k steps, at most {progress.fmt_duration(remaining * per_trial)} on {cpus} CPU(s) "
-            "at the measured throughput (less when trials are pruned)")
+    cfg = config.resolve(
+        trial_overrides(
+            study,
+            {k: (s["choices"][0] if "choices" in s else s["low"]) for k, s in study.params.items()},
+            study.seeds[0],
+        )
+    )
+    per_trial = throughput.estimate_seconds(
+        [({"algo": study.algo, "env": study.env}, cfg.t_max)] * len(study.seeds), cpus
+    )
+    return (
+        f"[study {study.name}] estimate: {remaining} trial(s) x {len(study.seeds)} seed(s) x "
+        f"{cfg.t_max / 1e3:g}k steps, at most {progress.fmt_duration(remaining * per_trial)} on {cpus} CPU(s) "
+        "at the measured throughput (less when trials are pruned)"
+    )
 
 
 class TrialMonitor:
@@ -381,8 +462,14 @@ class TrialMonitor:
     def __call__(self, snapshot: dict[str, dict[str, Any]]) -> dict[str, str] | None:
         if self.pruned_at is not None:
             return None
-        curves = [{t: m[self.study.metric] for t, m in snapshot.get(u, {}).get("evals", {}).items()
-                   if self.study.metric in m} for u in self.uids]
+        curves = [
+            {
+                t: m[self.study.metric]
+                for t, m in snapshot.get(u, {}).get("evals", {}).items()
+                if self.study.metric in m
+            }
+            for u in self.uids
+        ]
         for step, value in intermediate_values(curves, self.study.objective):
             if step in self.reported:
                 continue
@@ -390,8 +477,9 @@ class TrialMonitor:
             self.trial.report(value, step)
             if self.trial.should_prune():
                 self.pruned_at = step
-                self.steps_saved = sum(max(0, self.t_max - int(snapshot.get(u, {}).get("t_env", 0)))
-                                       for u in self.uids)
+                self.steps_saved = sum(
+                    max(0, self.t_max - int(snapshot.get(u, {}).get("t_env", 0))) for u in self.uids
+                )
                 reason = f"pruned by Optuna (trial {self.trial.number}) at t_env={step}"
                 return dict.fromkeys(self.uids, reason)
         return None
@@ -403,7 +491,9 @@ def intermediate_values(curves: list[dict[int, float]], objective: str) -> list[
     mc = mean_curve(curves)
     out = []
     for i, (step, value) in enumerate(mc):
-        out.append((step, sum(v for _, v in mc[: i + 1]) / (i + 1) if objective == "mean_over_training" else value))
+        out.append(
+            (step, sum(v for _, v in mc[: i + 1]) / (i + 1) if objective == "mean_over_training" else value)
+        )
     return out
 
 
@@ -413,13 +503,20 @@ def late_value(curves: list[dict[int, float]]) -> float:
     for c in curves:
         steps = sorted(c)
         if steps:
-            tail = steps[-max(1, math.ceil(LATE_FRACTION * len(steps))):]
+            tail = steps[-max(1, math.ceil(LATE_FRACTION * len(steps))) :]
             vals.append(sum(c[s] for s in tail) / len(tail))
     return sum(vals) / len(vals) if vals else math.nan
 
 
-def optimize(study: StudySpec, *, address: str | None = None, max_retries: int = sweep.DEFAULT_MAX_RETRIES,
-             n_trials: int | None = None, num_cpus: int | None = None, out=None) -> StudyOutcome:
+def optimize(
+    study: StudySpec,
+    *,
+    address: str | None = None,
+    max_retries: int = sweep.DEFAULT_MAX_RETRIES,
+    n_trials: int | None = None,
+    num_cpus: int | None = None,
+    out=None,
+) -> StudyOutcome:
     import optuna
     from optuna.trial import TrialState
 
@@ -434,9 +531,13 @@ def optimize(study: StudySpec, *, address: str | None = None, max_retries: int =
     stale = _recover_stale(ostudy)
     target = n_trials or study.n_trials
     remaining = max(0, target - _counted(ostudy))
-    print(f"[study {study.name}] storage {_redact(storage)}; {_counted(ostudy)} trial(s) done, {remaining} to run"
-          + (f" ({stale} interrupted trial(s) re-enqueued)" if stale else "")
-          + f"; optuna {optuna.__version__}, TPESampler(seed={study.sampler_seed})", file=out, flush=True)
+    print(
+        f"[study {study.name}] storage {_redact(storage)}; {_counted(ostudy)} trial(s) done, {remaining} to run"
+        + (f" ({stale} interrupted trial(s) re-enqueued)" if stale else "")
+        + f"; optuna {optuna.__version__}, TPESampler(seed={study.sampler_seed})",
+        file=out,
+        flush=True,
+    )
 
     tracking.ensure_store()
     exp_id = tracking.get_or_create_experiment(study.experiment)
@@ -449,16 +550,42 @@ def optimize(study: StudySpec, *, address: str | None = None, max_retries: int =
             ov = trial_overrides(study, values, seed)
             cfg = config.resolve(ov)
             label = f"trial {trial.number}"
-            tags = {schema.TAG_EXPERIMENT: study.experiment, schema.TAG_SERIES: label, schema.TAG_STUDY: study.name,
-                    schema.TAG_TRIAL: str(trial.number), schema.TAG_ROLE: "trial", "mlflow.parentRunId": parent,
-                    schema.TAG_BUDGET: cfg.budget}
-            specs.append(sweep.RunSpec(study.experiment, str(study.path), "study", label, seed, ov,
-                                       config.run_key(cfg), int(cfg.t_max), tags))
+            tags = {
+                schema.TAG_EXPERIMENT: study.experiment,
+                schema.TAG_SERIES: label,
+                schema.TAG_STUDY: study.name,
+                schema.TAG_TRIAL: str(trial.number),
+                schema.TAG_ROLE: "trial",
+                "mlflow.parentRunId": parent,
+                schema.TAG_BUDGET: cfg.budget,
+            }
+            specs.append(
+                sweep.RunSpec(
+                    study.experiment,
+                    str(study.path),
+                    "study",
+                    label,
+                    seed,
+                    ov,
+                    config.run_key(cfg),
+                    int(cfg.t_max),
+                    tags,
+                )
+            )
         shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in values.items())
-        print(f"[study {study.name}] trial {trial.number}: {shown} x seeds {study.seeds}", file=out, flush=True)
+        print(
+            f"[study {study.name}] trial {trial.number}: {shown} x seeds {study.seeds}", file=out, flush=True
+        )
         monitor = TrialMonitor(trial, study, [s.uid for s in specs], specs[0].t_max)
-        res = sweep.run_specs(specs, title=f"study {study.name} trial {trial.number}", address=address,
-                              max_retries=max_retries, num_cpus=num_cpus, out=out, controller=monitor)
+        res = sweep.run_specs(
+            specs,
+            title=f"study {study.name} trial {trial.number}",
+            address=address,
+            max_retries=max_retries,
+            num_cpus=num_cpus,
+            out=out,
+            controller=monitor,
+        )
         run_ids = [o.run_id for o in res.outcomes]
         trial.set_user_attr("run_ids", run_ids)
         if res.failed:
@@ -471,10 +598,17 @@ def optimize(study: StudySpec, *, address: str | None = None, max_retries: int =
             for rid in filter(None, run_ids):
                 tracking.set_tags(rid, {schema.TAG_PRUNED: reason})
             trial.set_user_attr("steps_saved", monitor.steps_saved)
-            tracking.log_metrics(parent, {"study/pruned_at_step": float(step or 0),
-                                          "study/steps_saved": float(monitor.steps_saved)}, step=trial.number)
-            print(f"[study {study.name}] trial {trial.number} pruned at t_env={step}; "
-                  f"{monitor.steps_saved:,} env steps saved", file=out, flush=True)
+            tracking.log_metrics(
+                parent,
+                {"study/pruned_at_step": float(step or 0), "study/steps_saved": float(monitor.steps_saved)},
+                step=trial.number,
+            )
+            print(
+                f"[study {study.name}] trial {trial.number} pruned at t_env={step}; "
+                f"{monitor.steps_saved:,} env steps saved",
+                file=out,
+                flush=True,
+            )
             raise optuna.TrialPruned(reason)
         curves = seed_curves(run_ids, study.metric)
         if any(not c for c in curves):
@@ -502,10 +636,15 @@ def optimize(study: StudySpec, *, address: str | None = None, max_retries: int =
         try:
             import ray
 
-            print(estimate_line(study, remaining, int(ray.cluster_resources().get("CPU", 1))), file=out, flush=True)
+            print(
+                estimate_line(study, remaining, int(ray.cluster_resources().get("CPU", 1))),
+                file=out,
+                flush=True,
+            )
             before = len(ostudy.trials)
-            ostudy.optimize(objective, n_trials=remaining, catch=(_TrialFailed,), callbacks=[after],
-                            gc_after_trial=False)
+            ostudy.optimize(
+                objective, n_trials=remaining, catch=(_TrialFailed,), callbacks=[after], gc_after_trial=False
+            )
             new = len(ostudy.trials) - before
         finally:
             if connected:
@@ -516,14 +655,24 @@ def optimize(study: StudySpec, *, address: str | None = None, max_retries: int =
     trials = ostudy.get_trials(deepcopy=False)
     retried = _retried(ostudy)
     n_complete = sum(t.state == TrialState.COMPLETE for t in trials)
-    outcome = StudyOutcome(study.name, n_complete, sum(t.state == TrialState.PRUNED for t in trials),
-                           sum(t.state == TrialState.FAIL and t.number not in retried for t in trials),
-                           None, None, parent_run_id=parent, new_trials=new)
+    outcome = StudyOutcome(
+        study.name,
+        n_complete,
+        sum(t.state == TrialState.PRUNED for t in trials),
+        sum(t.state == TrialState.FAIL and t.number not in retried for t in trials),
+        None,
+        None,
+        parent_run_id=parent,
+        new_trials=new,
+    )
     outcome.steps_saved = sum(int(t.user_attrs.get("steps_saved", 0)) for t in trials)
     if n_complete:
         outcome.best_params, outcome.best_value = dict(ostudy.best_params), float(ostudy.best_value)
-        tracking.set_tags(parent, {f"mask.best.{k}": v for k, v in outcome.best_params.items()}
-                          | {"mask.best.value": outcome.best_value, "mask.best.trial": ostudy.best_trial.number})
+        tracking.set_tags(
+            parent,
+            {f"mask.best.{k}": v for k, v in outcome.best_params.items()}
+            | {"mask.best.value": outcome.best_value, "mask.best.trial": ostudy.best_trial.number},
+        )
     outcome.importances, imp_note = _importances(ostudy)
     from mask.reports import study as study_report
 
@@ -561,11 +710,22 @@ def dashboard(host: str = "127.0.0.1", port: int = 8080, storage: str | None = N
     if url is None:
         db = tracking.runs_dir() / "optuna" / "optuna.db"
         if not db.exists():
-            print(f"no Optuna storage at {db}: run a study first (make study STUDY=lambda_repr)", file=sys.stderr)
+            print(
+                f"no Optuna storage at {db}: run a study first (make study STUDY=lambda_repr)",
+                file=sys.stderr,
+            )
             return 2
         url = f"sqlite:///{db.as_posix()}"
-    cmd = [sys.executable, "-c", "from optuna_dashboard._cli import main; main()", url, "--host", host,
-           "--port", str(port)]
+    cmd = [
+        sys.executable,
+        "-c",
+        "from optuna_dashboard._cli import main; main()",
+        url,
+        "--host",
+        host,
+        "--port",
+        str(port),
+    ]
     print(f"optuna-dashboard over {_redact(url)}\n  open http://{host}:{port}  (Ctrl-C to stop)", flush=True)
     proc = subprocess.Popen(cmd)
 
@@ -582,8 +742,15 @@ def dashboard(host: str = "127.0.0.1", port: int = 8080, storage: str | None = N
         signal.signal(signal.SIGTERM, old)
 
 
-def run_study(path: str | os.PathLike, *, address: str | None = None, max_retries: int = sweep.DEFAULT_MAX_RETRIES,
-              n_trials: int | None = None, num_cpus: int | None = None, profile: str = DEFAULT_PROFILE) -> int:
+def run_study(
+    path: str | os.PathLike,
+    *,
+    address: str | None = None,
+    max_retries: int = sweep.DEFAULT_MAX_RETRIES,
+    n_trials: int | None = None,
+    num_cpus: int | None = None,
+    profile: str = DEFAULT_PROFILE,
+) -> int:
     """``mask study FILE [--profile P]``: run (or resume) the study; print the best parameters. Exit code 0 if at
     least one trial completed, 1 if none did, 2 for a bad study file."""
     try:
@@ -596,12 +763,17 @@ def run_study(path: str | os.PathLike, *, address: str | None = None, max_retrie
     except KeyboardInterrupt:
         print(f"[study {study.name}] interrupted: run the same command again to resume", file=sys.stderr)
         return 130
-    print(f"[study {study.name}] {res.n_complete} complete, {res.n_pruned} pruned "
-          f"({res.steps_saved:,} env steps saved), {res.n_failed} failed ({res.new_trials} new this time)")
+    print(
+        f"[study {study.name}] {res.n_complete} complete, {res.n_pruned} pruned "
+        f"({res.steps_saved:,} env steps saved), {res.n_failed} failed ({res.new_trials} new this time)"
+    )
     if res.best_params is not None:
         print(f"[study {study.name}] best value {res.best_value:.4g} with {res.best_params}")
     if res.importances:
-        print(f"[study {study.name}] importances: " + ", ".join(f"{k} {v:.3f}" for k, v in res.importances.items()))
+        print(
+            f"[study {study.name}] importances: "
+            + ", ".join(f"{k} {v:.3f}" for k, v in res.importances.items())
+        )
     for p in res.reports:
         print(f"  wrote {p}")
     return 0 if res.n_complete else 1

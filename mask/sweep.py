@@ -23,6 +23,7 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from mask import progress, schema, throughput, tracking
@@ -76,14 +77,25 @@ def execute(spec: dict[str, Any], board=None, attempt: int = 1, retry_failed: bo
         reporter = progress.Reporter(board, uid, attempt=attempt)
         reporter.send(t_max=int(cfg.t_max))
         callbacks = train.Callbacks(on_evaluation=[reporter.evaluation])
-        res = tracked_run.train(cfg, experiment=spec["experiment"], tags=dict(spec["tags"]), progress=reporter,
-                          callbacks=callbacks, retry_failed=retry_failed)
-        out.update(run_id=res.run_id, status=res.status, reason=res.reason,
-                   metrics={k: float(v) for k, v in (res.metrics or {}).items()})
+        res = tracked_run.train(
+            cfg,
+            experiment=spec["experiment"],
+            tags=dict(spec["tags"]),
+            progress=reporter,
+            callbacks=callbacks,
+            retry_failed=retry_failed,
+        )
+        out.update(
+            run_id=res.run_id,
+            status=res.status,
+            reason=res.reason,
+            metrics={k: float(v) for k, v in (res.metrics or {}).items()},
+        )
         reporter.send(state="done", status=res.status, t_env=int(cfg.t_max))
     except Exception as exc:  # noqa: BLE001 - reported to the driver, which goes on
-        out.update(status="ERROR", reason=f"{type(exc).__name__}: {exc}",
-                   traceback=traceback.format_exc(limit=20))
+        out.update(
+            status="ERROR", reason=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(limit=20)
+        )
     out["seconds"] = time.time() - t0
     return out
 
@@ -111,11 +123,24 @@ def job_runtime_env() -> dict[str, Any]:
     the job level) unless MASK_RAY_WORKING_DIR=0 (nodes share this checkout and virtualenv); an installed
     package is not shipped (the nodes need ``pip install mask-repro`` of the same version)."""
     renv = task_runtime_env()
-    root = source_root()  # an installed package is not shipped (site-packages): the nodes must have it installed
+    root = (
+        source_root()
+    )  # an installed package is not shipped (site-packages): the nodes must have it installed
     if root is not None and os.environ.get("MASK_RAY_WORKING_DIR", "1") not in ("0", "false", "no"):
         renv["working_dir"] = str(root)
-        renv["excludes"] = [".venv/", ".git/", "runs/", "reports/", "mlruns/", "*.db", "__pycache__/", ".ruff_cache/",
-                            ".pytest_cache/", "*.egg-info/", "benchmarks/"]
+        renv["excludes"] = [
+            ".venv/",
+            ".git/",
+            "runs/",
+            "reports/",
+            "mlruns/",
+            "*.db",
+            "__pycache__/",
+            ".ruff_cache/",
+            ".pytest_cache/",
+            "*.egg-info/",
+            "benchmarks/",
+        ]
     return renv
 
 
@@ -130,13 +155,23 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> bool:
     log_to_driver = os.environ.get("MASK_RAY_LOG_TO_DRIVER", "0") in ("1", "true", "yes")
     if address:
         print(f"Connecting to the Ray cluster at {address}", flush=True)
-        ray.init(address=address, namespace=RAY_NAMESPACE, log_to_driver=log_to_driver,
-                 runtime_env=job_runtime_env())
+        ray.init(
+            address=address,
+            namespace=RAY_NAMESPACE,
+            log_to_driver=log_to_driver,
+            runtime_env=job_runtime_env(),
+        )
     else:
         # "local": always a new instance of our own, never a cluster some earlier `ray start` left running
         # (ray.init() without an address would connect to the latter).
-        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1",
-                 namespace=RAY_NAMESPACE, log_to_driver=log_to_driver)
+        ray.init(
+            address="local",
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            _node_ip_address="127.0.0.1",
+            namespace=RAY_NAMESPACE,
+            log_to_driver=log_to_driver,
+        )
     return True
 
 
@@ -189,7 +224,9 @@ def _is_retryable(exc: BaseException) -> bool:
 def prepare_tracking(specs: Sequence[RunSpec]) -> dict[str, str]:
     """Create the store and every experiment before fan-out; return experiment name -> id."""
     tracking.ensure_store()
-    return {name: tracking.get_or_create_experiment(name) for name in dict.fromkeys(s.experiment for s in specs)}
+    return {
+        name: tracking.get_or_create_experiment(name) for name in dict.fromkeys(s.experiment for s in specs)
+    }
 
 
 def run_specs(
@@ -230,10 +267,14 @@ def run_specs(
     waiting: dict[str, list[RunSpec]] = {}
 
     def held(s: RunSpec) -> Outcome:
-        return Outcome(s, "HELD", f"being trained by another process ({tracking.lease_holder(s.run_key) or '?'})")
+        return Outcome(
+            s, "HELD", f"being trained by another process ({tracking.lease_holder(s.run_key) or '?'})"
+        )
 
     def copy_into(s: RunSpec, source_id: str) -> Outcome:
-        with tracking.lease(s.run_key, note=f"copy into {s.experiment}") as got:  # one copy, even with two sweeps
+        with tracking.lease(
+            s.run_key, note=f"copy into {s.experiment}"
+        ) as got:  # one copy, even with two sweeps
             if not got:
                 return held(s)
             run = tracking.find_run(exp_ids[s.experiment], s.run_key)
@@ -263,11 +304,14 @@ def run_specs(
     n_held = sum(1 for o in outcomes.values() if o.status == "HELD")
     finished = len(outcomes) - copied - n_held
     dup = sum(len(v) for v in waiting.values())
-    say(f"[{title}] {len(specs)} runs: {finished} already finished, "
+    say(
+        f"[{title}] {len(specs)} runs: {finished} already finished, "
         + (f"{copied} copied from an identical run, " if copied else "")
         + (f"{n_held} being trained by another process, " if n_held else "")
-        + f"{len(todo)} to run" + (f" ({dup} more copied from those when they finish)" if dup else "")
-        + f" (tracking: {tracking.tracking_uri()})")
+        + f"{len(todo)} to run"
+        + (f" ({dup} more copied from those when they finish)" if dup else "")
+        + f" (tracking: {tracking.tracking_uri()})"
+    )
     if not todo:
         return SweepResult([outcomes[s.uid] for s in specs], time.time() - t0)
 
@@ -276,8 +320,14 @@ def run_specs(
     started = connect(address, num_cpus)
     try:
         cpus = int(ray.cluster_resources().get("CPU", 1))
-        say(throughput.estimate_line(title, [(s.overrides, s.t_max, remaining_steps(s, existing[s.uid]))
-                                             for s in todo], cpus, copies=sum(len(v) for v in waiting.values())))
+        say(
+            throughput.estimate_line(
+                title,
+                [(s.overrides, s.t_max, remaining_steps(s, existing[s.uid])) for s in todo],
+                cpus,
+                copies=sum(len(v) for v in waiting.values()),
+            )
+        )
         board = progress.make_board()
         renv = task_runtime_env()
         remote = ray.remote(execute)
@@ -287,9 +337,13 @@ def run_specs(
 
         def submit(s: RunSpec) -> None:
             attempts[s.uid] = attempts.get(s.uid, 0) + 1
-            ref = remote.options(num_cpus=1, max_retries=0, retry_exceptions=False, runtime_env=renv,
-                                 name=f"mask:{s.experiment}:{s.series}:s{s.seed}"[:100]).remote(
-                dataclasses.asdict(s), board, attempts[s.uid], retry_failed)
+            ref = remote.options(
+                num_cpus=1,
+                max_retries=0,
+                retry_exceptions=False,
+                runtime_env=renv,
+                name=f"mask:{s.experiment}:{s.series}:s{s.seed}"[:100],
+            ).remote(dataclasses.asdict(s), board, attempts[s.uid], retry_failed)
             inflight[ref] = (s, attempts[s.uid], time.time())
 
         for s in todo:
@@ -309,18 +363,32 @@ def run_specs(
                         outcomes[s.uid] = Outcome(s, "STOPPED", stopping[s.uid], attempts=attempt)
                         continue
                     if _is_retryable(exc) and attempt <= max_retries:
-                        say(f"  worker died: {s.label} ({name}); retrying from its checkpoint "
-                            f"(attempt {attempt + 1}/{max_retries + 1})")
+                        say(
+                            f"  worker died: {s.label} ({name}); retrying from its checkpoint "
+                            f"(attempt {attempt + 1}/{max_retries + 1})"
+                        )
                         submit(s)
                         continue
                     first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-                    outcomes[s.uid] = Outcome(s, "DIED", f"{name} after {attempt} attempt(s): {first}"[:500],
-                                              attempts=attempt, seconds=time.time() - t_sub)
+                    outcomes[s.uid] = Outcome(
+                        s,
+                        "DIED",
+                        f"{name} after {attempt} attempt(s): {first}"[:500],
+                        attempts=attempt,
+                        seconds=time.time() - t_sub,
+                    )
                     say(f"  FAILED  {s.label}: {outcomes[s.uid].reason}")
                     continue
                 status = res.get("status", "ERROR")
-                oc = Outcome(s, status, res.get("reason"), res.get("run_id"), attempt, res.get("seconds", 0.0),
-                             res.get("metrics") or {})
+                oc = Outcome(
+                    s,
+                    status,
+                    res.get("reason"),
+                    res.get("run_id"),
+                    attempt,
+                    res.get("seconds", 0.0),
+                    res.get("metrics") or {},
+                )
                 outcomes[s.uid] = oc
                 if status == "STOPPED":
                     say(f"  stopped {s.label}: {oc.reason}")
@@ -331,8 +399,10 @@ def run_specs(
                     for w in waiting.pop(s.run_key, []):
                         outcomes[w.uid] = held(w)
                 elif oc.ok:
-                    say(f"  done    {s.label}: {status} in {progress.fmt_duration(oc.seconds)}"
-                        + (f" (attempt {attempt})" if attempt > 1 else ""))
+                    say(
+                        f"  done    {s.label}: {status} in {progress.fmt_duration(oc.seconds)}"
+                        + (f" (attempt {attempt})" if attempt > 1 else "")
+                    )
                     for w in waiting.pop(s.run_key, []):
                         outcomes[w.uid] = copy_into(w, oc.run_id)
                         say(f"  copied  {w.label}: identical to {s.label}")
@@ -369,19 +439,24 @@ def run_specs(
                 except Exception:  # noqa: BLE001
                     snap = {}
                 inflight_keys = {s.uid for s, _, _ in inflight.values()}
-                running = {k: v for k, v in snap.items() if k in inflight_keys and v.get("state") == "running"}
+                running = {
+                    k: v for k, v in snap.items() if k in inflight_keys and v.get("state") == "running"
+                }
                 if monitor is not None:
                     monitor(running)
                 if now - last_line >= interval_s and inflight:
                     pending = sum(s.t_max for s, _, _ in inflight.values() if s.uid not in running)
                     failed = sum(1 for o in outcomes.values() if not o.ok)
-                    st = progress.summarize(title, len(specs), done_count, failed, running, pending, labels,
-                                            now - t0)
+                    st = progress.summarize(
+                        title, len(specs), done_count, failed, running, pending, labels, now - t0
+                    )
                     say(st.line)
                     last_line = now
     except KeyboardInterrupt:
-        say(f"[{title}] interrupted: run the same command again to resume (finished runs are skipped, "
-            "unfinished ones resume from their checkpoints)")
+        say(
+            f"[{title}] interrupted: run the same command again to resume (finished runs are skipped, "
+            "unfinished ones resume from their checkpoints)"
+        )
         raise
     finally:
         if started:
@@ -395,18 +470,26 @@ def print_summary(result: SweepResult, title: str, out=None) -> None:
     for o in result.outcomes:
         counts[o.status] = counts.get(o.status, 0) + 1
     parts = ", ".join(f"{n} {k.lower()}" for k, n in sorted(counts.items()))
-    print(f"[{title}] summary: {len(result.outcomes)} runs in {progress.fmt_duration(result.seconds)}: {parts}",
-          file=out)
+    print(
+        f"[{title}] summary: {len(result.outcomes)} runs in {progress.fmt_duration(result.seconds)}: {parts}",
+        file=out,
+    )
     for o in result.failed:
         rid = f" (MLflow run {o.run_id})" if o.run_id else ""
         print(f"  {o.status:<8} {o.spec.label}{rid}: {o.reason}", file=out)
     n_held = counts.get("HELD", 0)
     if n_held:
-        print(f"[{title}] {n_held} run(s) were being trained by another process on this store and were left to "
-              "it; run the same command again once it is done to pick them up here", file=out)
+        print(
+            f"[{title}] {n_held} run(s) were being trained by another process on this store and were left to "
+            "it; run the same command again once it is done to pick them up here",
+            file=out,
+        )
     if result.failed:
-        print(f"[{title}] {len(result.failed)} run(s) failed; fix the cause and run the same command again "
-              "(finished runs are skipped; `--retry-failed` trains diverged runs again)", file=out)
+        print(
+            f"[{title}] {len(result.failed)} run(s) failed; fix the cause and run the same command again "
+            "(finished runs are skipped; `--retry-failed` trains diverged runs again)",
+            file=out,
+        )
     out.flush()
 
 
@@ -440,8 +523,14 @@ def sweep(
     code = 0
     if specs:
         try:
-            result = run_specs(specs, title=title, address=address, max_retries=max_retries, num_cpus=num_cpus,
-                               retry_failed=retry_failed)
+            result = run_specs(
+                specs,
+                title=title,
+                address=address,
+                max_retries=max_retries,
+                num_cpus=num_cpus,
+                retry_failed=retry_failed,
+            )
         except KeyboardInterrupt:
             return 130
         except tracking.TrackingError as exc:
@@ -465,8 +554,15 @@ def reproduce(
     """``mask reproduce``: every paper experiment (``PAPER_EXPERIMENTS``, then the evaluations of their trained
     runs, ``PAPER_EVALUATIONS``) under ``profile`` (quick | short | paper)."""
     files = list(files) if files else [studies_dir() / f for f in (*PAPER_EXPERIMENTS, *PAPER_EVALUATIONS)]
-    return sweep(files, profile, address=address, max_retries=max_retries, num_cpus=num_cpus,
-                 title=f"reproduce {profile}", retry_failed=retry_failed)
+    return sweep(
+        files,
+        profile,
+        address=address,
+        max_retries=max_retries,
+        num_cpus=num_cpus,
+        title=f"reproduce {profile}",
+        retry_failed=retry_failed,
+    )
 
 
 __all__ = [

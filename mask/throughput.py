@@ -27,9 +27,15 @@ from mask.progress import fmt_duration
 # cheaper update measured by CPU time (`bench_train.py --vs-rev ff80b6d`, issue 9's closing note); re-measure
 # with `make bench-train` on an idle machine and update.
 STEPS_PER_S: dict[tuple[str, str], float] = {
-    ("qmix", "hallway_group"): 460.0, ("riskq", "hallway_group"): 345.0, ("masia", "hallway_group"): 260.0,
-    ("mask", "hallway_group"): 215.0, ("random_k", "hallway_group"): 215.0,
-    ("qmix", "macf"): 1040.0, ("riskq", "macf"): 820.0, ("masia", "macf"): 435.0, ("mask", "macf"): 285.0,
+    ("qmix", "hallway_group"): 460.0,
+    ("riskq", "hallway_group"): 345.0,
+    ("masia", "hallway_group"): 260.0,
+    ("mask", "hallway_group"): 215.0,
+    ("random_k", "hallway_group"): 215.0,
+    ("qmix", "macf"): 1040.0,
+    ("riskq", "macf"): 820.0,
+    ("masia", "macf"): 435.0,
+    ("mask", "macf"): 285.0,
     ("random_k", "macf"): 285.0,
 }
 SAME_COST = {"mask_paper": "mask"}  # variants that cost what their base costs
@@ -80,8 +86,11 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
         rates: dict[tuple[str, str], list[float]] = {}
         for run in runs:
             tags = run.data.tags
-            if (tags.get(schema.TAG_ROLE, "run") not in ("run", "trial") or schema.TAG_COPIED_FROM in tags
-                    or tags.get(schema.TAG_RESULTS_VERSION) != str(RESULTS_VERSION)):
+            if (
+                tags.get(schema.TAG_ROLE, "run") not in ("run", "trial")
+                or schema.TAG_COPIED_FROM in tags
+                or tags.get(schema.TAG_RESULTS_VERSION) != str(RESULTS_VERSION)
+            ):
                 continue
             if run.data.metrics.get(schema.M_TEST_RETURN) is None:
                 continue
@@ -90,14 +99,19 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
                 continue
             rate = run_rate([(m.step, m.value) for m in sorted(hist, key=lambda m: (m.step, m.timestamp))])
             if rate is not None:
-                rates.setdefault((tags.get(schema.TAG_ALGO, "?"), tags.get(schema.TAG_ENV, "?")), []).append(rate)
+                rates.setdefault((tags.get(schema.TAG_ALGO, "?"), tags.get(schema.TAG_ENV, "?")), []).append(
+                    rate
+                )
         return {k: float(statistics.median(v)) for k, v in rates.items()}
     except Exception:  # noqa: BLE001 - an estimate must never stop a sweep
         return {}
 
 
-def estimate_seconds(runs: Sequence[tuple[dict[str, Any], int]], cpus: int,
-                     observed: dict[tuple[str, str], float] | None = None) -> float:
+def estimate_seconds(
+    runs: Sequence[tuple[dict[str, Any], int]],
+    cpus: int,
+    observed: dict[tuple[str, str], float] | None = None,
+) -> float:
     """Makespan of ``runs`` ((overrides with algo and env, remaining steps)) on ``cpus`` in submission order."""
     free = [0.0] * max(cpus, 1)
     heapq.heapify(free)
@@ -111,17 +125,28 @@ def estimate_seconds(runs: Sequence[tuple[dict[str, Any], int]], cpus: int,
     return end
 
 
-def estimate_line(title: str, runs: Sequence[tuple[dict[str, Any], int, int]], cpus: int, copies: int = 0) -> str:
+def estimate_line(
+    title: str, runs: Sequence[tuple[dict[str, Any], int, int]], cpus: int, copies: int = 0
+) -> str:
     """'[title] estimate: ...' for runs given as (overrides, t_max, remaining steps)."""
     total = sum(r for _, _, r in runs)
     observed = observed_rates()
-    pairs = {(SAME_COST.get(o.get("algo", "mask"), o.get("algo", "mask")), o.get("env", "hallway_group"))
-             for o, _, _ in runs}
+    pairs = {
+        (SAME_COST.get(o.get("algo", "mask"), o.get("algo", "mask")), o.get("env", "hallway_group"))
+        for o, _, _ in runs
+    }
     seen = sorted(pairs & set(observed))
     seconds = estimate_seconds([(o, r) for o, _, r in runs], cpus, observed)
-    source = (f"this store's finished runs for {', '.join(f'{a}/{e}' for a, e in seen)}"
-              + (", mask/throughput.py for the rest" if len(seen) < len(pairs) else "")) if seen \
+    source = (
+        (
+            f"this store's finished runs for {', '.join(f'{a}/{e}' for a, e in seen)}"
+            + (", mask/throughput.py for the rest" if len(seen) < len(pairs) else "")
+        )
+        if seen
         else "mask/throughput.py"
-    return (f"[{title}] estimate: {len(runs)} runs, {total / 1e6:.2f}M env steps left, about "
-            f"{fmt_duration(seconds)} on {cpus} CPU(s) at the measured throughput ({source})"
-            + (f"; {copies} identical runs are copied, not trained" if copies else ""))
+    )
+    return (
+        f"[{title}] estimate: {len(runs)} runs, {total / 1e6:.2f}M env steps left, about "
+        f"{fmt_duration(seconds)} on {cpus} CPU(s) at the measured throughput ({source})"
+        + (f"; {copies} identical runs are copied, not trained" if copies else "")
+    )

@@ -92,14 +92,20 @@ def _stop_watch(path: Path, progress: Callable[[Progress], None] | None) -> Call
 
 # ---- what a run records --------------------------------------------------------------------------------
 
+
 def run_tags(cfg: RunConfig, key: str) -> dict[str, str]:
     uses_k = get_algorithm(cfg.algo).uses_k
     tags = {
-        schema.TAG_ALGO: cfg.algo, schema.TAG_ENV: cfg.env,
+        schema.TAG_ALGO: cfg.algo,
+        schema.TAG_ENV: cfg.env,
         schema.TAG_K: str(cfg.k_effective) if uses_k else "n/a",
-        schema.TAG_N_AGENTS: str(cfg.n_agents), schema.TAG_SEED: str(cfg.seed),
-        schema.TAG_ERASURE: repr(float(cfg.erasure_p)), schema.TAG_BUDGET: cfg.budget, schema.TAG_RUN_KEY: key,
-        schema.TAG_GIT_COMMIT: git_commit(), schema.TAG_ROLE: "run",
+        schema.TAG_N_AGENTS: str(cfg.n_agents),
+        schema.TAG_SEED: str(cfg.seed),
+        schema.TAG_ERASURE: repr(float(cfg.erasure_p)),
+        schema.TAG_BUDGET: cfg.budget,
+        schema.TAG_RUN_KEY: key,
+        schema.TAG_GIT_COMMIT: git_commit(),
+        schema.TAG_ROLE: "run",
         schema.TAG_RESULTS_VERSION: str(RESULTS_VERSION),
     }
     tags.update({schema.TAG_VERSIONS_PREFIX + k: v for k, v in package_versions().items()})
@@ -132,19 +138,33 @@ def episode_trace(trainer: Trainer, steps: list[dict]) -> dict:
     cfg = trainer.cfg
     state = np.array([s["state"] for s in steps])
     return make_trace(
-        env=cfg.env, algo=cfg.algo, obs=np.array([s["obs"] for s in steps]),
-        actions=np.array([s["actions"] for s in steps]), rewards=np.array([s["reward"] for s in steps]),
+        env=cfg.env,
+        algo=cfg.algo,
+        obs=np.array([s["obs"] for s in steps]),
+        actions=np.array([s["actions"] for s in steps]),
+        rewards=np.array([s["reward"] for s in steps]),
         scores=None if steps[0]["scores"] is None else np.array([s["scores"] for s in steps]),
-        scheduled=np.array([s["scheduled"] for s in steps]), transmit=np.array([s["transmit"] for s in steps]),
-        t_env=trainer.counters.t_env, seed=cfg.seed, k=cfg.k_effective if trainer.uses_k else None,
-        erasure_p=cfg.erasure_p, **trainer.eval_env.trace_fields(state))
+        scheduled=np.array([s["scheduled"] for s in steps]),
+        transmit=np.array([s["transmit"] for s in steps]),
+        t_env=trainer.counters.t_env,
+        seed=cfg.seed,
+        k=cfg.k_effective if trainer.uses_k else None,
+        erasure_p=cfg.erasure_p,
+        **trainer.eval_env.trace_fields(state),
+    )
 
 
 # ---- the entry point -----------------------------------------------------------------------------------
 
-def train(cfg: RunConfig, experiment: str = schema.DEFAULT_EXPERIMENT, tags: dict[str, str] | None = None,
-          progress: Callable[[Progress], None] | None = None, callbacks: Callbacks | None = None,
-          retry_failed: bool = False) -> RunResult:
+
+def train(
+    cfg: RunConfig,
+    experiment: str = schema.DEFAULT_EXPERIMENT,
+    tags: dict[str, str] | None = None,
+    progress: Callable[[Progress], None] | None = None,
+    callbacks: Callbacks | None = None,
+    retry_failed: bool = False,
+) -> RunResult:
     """Run (or resume, or skip) one training run and record it in MLflow. See the module doc.
 
     The run is trained under its lease (``tracking.lease``: an exclusive lock on ``runs/leases/<run key>.lock``):
@@ -158,13 +178,27 @@ def train(cfg: RunConfig, experiment: str = schema.DEFAULT_EXPERIMENT, tags: dic
     exp_id = tracking.get_or_create_experiment(experiment)
     with tracking.lease(key, note=f"experiment {experiment}") as held:
         if not held:
-            return RunResult("", key, "HELD", {},
-                             f"being trained by another process ({tracking.lease_holder(key) or 'unknown'})")
+            return RunResult(
+                "",
+                key,
+                "HELD",
+                {},
+                f"being trained by another process ({tracking.lease_holder(key) or 'unknown'})",
+            )
         return _train_leased(cfg, key, exp_id, ckpt_path, client, tags, progress, callbacks, retry_failed)
 
 
-def _train_leased(cfg: RunConfig, key: str, exp_id: str, ckpt_path: Path, client,
-                  tags: dict[str, str] | None, progress, callbacks, retry_failed: bool) -> RunResult:
+def _train_leased(
+    cfg: RunConfig,
+    key: str,
+    exp_id: str,
+    ckpt_path: Path,
+    client,
+    tags: dict[str, str] | None,
+    progress,
+    callbacks,
+    retry_failed: bool,
+) -> RunResult:
     run = tracking.find_run(exp_id, key)
     if run is not None and run.info.status == "FINISHED":
         metrics = {k: v for k, v in run.data.metrics.items() if k.startswith(schema.TEST_PREFIX)}
@@ -200,8 +234,9 @@ def _train_leased(cfg: RunConfig, key: str, exp_id: str, ckpt_path: Path, client
         tracking.set_tags(run_id, tags, c=client)
 
     def log(metrics: dict[str, Any], step: int) -> None:
-        clean = {k: float(v) for k, v in metrics.items()
-                 if isinstance(v, (int, float)) and step > floor.get(k, -1)}
+        clean = {
+            k: float(v) for k, v in metrics.items() if isinstance(v, (int, float)) and step > floor.get(k, -1)
+        }
         if clean:
             tracking.log_metrics(run_id, clean, step, c=client)
 
@@ -239,8 +274,10 @@ def _log_final_artifacts(trainer: Trainer, run_id: str, client) -> None:
     cfg = trainer.cfg
     with tempfile.TemporaryDirectory() as tmp:
         model = Path(tmp) / "model.pt"
-        torch.save({"version": CHECKPOINT_VERSION, "config": cfg.to_dict(),
-                    "learner": trainer.learner.state_dict()}, model)
+        torch.save(
+            {"version": CHECKPOINT_VERSION, "config": cfg.to_dict(), "learner": trainer.learner.state_dict()},
+            model,
+        )
         tracking.log_artifact(run_id, model, c=client)
     steps = trainer.evaluate(index=TRACE_EVAL_INDEX, trace=True)["trace_steps"]
     tracking.retry(client.log_dict, run_id, episode_trace(trainer, steps), TRACE_ARTIFACT)

@@ -85,7 +85,8 @@ def check_name(name: object, what: str = "experiment name") -> str:
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name) or ".." in name:
         raise BadNameError(
             f"bad {what} {name!r}: use 1-100 letters, digits, '_', '-' or '.', starting with a letter or digit "
-            "(no path separators, no '..'): it becomes a folder under runs/")
+            "(no path separators, no '..'): it becomes a folder under runs/"
+        )
     return name
 
 
@@ -249,8 +250,10 @@ def _check_sqlite_file(db: Path, uri: str) -> None:
     except OSError as exc:
         raise TrackingError(f"{_store_label(uri)}: {db} cannot be read ({_one_line(exc)})") from None
     if head != SQLITE_MAGIC:
-        raise TrackingError(f"{_store_label(uri)}: {db} is not an SQLite database (corrupt or another kind of "
-                            "file); move it aside (or restore a backup) to start a new store")
+        raise TrackingError(
+            f"{_store_label(uri)}: {db} is not an SQLite database (corrupt or another kind of "
+            "file); move it aside (or restore a backup) to start a new store"
+        )
     import sqlite3
 
     try:  # read-only: nothing is written into (or beside) a file that is not a sound MLflow store
@@ -264,11 +267,15 @@ def _check_sqlite_file(db: Path, uri: str) -> None:
     except sqlite3.DatabaseError as exc:
         if "locked" in str(exc) or "busy" in str(exc):
             return  # a writer at work: the store itself will wait for it
-        raise TrackingError(f"{_store_label(uri)}: {db} cannot be read ({_one_line(exc)}); move it aside (or "
-                            "restore a backup) to start a new store") from None
+        raise TrackingError(
+            f"{_store_label(uri)}: {db} cannot be read ({_one_line(exc)}); move it aside (or "
+            "restore a backup) to start a new store"
+        ) from None
     if tables and not tables & {"alembic_version", "experiments"}:
-        raise TrackingError(f"{_store_label(uri)}: {db} is an SQLite database but not an MLflow store (tables: "
-                            f"{', '.join(sorted(tables)[:5])}); point MASK_HOME or MLFLOW_TRACKING_URI elsewhere")
+        raise TrackingError(
+            f"{_store_label(uri)}: {db} is an SQLite database but not an MLflow store (tables: "
+            f"{', '.join(sorted(tables)[:5])}); point MASK_HOME or MLFLOW_TRACKING_URI elsewhere"
+        )
 
 
 def check_store(uri: str | None = None) -> str:
@@ -311,8 +318,10 @@ def ensure_store(uri: str | None = None) -> str:
                 if os.environ.get("MASK_SQLITE_WAL", "1") not in ("0", "false", "no"):
                     _enable_wal(store.engine)
             except Exception as exc:  # noqa: BLE001
-                raise TrackingError(f"{_store_label(uri)} cannot be opened: {_one_line(exc)}; move the file "
-                                    "aside (or restore a backup) to start a new store") from None
+                raise TrackingError(
+                    f"{_store_label(uri)} cannot be opened: {_one_line(exc)}; move the file "
+                    "aside (or restore a backup) to start a new store"
+                ) from None
             with contextlib.suppress(Exception):
                 store.engine.dispose()
     with _lock:
@@ -362,8 +371,11 @@ def lease(run_key: str, note: str = ""):
         try:
             fh.seek(0)
             fh.truncate()
-            fh.write(f"pid {os.getpid()} on {socket.gethostname()} since "
-                     f"{time.strftime('%Y-%m-%d %H:%M:%S')} {note}".rstrip() + "\n")
+            fh.write(
+                f"pid {os.getpid()} on {socket.gethostname()} since "
+                f"{time.strftime('%Y-%m-%d %H:%M:%S')} {note}".rstrip()
+                + "\n"
+            )
             fh.flush()
             yield True
         finally:
@@ -395,7 +407,9 @@ def client(uri: str | None = None):
             try:
                 c = MlflowClient(tracking_uri=uri)
             except Exception as exc:  # noqa: BLE001 - e.g. an unknown URI scheme
-                raise TrackingError(f"{_store_label(uri)} cannot be used: {_describe_uri_error(uri, exc)}") from None
+                raise TrackingError(
+                    f"{_store_label(uri)} cannot be used: {_describe_uri_error(uri, exc)}"
+                ) from None
             _clients[uri] = c
         return c
 
@@ -404,8 +418,10 @@ def _describe_uri_error(uri: str, exc: BaseException) -> str:
     text = str(exc)
     if "unsupported URI" in text or "Unexpected URI scheme" in text or "Could not find a registered" in text:
         scheme = uri.split(":", 1)[0] if ":" in uri else ""
-        return (f"unsupported URI scheme {scheme!r}; use sqlite:///<path>, http(s)://<mlflow server>, "
-                "postgresql://..., mysql://... (or unset MLFLOW_TRACKING_URI for runs/mlflow.db)")
+        return (
+            f"unsupported URI scheme {scheme!r}; use sqlite:///<path>, http(s)://<mlflow server>, "
+            "postgresql://..., mysql://... (or unset MLFLOW_TRACKING_URI for runs/mlflow.db)"
+        )
     return _one_line(exc)
 
 
@@ -437,12 +453,18 @@ def get_or_create_experiment(name: str, c=None) -> str:
                     f"MLflow experiment {name!r} (id {exp.experiment_id}) is deleted; restore it "
                     f"(`mlflow experiments restore --experiment-id {exp.experiment_id}`) or pick another name"
                 )
-            if exp.tags.get(EXPERIMENT_KIND_TAG) != EXPERIMENT_KIND:  # made by an older version of the project
+            if (
+                exp.tags.get(EXPERIMENT_KIND_TAG) != EXPERIMENT_KIND
+            ):  # made by an older version of the project
                 retry(c.set_experiment_tag, exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
             return exp.experiment_id
         try:
-            return retry(c.create_experiment, name, artifact_location=artifact_root(uri),
-                         tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
+            return retry(
+                c.create_experiment,
+                name,
+                artifact_location=artifact_root(uri),
+                tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND},
+            )
         except MlflowException:
             # Most likely created concurrently (unique name): look it up again.
             time.sleep(random.uniform(0.05, 0.3))
@@ -492,8 +514,12 @@ def find_finished_anywhere(run_key: str, c=None):
     ids = [e.experiment_id for e in retry(c.search_experiments)]
     if not ids:
         return None
-    runs = search_runs(ids, f"tags.`{schema.TAG_RUN_KEY}` = {quote(run_key)} and attributes.status = 'FINISHED'",
-                       c=c, max_results=1)
+    runs = search_runs(
+        ids,
+        f"tags.`{schema.TAG_RUN_KEY}` = {quote(run_key)} and attributes.status = 'FINISHED'",
+        c=c,
+        max_results=1,
+    )
     return runs[0] if runs else None
 
 
@@ -514,8 +540,11 @@ def copy_run(source_run_id: str, experiment_id: str, tags: Mapping[str, Any] | N
     run_id = create_run(experiment_id, src.info.run_name, all_tags, c=c)
     try:
         log_params(run_id, src.data.params, c=c)
-        items = [Metric(m.key, m.value, m.timestamp, m.step)
-                 for key in src.data.metrics for m in metric_history(source_run_id, key, c=c)]
+        items = [
+            Metric(m.key, m.value, m.timestamp, m.step)
+            for key in src.data.metrics
+            for m in metric_history(source_run_id, key, c=c)
+        ]
         for chunk in _chunks(items, MAX_METRICS_PER_BATCH):
             retry(c.log_batch, run_id, metrics=chunk)
         if retry(c.list_artifacts, source_run_id):
@@ -537,7 +566,9 @@ def _str_val(value: Any, limit: int) -> str:
     return s if len(s) <= limit else s[: limit - len(_TRUNC_MARK)] + _TRUNC_MARK
 
 
-def create_run(experiment_id: str, run_name: str | None = None, tags: Mapping[str, Any] | None = None, c=None) -> str:
+def create_run(
+    experiment_id: str, run_name: str | None = None, tags: Mapping[str, Any] | None = None, c=None
+) -> str:
     """Create a run (status RUNNING) and return its id. Tag values are stringified."""
     c = _c(c)
     tags = {k: _str_val(v, MAX_TAG_VAL_LENGTH) for k, v in (tags or {}).items()}
@@ -619,7 +650,18 @@ def finite(value: float) -> bool:
 
 def ui_command(host: str = "127.0.0.1", port: int = 5000, uri: str | None = None) -> list[str]:
     uri = uri or tracking_uri()
-    cmd = [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", uri, "--host", host, "--port", str(port)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "mlflow",
+        "ui",
+        "--backend-store-uri",
+        uri,
+        "--host",
+        host,
+        "--port",
+        str(port),
+    ]
     root = artifact_root(uri)
     if root and not is_remote(uri):
         cmd += ["--default-artifact-root", root]
@@ -634,7 +676,9 @@ def experiment_url(base: str, experiment_id: str, charts: bool = False) -> str:
     global GenAI / model-training switch that defaults to GenAI: opened from its experiment list, or by the bare
     ``#/experiments/<id>`` link, an experiment lands on the GenAI overview ("send your first trace") whatever
     its ``mlflow.experimentKind`` tag says; ``workflowType=machine_learning`` opens the runs."""
-    return f"{base}/#/experiments/{experiment_id}/runs?{UI_RUNS_QUERY}" + ("&compareRunsMode=CHART" if charts else "")
+    return f"{base}/#/experiments/{experiment_id}/runs?{UI_RUNS_QUERY}" + (
+        "&compareRunsMode=CHART" if charts else ""
+    )
 
 
 def experiment_links(base: str, uri: str | None = None, limit: int = 20) -> list[str]:
@@ -648,7 +692,9 @@ def experiment_links(base: str, uri: str | None = None, limit: int = 20) -> list
             lines.append(f"  {e.name} ({n} runs): {experiment_url(base, e.experiment_id)}")
     except Exception:  # noqa: BLE001 - the links are a convenience; the server is what matters
         return []
-    return (["  experiments (runs tables; add &compareRunsMode=CHART for the charts):"] + lines) if lines else []
+    return (
+        (["  experiments (runs tables; add &compareRunsMode=CHART for the charts):"] + lines) if lines else []
+    )
 
 
 def ui(host: str = "127.0.0.1", port: int = 5000) -> int:

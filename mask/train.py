@@ -118,8 +118,15 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(derive_seed(cfg.seed, 2))
         self.learner = Learner(cfg, s.n_agents, s.obs_dim, s.state_dim, s.n_actions, self.generator)
         self.learner.update_targets()
-        self.buffer = EpisodeBuffer(cfg.buffer_size, s.episode_limit, s.n_agents, s.obs_dim, s.state_dim,
-                                    s.n_actions, seed=derive_seed(cfg.seed, 3))
+        self.buffer = EpisodeBuffer(
+            cfg.buffer_size,
+            s.episode_limit,
+            s.n_agents,
+            s.obs_dim,
+            s.state_dim,
+            s.n_actions,
+            seed=derive_seed(cfg.seed, 3),
+        )
         self.rng = np.random.default_rng(derive_seed(cfg.seed, 4))  # exploration and channel noise
         self.uses_k = get_algorithm(cfg.algo).uses_k
         b = cfg.num_envs
@@ -135,8 +142,10 @@ class Trainer:
     # -- helpers ---------------------------------------------------------------------------------------
     def _zero_hidden(self, b: int) -> Hidden:
         enc = self.learner.mac.encoder
-        return Hidden(torch.zeros(b * self.n, self.cfg.hidden_dim),
-                      torch.zeros(b * self.n, enc.hidden_dim) if enc is not None else None)
+        return Hidden(
+            torch.zeros(b * self.n, self.cfg.hidden_dim),
+            torch.zeros(b * self.n, enc.hidden_dim) if enc is not None else None,
+        )
 
     def _reset_accumulators(self) -> None:
         self.acc = Accumulators(t_env=self.counters.t_env, updates=self.counters.updates)
@@ -146,8 +155,15 @@ class Trainer:
         frac = min(1.0, self.counters.t_env / c.epsilon_anneal_steps)
         return max(c.epsilon_end, c.epsilon_start - (c.epsilon_start - c.epsilon_end) * frac)
 
-    def _act(self, obs: np.ndarray, avail: np.ndarray, hidden: Hidden, last_actions: np.ndarray,
-             epsilon: float, rng: np.random.Generator):
+    def _act(
+        self,
+        obs: np.ndarray,
+        avail: np.ndarray,
+        hidden: Hidden,
+        last_actions: np.ndarray,
+        epsilon: float,
+        rng: np.random.Generator,
+    ):
         """One decentralised step for B copies: returns actions [B, N], channel output, new hidden, noise."""
         b = obs.shape[0]
         noise = rng.random((b, self.n, 2), dtype=np.float32)
@@ -166,8 +182,9 @@ class Trainer:
         t0 = time.perf_counter()
         b = cfg.num_envs
         avail = self.env.avail_actions()
-        actions, ch, self.hidden, noise = self._act(self.obs, avail, self.hidden, self.last_actions,
-                                                    self.epsilon(), self.rng)
+        actions, ch, self.hidden, noise = self._act(
+            self.obs, avail, self.hidden, self.last_actions, self.epsilon(), self.rng
+        )
         res = self.env.step(actions)
         rows, t = np.arange(b), self.ep_t
         sc = self.scratch
@@ -255,9 +272,17 @@ class Trainer:
                 transmitted += float(ch.transmit[live].sum())
                 agent_steps += float(active.sum()) * self.n
                 if trace and active[0]:
-                    steps.append({"obs": obs[0], "state": state[0], "actions": actions[0], "reward": res.reward[0],
-                                  "scores": None if ch.scores is None else ch.scores[0, 0].numpy(),
-                                  "scheduled": ch.scheduled[0, 0].numpy(), "transmit": ch.transmit[0, 0].numpy()})
+                    steps.append(
+                        {
+                            "obs": obs[0],
+                            "state": state[0],
+                            "actions": actions[0],
+                            "reward": res.reward[0],
+                            "scores": None if ch.scores is None else ch.scores[0, 0].numpy(),
+                            "scheduled": ch.scheduled[0, 0].numpy(),
+                            "transmit": ch.transmit[0, 0].numpy(),
+                        }
+                    )
                 finished = (res.terminated | res.truncated) & active
                 for name, values in results.items():
                     values[finished] = res.episode[name][finished]
@@ -278,10 +303,15 @@ class Trainer:
     def train_metrics(self) -> dict[str, float]:
         acc, c = self.acc, self.counters
         wall = max(time.perf_counter() - acc.wall, 1e-9)
-        out = {schema.M_EPSILON: self.epsilon(), schema.M_EPISODES: c.episodes, schema.M_UPDATES: c.updates,
-               schema.M_ENV_STEPS_PER_S: (c.t_env - acc.t_env) / wall,
-               schema.M_UPDATES_PER_S: (c.updates - acc.updates) / wall,
-               schema.M_COLLECT_S: acc.collect_s, schema.M_UPDATE_S: acc.update_s}
+        out = {
+            schema.M_EPSILON: self.epsilon(),
+            schema.M_EPISODES: c.episodes,
+            schema.M_UPDATES: c.updates,
+            schema.M_ENV_STEPS_PER_S: (c.t_env - acc.t_env) / wall,
+            schema.M_UPDATES_PER_S: (c.updates - acc.updates) / wall,
+            schema.M_COLLECT_S: acc.collect_s,
+            schema.M_UPDATE_S: acc.update_s,
+        }
         if acc.returns:
             out[schema.M_TRAIN_RETURN] = float(np.mean(acc.returns))
         if acc.agent_steps:
@@ -336,13 +366,19 @@ class Trainer:
         self.obs, self.state = self.env.observations()
         self.scratch = {k: v.numpy().copy() for k, v in state["scratch"].items()}
         self.ep_t, self.ep_return = state["ep_t"].numpy().copy(), state["ep_return"].numpy().copy()
-        self.hidden = Hidden(state["hidden_agent"].clone(),
-                             None if state["hidden_encoder"] is None else state["hidden_encoder"].clone())
+        self.hidden = Hidden(
+            state["hidden_agent"].clone(),
+            None if state["hidden_encoder"] is None else state["hidden_encoder"].clone(),
+        )
         self.last_actions = state["last_actions"].numpy().copy()
 
     # -- the loop --------------------------------------------------------------------------------------
-    def run(self, log: Callable[[dict[str, float], int], None], checkpoint: Callable[[], None],
-            progress: Callable[[Progress], None] | None = None) -> dict[str, float]:
+    def run(
+        self,
+        log: Callable[[dict[str, float], int], None],
+        checkpoint: Callable[[], None],
+        progress: Callable[[Progress], None] | None = None,
+    ) -> dict[str, float]:
         """Train until t_max. `log(metrics, step)` receives every metric; `checkpoint()` saves."""
         cfg, c = self.cfg, self.counters
         last_test: dict[str, float] = {}
@@ -365,8 +401,17 @@ class Trainer:
             if progress is not None and now - last_progress > 2.0:
                 last_progress = now
                 wall = max(now - self.acc.wall, 1e-9)
-                progress(Progress(self.key, c.t_env, cfg.t_max, (c.t_env - self.acc.t_env) / wall,
-                                  c.episodes, c.updates, last_test))
+                progress(
+                    Progress(
+                        self.key,
+                        c.t_env,
+                        cfg.t_max,
+                        (c.t_env - self.acc.t_env) / wall,
+                        c.episodes,
+                        c.updates,
+                        last_test,
+                    )
+                )
         if c.evals == 0 or c.next_test - cfg.test_interval < cfg.t_max:  # t_max off the test grid
             last_test = self._evaluate_and_log(log, force=True)
         return last_test
@@ -384,10 +429,27 @@ class Trainer:
 
 # Names that moved out of this module (issue 14), importable from here as before.
 _MOVED = {
-    "mask.tracked_run": ("train", "RunResult", "RunStopped", "STOP_NAME", "STOP_POLL_S", "request_stop",
-                         "run_tags", "run_name", "flat_params", "episode_trace", "TRACE_EVAL_INDEX"),
-    "mask.checkpoint": ("CHECKPOINT_NAME", "CHECKPOINT_VERSION", "CheckpointError", "checkpoint_dir",
-                        "load_checkpoint", "atomic_save"),
+    "mask.tracked_run": (
+        "train",
+        "RunResult",
+        "RunStopped",
+        "STOP_NAME",
+        "STOP_POLL_S",
+        "request_stop",
+        "run_tags",
+        "run_name",
+        "flat_params",
+        "episode_trace",
+        "TRACE_EVAL_INDEX",
+    ),
+    "mask.checkpoint": (
+        "CHECKPOINT_NAME",
+        "CHECKPOINT_VERSION",
+        "CheckpointError",
+        "checkpoint_dir",
+        "load_checkpoint",
+        "atomic_save",
+    ),
     "mask.provenance": ("git_commit", "package_versions"),
 }
 

@@ -53,8 +53,19 @@ from mask import schema, tracking
 FORMAT = "mask.run.v1"
 ARTIFACTS = ("config.json", "traces/episode.json")  # the JSON artifacts that travel (TRACE_ARTIFACT incl.)
 RUNS_DIRNAME = "runs"
-_KEYS = {"format", "experiment", "run_key", "run_name", "status", "start_time", "end_time", "tags", "params",
-         "metrics", "artifacts"}
+_KEYS = {
+    "format",
+    "experiment",
+    "run_key",
+    "run_name",
+    "status",
+    "start_time",
+    "end_time",
+    "tags",
+    "params",
+    "metrics",
+    "artifacts",
+}
 _FINISHED = "FINISHED"
 _RUN_NAME_TAG = "mlflow.runName"
 MAX_KEY_LENGTH = 250  # MLflow's limit on tag, param and metric names
@@ -111,10 +122,15 @@ def run_document(client, run) -> dict[str, Any]:
     tags = dict(run.data.tags)
     metrics = {}
     for key in sorted(run.data.metrics):
-        hist = sorted(tracking.retry(client.get_metric_history, run_id, key),
-                      key=lambda m: (m.step, m.timestamp, m.value))
-        metrics[key] = {"step": [int(m.step) for m in hist], "timestamp": [int(m.timestamp) for m in hist],
-                        "value": [float(m.value) for m in hist]}
+        hist = sorted(
+            tracking.retry(client.get_metric_history, run_id, key),
+            key=lambda m: (m.step, m.timestamp, m.value),
+        )
+        metrics[key] = {
+            "step": [int(m.step) for m in hist],
+            "timestamp": [int(m.timestamp) for m in hist],
+            "value": [float(m.value) for m in hist],
+        }
     return {
         "format": FORMAT,
         "experiment": tags.get(schema.TAG_EXPERIMENT) or _experiment_name(client, run.info.experiment_id),
@@ -152,8 +168,10 @@ def dumps(doc: dict[str, Any]) -> str:
         body = ",\n".join(f"  {one(k)}: {one(v)}" for k, v in sorted(items.items()))
         return f' "{name}": {{\n{body}\n }}'
 
-    scalars = [f" {one(k)}: {one(doc[k])}" for k in ("format", "experiment", "run_key", "run_name", "status",
-                                                       "start_time", "end_time")]
+    scalars = [
+        f" {one(k)}: {one(doc[k])}"
+        for k in ("format", "experiment", "run_key", "run_name", "status", "start_time", "end_time")
+    ]
     tables = [table(k, doc[k]) for k in ("tags", "params", "metrics", "artifacts")]
     return "{\n" + ",\n".join(scalars + tables) + "\n}\n"
 
@@ -173,8 +191,12 @@ class ExportResult:
         return sorted(self.written + self.unchanged)
 
 
-def export_runs(out_dir: str | Path = "reports", profile: str | None = None, uri: str | None = None,
-                echo: Callable[[str], None] = print) -> ExportResult:
+def export_runs(
+    out_dir: str | Path = "reports",
+    profile: str | None = None,
+    uri: str | None = None,
+    echo: Callable[[str], None] = print,
+) -> ExportResult:
     """Write every FINISHED run of the declared experiments (of budget ``profile``, or all budgets) to
     ``out_dir/<budget>/runs/<experiment>-<run key>.json``. A file whose text would not change is left as is."""
     c = tracking.client(uri)
@@ -234,8 +256,10 @@ def _metrics(value: Any) -> dict[str, dict[str, list]]:
         if not all(isinstance(x, list) for x in (steps, stamps, values)):
             raise TransferError(f"metric {key!r}: 'step', 'timestamp' and 'value' must be lists")
         if not len(steps) == len(stamps) == len(values):
-            raise TransferError(f"metric {key!r}: 'step', 'timestamp' and 'value' differ in length "
-                                f"({len(steps)}, {len(stamps)}, {len(values)})")
+            raise TransferError(
+                f"metric {key!r}: 'step', 'timestamp' and 'value' differ in length "
+                f"({len(steps)}, {len(stamps)}, {len(values)})"
+            )
         if not all(_is_int(s) for s in steps) or not all(_is_int(t) and t >= 0 for t in stamps):
             raise TransferError(f"metric {key!r}: steps and timestamps must be integers")
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
@@ -268,11 +292,15 @@ def validate(doc: Any) -> dict[str, Any]:
     _str_map(doc["params"], "param", tracking.MAX_PARAM_VAL_LENGTH)
     _metrics(doc["metrics"])
     if tags.get(schema.TAG_RUN_KEY) != doc["run_key"]:
-        raise TransferError(f"tag {schema.TAG_RUN_KEY} ({tags.get(schema.TAG_RUN_KEY)!r}) differs from "
-                            f"run_key {doc['run_key']!r}")
+        raise TransferError(
+            f"tag {schema.TAG_RUN_KEY} ({tags.get(schema.TAG_RUN_KEY)!r}) differs from "
+            f"run_key {doc['run_key']!r}"
+        )
     if tags.get(schema.TAG_EXPERIMENT, doc["experiment"]) != doc["experiment"]:
-        raise TransferError(f"tag {schema.TAG_EXPERIMENT} ({tags[schema.TAG_EXPERIMENT]!r}) differs from "
-                            f"experiment {doc['experiment']!r}")
+        raise TransferError(
+            f"tag {schema.TAG_EXPERIMENT} ({tags[schema.TAG_EXPERIMENT]!r}) differs from "
+            f"experiment {doc['experiment']!r}"
+        )
     artifacts = doc["artifacts"]
     if not isinstance(artifacts, dict):
         raise TransferError("'artifacts' must be an object")
@@ -334,8 +362,13 @@ def load_all(paths: Sequence[str | Path]) -> list[tuple[Path, dict[str, Any]]]:
         except TransferError as exc:
             errors.append(str(exc))
     if errors:
-        more = f" (and {len(errors) - 1} more bad file(s): " + ", ".join(
-            e.split(": ", 1)[0] for e in errors[1:]) + ")" if len(errors) > 1 else ""
+        more = (
+            f" (and {len(errors) - 1} more bad file(s): "
+            + ", ".join(e.split(": ", 1)[0] for e in errors[1:])
+            + ")"
+            if len(errors) > 1
+            else ""
+        )
         raise TransferError(f"nothing imported: {errors[0]}{more}")
     seen: dict[tuple[str, str], tuple[Path, dict]] = {}
     unique = []
@@ -343,8 +376,10 @@ def load_all(paths: Sequence[str | Path]) -> list[tuple[Path, dict[str, Any]]]:
         key = (doc["experiment"], doc["run_key"])
         if key in seen:
             if seen[key][1] != doc:
-                raise TransferError(f"nothing imported: {seen[key][0]} and {f} hold different runs with the same "
-                                    f"run key {doc['run_key']} in experiment {doc['experiment']}")
+                raise TransferError(
+                    f"nothing imported: {seen[key][0]} and {f} hold different runs with the same "
+                    f"run key {doc['run_key']} in experiment {doc['experiment']}"
+                )
             continue
         seen[key] = (f, doc)
         unique.append((f, doc))
@@ -368,8 +403,11 @@ def _create(c, experiment_id: str, doc: dict[str, Any]) -> str:
     run_name = doc["run_name"] or doc["tags"].get(_RUN_NAME_TAG) or None
     tags = [RunTag(k, v) for k, v in sorted(doc["tags"].items()) if k != _RUN_NAME_TAG]
     params = [Param(k, v) for k, v in sorted(doc["params"].items())]
-    metrics = [Metric(key, float(v), int(t), int(s)) for key, h in sorted(doc["metrics"].items())
-               for s, t, v in zip(h["step"], h["timestamp"], h["value"])]
+    metrics = [
+        Metric(key, float(v), int(t), int(s))
+        for key, h in sorted(doc["metrics"].items())
+        for s, t, v in zip(h["step"], h["timestamp"], h["value"])
+    ]
     run = tracking.retry(c.create_run, experiment_id, start_time=doc["start_time"], run_name=run_name)
     run_id = run.info.run_id
     try:
@@ -412,8 +450,10 @@ def import_runs(paths: Sequence[str | Path], uri: str | None = None) -> ImportRe
         elif existing.info.status == _FINISHED:
             result.present.append(f)
         else:
-            result.conflicts.append(f"{f}: a {existing.info.status} run with run key {doc['run_key']} is already "
-                                    f"in experiment {doc['experiment']} (run {existing.info.run_id}); not imported")
+            result.conflicts.append(
+                f"{f}: a {existing.info.status} run with run key {doc['run_key']} is already "
+                f"in experiment {doc['experiment']} (run {existing.info.run_id}); not imported"
+            )
     for f, doc in todo:
         _create(c, exp_ids[doc["experiment"]], doc)
         result.imported.append(f)

@@ -20,9 +20,19 @@ def home(tmp_path, monkeypatch):
 
 
 # A few hundred steps, tiny batches and evaluations: every algorithm-environment pair end to end in seconds.
-TINY = {"t_max": 400, "batch_size": 3, "buffer_size": 50, "test_interval": 200, "test_episodes": 3,
-        "log_interval": 200, "checkpoint_interval": 200, "target_update_interval": 5, "n_quantiles": 8,
-        "n_target_quantiles": 8, "n_approx_quantiles": 8}
+TINY = {
+    "t_max": 400,
+    "batch_size": 3,
+    "buffer_size": 50,
+    "test_interval": 200,
+    "test_episodes": 3,
+    "log_interval": 200,
+    "checkpoint_interval": 200,
+    "target_update_interval": 5,
+    "n_quantiles": 8,
+    "n_target_quantiles": 8,
+    "n_approx_quantiles": 8,
+}
 
 
 @pytest.fixture
@@ -33,8 +43,14 @@ def tiny():
 # `make test` runs the suite on every core (pytest-xdist, --dist loadgroup). The modules below start a local Ray
 # (or a `ray start --head` cluster, or a sweep from a built wheel): they run one after the other on one worker,
 # so that two Ray clusters never compete for the same two cores while their runs are timed or killed.
-RAY_MODULES = {"test_sweep.py", "test_sweep_cluster.py", "test_sweep_concurrent.py", "test_study.py", "test_cli.py",
-               "test_packaging.py"}
+RAY_MODULES = {
+    "test_sweep.py",
+    "test_sweep_cluster.py",
+    "test_sweep_concurrent.py",
+    "test_study.py",
+    "test_cli.py",
+    "test_packaging.py",
+}
 
 
 def pytest_collection_modifyitems(config, items):

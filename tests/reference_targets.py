@@ -12,15 +12,22 @@ def _trail(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return x.reshape(x.shape + (1,) * (like.dim() - x.dim()))
 
 
-def one_step_targets(rewards: torch.Tensor, terminated: torch.Tensor, target: torch.Tensor,
-                     gamma: float) -> torch.Tensor:
+def one_step_targets(
+    rewards: torch.Tensor, terminated: torch.Tensor, target: torch.Tensor, gamma: float
+) -> torch.Tensor:
     """y_t = r_t + gamma (1 - term_t) target_{t+1}: rewards, terminated [B, T], target [B, T+1, (Nq')]."""
     nxt = target[:, 1:]
     return _trail(rewards, nxt) + gamma * (1 - _trail(terminated.float(), nxt)) * nxt
 
 
-def td_lambda_targets(rewards: torch.Tensor, terminated: torch.Tensor, mask: torch.Tensor, target: torch.Tensor,
-                      gamma: float, lam: float) -> torch.Tensor:
+def td_lambda_targets(
+    rewards: torch.Tensor,
+    terminated: torch.Tensor,
+    mask: torch.Tensor,
+    target: torch.Tensor,
+    gamma: float,
+    lam: float,
+) -> torch.Tensor:
     """pymarl2 ``build_td_lambda_targets``: G_T = target_T (1 - sum_t term_t); for t = T-1..0:
     G_t = lam gamma G_{t+1} + mask_t [r_t + (1 - lam) gamma (1 - term_t) target_{t+1}]. Returns G_{0..T-1}.
 

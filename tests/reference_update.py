@@ -128,8 +128,9 @@ def reference_update(learner, batch) -> dict[str, float]:
         else:
             next_values = self.target_mac.risk_values(target_h, self.risk)
         best = masked_argmax(next_values, avail)
-        target_taus = head.train_taus((b, 1 if cfg.tau_sample == "episode" else t + 1),
-                                      cfg.n_target_quantiles, self.generator)
+        target_taus = head.train_taus(
+            (b, 1 if cfg.tau_sample == "episode" else t + 1), cfg.n_target_quantiles, self.generator
+        )
         target_theta = forward_actions(self.target_mac.head, target_h, target_taus, best)
         if target_taus is not None:
             target_taus = target_taus.expand(b, t + 1, -1)
@@ -155,17 +156,31 @@ def reference_update(learner, batch) -> dict[str, float]:
                 target_proj = self.target_repr.project(target_z)
             reward_pad = torch.cat([batch.reward, torch.zeros_like(batch.reward[:, :1])], dim=1)
             reward_mask = torch.cat([filled, torch.zeros_like(filled[:, :1])], dim=1)
-            repr_losses = self.repr.loss(online_z, target_proj, state, actions_onehot, reward_pad, obs_mask,
-                                         cfg.pred_len, reward_mask=reward_mask)
+            repr_losses = self.repr.loss(
+                online_z,
+                target_proj,
+                state,
+                actions_onehot,
+                reward_pad,
+                obs_mask,
+                cfg.pred_len,
+                reward_mask=reward_mask,
+            )
         loss = loss + cfg.lambda_repr * repr_losses["total"]
-        stats.update(loss_repr=repr_losses["total"], loss_ae=repr_losses["ae"], loss_pred=repr_losses["pred"],
-                     loss_rew=repr_losses["rew"])
+        stats.update(
+            loss_repr=repr_losses["total"],
+            loss_ae=repr_losses["ae"],
+            loss_pred=repr_losses["pred"],
+            loss_rew=repr_losses["rew"],
+        )
     self.optimiser.zero_grad(set_to_none=True)
     loss.backward()
     grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
     out = {k: float(v.detach()) for k, v in stats.items()}
     out["loss"] = float(loss.detach())
     out["grad_norm"] = float(grad_norm)
-    out["scheduled_rate"] = float((online_ch.scheduled[:, :-1].float() * filled.unsqueeze(-1)).sum()
-                                  / (filled.sum() * self.n_agents).clamp_min(1))
+    out["scheduled_rate"] = float(
+        (online_ch.scheduled[:, :-1].float() * filled.unsqueeze(-1)).sum()
+        / (filled.sum() * self.n_agents).clamp_min(1)
+    )
     return out

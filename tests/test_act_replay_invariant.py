@@ -22,8 +22,12 @@ from mask.config import resolve
 from mask.train import Trainer
 
 CASES = [(algo, env, {}) for algo in registry.names() for env in envs.ENV_NAMES]
-CASES += [("mask", "hallway_group", {"erasure_p": 0.7}), ("mask", "macf", {"erasure_p": 0.7}),
-          ("mask", "hallway_group", {"ste": "gumbel"}), ("random_k", "hallway_group", {"erasure_p": 0.7})]
+CASES += [
+    ("mask", "hallway_group", {"erasure_p": 0.7}),
+    ("mask", "macf", {"erasure_p": 0.7}),
+    ("mask", "hallway_group", {"ste": "gumbel"}),
+    ("random_k", "hallway_group", {"erasure_p": 0.7}),
+]
 
 
 def _collect(cfg, episodes: int):
@@ -36,8 +40,13 @@ def _collect(cfg, episodes: int):
     def rec_forward(*args, **kwargs):
         out = forward(*args, **kwargs)
         if acting[0]:
-            steps.append({"transmit": out.channel.transmit[0, 0].clone(), "h": out.h[0, 0].clone(),
-                          "z": None if out.z is None else out.z[0, 0].clone()})
+            steps.append(
+                {
+                    "transmit": out.channel.transmit[0, 0].clone(),
+                    "h": out.h[0, 0].clone(),
+                    "z": None if out.z is None else out.z[0, 0].clone(),
+                }
+            )
         return out
 
     def rec_risk_values(h, risk):
@@ -65,14 +74,30 @@ def _collect(cfg, episodes: int):
     return tr, steps, snapshots
 
 
-@pytest.mark.parametrize(("algo", "env", "extra"), CASES, ids=[f"{a}-{e}-{'-'.join(map(str, x.values())) or 'default'}"
-                                                                  for a, e, x in CASES])
+@pytest.mark.parametrize(
+    ("algo", "env", "extra"),
+    CASES,
+    ids=[f"{a}-{e}-{'-'.join(map(str, x.values())) or 'default'}" for a, e, x in CASES],
+)
 def test_acting_equals_replay(algo, env, extra):
     k = {"hallway_group": 4, "hallway": 1, "macf": 1}[env]
     episodes = 3 if env == "macf" else 6
-    cfg = resolve({"algo": algo, "env": env, "k": k, "seed": 3, "batch_size": 2, "buffer_size": 50,
-                   "n_quantiles": 8, "n_target_quantiles": 8, "n_approx_quantiles": 8, "epsilon_anneal_steps": 200,
-                   "target_update_interval": 2, **extra})
+    cfg = resolve(
+        {
+            "algo": algo,
+            "env": env,
+            "k": k,
+            "seed": 3,
+            "batch_size": 2,
+            "buffer_size": 50,
+            "n_quantiles": 8,
+            "n_target_quantiles": 8,
+            "n_approx_quantiles": 8,
+            "epsilon_anneal_steps": 200,
+            "target_update_interval": 2,
+            **extra,
+        }
+    )
     tr, steps, snapshots = _collect(cfg, episodes)
     assert tr.counters.updates >= 1, "the weights should change between episodes"
     buf, learner = tr.buffer, tr.learner
@@ -82,18 +107,26 @@ def test_acting_equals_replay(algo, env, extra):
     for i in range(episodes):
         length = int(buf.lengths[i])
         replay_mac.load_state_dict(snapshots[i])
-        data = {name: torch.from_numpy(arr[i:i + 1, :length + 1]) for name, arr in buf.data.items()}
+        data = {name: torch.from_numpy(arr[i : i + 1, : length + 1]) for name, arr in buf.data.items()}
         with torch.no_grad():
             out = replay_mac(data["obs"], data["noise"], learner._last_actions(data["actions"]))
             values = replay_mac.risk_values(out.h, learner.risk)
         for t in range(length):
             acted = steps[offset + t]
             where = f"episode {i}, step {t}"
-            assert torch.equal(out.channel.transmit[0, t], acted["transmit"]), f"transmitted set differs at {where}"
-            torch.testing.assert_close(out.h[0, t], acted["h"], rtol=0, atol=1e-5, msg=f"recurrent h at {where}")
-            torch.testing.assert_close(values[0, t], acted["values"], rtol=0, atol=1e-5, msg=f"values at {where}")
+            assert torch.equal(out.channel.transmit[0, t], acted["transmit"]), (
+                f"transmitted set differs at {where}"
+            )
+            torch.testing.assert_close(
+                out.h[0, t], acted["h"], rtol=0, atol=1e-5, msg=f"recurrent h at {where}"
+            )
+            torch.testing.assert_close(
+                values[0, t], acted["values"], rtol=0, atol=1e-5, msg=f"values at {where}"
+            )
             if acted["z"] is not None:
-                torch.testing.assert_close(out.z[0, t], acted["z"], rtol=0, atol=1e-5, msg=f"latent z at {where}")
+                torch.testing.assert_close(
+                    out.z[0, t], acted["z"], rtol=0, atol=1e-5, msg=f"latent z at {where}"
+                )
             obs = data["obs"][0, t].numpy()
             shared_obs += len(obs) - len(np.unique(obs, axis=0))
         offset += length

@@ -21,9 +21,14 @@ PIN = json.loads((FIXTURES / "behaviour_pin.json").read_text())
 
 def _same_history(got: list, want: list) -> bool:
     return len(got) == len(want) and all(
-        gs == ws and (gv == wv or (math.isnan(gv) and math.isnan(wv))
-                      or math.isclose(gv, wv, rel_tol=1e-6, abs_tol=1e-9))
-        for (gs, gv), (ws, wv) in zip(got, want))
+        gs == ws
+        and (
+            gv == wv
+            or (math.isnan(gv) and math.isnan(wv))
+            or math.isclose(gv, wv, rel_tol=1e-6, abs_tol=1e-9)
+        )
+        for (gs, gv), (ws, wv) in zip(got, want)
+    )
 
 
 @pytest.mark.parametrize("name", sorted(PIN["runs"]))

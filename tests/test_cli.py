@@ -13,17 +13,26 @@ def mask(*args: str, env_home) -> subprocess.CompletedProcess:
 
     env = {**os.environ, "MASK_HOME": str(env_home)}
     env.pop("MLFLOW_TRACKING_URI", None)
-    return subprocess.run([sys.executable, "-m", "mask.cli", *args], capture_output=True, text=True, env=env,
-                          timeout=120, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "mask.cli", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        check=False,
+    )
 
 
-@pytest.mark.parametrize("args, message", [
-    (["train", "--k", "6"], "'k' must be in 0..N = 0..5"),
-    (["train", "--algo", "nope"], "unknown algorithm 'nope'"),
-    (["train", "--set", "alpha=0.5"], "unknown config key 'alpha'"),
-    (["train", "--set", "risk_param=1.5"], "CVaR alpha"),
-    (["train", "--env", "macf", "--k", "3"], "0..2"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["train", "--k", "6"], "'k' must be in 0..N = 0..5"),
+        (["train", "--algo", "nope"], "unknown algorithm 'nope'"),
+        (["train", "--set", "alpha=0.5"], "unknown config key 'alpha'"),
+        (["train", "--set", "risk_param=1.5"], "CVaR alpha"),
+        (["train", "--env", "macf", "--k", "3"], "0..2"),
+    ],
+)
 def test_bad_train_input_exits_2_naming_the_problem(tmp_path, args, message):
     out = mask(*args, env_home=tmp_path)
     assert out.returncode == 2, out.stderr
@@ -68,14 +77,25 @@ def test_bogus_tracking_uri_is_one_line_and_exit_2(tmp_path):
     import os
 
     env = {**os.environ, "MASK_HOME": str(tmp_path / "home"), "MLFLOW_TRACKING_URI": "bogus://x"}
-    for args in (["train", "--set", "t_max=100"], ["reproduce", "--profile", "quick", "fig2_hallway_group"],
-                 ["figures", "--out", str(tmp_path / "home" / "reports")]):
-        out = subprocess.run([sys.executable, "-m", "mask.cli", *args], capture_output=True, text=True, env=env,
-                             timeout=120, check=False)
+    for args in (
+        ["train", "--set", "t_max=100"],
+        ["reproduce", "--profile", "quick", "fig2_hallway_group"],
+        ["figures", "--out", str(tmp_path / "home" / "reports")],
+    ):
+        out = subprocess.run(
+            [sys.executable, "-m", "mask.cli", *args],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=120,
+            check=False,
+        )
         assert out.returncode == 2, out.stderr
         err = [ln for ln in out.stderr.splitlines() if ln.strip()]
         assert len(err) == 1 and "Traceback" not in out.stderr, out.stderr
-        assert "bogus://x" in err[0] and "MLFLOW_TRACKING_URI" in err[0] and "unsupported URI scheme" in err[0]
+        assert (
+            "bogus://x" in err[0] and "MLFLOW_TRACKING_URI" in err[0] and "unsupported URI scheme" in err[0]
+        )
     assert not (tmp_path / "home").exists()  # nothing written anywhere
 
 
@@ -99,11 +119,14 @@ def _mlflow_truncated(path):
         fh.truncate(8192)  # the SQLite header is intact, the rest is gone
 
 
-@pytest.mark.parametrize("make, problem", [
-    (lambda p: p.write_bytes(b"\x00garbage" * 500), "is not an SQLite database"),
-    (_sqlite_foreign, "not an MLflow store"),
-    (_mlflow_truncated, "malformed"),
-])
+@pytest.mark.parametrize(
+    "make, problem",
+    [
+        (lambda p: p.write_bytes(b"\x00garbage" * 500), "is not an SQLite database"),
+        (_sqlite_foreign, "not an MLflow store"),
+        (_mlflow_truncated, "malformed"),
+    ],
+)
 def test_corrupt_store_is_one_line_exit_2_and_untouched(tmp_path, monkeypatch, capsys, make, problem):
     from mask import cli
 
@@ -114,8 +137,11 @@ def test_corrupt_store_is_one_line_exit_2_and_untouched(tmp_path, monkeypatch, c
     make(db)
     capsys.readouterr()  # (MLflow's own log lines while the truncated store was made)
     before = db.read_bytes()
-    for args in (["train", "--set", "t_max=100"], ["reproduce", "--profile", "quick", "fig2_hallway_group"],
-                 ["figures"]):
+    for args in (
+        ["train", "--set", "t_max=100"],
+        ["reproduce", "--profile", "quick", "fig2_hallway_group"],
+        ["figures"],
+    ):
         assert cli.main(args) == 2
         err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
         assert len(err) == 1 and str(db) in err[0] and problem in err[0], err
@@ -125,7 +151,11 @@ def test_corrupt_store_is_one_line_exit_2_and_untouched(tmp_path, monkeypatch, c
 
 def test_experiment_name_outside_runs_is_refused(tmp_path):
     out = mask("train", "--set", "t_max=100", "--experiment", "../../etc", env_home=tmp_path / "home")
-    assert out.returncode == 2 and "bad experiment name '../../etc'" in out.stderr and "Traceback" not in out.stderr
+    assert (
+        out.returncode == 2
+        and "bad experiment name '../../etc'" in out.stderr
+        and "Traceback" not in out.stderr
+    )
     assert list(tmp_path.iterdir()) == []  # nothing written, not even MASK_HOME
 
 

@@ -28,22 +28,25 @@ def test_paper_protocol_defaults():
     assert resolve({"env": "macf", "budget": "quick"}).t_max < 100_000
 
 
-@pytest.mark.parametrize("overrides, message", [
-    ({"lambda_reprr": 1.0}, "unknown config key 'lambda_reprr' (did you mean 'lambda_repr'?)"),
-    ({"k": 6}, "'k' must be in 0..N = 0..5"),
-    ({"env": "macf", "k": 3}, "0..2"),
-    ({"risk_param": 0.0}, "CVaR alpha"),
-    ({"risk_param": 1.5}, "CVaR alpha"),
-    ({"algo": "qmixx"}, "unknown algorithm 'qmixx'"),
-    ({"env": "hallway_grp"}, "unknown environment 'hallway_grp'"),
-    ({"lr": "fast"}, "'lr' expects a number"),
-    ({"batch_size": 2.5}, "'batch_size' expects an integer"),
-    ({"erasure_p": 1.2}, "erasure_p"),
-    ({"algo": "qmix", "risk": "cvar"}, "scalar Q head"),
-    ({"env.lengths": [0, 3]}, "bad environment parameters"),
-    ({"env.colour": "red"}, "bad environment parameters"),
-    ({"batch_size": 64, "buffer_size": 10}, "cannot exceed buffer_size"),
-])
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"lambda_reprr": 1.0}, "unknown config key 'lambda_reprr' (did you mean 'lambda_repr'?)"),
+        ({"k": 6}, "'k' must be in 0..N = 0..5"),
+        ({"env": "macf", "k": 3}, "0..2"),
+        ({"risk_param": 0.0}, "CVaR alpha"),
+        ({"risk_param": 1.5}, "CVaR alpha"),
+        ({"algo": "qmixx"}, "unknown algorithm 'qmixx'"),
+        ({"env": "hallway_grp"}, "unknown environment 'hallway_grp'"),
+        ({"lr": "fast"}, "'lr' expects a number"),
+        ({"batch_size": 2.5}, "'batch_size' expects an integer"),
+        ({"erasure_p": 1.2}, "erasure_p"),
+        ({"algo": "qmix", "risk": "cvar"}, "scalar Q head"),
+        ({"env.lengths": [0, 3]}, "bad environment parameters"),
+        ({"env.colour": "red"}, "bad environment parameters"),
+        ({"batch_size": 64, "buffer_size": 10}, "cannot exceed buffer_size"),
+    ],
+)
 def test_bad_input_names_the_problem(overrides, message):
     with pytest.raises(ConfigError) as err:
         resolve(overrides)
@@ -51,8 +54,9 @@ def test_bad_input_names_the_problem(overrides, message):
 
 
 def test_cli_strings_are_coerced_and_env_params_collected():
-    cfg = resolve(config.parse_set(["lr=1e-3", "encoder=true", "k=2", "env.lengths=[3,3,4]",
-                                    "env.group_ids=[0,0,1]"]))
+    cfg = resolve(
+        config.parse_set(["lr=1e-3", "encoder=true", "k=2", "env.lengths=[3,3,4]", "env.group_ids=[0,0,1]"])
+    )
     assert cfg.lr == 1e-3 and cfg.encoder is True and cfg.k == 2
     assert cfg.n_agents == 3 and cfg.env_params["lengths"] == [3, 3, 4]
 
@@ -64,7 +68,8 @@ def test_cvar_alpha_one_is_allowed_and_k_minus_one_means_n():
 
 def test_run_key_ignores_logging_cadence_only():
     a = resolve({"seed": 1})
-    assert config.run_key(a) == config.run_key(resolve({"seed": 1, "log_interval": 5000,
-                                                        "checkpoint_interval": 1000}))
+    assert config.run_key(a) == config.run_key(
+        resolve({"seed": 1, "log_interval": 5000, "checkpoint_interval": 1000})
+    )
     assert config.run_key(a) != config.run_key(resolve({"seed": 2}))
     assert config.run_key(a) != config.run_key(resolve({"seed": 1, "lambda_repr": 0.5}))

@@ -9,14 +9,24 @@ from mask import cli, registry, schema, tracking
 from mask.config import resolve
 from mask.train import CHECKPOINT_NAME, checkpoint_dir, train
 
-TINY = {"batch_size": 2, "buffer_size": 20, "test_interval": 10_000, "test_episodes": 2, "log_interval": 10_000,
-        "checkpoint_interval": 10_000, "n_quantiles": 8, "n_target_quantiles": 8, "n_approx_quantiles": 8}
+TINY = {
+    "batch_size": 2,
+    "buffer_size": 20,
+    "test_interval": 10_000,
+    "test_episodes": 2,
+    "log_interval": 10_000,
+    "checkpoint_interval": 10_000,
+    "n_quantiles": 8,
+    "n_target_quantiles": 8,
+    "n_approx_quantiles": 8,
+}
 
 
 def _train(algo: str, env: str):
     k = {"hallway_group": 4, "macf": 1}[env]
-    cfg = resolve({"algo": algo, "env": env, "k": k, "seed": 2, "t_max": 200 if env == "hallway_group" else 400,
-                   **TINY})
+    cfg = resolve(
+        {"algo": algo, "env": env, "k": k, "seed": 2, "t_max": 200 if env == "hallway_group" else 400, **TINY}
+    )
     return cfg, train(cfg, experiment="evaltest")
 
 
@@ -27,8 +37,10 @@ def test_eval_every_algorithm_by_run_id(home, algo, env, capsys):
     assert cli.main(["eval", res.run_id, "--episodes", "3", "--seed", "5"]) == 0
     out = capsys.readouterr().out
     assert "3 greedy episodes" in out and "test/return_mean" in out and "logged as evaluation run" in out
-    ev = tracking.search_runs(tracking.client().get_experiment_by_name("evaltest").experiment_id,
-                              f"tags.`{schema.TAG_ROLE}` = 'eval'")
+    ev = tracking.search_runs(
+        tracking.client().get_experiment_by_name("evaltest").experiment_id,
+        f"tags.`{schema.TAG_ROLE}` = 'eval'",
+    )
     assert len(ev) == 1 and ev[0].data.tags[schema.TAG_EVAL_OF] == res.run_id
     assert ev[0].data.tags["mlflow.parentRunId"] == res.run_id and ev[0].info.status == "FINISHED"
     assert schema.M_TEST_RETURN in ev[0].data.metrics
@@ -65,9 +77,13 @@ def test_eval_renders_an_episode(home, tmp_path, render, suffix, capsys):
     else:
         text = out.read_text()
         assert "t=  0" in text and "[T]" in text  # K = 4 of 5 agents transmit
-    ev = tracking.search_runs(tracking.client().get_experiment_by_name("evaltest").experiment_id,
-                              f"tags.`{schema.TAG_ROLE}` = 'eval'")
-    assert [f.path for f in tracking.client().list_artifacts(ev[0].info.run_id, "render")] == [f"render/{out.name}"]
+    ev = tracking.search_runs(
+        tracking.client().get_experiment_by_name("evaltest").experiment_id,
+        f"tags.`{schema.TAG_ROLE}` = 'eval'",
+    )
+    assert [f.path for f in tracking.client().list_artifacts(ev[0].info.run_id, "render")] == [
+        f"render/{out.name}"
+    ]
 
 
 def test_eval_bad_input_is_one_line_and_exit_2(home, tmp_path, capsys):
@@ -93,6 +109,8 @@ def test_eval_bad_input_is_one_line_and_exit_2(home, tmp_path, capsys):
         err = [line for line in capsys.readouterr().err.splitlines() if "mlflow.store.db" not in line]
         assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0], err
     # an environment override that changes the observation or agent count
-    assert cli.main(["eval", res.run_id, "--set", "env.lengths=[3,4,5]", "--set", "env.group_ids=[0,0,1]"]) == 2
+    assert (
+        cli.main(["eval", res.run_id, "--set", "env.lengths=[3,4,5]", "--set", "env.group_ids=[0,0,1]"]) == 2
+    )
     err = capsys.readouterr().err
     assert "changes n_agents (5 -> 3)" in err

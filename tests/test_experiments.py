@@ -41,8 +41,10 @@ def test_a_profile_that_declares_environments_does_not_exist_for_others(tmp_path
     profiles = experiments.load_profiles()
     assert profiles["short"].for_env("hallway") is None
     assert profiles["short"].for_env("macf")["t_max"] == 500_000
-    f = _write(tmp_path / "h.toml", 'experiment = "h"\nenv = "hallway"\nseeds = [1]\n'
-                                    '[[series]]\nlabel = "QMIX"\nalgo = "qmix"\n')
+    f = _write(
+        tmp_path / "h.toml",
+        'experiment = "h"\nenv = "hallway"\nseeds = [1]\n[[series]]\nlabel = "QMIX"\nalgo = "qmix"\n',
+    )
     exp = experiments.load_experiment(f)
     assert "short" not in exp.profiles and "paper" in exp.profiles
     with pytest.raises(experiments.ExperimentError, match="no profile 'short'"):
@@ -50,9 +52,12 @@ def test_a_profile_that_declares_environments_does_not_exist_for_others(tmp_path
 
 
 def test_a_file_may_override_a_shared_profile_or_add_its_own(tmp_path):
-    f = _write(tmp_path / "e.toml", 'experiment = "e"\nenv = "hallway_group"\nseeds = [1]\n'
-                                    '[profiles.short]\nt_max = 1_000\n[profiles.mine]\nt_max = 500\n'
-                                    '[[series]]\nlabel = "QMIX"\nalgo = "qmix"\n')
+    f = _write(
+        tmp_path / "e.toml",
+        'experiment = "e"\nenv = "hallway_group"\nseeds = [1]\n'
+        "[profiles.short]\nt_max = 1_000\n[profiles.mine]\nt_max = 500\n"
+        '[[series]]\nlabel = "QMIX"\nalgo = "qmix"\n',
+    )
     exp = experiments.load_experiment(f)
     assert exp.profiles["short"]["t_max"] == 1_000 and exp.profiles["short"]["checkpoint_interval"] == 20_000
     assert exp.profiles["mine"] == {"t_max": 500}
@@ -60,7 +65,10 @@ def test_a_file_may_override_a_shared_profile_or_add_its_own(tmp_path):
 
 
 def test_a_new_shared_profile_is_one_table(tmp_path, monkeypatch):
-    _write(tmp_path / experiments.PROFILES_FILE, "[tiny]\nt_max = 300\n[long]\nseeds = [4]\n[long.macf]\nt_max = 900\n")
+    _write(
+        tmp_path / experiments.PROFILES_FILE,
+        "[tiny]\nt_max = 300\n[long]\nseeds = [4]\n[long.macf]\nt_max = 900\n",
+    )
     monkeypatch.setattr(experiments, "studies_dir", lambda: tmp_path)
     profiles = experiments.load_profiles()
     assert profiles["tiny"].for_env("hallway_group") == {"t_max": 300} == profiles["tiny"].for_env("macf")
@@ -76,20 +84,27 @@ def test_sweep_and_study_read_files_through_the_shared_module():
 
 def test_catalog_holds_no_series_list_and_follows_the_files():
     src = inspect.getsource(catalog)
-    assert "SeriesSpec(\"" not in src and "label=" not in src
+    assert 'SeriesSpec("' not in src and "label=" not in src
     for fig, spec in zip(catalog.FIGURES, catalog.EXPERIMENTS):
         labels = [s.series for s in experiments.expand(experiments.load_experiment(fig.file), "paper")]
         assert [s.label for s in spec.series] == list(dict.fromkeys(labels))
 
 
 def test_series_keys_from_a_file(tmp_path):
-    f = _write(tmp_path / "s.toml", 'experiment = "s"\nenv = "hallway_group"\nseeds = [1]\n'
-                                    '[[series]]\nlabel = "MASIA"\nalgo = "masia"\n'
-                                    '[[series]]\nlabel = "MASK (K={k})"\nalgo = "mask"\nk = [2, 3]\n'
-                                    '[[series]]\nlabel = "MASK (K=3, p=0.5)"\nalgo = "mask"\nk = 3\nerasure_p = 0.5\n'
-                                    '[[series]]\nlabel = "MASK (K=N)"\nalgo = "mask"\n')
+    f = _write(
+        tmp_path / "s.toml",
+        'experiment = "s"\nenv = "hallway_group"\nseeds = [1]\n'
+        '[[series]]\nlabel = "MASIA"\nalgo = "masia"\n'
+        '[[series]]\nlabel = "MASK (K={k})"\nalgo = "mask"\nk = [2, 3]\n'
+        '[[series]]\nlabel = "MASK (K=3, p=0.5)"\nalgo = "mask"\nk = 3\nerasure_p = 0.5\n'
+        '[[series]]\nlabel = "MASK (K=N)"\nalgo = "mask"\n',
+    )
     name, series = catalog.series_of(str(f))
     assert name == "s"
     assert [(s.algo, s.label, s.k, s.erasure) for s in series] == [
-        ("masia", "MASIA", None, None), ("mask", "MASK (K=2)", 2, None), ("mask", "MASK (K=3)", 3, 1.0),
-        ("mask", "MASK (K=3, p=0.5)", 3, 0.5), ("mask", "MASK (K=N)", 5, None)]
+        ("masia", "MASIA", None, None),
+        ("mask", "MASK (K=2)", 2, None),
+        ("mask", "MASK (K=3)", 3, 1.0),
+        ("mask", "MASK (K=3, p=0.5)", 3, 0.5),
+        ("mask", "MASK (K=N)", 5, None),
+    ]

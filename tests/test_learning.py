@@ -14,9 +14,20 @@ from mask import envs, schema, tracking
 from mask.config import resolve
 from mask.tracked_run import train
 
-SMALL = {"env": "hallway", "seed": 1, "test_interval": 1000, "test_episodes": 50, "epsilon_anneal_steps": 3000,
-         "target_update_interval": 50, "target_update_unit": "updates", "batch_size": 16, "buffer_size": 500,
-         "lr": 1e-3, "log_interval": 1000, "checkpoint_interval": 100_000}
+SMALL = {
+    "env": "hallway",
+    "seed": 1,
+    "test_interval": 1000,
+    "test_episodes": 50,
+    "epsilon_anneal_steps": 3000,
+    "target_update_interval": 50,
+    "target_update_unit": "updates",
+    "batch_size": 16,
+    "buffer_size": 500,
+    "lr": 1e-3,
+    "log_interval": 1000,
+    "checkpoint_interval": 100_000,
+}
 
 
 def _best_win_rate(overrides: dict, experiment: str) -> float:
@@ -28,15 +39,17 @@ def _best_win_rate(overrides: dict, experiment: str) -> float:
 
 @pytest.mark.slow
 def test_iqn_head_mask_learns_a_3_3_corridor(home):
-    rate = _best_win_rate({"algo": "mask", "t_max": 6000, "env.lengths": [3, 3], "env.episode_limit": 10},
-                          "learn-iqn")
+    rate = _best_win_rate(
+        {"algo": "mask", "t_max": 6000, "env.lengths": [3, 3], "env.episode_limit": 10}, "learn-iqn"
+    )
     assert rate >= 0.9
 
 
 @pytest.mark.slow
 def test_scalar_head_masia_learns_a_2_2_corridor(home):
-    rate = _best_win_rate({"algo": "masia", "t_max": 6000, "env.lengths": [2, 2], "env.episode_limit": 8},
-                          "learn-q")
+    rate = _best_win_rate(
+        {"algo": "masia", "t_max": 6000, "env.lengths": [2, 2], "env.episode_limit": 8}, "learn-q"
+    )
     assert rate >= 0.9
 
 

@@ -14,7 +14,11 @@ from mask.config import resolve
 
 
 def test_checkpoint_files_round_trip_arrays_and_refuse_garbage(tmp_path):
-    arrays = {"u64": np.array([2**64 - 1, 3], np.uint64), "f": np.arange(6.0).reshape(2, 3), "b": np.array([True])}
+    arrays = {
+        "u64": np.array([2**64 - 1, 3], np.uint64),
+        "f": np.arange(6.0).reshape(2, 3),
+        "b": np.array([True]),
+    }
     for a in arrays.values():
         back = checkpoint.from_tensor(checkpoint.to_tensor(a))
         assert back.dtype == a.dtype and np.array_equal(back, a)
@@ -45,7 +49,9 @@ def test_run_record_names_and_tags():
     cfg = resolve({"algo": "mask", "env": "hallway_group", "k": 4, "seed": 2, "erasure_p": 0.7})
     assert tracked_run.run_name(cfg) == "mask-k4-p0.7-hallway_group-s2"
     tags = tracked_run.run_tags(cfg, "abc")
-    assert tags[schema.TAG_K] == "4" and tags[schema.TAG_RUN_KEY] == "abc" and tags[schema.TAG_ERASURE] == "0.7"
+    assert (
+        tags[schema.TAG_K] == "4" and tags[schema.TAG_RUN_KEY] == "abc" and tags[schema.TAG_ERASURE] == "0.7"
+    )
     assert tags[schema.TAG_VERSIONS_PREFIX + "torch"] == torch.__version__
     assert tracked_run.flat_params(cfg)["env.lengths"] == "[3, 5, 4, 6, 10]"
     assert tracked_run.run_name(resolve({"algo": "qmix", "env": "macf"})) == "qmix-macf-s1"

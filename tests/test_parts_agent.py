@@ -20,8 +20,12 @@ def test_sequence_equals_stepwise(with_z: bool) -> None:
     assert h.shape == (B, T, N, 64) and hidden.shape == (B * N, 64)
     carried, steps = None, []
     for t in range(T):
-        ht, carried = agent(obs[:, t : t + 1], None if z is None else z[:, t : t + 1],
-                            None if last is None else last[:, t : t + 1], carried)
+        ht, carried = agent(
+            obs[:, t : t + 1],
+            None if z is None else z[:, t : t + 1],
+            None if last is None else last[:, t : t + 1],
+            carried,
+        )
         steps.append(ht)
     assert torch.allclose(torch.cat(steps, 1), h, atol=1e-5) and torch.allclose(carried, hidden, atol=1e-5)
 

@@ -20,7 +20,10 @@ def channel_with(scores: list[float], k: int, **kw) -> tuple[ASIGChannel, torch.
 
 def test_top_k_ties_go_to_lower_index() -> None:
     values = torch.tensor([[1.0, 3.0, 3.0, 3.0, 0.0], [2.0, 2.0, 2.0, 2.0, 2.0]])
-    assert top_k_mask(values, 2).tolist() == [[False, True, True, False, False], [True, True, False, False, False]]
+    assert top_k_mask(values, 2).tolist() == [
+        [False, True, True, False, False],
+        [True, True, False, False, False],
+    ]
     assert top_k_mask(values, 0).sum() == 0 and top_k_mask(values, 5).all()
 
 
@@ -48,7 +51,12 @@ def test_broadcast_and_random_k_respect_erasure() -> None:
     out = make_channel("random", 4, 3, 2, erasure_p=0.9)(torch.zeros(4, 3), noise)
     assert out.scheduled.tolist() == [False, True, True, False]  # the two largest keys
     out = make_channel("random", 4, 3, 3, erasure_p=0.9)(torch.zeros(4, 3), noise)
-    assert out.scheduled.tolist() == [False, True, True, True] and out.transmit.tolist() == [False, True, True, False]
+    assert out.scheduled.tolist() == [False, True, True, True] and out.transmit.tolist() == [
+        False,
+        True,
+        True,
+        False,
+    ]
     out = make_channel("none", 4, 3, 0)(torch.zeros(4, 3), noise)
     assert not out.transmit.any() and out.gate.sum() == 0
 

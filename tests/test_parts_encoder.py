@@ -44,7 +44,9 @@ def test_silent_agents_only_contribute_their_id() -> None:
     assert torch.allclose(enc(a, gate)[0], enc(b, gate)[0])  # silent agents' observations never matter
     masked = AttentionEncoder(N, DO, mask_ids=True)
     x = torch.randn(B, T, N, DO)
-    assert torch.allclose(masked(x, torch.zeros(B, T, N))[0], masked(torch.zeros_like(x), torch.zeros(B, T, N))[0])
+    assert torch.allclose(
+        masked(x, torch.zeros(B, T, N))[0], masked(torch.zeros_like(x), torch.zeros(B, T, N))[0]
+    )
 
 
 def test_key_mask_excludes_silent_agents_and_all_silent_is_finite() -> None:
@@ -56,11 +58,15 @@ def test_key_mask_excludes_silent_agents_and_all_silent_is_finite() -> None:
     logits = enc.query(x) @ enc.key(x).T / math.sqrt(16)
     attn = torch.softmax(logits[:, [0, 2]], -1)
     u = attn @ enc.value(x)[[0, 2]]
-    assert torch.allclose(enc(obs, gate)[0][0, 0], enc.head(enc.rnn(u[:, None])[0][:, 0]).flatten(), atol=1e-6)
+    assert torch.allclose(
+        enc(obs, gate)[0][0, 0], enc.head(enc.rnn(u[:, None])[0][:, 0]).flatten(), atol=1e-6
+    )
     silent = torch.zeros(2, 3, N)
     z, _ = enc(torch.randn(2, 3, N, DO), silent)
     z.sum().backward()
-    assert torch.isfinite(z).all() and all(torch.isfinite(p.grad).all() for p in enc.parameters() if p.grad is not None)
+    assert torch.isfinite(z).all() and all(
+        torch.isfinite(p.grad).all() for p in enc.parameters() if p.grad is not None
+    )
 
 
 def test_repr_loss_by_hand_terms() -> None:
@@ -72,6 +78,7 @@ def test_repr_loss_by_hand_terms() -> None:
     mask = torch.ones(B, T + 1)
     mask[0, 3:] = 0
     out = model.loss(z, y, state, actions, reward, mask, pred_len=2)
+
     def mm(x, m):
         return (x * m).sum() / m.sum()
 
@@ -81,7 +88,9 @@ def test_repr_loss_by_hand_terms() -> None:
         pred = pred + mm((model.predictor(model.projection(zhat)) - y[:, k:]).pow(2).sum(-1), mask[:, k:])
         rew = rew + mm((model.reward_head(zhat)[..., 0] - reward[:, k:]).pow(2), mask[:, k:])
         if k < 2:  # explicit per-step transition, residual
-            zhat = torch.stack([model.transition(zhat[:, t], actions[:, t + k]) for t in range(zhat.shape[1] - 1)], 1)
+            zhat = torch.stack(
+                [model.transition(zhat[:, t], actions[:, t + k]) for t in range(zhat.shape[1] - 1)], 1
+            )
     for key, want in (("ae", ae), ("pred", pred), ("rew", rew), ("total", ae + 0.5 * pred + 2.0 * rew)):
         assert out[key].item() == pytest.approx(want.item(), rel=1e-5), key
     out["total"].backward()

@@ -35,8 +35,12 @@ def test_qr_head_layout_sort_and_fractions() -> None:
         head.train_taus((B, T), 8, None)
     actions = torch.randint(0, A, (B, T, N))
     # equal up to float rounding: forward_actions computes the chosen action's outputs by their own GEMM
-    assert torch.allclose(head.forward_actions(h, None, actions), z.gather(-2, actions[..., None, None].expand(
-        B, T, N, 1, 4)).squeeze(-2), rtol=1e-6, atol=1e-6)
+    assert torch.allclose(
+        head.forward_actions(h, None, actions),
+        z.gather(-2, actions[..., None, None].expand(B, T, N, 1, 4)).squeeze(-2),
+        rtol=1e-6,
+        atol=1e-6,
+    )
     risk = make_risk("cvar", 0.5)
     assert torch.allclose(head.risk_value(h, risk), z[..., :2].mean(-1))  # weights 2 on taus < .5
 
@@ -74,7 +78,9 @@ def test_iqn_broadcast_taus_equal_expanded_taus(shape: tuple[int, ...]) -> None:
     taus = torch.rand(*shape, 6)
     full = taus.expand(B, T, 6)
     assert torch.allclose(head(h, taus), head(h, full), atol=1e-6)
-    assert torch.allclose(head.forward_actions(h, taus, actions), head.forward_actions(h, full, actions), atol=1e-6)
+    assert torch.allclose(
+        head.forward_actions(h, taus, actions), head.forward_actions(h, full, actions), atol=1e-6
+    )
 
 
 def test_iqn_train_taus_and_risk_value() -> None:

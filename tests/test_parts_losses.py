@@ -49,7 +49,9 @@ def test_td_lambda_broadcasts_over_quantiles_and_lambda_zero_is_one_step() -> No
 
 
 def test_one_step_by_hand() -> None:
-    y = one_step_targets(torch.tensor([[1.0, 2.0]]), torch.tensor([[0.0, 1.0]]), torch.tensor([[9.0, 3.0, 5.0]]), 0.5)
+    y = one_step_targets(
+        torch.tensor([[1.0, 2.0]]), torch.tensor([[0.0, 1.0]]), torch.tensor([[9.0, 3.0, 5.0]]), 0.5
+    )
     assert y.tolist() == [[2.5, 2.0]]
 
 

@@ -14,8 +14,12 @@ B, T, N, NQ, DS = 3, 4, 3, 8, 7
 
 
 def mixers() -> dict[str, torch.nn.Module]:
-    return {"qmix": QMixer(N, DS), "riskq": RiskQMixer(N, DS, agent_own_state_size=2),
-            "mask": MaskMixer(N, DS), "mask_tau": MaskMixer(N, DS, tau_conditioned=True)}
+    return {
+        "qmix": QMixer(N, DS),
+        "riskq": RiskQMixer(N, DS, agent_own_state_size=2),
+        "mask": MaskMixer(N, DS),
+        "mask_tau": MaskMixer(N, DS, tau_conditioned=True),
+    }
 
 
 @pytest.mark.parametrize("name", ["qmix", "riskq", "mask", "mask_tau"])

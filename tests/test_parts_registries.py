@@ -45,23 +45,29 @@ def test_every_registered_channel_builds_with_the_k_it_schedules(name):
 
 
 def test_unknown_part_names_are_errors_not_fallbacks():
-    for make, cfg in ((lambda c: mixers.make_mixer(c, N, STATE), _cfg(mixer="nope")),
-                      (lambda c: heads.make_head(c, ACTIONS), _cfg(head="nope")),
-                      (lambda c: channel.channel_from_config(c, N, OBS), _cfg(channel="nope"))):
+    for make, cfg in (
+        (lambda c: mixers.make_mixer(c, N, STATE), _cfg(mixer="nope")),
+        (lambda c: heads.make_head(c, ACTIONS), _cfg(head="nope")),
+        (lambda c: channel.channel_from_config(c, N, OBS), _cfg(channel="nope")),
+    ):
         with pytest.raises(ValueError, match=r"unknown .*'nope'; registered: "):
             make(cfg)
     with pytest.raises(ValueError, match="unknown risk measure"):
         risk.make_risk("nope", 0.5)
     with pytest.raises(ValueError, match="unknown optimizer"):
         s = envs.spec("hallway_group")
-        learner.Learner(_cfg(optimizer="nope"), s.n_agents, s.obs_dim, s.state_dim, s.n_actions, torch.Generator())
+        learner.Learner(
+            _cfg(optimizer="nope"), s.n_agents, s.obs_dim, s.state_dim, s.n_actions, torch.Generator()
+        )
 
 
 def test_config_choices_are_the_registries():
     allowed = config.choices()
     assert allowed["mixer"] == tuple(mixers.MIXERS) and allowed["head"] == tuple(heads.HEADS)
     assert allowed["channel"] == tuple(channel.CHANNELS) and allowed["risk"] == tuple(risk.RISKS)
-    assert allowed["repr_loss"] == tuple(encoder.REPR_LOSSES) and allowed["optimizer"] == tuple(learner.OPTIMIZERS)
+    assert allowed["repr_loss"] == tuple(encoder.REPR_LOSSES) and allowed["optimizer"] == tuple(
+        learner.OPTIMIZERS
+    )
     docs = config.field_docs()
     for key in ("mixer", "head", "channel", "risk", "repr_loss", "optimizer", "algo", "env"):
         assert " | ".join(allowed[key]) in docs[key], key
@@ -88,7 +94,9 @@ def test_a_new_mixer_is_one_class_and_one_registry_line(monkeypatch):
     monkeypatch.setitem(mixers.MIXERS, "sum", SumMixer)
     cfg = resolve({"algo": "mask", "mixer": "sum"})
     assert isinstance(mixers.make_mixer(cfg, N, STATE), SumMixer)
-    with pytest.raises(ConfigError, match=r"mixer=sum takes head=qr \| iqn \(it sums quantiles\), got head=q"):
+    with pytest.raises(
+        ConfigError, match=r"mixer=sum takes head=qr \| iqn \(it sums quantiles\), got head=q"
+    ):
         resolve({"algo": "qmix", "mixer": "sum"})
     assert "sum" in config.field_docs()["mixer"]
 

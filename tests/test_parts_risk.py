@@ -35,6 +35,7 @@ def test_wang_matches_numeric_integration_and_is_risk_averse() -> None:
     # Z ~ N(mu, sigma): Wang(eta) in the weighting convention has the closed form mu - eta * sigma.
     mu, sigma, eta = 1.0, 2.0, 0.75
     risk = make_risk("wang", eta)
+
     def quantile(t):
         return mu + sigma * NORMAL.icdf(t.double())
 
@@ -59,7 +60,12 @@ def test_weights_are_derivative_of_distortion_and_clamped() -> None:
 
 
 def test_quadrature_inverts_distortion() -> None:
-    for risk in [make_risk("wang", 0.75), make_risk("wang", -0.5), make_risk("cpw", 0.71), make_risk("cvar", 0.3)]:
+    for risk in [
+        make_risk("wang", 0.75),
+        make_risk("wang", -0.5),
+        make_risk("cpw", 0.71),
+        make_risk("cvar", 0.3),
+    ]:
         taus = risk.quadrature(16).double()
         assert torch.allclose(risk.distortion(taus), midpoints(16), atol=1e-5), risk
         assert torch.all(taus[1:] > taus[:-1])
@@ -70,10 +76,17 @@ def test_wang_sign_convention_is_riskq() -> None:
     assert averse.quadrature(32).mean() < 0.5 < seeking.quadrature(32).mean()
 
 
-@pytest.mark.parametrize("kind,param,match", [
-    ("cvar", 0.0, "alpha"), ("cvar", 1.5, "alpha"), ("cvar", None, "needs a parameter"),
-    ("cpw", 0.1, "CPW eta"), ("var", 0.5, "unknown risk"), ("wang", float("nan"), "finite"),
-])
+@pytest.mark.parametrize(
+    "kind,param,match",
+    [
+        ("cvar", 0.0, "alpha"),
+        ("cvar", 1.5, "alpha"),
+        ("cvar", None, "needs a parameter"),
+        ("cpw", 0.1, "CPW eta"),
+        ("var", 0.5, "unknown risk"),
+        ("wang", float("nan"), "finite"),
+    ],
+)
 def test_validation_names_the_problem(kind: str, param: float | None, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         make_risk(kind, param)

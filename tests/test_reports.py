@@ -33,29 +33,53 @@ class Store:
     logged: dict = field(default_factory=dict)  # (experiment, label, seed) -> {metric: (steps, values)}
     experiments: dict = field(default_factory=dict)
 
-    def run(self, experiment, label, algo, seed, metrics, k="n/a", erasure="1.0", status="FINISHED",
-            budget=PROFILE, trace=None, extra_tags=None):
+    def run(
+        self,
+        experiment,
+        label,
+        algo,
+        seed,
+        metrics,
+        k="n/a",
+        erasure="1.0",
+        status="FINISHED",
+        budget=PROFILE,
+        trace=None,
+        extra_tags=None,
+    ):
         if experiment not in self.experiments:
             self.experiments[experiment] = self.client.create_experiment(
-                experiment, artifact_location=f"{self.artifacts}/{experiment}")
-        tags = {schema.TAG_ALGO: algo, schema.TAG_K: str(k), schema.TAG_ERASURE: erasure,
-                schema.TAG_SEED: str(seed), schema.TAG_BUDGET: budget, schema.TAG_SERIES: label,
-                schema.TAG_EXPERIMENT: experiment, schema.TAG_ROLE: "run",
-                schema.TAG_RUN_KEY: f"{algo}-k{k}-p{erasure}-s{seed}-{budget}-{status}",
-                schema.TAG_RESULTS_VERSION: str(config.RESULTS_VERSION)}
+                experiment, artifact_location=f"{self.artifacts}/{experiment}"
+            )
+        tags = {
+            schema.TAG_ALGO: algo,
+            schema.TAG_K: str(k),
+            schema.TAG_ERASURE: erasure,
+            schema.TAG_SEED: str(seed),
+            schema.TAG_BUDGET: budget,
+            schema.TAG_SERIES: label,
+            schema.TAG_EXPERIMENT: experiment,
+            schema.TAG_ROLE: "run",
+            schema.TAG_RUN_KEY: f"{algo}-k{k}-p{erasure}-s{seed}-{budget}-{status}",
+            schema.TAG_RESULTS_VERSION: str(config.RESULTS_VERSION),
+        }
         if status == "FAILED":
             tags[schema.TAG_FAILURE] = "NaN loss"
         tags.update(extra_tags or {})
         tags = {k: v for k, v in tags.items() if v is not None}  # None removes a tag
         run = self.client.create_run(self.experiments[experiment], tags=tags, run_name=f"{label}-s{seed}")
         steps = STEPS + 3 * seed  # slightly different evaluation steps per seed
-        batch = [Metric(key, float(v), 0, int(s)) for key, vals in metrics.items() for s, v in zip(steps, vals)]
+        batch = [
+            Metric(key, float(v), 0, int(s)) for key, vals in metrics.items() for s, v in zip(steps, vals)
+        ]
         self.client.log_batch(run.info.run_id, metrics=batch)
         if trace is not None:
             self.client.log_dict(run.info.run_id, trace, TRACE_ARTIFACT)
         self.client.set_terminated(run.info.run_id, status)
         if status != "FAILED" and budget == PROFILE:
-            self.logged[(experiment, label, seed)] = {m: (steps, np.asarray(v, float)) for m, v in metrics.items()}
+            self.logged[(experiment, label, seed)] = {
+                m: (steps, np.asarray(v, float)) for m, v in metrics.items()
+            }
         return run.info.run_id
 
 
@@ -70,20 +94,41 @@ def _schedule_trace(seed):
     scores = rng.normal(size=(30, 5))
     scheduled = np.argsort(-scores, axis=1).argsort(axis=1) < 4
     transmit = scheduled & (rng.random((30, 5)) < 0.9)
-    return make_trace(env="hallway_group", algo="mask", obs=rng.normal(size=(30, 5, 2)),
-                      actions=rng.integers(0, 3, (30, 5)), rewards=np.zeros(30), scores=scores,
-                      scheduled=scheduled, transmit=transmit, t_env=200_000, seed=seed, k=4, erasure_p=1.0)
+    return make_trace(
+        env="hallway_group",
+        algo="mask",
+        obs=rng.normal(size=(30, 5, 2)),
+        actions=rng.integers(0, 3, (30, 5)),
+        rewards=np.zeros(30),
+        scores=scores,
+        scheduled=scheduled,
+        transmit=transmit,
+        t_env=200_000,
+        seed=seed,
+        k=4,
+        erasure_p=1.0,
+    )
 
 
 def _macf_trace():
     t = np.arange(40) * 0.1
     v = np.stack([np.minimum(t, 0.95), np.minimum(0.9 * t, 0.9)], axis=1)
     x = np.cumsum(v, axis=0) * 0.1
-    return make_trace(env="macf", algo="mask", obs=np.concatenate([x, v], 1)[:, None, :].repeat(2, 1),
-                      actions=np.full((40, 2), 15), rewards=-np.ones(40), scores=np.zeros((40, 2)),
-                      scheduled=np.eye(2, dtype=bool)[np.arange(40) % 2],
-                      transmit=np.eye(2, dtype=bool)[np.arange(40) % 2], positions=x, velocities=v, dt=0.1,
-                      k=1, env_params={"goal": 2.5, "speed_limit": 1.0})
+    return make_trace(
+        env="macf",
+        algo="mask",
+        obs=np.concatenate([x, v], 1)[:, None, :].repeat(2, 1),
+        actions=np.full((40, 2), 15),
+        rewards=-np.ones(40),
+        scores=np.zeros((40, 2)),
+        scheduled=np.eye(2, dtype=bool)[np.arange(40) % 2],
+        transmit=np.eye(2, dtype=bool)[np.arange(40) % 2],
+        positions=x,
+        velocities=v,
+        dt=0.1,
+        k=1,
+        env_params={"goal": 2.5, "speed_limit": 1.0},
+    )
 
 
 def _populate(store: Store) -> None:
@@ -93,37 +138,82 @@ def _populate(store: Store) -> None:
     # Figure 2: MASK (K=4) reaches 2.0; MASIA straddles 1.9; QMIX plateaus at ~1.1; RiskQ at ~0.4;
     # the erasure series has a single finished seed (and one FAILED run).
     for seed in (1, 2, 3):
-        store.run("fig2", "QMIX", "qmix", seed, {W: _rise(1.1 + 0.02 * seed, 0, rng), C: 0 * ones, S: 0 * ones})
-        store.run("fig2", "RiskQ", "riskq", seed, {W: _rise(0.35 + 0.05 * seed, 0, rng), C: 0 * ones, S: 0 * ones})
-        store.run("fig2", "MASIA", "masia", seed, {W: _rise((2.0, 2.0, 1.7)[seed - 1], 0, rng), C: ones, S: ones})
-        store.run("fig2", "MASK (K=4)", "mask", seed, {W: _rise(2.0, 0, rng), C: 0.8 * ones, S: 0.8 * ones},
-                  k=4, trace=_schedule_trace(seed) if seed == 2 else None)
-    store.run("fig2", "MASK (K=4, p=0.7)", "mask", 1, {W: _rise(1.9, 0, rng), C: 0.57 * ones, S: 0.8 * ones},
-              k=4, erasure="0.7")
-    store.run("fig2", "MASK (K=4, p=0.7)", "mask", 2, {W: _rise(1.9, 0, rng)}, k=4, erasure="0.7",
-              status="FAILED")
+        store.run(
+            "fig2", "QMIX", "qmix", seed, {W: _rise(1.1 + 0.02 * seed, 0, rng), C: 0 * ones, S: 0 * ones}
+        )
+        store.run(
+            "fig2", "RiskQ", "riskq", seed, {W: _rise(0.35 + 0.05 * seed, 0, rng), C: 0 * ones, S: 0 * ones}
+        )
+        store.run(
+            "fig2", "MASIA", "masia", seed, {W: _rise((2.0, 2.0, 1.7)[seed - 1], 0, rng), C: ones, S: ones}
+        )
+        store.run(
+            "fig2",
+            "MASK (K=4)",
+            "mask",
+            seed,
+            {W: _rise(2.0, 0, rng), C: 0.8 * ones, S: 0.8 * ones},
+            k=4,
+            trace=_schedule_trace(seed) if seed == 2 else None,
+        )
+    store.run(
+        "fig2",
+        "MASK (K=4, p=0.7)",
+        "mask",
+        1,
+        {W: _rise(1.9, 0, rng), C: 0.57 * ones, S: 0.8 * ones},
+        k=4,
+        erasure="0.7",
+    )
+    store.run(
+        "fig2", "MASK (K=4, p=0.7)", "mask", 2, {W: _rise(1.9, 0, rng)}, k=4, erasure="0.7", status="FAILED"
+    )
     store.run("fig2", "MASK (K=3)", "mask", 1, {W: _rise(1.5, 0, rng)}, k=3)  # not a declared series
     store.run("fig2", "QMIX", "qmix", 9, {W: 5 * ones}, budget=OTHER_PROFILE)  # another profile: filtered out
     # Figure 3: MASK steady near -60, QMIX swinging by ~1000, RiskQ present, MASIA missing.
     swing = 1000 * np.sin(np.arange(STEPS.size))
     for seed in (1, 2, 3):
-        store.run("fig3", "MASK (K=1)", "mask", seed, {
-            schema.M_TEST_RETURN: _rise(-60 - seed, -400, rng, noise=5),
-            schema.M_TEST_CRASHES: _rise(0.1 * seed, 3, rng, noise=0.1)}, k=1,
-            trace=_macf_trace() if seed == 1 else None)
-        store.run("fig3", "QMIX", "qmix", seed, {
-            schema.M_TEST_RETURN: -1500 + swing + rng.normal(0, 20, STEPS.size),
-            schema.M_TEST_CRASHES: 4 + seed + rng.normal(0, 0.3, STEPS.size)})
+        store.run(
+            "fig3",
+            "MASK (K=1)",
+            "mask",
+            seed,
+            {
+                schema.M_TEST_RETURN: _rise(-60 - seed, -400, rng, noise=5),
+                schema.M_TEST_CRASHES: _rise(0.1 * seed, 3, rng, noise=0.1),
+            },
+            k=1,
+            trace=_macf_trace() if seed == 1 else None,
+        )
+        store.run(
+            "fig3",
+            "QMIX",
+            "qmix",
+            seed,
+            {
+                schema.M_TEST_RETURN: -1500 + swing + rng.normal(0, 20, STEPS.size),
+                schema.M_TEST_CRASHES: 4 + seed + rng.normal(0, 0.3, STEPS.size),
+            },
+        )
     for seed in (1, 2):
-        store.run("fig3", "RiskQ", "riskq", seed, {
-            schema.M_TEST_RETURN: _rise(-300, -2000, rng, noise=50),
-            schema.M_TEST_CRASHES: _rise(1.0, 4, rng, noise=0.2)})
+        store.run(
+            "fig3",
+            "RiskQ",
+            "riskq",
+            seed,
+            {
+                schema.M_TEST_RETURN: _rise(-300, -2000, rng, noise=50),
+                schema.M_TEST_CRASHES: _rise(1.0, 4, rng, noise=0.2),
+            },
+        )
     # Figure 4: plateau at K=2, A-SIG above Random-K, MASIA as a reference.
     mask_k, random_k = (0.3, 1.0, 1.7, 1.75, 1.8, 1.8), (0.3, 0.6, 1.0, 1.3, 1.6, 1.8)
     for seed in (1, 2):
         for k in range(6):
             for algo, label, level in (("mask", "MASK", mask_k[k]), ("random_k", "Random-K", random_k[k])):
-                store.run("fig4", f"{label} (K={k})", algo, seed, {W: level + rng.normal(0, 0.03, STEPS.size)}, k=k)
+                store.run(
+                    "fig4", f"{label} (K={k})", algo, seed, {W: level + rng.normal(0, 0.03, STEPS.size)}, k=k
+                )
         store.run("fig4", "MASIA", "masia", seed, {W: 1.75 + rng.normal(0, 0.03, STEPS.size)})
 
 
@@ -150,14 +240,19 @@ def _summary(steps, values, summary):
 
 
 def _seeds(store, experiment, label, metric, summary):
-    return np.array([_summary(*m[metric], summary) for (e, lab, _), m in sorted(store.logged.items())
-                     if e == experiment and lab == label and metric in m])
+    return np.array(
+        [
+            _summary(*m[metric], summary)
+            for (e, lab, _), m in sorted(store.logged.items())
+            if e == experiment and lab == label and metric in m
+        ]
+    )
 
 
 def _interval(samples, coefs):
     """95% t interval of sum_j c_j mean_j, Welch-Satterthwaite degrees of freedom."""
     value = sum(c * s.mean() for c, s in zip(coefs, samples))
-    v = np.array([c ** 2 * s.var(ddof=1) / s.size for c, s in zip(coefs, samples)])
+    v = np.array([c**2 * s.var(ddof=1) / s.size for c, s in zip(coefs, samples)])
     n = np.array([s.size for s in samples])
     if v.sum() == 0:
         return np.array([value, value])
@@ -172,10 +267,21 @@ def _interval(samples, coefs):
 def test_every_figure_and_table_is_written(built):
     _, out, code, _ = built
     assert code == 0
-    figures = ["fig2_hallway_group", "fig3_macf", "fig4_k_ablation", "fig_erasure", "fig_schedule_raster",
-               "fig_macf_trajectories"]
+    figures = [
+        "fig2_hallway_group",
+        "fig3_macf",
+        "fig4_k_ablation",
+        "fig_erasure",
+        "fig_schedule_raster",
+        "fig_macf_trajectories",
+    ]
     for name in [f"{f}.{ext}" for f in figures for ext in ("png", "pdf")] + [
-            "tables.md", "tables.tex", "summary.csv", "claims.md", "claims.json"]:
+        "tables.md",
+        "tables.tex",
+        "summary.csv",
+        "claims.md",
+        "claims.json",
+    ]:
         assert (out / name).stat().st_size > 0, name
     tex = (out / "tables.tex").read_text()
     assert r"\toprule" in tex and r"\midrule" in tex and r"\bottomrule" in tex and "$\\pm$" in tex
@@ -252,7 +358,8 @@ def test_claims_give_the_expected_verdicts(built):
     # the learning preconditions are declared, shown beside the criterion, and met by this data
     assert outcomes["k_plateau_2"]["precondition_met"] is True
     assert outcomes["k_plateau_2"]["precondition_value"] == pytest.approx(
-        max(_seeds(store, "fig4", f"MASK (K={k})", W, "final").mean() for k in (2, 3, 4, 5)), abs=1e-9)
+        max(_seeds(store, "fig4", f"MASK (K={k})", W, "final").mean() for k in (2, 3, 4, 5)), abs=1e-9
+    )
     assert "at least 1 (half the optimum of 2 group wins)" in outcomes["k_plateau_2"]["precondition"]
     assert outcomes["macf_mask_stable"]["precondition_met"] is True
     assert outcomes["hg_mask_optimal"]["precondition"] is None
@@ -286,7 +393,9 @@ def test_without_a_profile_every_profile_with_runs_gets_its_own_folder(built, tm
     lines: list[str] = []
     assert build_all(tmp_path, tracking_uri=store.uri, echo=lines.append) == 0
     assert [line.split("\n")[0] for line in lines if line.startswith("Reports")] == [
-        "Reports for profile paper", "Reports for profile quick"]
+        "Reports for profile paper",
+        "Reports for profile quick",
+    ]
     quick = json.loads((tmp_path / "quick" / "claims.json").read_text())
     assert {c["verdict"] for c in quick} == {"pipeline check"}  # the quick profile never gives a verdict
     md = (tmp_path / "quick" / "claims.md").read_text()
@@ -303,12 +412,30 @@ def test_only_runs_of_the_current_results_version_are_reported(tmp_path, monkeyp
     store = Store(uri, mlflow.MlflowClient(uri), str(tmp_path / "artifacts"))
     current = {schema.TAG_RESULTS_VERSION: "7"}
     for seed in (1, 2, 3):
-        store.run("fig2", "QMIX", "qmix", seed, {schema.M_TEST_WIN_GROUP: 0.4 + 0.01 * seed * np.ones(STEPS.size)},
-                  extra_tags=current)
-    store.run("fig2", "QMIX", "qmix", 4, {schema.M_TEST_WIN_GROUP: 5 * np.ones(STEPS.size)},
-              extra_tags={schema.TAG_RESULTS_VERSION: "6"})
-    store.run("fig2", "QMIX", "qmix", 5, {schema.M_TEST_WIN_GROUP: 5 * np.ones(STEPS.size)},
-              extra_tags={schema.TAG_RESULTS_VERSION: None})  # made before versions existed
+        store.run(
+            "fig2",
+            "QMIX",
+            "qmix",
+            seed,
+            {schema.M_TEST_WIN_GROUP: 0.4 + 0.01 * seed * np.ones(STEPS.size)},
+            extra_tags=current,
+        )
+    store.run(
+        "fig2",
+        "QMIX",
+        "qmix",
+        4,
+        {schema.M_TEST_WIN_GROUP: 5 * np.ones(STEPS.size)},
+        extra_tags={schema.TAG_RESULTS_VERSION: "6"},
+    )
+    store.run(
+        "fig2",
+        "QMIX",
+        "qmix",
+        5,
+        {schema.M_TEST_WIN_GROUP: 5 * np.ones(STEPS.size)},
+        extra_tags={schema.TAG_RESULTS_VERSION: None},
+    )  # made before versions existed
     lines: list[str] = []
     assert build_all(tmp_path / "out", profile=PROFILE, tracking_uri=uri, echo=lines.append) == 0
     with (tmp_path / "out" / PROFILE / "summary.csv").open() as fh:
@@ -329,24 +456,47 @@ def test_a_users_experiment_gets_generic_figures_and_tables(tmp_path):
     rng = np.random.default_rng(0)
     for label, algo, final in (("MASK lr 1e-3", "mask", 1.5), ("MASK lr 1e-4", "mask", 0.5)):
         for seed in (1, 2, 3):
-            store.run("my_exp", label, algo, seed, {schema.M_TEST_WIN_GROUP: _rise(final, 0.0, rng),
-                                                    schema.M_TEST_RETURN: _rise(final * 10, -5.0, rng)}, k=4)
+            store.run(
+                "my_exp",
+                label,
+                algo,
+                seed,
+                {
+                    schema.M_TEST_WIN_GROUP: _rise(final, 0.0, rng),
+                    schema.M_TEST_RETURN: _rise(final * 10, -5.0, rng),
+                },
+                k=4,
+            )
     f = tmp_path / "my_experiment.toml"
-    f.write_text('experiment = "my_exp"\nenv = "hallway_group"\nseeds = [1, 2, 3]\n'
-                 'metrics = ["test/win_group_mean", "test/return_mean"]\n'
-                 '[profiles.paper]\nt_max = 200_000\n[[series]]\nlabel = "MASK lr 1e-3"\nalgo = "mask"\nk = 4\n')
+    f.write_text(
+        'experiment = "my_exp"\nenv = "hallway_group"\nseeds = [1, 2, 3]\n'
+        'metrics = ["test/win_group_mean", "test/return_mean"]\n'
+        '[profiles.paper]\nt_max = 200_000\n[[series]]\nlabel = "MASK lr 1e-3"\nalgo = "mask"\nk = 4\n'
+    )
     lines: list[str] = []
     assert build_all(tmp_path / "out", profile=PROFILE, tracking_uri=uri, echo=lines.append, files=[f]) == 0
     out = tmp_path / "out" / PROFILE / "my_exp"
-    for name in ("test_win_group_mean.png", "test_return_mean.pdf", "summary.md", "summary.tex", "summary.csv"):
+    for name in (
+        "test_win_group_mean.png",
+        "test_return_mean.pdf",
+        "summary.md",
+        "summary.tex",
+        "summary.csv",
+    ):
         assert (out / name).stat().st_size > 100, name
     assert not (tmp_path / "out" / PROFILE / "fig2_hallway_group.png").exists()  # only the named file
     md = (out / "summary.md").read_text()
     assert "Student's t interval" in md and "| MASK lr 1e-3 | `test/win_group_mean` | 3 |" in md
     with (out / "summary.csv").open() as fh:
-        rows = [r for r in csv.DictReader(fh) if r["metric"] == schema.M_TEST_WIN_GROUP and r["summary"] == "final"]
+        rows = [
+            r
+            for r in csv.DictReader(fh)
+            if r["metric"] == schema.M_TEST_WIN_GROUP and r["summary"] == "final"
+        ]
     means = {r["series"]: float(r["mean"]) for r in rows}
-    assert means["MASK lr 1e-3"] == pytest.approx(1.5, abs=0.1) and means["MASK lr 1e-4"] == pytest.approx(0.5, abs=0.1)
+    assert means["MASK lr 1e-3"] == pytest.approx(1.5, abs=0.1) and means["MASK lr 1e-4"] == pytest.approx(
+        0.5, abs=0.1
+    )
     with (out / "curves.csv").open() as fh:
         curves = list(csv.DictReader(fh))
     assert len(curves) == 2 * 3 * 2 * STEPS.size and {r["seed"] for r in curves} == {"1", "2", "3"}

@@ -16,7 +16,9 @@ def test_every_reference_file_is_shipped_and_has_its_metric():
 
 def _ours(offset: float, seeds=3):
     steps = np.arange(0, 600_001, 10_000)
-    ref = fidelity.REFERENCES[0]  # QMIX on Hallway Group: three original seeds, one rose to ~1.1, two stayed ~0
+    ref = fidelity.REFERENCES[
+        0
+    ]  # QMIX on Hallway Group: three original seeds, one rose to ~1.1, two stayed ~0
     base = np.mean([np.interp(steps, *fidelity.load_reference(f, ref.ref_metric)) for f in ref.files], axis=0)
     return [(f"ours seed {i}", steps, base + offset + 0.01 * i) for i in range(seeds)]
 

@@ -18,39 +18,66 @@ from mask.reports.traces import TRACE_FORMAT, make_trace, parse_trace
 def test_trace_round_trips_through_json():
     rng = np.random.default_rng(0)
     T, N = 7, 2
-    trace = make_trace(env="macf", algo="mask", obs=rng.normal(size=(T, N, 4)), actions=np.ones((T, N), int),
-                       rewards=np.arange(T), scores=rng.normal(size=(T, N)), scheduled=np.eye(N, dtype=bool)[
-                           np.arange(T) % N], transmit=np.zeros((T, N), bool), positions=rng.random((T, N)),
-                       velocities=rng.random((T, N)), t_env=1000, seed=3, k=1, dt=0.1,
-                       env_params={"goal": 2.5})
+    trace = make_trace(
+        env="macf",
+        algo="mask",
+        obs=rng.normal(size=(T, N, 4)),
+        actions=np.ones((T, N), int),
+        rewards=np.arange(T),
+        scores=rng.normal(size=(T, N)),
+        scheduled=np.eye(N, dtype=bool)[np.arange(T) % N],
+        transmit=np.zeros((T, N), bool),
+        positions=rng.random((T, N)),
+        velocities=rng.random((T, N)),
+        t_env=1000,
+        seed=3,
+        k=1,
+        dt=0.1,
+        env_params={"goal": 2.5},
+    )
     parsed = parse_trace(json.loads(json.dumps(trace)))
     assert trace["format"] == TRACE_FORMAT and (trace["n_steps"], trace["n_agents"]) == (T, N)
     assert parsed.scheduled.dtype == bool and parsed.scheduled[1, 1] and not parsed.scheduled[1, 0]
     np.testing.assert_allclose(parsed.time, np.arange(T) * 0.1)
     assert parsed.env_params == {"goal": 2.5} and parsed.t_env == 1000
-    qmix = make_trace(env="macf", algo="qmix", obs=np.zeros((T, N, 4)), actions=np.zeros((T, N)),
-                      rewards=np.zeros(T))
+    qmix = make_trace(
+        env="macf", algo="qmix", obs=np.zeros((T, N, 4)), actions=np.zeros((T, N)), rewards=np.zeros(T)
+    )
     assert qmix["scores"] is None and parse_trace(qmix).transmit is None
 
 
 def test_trace_shapes_are_checked():
     with pytest.raises(ValueError, match="transmit must have shape \\[5, 3\\]"):
-        make_trace(env="hallway_group", algo="mask", obs=np.zeros((5, 3, 2)), actions=np.zeros((5, 3)),
-                   rewards=np.zeros(5), transmit=np.zeros((5, 2)))
+        make_trace(
+            env="hallway_group",
+            algo="mask",
+            obs=np.zeros((5, 3, 2)),
+            actions=np.zeros((5, 3)),
+            rewards=np.zeros(5),
+            transmit=np.zeros((5, 2)),
+        )
     with pytest.raises(ValueError, match=r"not a mask\.trace\.v1 trace"):
         parse_trace({"format": "something else"})
 
 
 def _run(seed, steps, values):
-    return RunRecord(f"id{seed}", f"r{seed}", "FINISHED", {schema.TAG_SEED: str(seed)},
-                     {"m": (np.asarray(steps), np.asarray(values, float))})
+    return RunRecord(
+        f"id{seed}",
+        f"r{seed}",
+        "FINISHED",
+        {schema.TAG_SEED: str(seed)},
+        {"m": (np.asarray(steps), np.asarray(values, float))},
+    )
 
 
 def test_curves_bin_slightly_different_steps_onto_one_grid():
-    series = Series(SeriesSpec("mask", "MASK"), runs=[
-        _run(1, [0, 1003, 2003, 3003], [0.0, 1.0, 2.0, 3.0]),
-        _run(2, [0, 998, 1998], [1.0, 2.0, 3.0]),  # a shorter seed: the last point has one seed
-    ])
+    series = Series(
+        SeriesSpec("mask", "MASK"),
+        runs=[
+            _run(1, [0, 1003, 2003, 3003], [0.0, 1.0, 2.0, 3.0]),
+            _run(2, [0, 998, 1998], [1.0, 2.0, 3.0]),  # a shorter seed: the last point has one seed
+        ],
+    )
     c = curve(series, "m", interval=1000)
     np.testing.assert_array_equal(c.steps, [0, 1000, 2000, 3000])
     np.testing.assert_allclose(c.mean, [0.5, 1.5, 2.5, 3.0])
@@ -65,13 +92,20 @@ def test_estimate_needs_two_seeds_for_an_interval():
     assert np.isnan(estimate([np.array([])]).value)
 
 
-@pytest.mark.parametrize("criterion, interval, verdict", [
-    (AtLeast(1.9), (1.9, 2.0), REPRODUCED), (AtLeast(1.9), (1.7, 2.0), INCONCLUSIVE),
-    (AtLeast(1.9), (1.0, 1.8), NOT_REPRODUCED), (Above(0.0), (0.0, 0.0), NOT_REPRODUCED),
-    (Above(0.0), (0.1, 0.3), REPRODUCED), (AtMost(100), (120, 300), NOT_REPRODUCED),
-    (Within(0.2, 0.6), (0.3, 0.5), REPRODUCED), (Within(0.2, 0.6), (0.5, 0.9), INCONCLUSIVE),
-    (Within(0.2, 0.6), (1.0, 1.2), NOT_REPRODUCED),
-])
+@pytest.mark.parametrize(
+    "criterion, interval, verdict",
+    [
+        (AtLeast(1.9), (1.9, 2.0), REPRODUCED),
+        (AtLeast(1.9), (1.7, 2.0), INCONCLUSIVE),
+        (AtLeast(1.9), (1.0, 1.8), NOT_REPRODUCED),
+        (Above(0.0), (0.0, 0.0), NOT_REPRODUCED),
+        (Above(0.0), (0.1, 0.3), REPRODUCED),
+        (AtMost(100), (120, 300), NOT_REPRODUCED),
+        (Within(0.2, 0.6), (0.3, 0.5), REPRODUCED),
+        (Within(0.2, 0.6), (0.5, 0.9), INCONCLUSIVE),
+        (Within(0.2, 0.6), (1.0, 1.2), NOT_REPRODUCED),
+    ],
+)
 def test_criteria_are_predicates_on_the_interval(criterion, interval, verdict):
     assert criterion.verdict(*interval) == verdict
     assert "95% CI" in str(criterion)
@@ -97,12 +131,15 @@ def test_interval_covers_a_normal_mean_at_the_nominal_rate(n):
     assert _coverage((n,), (1.0,), (1.0,), reps=4000, seed=n) >= 0.93
 
 
-@pytest.mark.parametrize("ns, sigmas, coefs", [
-    ((3, 3), (1.0, 4.0), (1.0, -1.0)),  # a difference of two series with unequal spreads
-    ((5, 3), (1.0, 1.0), (1.0, -1.0)),
-    ((3,) * 8, (1.0,) * 8, (0.25, -0.25) * 4),  # the A-SIG vs Random-K gap averaged over K
-    ((3,) * 4, (0.2, 0.2, 0.2, 1.0), (1 / 3, 1 / 3, 1 / 3, -1.0)),  # the plateau contrast
-])
+@pytest.mark.parametrize(
+    "ns, sigmas, coefs",
+    [
+        ((3, 3), (1.0, 4.0), (1.0, -1.0)),  # a difference of two series with unequal spreads
+        ((5, 3), (1.0, 1.0), (1.0, -1.0)),
+        ((3,) * 8, (1.0,) * 8, (0.25, -0.25) * 4),  # the A-SIG vs Random-K gap averaged over K
+        ((3,) * 4, (0.2, 0.2, 0.2, 1.0), (1 / 3, 1 / 3, 1 / 3, -1.0)),  # the plateau contrast
+    ],
+)
 def test_interval_of_a_combination_keeps_its_coverage(ns, sigmas, coefs):
     assert _coverage(ns, sigmas, coefs, reps=2000, seed=len(ns)) >= 0.93
 
@@ -138,10 +175,21 @@ def _results(level_by_series: dict, experiment, n_seeds=3, profile="paper", nois
     for spec, level in level_by_series.items():
         for seed in range(1, n_seeds + 1):
             values = level + rng.normal(0, noise, steps.size)
-            tags = {schema.TAG_ALGO: spec.algo, schema.TAG_K: str(spec.k if spec.k is not None else "n/a"),
-                    schema.TAG_ERASURE: str(spec.erasure or 1.0), schema.TAG_SEED: str(seed)}
-            runs.append(RunRecord(f"{spec.label}{seed}", spec.label, "FINISHED", tags,
-                                  dict.fromkeys(experiment.metrics, (steps, values))))
+            tags = {
+                schema.TAG_ALGO: spec.algo,
+                schema.TAG_K: str(spec.k if spec.k is not None else "n/a"),
+                schema.TAG_ERASURE: str(spec.erasure or 1.0),
+                schema.TAG_SEED: str(seed),
+            }
+            runs.append(
+                RunRecord(
+                    f"{spec.label}{seed}",
+                    spec.label,
+                    "FINISHED",
+                    tags,
+                    dict.fromkeys(experiment.metrics, (steps, values)),
+                )
+            )
     return {experiment.name: group(experiment, profile, runs)}
 
 
@@ -175,8 +223,15 @@ def test_macf_stability_needs_a_return_above_random_play():
 def test_every_learning_claim_declares_its_precondition():
     from mask.reports import claims
 
-    needing = {"hg_mask_matches_masia", "k_plateau_2", "k2_near_masia", "asig_beats_random",
-               "macf_mask_stable", "macf_qmix_unstable", "macf_masia_unstable"}
+    needing = {
+        "hg_mask_matches_masia",
+        "k_plateau_2",
+        "k2_near_masia",
+        "asig_beats_random",
+        "macf_mask_stable",
+        "macf_qmix_unstable",
+        "macf_masia_unstable",
+    }
     assert {c.id for c in claims.CLAIMS if c.precondition is not None} == needing
 
 

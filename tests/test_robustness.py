@@ -12,11 +12,13 @@ from mask.config import resolve
 from mask.reports.build import build_all
 from mask.train import train
 
-TINY = ('t_max = 200\nbatch_size = 2\nbuffer_size = 20\ntest_interval = 10_000\ntest_episodes = 2\n'
-        'log_interval = 10_000\ncheckpoint_interval = 10_000\nn_quantiles = 8\nn_target_quantiles = 8\n'
-        'n_approx_quantiles = 8\n')
+TINY = (
+    "t_max = 200\nbatch_size = 2\nbuffer_size = 20\ntest_interval = 10_000\ntest_episodes = 2\n"
+    "log_interval = 10_000\ncheckpoint_interval = 10_000\nn_quantiles = 8\nn_target_quantiles = 8\n"
+    "n_approx_quantiles = 8\n"
+)
 
-SOURCE = f'''experiment = "src_exp"
+SOURCE = f"""experiment = "src_exp"
 env = "hallway_group"
 seeds = [1, 2]
 
@@ -30,9 +32,9 @@ k = 2
 [[series]]
 label = "QMIX"
 algo = "qmix"
-'''
+"""
 
-ROB = '''kind = "robustness"
+ROB = """kind = "robustness"
 experiment = "rob_exp"
 source = "src.toml"
 from_series = ["MASK (K=2)"]
@@ -43,7 +45,7 @@ erasure_p = [1.0, 0.0]
 
 [profiles.tiny]
 episodes = 3
-'''
+"""
 
 
 @pytest.fixture
@@ -68,7 +70,12 @@ def test_robustness_evaluates_every_finished_run_once_and_resumes(files, tmp_pat
     src, rob = files
     _train(src, seeds={1})
     first = robustness.run(rob, "tiny")
-    assert (first.done, first.skipped, len(first.waiting), first.exit_code) == (2, 0, 2, 1)  # seed 2 untrained
+    assert (first.done, first.skipped, len(first.waiting), first.exit_code) == (
+        2,
+        0,
+        2,
+        1,
+    )  # seed 2 untrained
     assert "incomplete" in capsys.readouterr().out
     _train(src, seeds={2})
     second = robustness.run(rob, "tiny")
@@ -102,28 +109,35 @@ def test_robustness_evaluates_every_finished_run_once_and_resumes(files, tmp_pat
     assert len(list(csv.DictReader((out / "evaluations.csv").open()))) >= 4 * 2
 
     # evaluations travel like training runs: exported, imported into an empty store, the same summary
-    assert {r.data.tags[schema.TAG_RUN_KEY] for r in runs} == {r.data.tags[robustness.TAG_EVAL_KEY] for r in runs}
+    assert {r.data.tags[schema.TAG_RUN_KEY] for r in runs} == {
+        r.data.tags[robustness.TAG_EVAL_KEY] for r in runs
+    }
     c = tracking.client()
     for r in runs:
         (tmp_path / f"{r.info.run_id}.json").write_text(transfer.dumps(transfer.run_document(c, r)))
     monkeypatch.setenv("MASK_HOME", str(tmp_path / "other"))
     assert len(transfer.import_runs(sorted(tmp_path.glob("*.json"))).imported) == 4
     assert build_all(out_dir=tmp_path / "again", profile="tiny", files=[rob]) == 0
-    assert (tmp_path / "again" / "tiny" / "rob_exp" / "summary.csv").read_text() == (out / "summary.csv").read_text()
+    assert (tmp_path / "again" / "tiny" / "rob_exp" / "summary.csv").read_text() == (
+        out / "summary.csv"
+    ).read_text()
 
 
-@pytest.mark.parametrize("edit,message", [
-    (("[axis]", "bogus = 1\n[axis]"), "unknown top-level key"),
-    (("erasure_p = [1.0, 0.0]", "erasure_p = [1.0, 1.5]"), "probabilities in [0, 1]"),
-    (("erasure_p = [1.0, 0.0]", "erasure_p = [1.0, 1.0]"), "duplicate values"),
-    (("erasure_p = [1.0, 0.0]", "erasure_p = [1.0]\nenv.lengths = [[2, 2, 2, 2, 2]]"), "exactly one key"),
-    (("erasure_p = [1.0, 0.0]", "lr = [0.1]"), "erasure_p or env.<param>"),
-    (('["MASK (K=2)"]', '["MASK (K=3)"]'), "does not declare"),
-    (('["MASK (K=2)"]', '["QMIX"]'), "erasure_p does not apply"),
-    (('"src.toml"', '"nope.toml"'), "bad 'source'"),
-    (("[profiles.tiny]", "[profiles.other]"), "no counterpart in the source"),
-    (("episodes = 3", "episodes = 0"), "positive integer"),
-])
+@pytest.mark.parametrize(
+    "edit,message",
+    [
+        (("[axis]", "bogus = 1\n[axis]"), "unknown top-level key"),
+        (("erasure_p = [1.0, 0.0]", "erasure_p = [1.0, 1.5]"), "probabilities in [0, 1]"),
+        (("erasure_p = [1.0, 0.0]", "erasure_p = [1.0, 1.0]"), "duplicate values"),
+        (("erasure_p = [1.0, 0.0]", "erasure_p = [1.0]\nenv.lengths = [[2, 2, 2, 2, 2]]"), "exactly one key"),
+        (("erasure_p = [1.0, 0.0]", "lr = [0.1]"), "erasure_p or env.<param>"),
+        (('["MASK (K=2)"]', '["MASK (K=3)"]'), "does not declare"),
+        (('["MASK (K=2)"]', '["QMIX"]'), "erasure_p does not apply"),
+        (('"src.toml"', '"nope.toml"'), "bad 'source'"),
+        (("[profiles.tiny]", "[profiles.other]"), "no counterpart in the source"),
+        (("episodes = 3", "episodes = 0"), "positive integer"),
+    ],
+)
 def test_bad_robustness_file_is_one_error_and_makes_nothing(files, edit, message, capsys):
     _, rob = files
     rob.write_text(ROB.replace(*edit))

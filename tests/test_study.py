@@ -53,12 +53,15 @@ def test_shipped_studies_load():
     assert lr.params["lambda_repr"]["log"] is True and lr.metric == schema.M_TEST_WIN_GROUP
 
 
-@pytest.mark.parametrize("patch,needle", [
-    ('[params.lambda_repr]\nlow = 0.01\nhigh = 10.0\nlog = true', None),
-    ('[params.lambda_rep]\nlow = 0.01\nhigh = 10.0', "lambda_rep"),
-    ('[params.lambda_repr]\nlow = 1.0\nhigh = 0.5', "low < high"),
-    ('[params.lambda_repr]\nlow = 0.0\nhigh = 1.0\nlog = true', "log-scale"),
-])
+@pytest.mark.parametrize(
+    "patch,needle",
+    [
+        ("[params.lambda_repr]\nlow = 0.01\nhigh = 10.0\nlog = true", None),
+        ("[params.lambda_rep]\nlow = 0.01\nhigh = 10.0", "lambda_rep"),
+        ("[params.lambda_repr]\nlow = 1.0\nhigh = 0.5", "low < high"),
+        ("[params.lambda_repr]\nlow = 0.0\nhigh = 1.0\nlog = true", "log-scale"),
+    ],
+)
 def test_bad_study_file_named(home, tmp_path, patch, needle, capsys):
     text = STUDY.split("[params.lambda_repr]")[0] + patch + "\n"
     f = tmp_path / "s.toml"
@@ -108,7 +111,11 @@ def test_study_runs_resumes_and_records_runs(home, tmp_path, capsys):
     assert parents[0].data.tags[schema.TAG_VERSIONS_PREFIX + "optuna"] == optuna.__version__
     assert parents[0].info.status == "FINISHED"
     assert {(r.data.tags[schema.TAG_TRIAL], r.data.tags[schema.TAG_SEED]) for r in children} == {
-        ("0", "1"), ("0", "2"), ("1", "1"), ("1", "2")}
+        ("0", "1"),
+        ("0", "2"),
+        ("1", "1"),
+        ("1", "2"),
+    }
     for r in children:
         assert r.data.tags["mlflow.parentRunId"] == pid
         assert r.data.tags[schema.TAG_STUDY] == "tiny_lr" and r.info.status == "FINISHED"
@@ -206,12 +213,20 @@ def test_a_killed_study_resumes_and_reruns_the_interrupted_trial(home, tmp_path)
     import optuna
 
     f = tmp_path / "kill.toml"
-    f.write_text(STUDY.replace('study = "tiny_lr"', 'study = "tiny_kill"').replace("n_trials = 2", "n_trials = 1")
-                 .replace("t_max = 400", "t_max = 3000").replace("checkpoint_interval = 200",
-                                                                 "checkpoint_interval = 400"))
+    f.write_text(
+        STUDY.replace('study = "tiny_lr"', 'study = "tiny_kill"')
+        .replace("n_trials = 2", "n_trials = 1")
+        .replace("t_max = 400", "t_max = 3000")
+        .replace("checkpoint_interval = 200", "checkpoint_interval = 400")
+    )
     env = {**os.environ, "MASK_HOME": str(home), "MASK_OPTUNA_HEARTBEAT": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "mask.cli", "study", str(f), "--num-cpus", "2"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mask.cli", "study", str(f), "--num-cpus", "2"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     ckpts = home / "runs" / "checkpoints" / "study_tiny_kill"
     deadline = time.time() + 240
     while time.time() < deadline and len(list(ckpts.glob("*/checkpoint.pt"))) < 2:

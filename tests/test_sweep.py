@@ -14,17 +14,31 @@ from mask import schema, sweep, tracking
 from mask.reports import catalog
 
 # A budget the real trainer finishes in seconds: tiny replay and batch so that updates start at once.
-TINY = {"t_max": 400, "test_interval": 200, "test_episodes": 2, "log_interval": 200, "checkpoint_interval": 200,
-        "batch_size": 4, "buffer_size": 50}
+TINY = {
+    "t_max": 400,
+    "test_interval": 200,
+    "test_episodes": 2,
+    "log_interval": 200,
+    "checkpoint_interval": 200,
+    "batch_size": 4,
+    "buffer_size": 50,
+}
 
 
 def _toml_table(d: dict) -> str:
     return "\n".join(f"{k} = {v!r}".replace("'", '"') for k, v in d.items())
 
 
-def write_experiment(path: Path, name: str, series: list[dict], seeds=(1, 2), budget: dict | None = None) -> Path:
-    body = [f'experiment = "{name}"', 'env = "hallway_group"', f"seeds = {list(seeds)}",
-            "[profiles.tiny]", _toml_table(budget or TINY)]
+def write_experiment(
+    path: Path, name: str, series: list[dict], seeds=(1, 2), budget: dict | None = None
+) -> Path:
+    body = [
+        f'experiment = "{name}"',
+        'env = "hallway_group"',
+        f"seeds = {list(seeds)}",
+        "[profiles.tiny]",
+        _toml_table(budget or TINY),
+    ]
     for s in series:
         body += ["[[series]]", _toml_table(s)]
     path.write_text("\n".join(body) + "\n")
@@ -52,8 +66,11 @@ def test_paper_experiments_expand():
         by_exp[profile] = {}
         for s in specs:
             by_exp[profile].setdefault(s.experiment, set()).add(s.series)
-            assert s.tags == {schema.TAG_EXPERIMENT: s.experiment, schema.TAG_SERIES: s.series,
-                              schema.TAG_BUDGET: profile}
+            assert s.tags == {
+                schema.TAG_EXPERIMENT: s.experiment,
+                schema.TAG_SERIES: s.series,
+                schema.TAG_BUDGET: profile,
+            }
             assert s.overrides["budget"] == (profile if profile != "short" else "custom")
         assert len(specs) == (5 + 4 + 13 + 2) * 3
     # the series labels are the ones the reports expect
@@ -61,34 +78,57 @@ def test_paper_experiments_expand():
         assert by_exp["paper"][spec.name] == {s.label for s in spec.series}
         assert by_exp["quick"][spec.name] == {s.label for s in spec.series}
     paper = {(s.experiment, s.t_max) for s in sweep.expand_files(files, "paper")}
-    assert paper == {("fig2", 2_050_000), ("fig3", 2_010_000), ("fig4", 2_050_000),
-                     ("ablation_mask_losses", 2_050_000)}
-    short = {(s.experiment, s.t_max, s.overrides["test_interval"], s.overrides["test_episodes"])
-             for s in sweep.expand_files(files, "short")}
-    assert short == {("fig2", 300_000, 10_000, 100), ("fig4", 300_000, 10_000, 100), ("fig3", 500_000, 10_000, 10),
-                     ("ablation_mask_losses", 300_000, 10_000, 100)}
+    assert paper == {
+        ("fig2", 2_050_000),
+        ("fig3", 2_010_000),
+        ("fig4", 2_050_000),
+        ("ablation_mask_losses", 2_050_000),
+    }
+    short = {
+        (s.experiment, s.t_max, s.overrides["test_interval"], s.overrides["test_episodes"])
+        for s in sweep.expand_files(files, "short")
+    }
+    assert short == {
+        ("fig2", 300_000, 10_000, 100),
+        ("fig4", 300_000, 10_000, 100),
+        ("fig3", 500_000, 10_000, 10),
+        ("ablation_mask_losses", 300_000, 10_000, 100),
+    }
     quick = sweep.expand_files(files, "quick")
     assert sum(s.t_max for s in quick) < sum(s.t_max for s in sweep.expand_files(files, "paper")) / 100
 
 
 def test_k_list_expands_and_profile_seeds(tmp_path):
-    f = write_experiment(tmp_path / "e.toml", "e", [{"label": "MASK (K={k}) lr", "algo": "mask", "k": [0, 2]},
-                                                   {"label": "R", "algo": "random_k", "k": [1, 3]}],
-                         budget={**TINY, "seeds": [7]})
+    f = write_experiment(
+        tmp_path / "e.toml",
+        "e",
+        [
+            {"label": "MASK (K={k}) lr", "algo": "mask", "k": [0, 2]},
+            {"label": "R", "algo": "random_k", "k": [1, 3]},
+        ],
+        budget={**TINY, "seeds": [7]},
+    )
     specs = sweep.expand(sweep.load_experiment(f), "tiny")
-    assert [(s.series, s.seed) for s in specs] == [("MASK (K=0) lr", 7), ("MASK (K=2) lr", 7),
-                                                  ("R (K=1)", 7), ("R (K=3)", 7)]
+    assert [(s.series, s.seed) for s in specs] == [
+        ("MASK (K=0) lr", 7),
+        ("MASK (K=2) lr", 7),
+        ("R (K=1)", 7),
+        ("R (K=3)", 7),
+    ]
     assert [s.overrides["k"] for s in specs] == [0, 2, 1, 3]
     assert {s.overrides["budget"] for s in specs} == {"custom"} and specs[0].tags[schema.TAG_BUDGET] == "tiny"
 
 
-@pytest.mark.parametrize("series,needle", [
-    ({"label": "X", "algo": "mask", "kk": 2}, "series[0] 'X'"),
-    ({"label": "X", "algo": "nope"}, "unknown algorithm 'nope'"),
-    ({"label": "X", "algo": "mask", "k": 9}, "config key 'k'"),
-    ({"label": "X", "algo": "mask", "lr": [1, 2]}, "only 'k'"),
-    ({"algo": "mask"}, "label"),
-])
+@pytest.mark.parametrize(
+    "series,needle",
+    [
+        ({"label": "X", "algo": "mask", "kk": 2}, "series[0] 'X'"),
+        ({"label": "X", "algo": "nope"}, "unknown algorithm 'nope'"),
+        ({"label": "X", "algo": "mask", "k": 9}, "config key 'k'"),
+        ({"label": "X", "algo": "mask", "lr": [1, 2]}, "only 'k'"),
+        ({"algo": "mask"}, "label"),
+    ],
+)
 def test_bad_series_named(tmp_path, series, needle):
     f = write_experiment(tmp_path / "bad.toml", "bad", [series])
     with pytest.raises(sweep.ExperimentError) as ei:
@@ -114,17 +154,37 @@ def test_bad_input_exit_code_and_nothing_recorded(home, tmp_path, capsys):
 def test_progress_line():
     from mask import progress
 
-    st = progress.summarize("quick", 10, 3, 1, {"a": {"t_env": 500, "t_max": 1000, "steps_per_s": 100.0},
-                                                "b": {"t_env": 900, "t_max": 1000, "steps_per_s": 100.0}},
-                            pending_steps=1000, labels={"a": "fig2 | QMIX | seed 1"}, elapsed_s=65)
+    st = progress.summarize(
+        "quick",
+        10,
+        3,
+        1,
+        {
+            "a": {"t_env": 500, "t_max": 1000, "steps_per_s": 100.0},
+            "b": {"t_env": 900, "t_max": 1000, "steps_per_s": 100.0},
+        },
+        pending_steps=1000,
+        labels={"a": "fig2 | QMIX | seed 1"},
+        elapsed_s=65,
+    )
     assert st.done == 3 and st.running == 2 and st.left == 5
     assert "3/10 done, 2 running, 5 left, 1 failed" in st.line
     assert "slowest: fig2 | QMIX | seed 1 500/1.0k (50%)" in st.line
     assert "ETA 8s" in st.line and "elapsed 1m05s" in st.line  # (500 + 100 + 1000) / 200
     # a run without a rate yet counts at the others' mean rate; nothing known -> "ETA ?"
-    st = progress.summarize("q", 3, 0, 0, {"a": {"t_env": 0, "t_max": 1000, "steps_per_s": None},
-                                           "b": {"t_env": 500, "t_max": 1000, "steps_per_s": 50.0}},
-                            pending_steps=0, labels={}, elapsed_s=1)
+    st = progress.summarize(
+        "q",
+        3,
+        0,
+        0,
+        {
+            "a": {"t_env": 0, "t_max": 1000, "steps_per_s": None},
+            "b": {"t_env": 500, "t_max": 1000, "steps_per_s": 50.0},
+        },
+        pending_steps=0,
+        labels={},
+        elapsed_s=1,
+    )
     assert "slowest: a 0/1.0k (0%) ? steps/s" in st.line and "ETA 15s" in st.line
     st = progress.summarize("q", 1, 0, 0, {"a": {"t_env": 0, "t_max": 1000}}, 0, {}, 1)
     assert "ETA ?" in st.line
@@ -134,8 +194,11 @@ def test_progress_line():
 
 
 def test_sweep_2x2_then_nothing(home, tmp_path, capsys):
-    f = write_experiment(tmp_path / "two.toml", "two", [{"label": "QMIX", "algo": "qmix"},
-                                                       {"label": "MASK (K=2)", "algo": "mask", "k": 2}])
+    f = write_experiment(
+        tmp_path / "two.toml",
+        "two",
+        [{"label": "QMIX", "algo": "qmix"}, {"label": "MASK (K=2)", "algo": "mask", "k": 2}],
+    )
     t0 = time.time()
     assert sweep.sweep([f], "tiny", num_cpus=2) == 0
     first = time.time() - t0
@@ -146,7 +209,11 @@ def test_sweep_2x2_then_nothing(home, tmp_path, capsys):
     runs = tracking.search_runs(exp.experiment_id)
     assert len(runs) == 4
     assert {(r.data.tags[schema.TAG_SERIES], r.data.tags[schema.TAG_SEED]) for r in runs} == {
-        ("QMIX", "1"), ("QMIX", "2"), ("MASK (K=2)", "1"), ("MASK (K=2)", "2")}
+        ("QMIX", "1"),
+        ("QMIX", "2"),
+        ("MASK (K=2)", "1"),
+        ("MASK (K=2)", "2"),
+    }
     for r in runs:
         assert r.info.status == "FINISHED"
         assert r.data.tags[schema.TAG_EXPERIMENT] == "two" and r.data.tags[schema.TAG_BUDGET] == "tiny"
@@ -171,9 +238,13 @@ def test_sweep_survives_killed_worker_and_divergence(home, tmp_path):
     from mask import checkpoint
 
     budget = dict(TINY, t_max=4000, checkpoint_interval=400)
-    f = write_experiment(tmp_path / "faults.toml", "faults",
-                         [{"label": "A", "algo": "qmix"},
-                          {"label": "B", "algo": "qmix", "debug_nan_at_step": 300}], seeds=[1], budget=budget)
+    f = write_experiment(
+        tmp_path / "faults.toml",
+        "faults",
+        [{"label": "A", "algo": "qmix"}, {"label": "B", "algo": "qmix", "debug_nan_at_step": 300}],
+        seeds=[1],
+        budget=budget,
+    )
     specs = sweep.expand(sweep.load_experiment(f), "tiny")
     a, b = specs
     ckpt = checkpoint.checkpoint_dir("faults", a.run_key) / checkpoint.CHECKPOINT_NAME
@@ -187,8 +258,9 @@ def test_sweep_survives_killed_worker_and_divergence(home, tmp_path):
             killed.append(dict(info))
 
     out = io.StringIO()
-    res = sweep.run_specs(specs, title="faults", num_cpus=2, max_retries=2, monitor=monitor, out=out,
-                          interval_s=3)
+    res = sweep.run_specs(
+        specs, title="faults", num_cpus=2, max_retries=2, monitor=monitor, out=out, interval_s=3
+    )
     sweep.print_summary(res, "faults", out=out)
     text = out.getvalue()
     print(text)
@@ -223,15 +295,19 @@ def test_a_run_declared_by_two_experiments_is_trained_once_and_copied(home, tmp_
     out = capsys.readouterr().out
     assert "1 to run (1 more copied from those when they finish)" in out and "copied  exp_b" in out
     c = tracking.client()
-    run_a, = tracking.search_runs(c.get_experiment_by_name("exp_a").experiment_id)
-    run_b, = tracking.search_runs(c.get_experiment_by_name("exp_b").experiment_id)
+    (run_a,) = tracking.search_runs(c.get_experiment_by_name("exp_a").experiment_id)
+    (run_b,) = tracking.search_runs(c.get_experiment_by_name("exp_b").experiment_id)
     assert run_b.info.status == "FINISHED" and run_b.data.tags[schema.TAG_COPIED_FROM] == run_a.info.run_id
     assert run_b.data.tags[schema.TAG_EXPERIMENT] == "exp_b" and run_b.data.params == run_a.data.params
     for key in (schema.M_TEST_RETURN, schema.M_LOSS):
-        hist = [[(m.step, m.value, m.timestamp) for m in tracking.metric_history(r.info.run_id, key)]
-                for r in (run_a, run_b)]
+        hist = [
+            [(m.step, m.value, m.timestamp) for m in tracking.metric_history(r.info.run_id, key)]
+            for r in (run_a, run_b)
+        ]
         assert hist[0] == hist[1] and hist[0]
-    assert {f.path for f in c.list_artifacts(run_b.info.run_id)} == {f.path for f in c.list_artifacts(run_a.info.run_id)}
+    assert {f.path for f in c.list_artifacts(run_b.info.run_id)} == {
+        f.path for f in c.list_artifacts(run_a.info.run_id)
+    }
     # a later sweep of b alone finds its run finished; a new experiment declaring it gets a copy at once
     assert sweep.sweep([b], "tiny", num_cpus=2) == 0
     assert "1 already finished, 0 to run" in capsys.readouterr().out
@@ -262,4 +338,3 @@ def test_a_stop_request_stops_a_running_run_resumably(home):
     assert run.info.status == "KILLED" and 0 < stopped_at < 20_000
     again = train.train(cfg, experiment="stopme")
     assert again.status == "FINISHED" and again.run_id == res.run_id
-

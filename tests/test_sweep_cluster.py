@@ -72,28 +72,75 @@ def cluster(tmp_path_factory):
     procs: list[subprocess.Popen] = []
     try:
         ray_head = subprocess.Popen(
-            [str(BIN / "ray"), "start", "--head", f"--port={ray_port}", "--node-ip-address=127.0.0.1",
-             "--num-cpus=2", "--include-dashboard=false", f"--temp-dir={ray_tmp}", "--block",
-             f"--ray-client-server-port={client_port}",
-             "--disable-usage-stats"],
+            [
+                str(BIN / "ray"),
+                "start",
+                "--head",
+                f"--port={ray_port}",
+                "--node-ip-address=127.0.0.1",
+                "--num-cpus=2",
+                "--include-dashboard=false",
+                f"--temp-dir={ray_tmp}",
+                "--block",
+                f"--ray-client-server-port={client_port}",
+                "--disable-usage-stats",
+            ],
             stdout=open(logs / "ray.log", "w"),  # noqa: SIM115 - the server's log, open as long as it runs
-            stderr=subprocess.STDOUT, env=env, start_new_session=True)
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
         procs.append(ray_head)
         server = subprocess.Popen(
-            [str(BIN / "mlflow"), "server", "--host", "127.0.0.1", "--port", str(mlflow_port),
-             "--backend-store-uri", f"sqlite:///{tmp_path}/server.db",
-             "--artifacts-destination", str(tmp_path / "server-artifacts"), "--workers", "1"],
+            [
+                str(BIN / "mlflow"),
+                "server",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(mlflow_port),
+                "--backend-store-uri",
+                f"sqlite:///{tmp_path}/server.db",
+                "--artifacts-destination",
+                str(tmp_path / "server-artifacts"),
+                "--workers",
+                "1",
+            ],
             stdout=open(logs / "mlflow.log", "w"),  # noqa: SIM115 - the server's log, open as long as it runs
-            stderr=subprocess.STDOUT, env=env, start_new_session=True, cwd=tmp_path)
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+            cwd=tmp_path,
+        )
         procs.append(server)
         url = f"http://127.0.0.1:{mlflow_port}"
-        wait_until(lambda: urllib.request.urlopen(url + "/health", timeout=2).status == 200, 90, "mlflow server",
-                   server)
-        wait_until(lambda: subprocess.run([str(BIN / "ray"), "status", f"--address=127.0.0.1:{ray_port}"],
-                                          capture_output=True, env=env, timeout=30, check=False).returncode == 0,
-                   90, "ray head", ray_head)
-        yield {"ray": f"127.0.0.1:{ray_port}", "client": f"ray://127.0.0.1:{client_port}", "mlflow": url,
-               "logs": logs}
+        wait_until(
+            lambda: urllib.request.urlopen(url + "/health", timeout=2).status == 200,
+            90,
+            "mlflow server",
+            server,
+        )
+        wait_until(
+            lambda: (
+                subprocess.run(
+                    [str(BIN / "ray"), "status", f"--address=127.0.0.1:{ray_port}"],
+                    capture_output=True,
+                    env=env,
+                    timeout=30,
+                    check=False,
+                ).returncode
+                == 0
+            ),
+            90,
+            "ray head",
+            ray_head,
+        )
+        yield {
+            "ray": f"127.0.0.1:{ray_port}",
+            "client": f"ray://127.0.0.1:{client_port}",
+            "mlflow": url,
+            "logs": logs,
+        }
     finally:
         for p in reversed(procs):
             stop_group(p)
@@ -133,12 +180,20 @@ def test_sweep_on_cluster_logs_to_server(cluster, tmp_path, monkeypatch, capsys)
 def test_readme_cluster_recipe_ray_client(cluster, tmp_path):
     """`RAY_ADDRESS=ray://host:port mask reproduce ...` as the README says, through the real CLI: the project is
     shipped to the cluster as the job's working_dir, the runs log to the SQLite store in the (shared) MASK_HOME."""
-    pytest.importorskip("grpc", reason="Ray Client needs the `cluster` extra: pip install 'mask-repro[cluster]'")
+    pytest.importorskip(
+        "grpc", reason="Ray Client needs the `cluster` extra: pip install 'mask-repro[cluster]'"
+    )
     home = tmp_path / "home"
-    f = write_experiment(tmp_path / "cli.toml", "cli_client", [{"label": "QMIX", "algo": "qmix"}], seeds=[1, 2])
+    f = write_experiment(
+        tmp_path / "cli.toml", "cli_client", [{"label": "QMIX", "algo": "qmix"}], seeds=[1, 2]
+    )
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    env.update(RAY_ADDRESS=cluster["client"], MASK_HOME=str(home), MASK_PROGRESS_INTERVAL="5",
-               PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    env.update(
+        RAY_ADDRESS=cluster["client"],
+        MASK_HOME=str(home),
+        MASK_PROGRESS_INTERVAL="5",
+        PYTHONPATH=str(Path(__file__).resolve().parents[1]),
+    )
     cmd = [sys.executable, "-m", "mask.cli", "reproduce", "--profile", "tiny", str(f)]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, check=False)
     print(out.stdout[-3000:], out.stderr[-3000:])

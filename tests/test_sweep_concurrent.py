@@ -16,8 +16,15 @@ from test_sweep import write_experiment
 
 from mask import schema, sweep, tracking
 
-BUDGET = {"t_max": 2000, "test_interval": 500, "test_episodes": 2, "log_interval": 500, "checkpoint_interval": 500,
-          "batch_size": 4, "buffer_size": 50}
+BUDGET = {
+    "t_max": 2000,
+    "test_interval": 500,
+    "test_episodes": 2,
+    "log_interval": 500,
+    "checkpoint_interval": 500,
+    "batch_size": 4,
+    "buffer_size": 50,
+}
 
 # Each sweep is its own process with its own local Ray (2 CPUs); both start sweeping once both have Ray up.
 SWEEPER = textwrap.dedent(
@@ -51,12 +58,22 @@ def test_two_sweeps_at_once_train_every_run_once(home, tmp_path, capsys):
     env = {**os.environ, "MASK_HOME": str(home), "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     env.pop("MLFLOW_TRACKING_URI", None)
     env.pop("RAY_ADDRESS", None)
-    procs = [subprocess.Popen([sys.executable, "-c", SWEEPER, str(go), str(i), str(a), str(b)], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", SWEEPER, str(go), str(i), str(a), str(b)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
     try:
         deadline = time.time() + 180
         while len(list(sync.glob("ready*"))) < 2 and time.time() < deadline:
-            assert all(p.poll() is None for p in procs), [p.communicate() for p in procs if p.poll() is not None]
+            assert all(p.poll() is None for p in procs), [
+                p.communicate() for p in procs if p.poll() is not None
+            ]
             time.sleep(0.1)
         go.touch()
         results = []

@@ -16,7 +16,11 @@ def test_run_rate_is_total_steps_over_total_time():
 
 
 def _run(exp, algo, rates, status="FINISHED", **tags):
-    base = {schema.TAG_ALGO: algo, schema.TAG_ENV: "hallway_group", schema.TAG_RESULTS_VERSION: str(RESULTS_VERSION)}
+    base = {
+        schema.TAG_ALGO: algo,
+        schema.TAG_ENV: "hallway_group",
+        schema.TAG_RESULTS_VERSION: str(RESULTS_VERSION),
+    }
     rid = tracking.create_run(exp, algo, {**base, **tags})
     for i, r in enumerate(rates, 1):
         tracking.log_metrics(rid, {schema.M_ENV_STEPS_PER_S: r}, step=i * 10_000)
@@ -34,8 +38,13 @@ def test_observed_rates_take_the_median_of_finished_current_runs(home):
     _run(exp, "qmix", [1.0] * 2)  # too short to measure training
     observed = throughput.observed_rates()
     assert observed == {("mask", "hallway_group"): pytest.approx(120.0)}
-    runs = [({"algo": "mask", "env": "hallway_group"}, 120_000), ({"algo": "qmix", "env": "hallway_group"}, 0)]
+    runs = [
+        ({"algo": "mask", "env": "hallway_group"}, 120_000),
+        ({"algo": "qmix", "env": "hallway_group"}, 0),
+    ]
     assert throughput.estimate_seconds(runs, 1, observed) == pytest.approx(1000.0)
     line = throughput.estimate_line("t", [(o, s, s) for o, s in runs], 1)
     assert "this store's finished runs for mask/hallway_group, mask/throughput.py for the rest" in line
-    assert throughput.steps_per_s("mask_paper", "hallway_group", observed) == pytest.approx(120.0)  # same cost
+    assert throughput.steps_per_s("mask_paper", "hallway_group", observed) == pytest.approx(
+        120.0
+    )  # same cost

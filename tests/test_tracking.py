@@ -46,7 +46,9 @@ def test_run_lifecycle(home):
     assert not (home / "mlruns").exists()
     exp = tracking.get_or_create_experiment("life")
     assert tracking.get_or_create_experiment("life") == exp
-    assert c.get_experiment(exp).artifact_location.startswith((home.resolve() / "runs" / "artifacts").as_uri())
+    assert c.get_experiment(exp).artifact_location.startswith(
+        (home.resolve() / "runs" / "artifacts").as_uri()
+    )
     assert tracking.find_run(exp, "k1") is None
     rid = tracking.create_run(exp, "r", {schema.TAG_RUN_KEY: "k1", schema.TAG_SEED: 3})
     tracking.log_params(rid, {"long": "x" * 7000, **{f"p{i}": i for i in range(120)}})
@@ -99,8 +101,9 @@ def test_retry_transient_only():
     assert len(calls) == 1  # not transient: no retry
 
 
-WORKER = textwrap.dedent(
-    """
+WORKER = (
+    textwrap.dedent(
+        """
     import json, sys, time
     import pathlib
     go, idx = pathlib.Path(sys.argv[1]), int(sys.argv[2])
@@ -118,7 +121,10 @@ WORKER = textwrap.dedent(
     tracking.set_terminated(rid, "FINISHED")
     print(json.dumps({"run_id": rid, "exp": exp, "s": time.time() - t0, **tracking.STATS}))
     """
-).replace("N_PARAMS", str(N_PARAMS)).replace("N_STEPS", str(N_STEPS))
+    )
+    .replace("N_PARAMS", str(N_PARAMS))
+    .replace("N_STEPS", str(N_STEPS))
+)
 
 
 def test_concurrent_logging_fresh_store(home):
@@ -136,7 +142,10 @@ def test_concurrent_logging_fresh_store(home):
     procs = [
         subprocess.Popen(
             [sys.executable, "-c", WORKER, str(go), str(i)],
-            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         for i in range(N_PROCS)
     ]
@@ -180,8 +189,10 @@ def test_ui_links_open_each_experiment_on_its_runs_table(home):
     for name in ("a", "b"):
         tracking.set_terminated(tracking.create_run(exp_id, name, {}))
     lines = tracking.experiment_links("http://127.0.0.1:5000")
-    assert f"linked (2 runs): http://127.0.0.1:5000/#/experiments/{exp_id}/runs?workflowType=machine_learning" in \
-        "\n".join(lines)
+    assert (
+        f"linked (2 runs): http://127.0.0.1:5000/#/experiments/{exp_id}/runs?workflowType=machine_learning"
+        in "\n".join(lines)
+    )
     assert tracking.experiment_url("http://h:1", "7", charts=True).endswith("&compareRunsMode=CHART")
 
 
@@ -194,8 +205,12 @@ def test_ui_stops_its_server_on_sigterm(home):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     env = {**os.environ, "MASK_HOME": str(home)}
-    proc = subprocess.Popen([sys.executable, "-m", "mask.cli", "ui", "--port", str(port)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mask.cli", "ui", "--port", str(port)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
 
     def listening() -> bool:
         with socket.socket() as s:

@@ -48,8 +48,13 @@ def test_same_config_and_seed_give_identical_metrics(home, tiny):
     cfg = resolve({"algo": "mask", "env": "hallway_group", "k": 3, "seed": 5, "erasure_p": 0.7, **tiny})
     a = train(cfg, experiment="det-a")
     b = train(cfg, experiment="det-b")
-    for key in (schema.M_TEST_RETURN, schema.M_TEST_WIN_GROUP, schema.M_TEST_COMM_RATE, schema.M_LOSS,
-                schema.M_COMM_RATE):
+    for key in (
+        schema.M_TEST_RETURN,
+        schema.M_TEST_WIN_GROUP,
+        schema.M_TEST_COMM_RATE,
+        schema.M_LOSS,
+        schema.M_COMM_RATE,
+    ):
         assert _history(a.run_id, key) == _history(b.run_id, key), key
     c = train(resolve({**cfg.to_dict(), "seed": 6}), experiment="det-a")
     assert _history(a.run_id, schema.M_LOSS) != _history(c.run_id, schema.M_LOSS)

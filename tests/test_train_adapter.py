@@ -11,9 +11,19 @@ from mask.config import ConfigError, resolve
 from mask.tracked_run import train
 from mask.train import Trainer
 
-TOY = {"env": "toy_adapter", "t_max": 300, "batch_size": 3, "buffer_size": 50, "test_interval": 100,
-       "test_episodes": 3, "log_interval": 100, "checkpoint_interval": 100, "n_quantiles": 8,
-       "n_target_quantiles": 8, "n_approx_quantiles": 8}
+TOY = {
+    "env": "toy_adapter",
+    "t_max": 300,
+    "batch_size": 3,
+    "buffer_size": 50,
+    "test_interval": 100,
+    "test_episodes": 3,
+    "log_interval": 100,
+    "checkpoint_interval": 100,
+    "n_quantiles": 8,
+    "n_target_quantiles": 8,
+    "n_approx_quantiles": 8,
+}
 
 
 @pytest.fixture(autouse=True, scope="module")

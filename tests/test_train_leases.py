@@ -59,8 +59,15 @@ def test_diverged_run_is_retried_only_on_request(home, tiny, monkeypatch):
     again = train(cfg, experiment="retry", callbacks=Callbacks(on_evaluation=[arm]))
     assert again.status == "FAILED" and again.run_id == first.run_id and state["evals"] == 0  # not trained
 
-    state["armed"] = False  # the cause is gone; retried through the sweep's task body, as `--retry-failed` does
-    spec = {"experiment": "retry", "run_key": first.run_key, "overrides": {"algo": "qmix", **tiny}, "tags": {}}
+    state["armed"] = (
+        False  # the cause is gone; retried through the sweep's task body, as `--retry-failed` does
+    )
+    spec = {
+        "experiment": "retry",
+        "run_key": first.run_key,
+        "overrides": {"algo": "qmix", **tiny},
+        "tags": {},
+    }
     retried = sweep.execute(spec, None, 1, retry_failed=True)
     assert retried["status"] == "FINISHED" and retried["run_id"] == first.run_id, retried
     run = tracking.get_run(first.run_id)
@@ -85,8 +92,15 @@ def test_everything_a_run_writes_is_inside_mask_home(tmp_path, monkeypatch, tiny
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cwd", "home"] and list(cwd.iterdir()) == []
     assert sorted(p.name for p in home.iterdir()) == ["runs"]
     written = {p.relative_to(home / "runs").parts[0] for p in (home / "runs").rglob("*")}
-    assert written <= {"mlflow.db", "mlflow.db.lock", "mlflow.db-wal", "mlflow.db-shm", "artifacts", "checkpoints",
-                       "leases"}, written
+    assert written <= {
+        "mlflow.db",
+        "mlflow.db.lock",
+        "mlflow.db-wal",
+        "mlflow.db-shm",
+        "artifacts",
+        "checkpoints",
+        "leases",
+    }, written
     assert (home / "runs" / "checkpoints" / "fig2.v2-a_b" / res.run_key / CHECKPOINT_NAME).is_file()
     assert (home / "runs" / "leases" / f"{res.run_key}.lock").is_file()
     for p in home.rglob("*"):

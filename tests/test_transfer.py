@@ -21,8 +21,15 @@ from mask.reports.build import build_all
 
 def cli(*args: str, uri: str, cwd) -> subprocess.CompletedProcess:
     env = {**os.environ, "MLFLOW_TRACKING_URI": uri, "MASK_HOME": str(cwd)}
-    return subprocess.run([sys.executable, "-m", "mask.cli", *args], capture_output=True, text=True, env=env,
-                          cwd=cwd, timeout=300, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "mask.cli", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=cwd,
+        timeout=300,
+        check=False,
+    )
 
 
 def _active_runs(uri: str) -> list:
@@ -74,7 +81,9 @@ def test_reports_from_imported_runs_are_identical(exported):
 def test_a_second_export_of_the_imported_store_is_byte_identical(exported, tmp_path):
     root, _, dst, _, _ = exported
     transfer.export_runs(tmp_path, uri=dst)
-    original = {p.relative_to(root / "export"): p.read_bytes() for p in (root / "export").glob("*/runs/*.json")}
+    original = {
+        p.relative_to(root / "export"): p.read_bytes() for p in (root / "export").glob("*/runs/*.json")
+    }
     again = {p.relative_to(tmp_path): p.read_bytes() for p in tmp_path.glob("*/runs/*.json")}
     assert again == original  # tags, params, steps, timestamps, values and artifacts all survived
     unchanged = transfer.export_runs(tmp_path, uri=dst)
@@ -98,8 +107,11 @@ def test_an_imported_run_is_skipped_by_training(tmp_path, monkeypatch):
     src = f"sqlite:///{tmp_path / 'src.db'}"
     client = mlflow.MlflowClient(src)
     exp = client.create_experiment("fig2", artifact_location=str(tmp_path / "a"))
-    run = client.create_run(exp, tags={schema.TAG_RUN_KEY: key, schema.TAG_EXPERIMENT: "fig2",
-                                       schema.TAG_BUDGET: "paper"}, run_name="qmix-s3")
+    run = client.create_run(
+        exp,
+        tags={schema.TAG_RUN_KEY: key, schema.TAG_EXPERIMENT: "fig2", schema.TAG_BUDGET: "paper"},
+        run_name="qmix-s3",
+    )
     client.log_metric(run.info.run_id, schema.M_TEST_WIN_GROUP, 1.5, step=400)
     client.set_terminated(run.info.run_id, "FINISHED")
     transfer.export_runs(tmp_path / "out", uri=src)
@@ -133,14 +145,17 @@ def test_a_truncated_file_is_refused_and_nothing_is_imported(exported, tmp_path)
     assert _active_runs(dst) == []
 
 
-@pytest.mark.parametrize("damage, message", [
-    (lambda d: d["metrics"][next(iter(d["metrics"]))]["value"].pop(), "differ in length"),
-    (lambda d: d.update(status="RUNNING"), "only FINISHED runs"),
-    (lambda d: d.update(format="mask.run.v0"), "not a mask.run.v1 run file"),
-    (lambda d: d["tags"].update({schema.TAG_RUN_KEY: "other"}), "differs from run_key"),
-    (lambda d: d.pop("params"), "missing key(s) ['params']"),
-    (lambda d: d["params"].update(lr=0.1), "must be a string"),
-])
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda d: d["metrics"][next(iter(d["metrics"]))]["value"].pop(), "differ in length"),
+        (lambda d: d.update(status="RUNNING"), "only FINISHED runs"),
+        (lambda d: d.update(format="mask.run.v0"), "not a mask.run.v1 run file"),
+        (lambda d: d["tags"].update({schema.TAG_RUN_KEY: "other"}), "differs from run_key"),
+        (lambda d: d.pop("params"), "missing key(s) ['params']"),
+        (lambda d: d["params"].update(lr=0.1), "must be a string"),
+    ],
+)
 def test_a_malformed_file_is_refused_naming_it(exported, tmp_path, damage, message):
     folder, files = _damaged_copies(exported, tmp_path)
     bad = files[-1]
@@ -157,7 +172,9 @@ def test_a_malformed_file_is_refused_naming_it(exported, tmp_path, damage, messa
 
 def test_a_missing_path_is_a_clear_error(tmp_path):
     out = cli("import", str(tmp_path / "nope"), uri=f"sqlite:///{tmp_path / 'x.db'}", cwd=tmp_path)
-    assert out.returncode == 2 and "nope: no such file or folder" in out.stderr and "Traceback" not in out.stderr
+    assert (
+        out.returncode == 2 and "nope: no such file or folder" in out.stderr and "Traceback" not in out.stderr
+    )
 
 
 def test_a_real_trained_run_round_trips_exactly(home, tiny, tmp_path):
@@ -165,7 +182,9 @@ def test_a_real_trained_run_round_trips_exactly(home, tiny, tmp_path):
     export -> import -> export byte for byte, and stays compact."""
     from mask import tracking, train
 
-    cfg = config.resolve({"algo": "mask", "env": "hallway_group", "k": 4, "seed": 1, "budget": "quick", **tiny})
+    cfg = config.resolve(
+        {"algo": "mask", "env": "hallway_group", "k": 4, "seed": 1, "budget": "quick", **tiny}
+    )
     assert train.train(cfg, experiment="fig2").status == "FINISHED"
     first = transfer.export_runs(tmp_path / "a", uri=tracking.tracking_uri())
     assert len(first.files) == 1 and first.files[0].parent == tmp_path / "a" / "quick" / "runs"

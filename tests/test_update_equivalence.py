@@ -32,8 +32,14 @@ def _cases():
 def _batch(buffer, idx) -> Batch:
     """EpisodeBuffer.sample with chosen episodes."""
     t = int(buffer.lengths[idx].max())
-    return Batch(**{name: torch.from_numpy(np.ascontiguousarray(arr[idx, : t + 1 if _FIELDS[name][0] == "obs" else t]))
-                    for name, arr in buffer.data.items()})
+    return Batch(
+        **{
+            name: torch.from_numpy(
+                np.ascontiguousarray(arr[idx, : t + 1 if _FIELDS[name][0] == "obs" else t])
+            )
+            for name, arr in buffer.data.items()
+        }
+    )
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor, floor: float) -> float:
@@ -46,8 +52,17 @@ def _rel(a: torch.Tensor, b: torch.Tensor, floor: float) -> float:
 def test_update_matches_reference(algo, env, erasure_p):
     k = {"hallway_group": 3, "macf": 1}[env]
     episodes = 4 if env == "macf" else 12
-    cfg = resolve({"algo": algo, "env": env, "k": k, "seed": 7, "erasure_p": erasure_p, "batch_size": episodes,
-                   "buffer_size": 50})
+    cfg = resolve(
+        {
+            "algo": algo,
+            "env": env,
+            "k": k,
+            "seed": 7,
+            "erasure_p": erasure_p,
+            "batch_size": episodes,
+            "buffer_size": 50,
+        }
+    )
     tr = Trainer(cfg)
     while tr.counters.episodes < 2 * episodes:
         tr.collect_step()
@@ -80,8 +95,12 @@ def test_update_matches_reference(algo, env, erasure_p):
         for key, value in want.items():
             assert got[key] == pytest.approx(value, rel=TOL, abs=1e-7), key
         assert len(captured) == len(grads_ref)
-        names = [n for m in (learner.mac, learner.mixer, learner.repr) if m is not None
-                 for n, _ in m.named_parameters()]
+        names = [
+            n
+            for m in (learner.mac, learner.mixer, learner.repr)
+            if m is not None
+            for n, _ in m.named_parameters()
+        ]
         floor = 1e-4 * float(torch.cat([r.flatten() for r in grads_ref if r is not None]).norm())
         for name, g, r in zip(names, captured, grads_ref):
             if r is None or g is None:  # a part the loss does not use (mask_paper's projection, reward head)

@@ -105,8 +105,16 @@ def spec(name: str, **params) -> EnvSpec:
     _load_plugins()
     if name in _USER:
         env = make_batched(name, 1, **params)
-        return EnvSpec(name, env.n_agents, env.n_actions, env.obs_dim, env.state_dim, env.episode_limit,
-                       tuple(env.metric_names), dict(params))
+        return EnvSpec(
+            name,
+            env.n_agents,
+            env.n_actions,
+            env.obs_dim,
+            env.state_dim,
+            env.episode_limit,
+            tuple(env.metric_names),
+            dict(params),
+        )
     return _core_class(name).spec_for(**params)
 
 

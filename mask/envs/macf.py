@@ -66,8 +66,12 @@ class MACFCore(ArrayCore):
     def trace_fields(self, states: np.ndarray) -> dict:
         """Positions and speeds of the cars (state ``[x0, v0, x1, v1]``), the step length and the constants the
         trajectory figure draws (goal, speed limit)."""
-        return {"positions": states[:, [0, 2]], "velocities": states[:, [1, 3]], "dt": DT,
-                "env_params": {"goal": TARGET, "speed_limit": SPEED_LIMIT}}
+        return {
+            "positions": states[:, [0, 2]],
+            "velocities": states[:, [1, 3]],
+            "dt": DT,
+            "env_params": {"goal": TARGET, "speed_limit": SPEED_LIMIT},
+        }
 
     def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.full((2, 4), -np.inf), np.full((2, 4), np.inf)

@@ -21,9 +21,17 @@ from mask.parts.gru import Packing, run_gru
 
 
 class AgentNet(nn.Module):
-    def __init__(self, obs_dim: int, n_agents: int, n_actions: int, hidden_dim: int = 64,
-                 repr_dim: int | None = None, obs_embed_dim: int = 32, obs_last_action: bool = False,
-                 obs_agent_id: bool = True) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        n_agents: int,
+        n_actions: int,
+        hidden_dim: int = 64,
+        repr_dim: int | None = None,
+        obs_embed_dim: int = 32,
+        obs_last_action: bool = False,
+        obs_agent_id: bool = True,
+    ) -> None:
         super().__init__()
         self.n_agents, self.n_actions, self.hidden_dim = n_agents, n_actions, hidden_dim
         self.repr_dim, self.obs_last_action, self.obs_agent_id = repr_dim, obs_last_action, obs_agent_id
@@ -37,9 +45,14 @@ class AgentNet(nn.Module):
         self.rnn = nn.GRU(hidden_dim, hidden_dim, batch_first=True)
         self.register_buffer("ids", torch.eye(n_agents))
 
-    def forward(self, obs: torch.Tensor, z: torch.Tensor | None = None,
-                last_action_onehot: torch.Tensor | None = None, hidden: torch.Tensor | None = None,
-                packing: Packing | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        obs: torch.Tensor,
+        z: torch.Tensor | None = None,
+        last_action_onehot: torch.Tensor | None = None,
+        hidden: torch.Tensor | None = None,
+        packing: Packing | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """obs [B, T, N, d_o], z [B, T, Dz] | None, last_action_onehot [B, T, N, A] | None (zeros at t = 0),
         hidden [B*N, H] | None -> (h [B, T, N, H], hidden_out [B*N, H]).
 
@@ -61,4 +74,3 @@ class AgentNet(nn.Module):
                 parts.append(ids)
         x = torch.relu(self.fc1(torch.cat(parts, dim=-1)))
         return run_gru(self.rnn, x, hidden, packing)
-

@@ -93,7 +93,9 @@ class Channel(nn.Module):
                 raise ValueError("erasure_p < 1 needs the channel noise tensor [..., N, 2]")
             return torch.ones(obs.shape[:-1], dtype=torch.bool, device=obs.device)
         if noise.shape != obs.shape[:-1] + (2,):
-            raise ValueError(f"noise must have shape {tuple(obs.shape[:-1]) + (2,)}, got {tuple(noise.shape)}")
+            raise ValueError(
+                f"noise must have shape {tuple(obs.shape[:-1]) + (2,)}, got {tuple(noise.shape)}"
+            )
         return noise[..., 0] < self.erasure_p
 
     def _out(self, scheduled: torch.Tensor, delivered: torch.Tensor) -> ChannelOut:
@@ -102,7 +104,7 @@ class Channel(nn.Module):
 
 
 class SilentChannel(Channel):
-    """"none": nobody transmits (QMIX, RiskQ)."""
+    """ "none": nobody transmits (QMIX, RiskQ)."""
 
     needs_encoder = False
 
@@ -116,7 +118,7 @@ class SilentChannel(Channel):
 
 
 class BroadcastChannel(Channel):
-    """"all": every agent is scheduled; an erased agent's control signal is lost and it does not transmit."""
+    """ "all": every agent is scheduled; an erased agent's control signal is lost and it does not transmit."""
 
     encoder_reason = "broadcasts observations to the encoder"
 
@@ -130,7 +132,7 @@ class BroadcastChannel(Channel):
 
 
 class RandomKChannel(Channel):
-    """"random": the K agents with the largest keys noise[..., 1] are scheduled (a uniform K-subset)."""
+    """ "random": the K agents with the largest keys noise[..., 1] are scheduled (a uniform K-subset)."""
 
     def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> ChannelOut:
         if noise is None:
@@ -156,11 +158,26 @@ class ASIGChannel(Channel):
 
     @classmethod
     def from_config(cls, cfg: RunConfig, n_agents: int, obs_dim: int) -> ASIGChannel:
-        return cls(n_agents, obs_dim, cls.access(cfg.k_effective, n_agents), cfg.erasure_p, ste=cfg.ste,
-                   temperature=cfg.ste_temperature, scorer_hidden=cfg.scorer_hidden)
+        return cls(
+            n_agents,
+            obs_dim,
+            cls.access(cfg.k_effective, n_agents),
+            cfg.erasure_p,
+            ste=cfg.ste,
+            temperature=cfg.ste_temperature,
+            scorer_hidden=cfg.scorer_hidden,
+        )
 
-    def __init__(self, n_agents: int, obs_dim: int, k: int, erasure_p: float = 1.0, ste: str = "sigmoid",
-                 temperature: float = 1.0, scorer_hidden: int = 64) -> None:
+    def __init__(
+        self,
+        n_agents: int,
+        obs_dim: int,
+        k: int,
+        erasure_p: float = 1.0,
+        ste: str = "sigmoid",
+        temperature: float = 1.0,
+        scorer_hidden: int = 64,
+    ) -> None:
         super().__init__(n_agents, k, erasure_p)
         if ste not in STE_KINDS:
             raise ValueError(f"unknown straight-through estimator {ste!r}; expected one of {STE_KINDS}")
@@ -200,7 +217,11 @@ class ASIGChannel(Channel):
         """
         x = obs.double()
         for layer in self.scorer:
-            x = F.linear(x, layer.weight.double(), layer.bias.double()) if isinstance(layer, nn.Linear) else layer(x)
+            x = (
+                F.linear(x, layer.weight.double(), layer.bias.double())
+                if isinstance(layer, nn.Linear)
+                else layer(x)
+            )
         return x.squeeze(-1).to(obs.dtype)
 
     def _surrogate(self, c: torch.Tensor) -> torch.Tensor:
@@ -219,13 +240,25 @@ class ASIGChannel(Channel):
 
 
 # The channel slot: config value -> class (one line per channel; docs/ARCHITECTURE.md, "Adding a part").
-CHANNELS: dict[str, type[Channel]] = {"none": SilentChannel, "all": BroadcastChannel, "asig": ASIGChannel,
-                                      "random": RandomKChannel}
+CHANNELS: dict[str, type[Channel]] = {
+    "none": SilentChannel,
+    "all": BroadcastChannel,
+    "asig": ASIGChannel,
+    "random": RandomKChannel,
+}
 KINDS = tuple(CHANNELS)
 
 
-def make_channel(kind: str, n_agents: int, obs_dim: int, k: int, erasure_p: float = 1.0, ste: str = "sigmoid",
-                 temperature: float = 1.0, scorer_hidden: int = 64) -> Channel:
+def make_channel(
+    kind: str,
+    n_agents: int,
+    obs_dim: int,
+    k: int,
+    erasure_p: float = 1.0,
+    ste: str = "sigmoid",
+    temperature: float = 1.0,
+    scorer_hidden: int = 64,
+) -> Channel:
     """Build a channel; ``ste``, ``temperature`` and ``scorer_hidden`` only apply to "asig"."""
     cls = lookup(CHANNELS, "channel kind", kind)
     if cls is ASIGChannel:

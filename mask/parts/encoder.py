@@ -36,10 +36,23 @@ def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
 class AttentionEncoder(nn.Module):
     """Self-attention over agents -> GRU over time -> per-agent Linear(hidden, repr_dim) -> concat: z [B, T, Dz]."""
 
-    def __init__(self, n_agents: int, obs_dim: int, attn_dim: int = 16, hidden_dim: int = 32, repr_dim: int = 8,
-                 mask_ids: bool = False, key_mask: bool = False) -> None:
+    def __init__(
+        self,
+        n_agents: int,
+        obs_dim: int,
+        attn_dim: int = 16,
+        hidden_dim: int = 32,
+        repr_dim: int = 8,
+        mask_ids: bool = False,
+        key_mask: bool = False,
+    ) -> None:
         super().__init__()
-        self.n_agents, self.hidden_dim, self.mask_ids, self.key_mask = n_agents, hidden_dim, mask_ids, key_mask
+        self.n_agents, self.hidden_dim, self.mask_ids, self.key_mask = (
+            n_agents,
+            hidden_dim,
+            mask_ids,
+            key_mask,
+        )
         self.out_dim = n_agents * repr_dim
         d_x = obs_dim + n_agents
         self.query, self.key = nn.Linear(d_x, attn_dim), nn.Linear(d_x, attn_dim)
@@ -49,8 +62,13 @@ class AttentionEncoder(nn.Module):
         self.head = nn.Linear(hidden_dim, repr_dim)
         self.register_buffer("ids", torch.eye(n_agents))
 
-    def forward(self, obs: torch.Tensor, gate: torch.Tensor, hidden: torch.Tensor | None = None,
-                packing: Packing | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        obs: torch.Tensor,
+        gate: torch.Tensor,
+        hidden: torch.Tensor | None = None,
+        packing: Packing | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """obs [B, T, N, d_o], gate [B, T, N], hidden [B*N, hidden_dim] | None -> (z [B, T, Dz], hidden_out).
         With ``packing``: packed valid steps obs [P, N, d_o], gate [P, N] -> z [P, Dz]."""
         n = obs.shape[-2]
@@ -81,9 +99,18 @@ class ReprModel(nn.Module):
     and ``project`` of the target copy.
     """
 
-    def __init__(self, n_agents: int, n_actions: int, state_dim: int, repr_dim: int = 8, proj_dim: int = 32,
-                 model_hidden: int = 64, action_embed: int = 8, lambda_pred: float = 1.0,
-                 lambda_rew: float = 1.0) -> None:
+    def __init__(
+        self,
+        n_agents: int,
+        n_actions: int,
+        state_dim: int,
+        repr_dim: int = 8,
+        proj_dim: int = 32,
+        model_hidden: int = 64,
+        action_embed: int = 8,
+        lambda_pred: float = 1.0,
+        lambda_rew: float = 1.0,
+    ) -> None:
         super().__init__()
         dz = n_agents * repr_dim
         self.lambda_pred, self.lambda_rew = lambda_pred, lambda_rew
@@ -104,9 +131,17 @@ class ReprModel(nn.Module):
         a = self.action_net(self.action_embed(actions_onehot).flatten(-2))
         return z + self.next_net(torch.cat([self.z_net(z), a], dim=-1))
 
-    def loss(self, z: torch.Tensor, target_proj: torch.Tensor, state: torch.Tensor, actions_onehot: torch.Tensor,
-             reward: torch.Tensor, mask: torch.Tensor, pred_len: int = 2,
-             reward_mask: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def loss(
+        self,
+        z: torch.Tensor,
+        target_proj: torch.Tensor,
+        state: torch.Tensor,
+        actions_onehot: torch.Tensor,
+        reward: torch.Tensor,
+        mask: torch.Tensor,
+        pred_len: int = 2,
+        reward_mask: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         """z [B, T+1, Dz], target_proj [B, T+1, P], state [B, T+1, d_s], actions_onehot [B, T+1, N, A],
         reward [B, T+1], mask [B, T+1] (and reward_mask [B, T+1], default mask)."""
         mask = mask.float()
@@ -121,13 +156,18 @@ class ReprModel(nn.Module):
             r_err = (self.reward_head(zhat).squeeze(-1) - reward[:, k:]).pow(2)
             rew = rew + _masked_mean(r_err, reward_mask[:, k:])
             if k < horizon:
-                zhat = self.transition(zhat[:, :-1], actions_onehot[:, k:steps - 1])
+                zhat = self.transition(zhat[:, :-1], actions_onehot[:, k : steps - 1])
         total = ae + self.lambda_pred * pred + self.lambda_rew * rew
         return {"ae": ae, "pred": pred, "rew": rew, "total": total}
 
-
-    def loss_paper(self, z: torch.Tensor, state: torch.Tensor, actions_onehot: torch.Tensor, mask: torch.Tensor,
-                   pred_len: int = 2) -> dict[str, torch.Tensor]:
+    def loss_paper(
+        self,
+        z: torch.Tensor,
+        state: torch.Tensor,
+        actions_onehot: torch.Tensor,
+        mask: torch.Tensor,
+        pred_len: int = 2,
+    ) -> dict[str, torch.Tensor]:
         """The paper's literal L_repr = L_AE + lambda_pred L_pred, with L_pred in latent space:
 
         L_pred = sum_{k=1..H} masked mean_t ||zhat^k_t - sg(z_{t+k})||^2, zhat^0_t = z_t,
@@ -142,7 +182,7 @@ class ReprModel(nn.Module):
         pred = z.new_zeros(())
         target, zhat = z.detach(), z
         for k in range(1, min(pred_len, steps - 1) + 1):  # zhat^k is defined for t = 0..T-k
-            zhat = self.transition(zhat[:, :-1], actions_onehot[:, k - 1:steps - 1])
+            zhat = self.transition(zhat[:, :-1], actions_onehot[:, k - 1 : steps - 1])
             pred = pred + _masked_mean((zhat - target[:, k:]).pow(2).sum(-1), mask[:, k:])
         total = ae + self.lambda_pred * pred
         return {"ae": ae, "pred": pred, "rew": z.new_zeros(()), "total": total}

@@ -82,11 +82,11 @@ def _recurrence(gi: torch.Tensor, h0: torch.Tensor, w_hh: torch.Tensor, b_hh: to
     hd = h3 // 3
     out, rz = gi.new_empty(total, hd), gi.new_empty(total, 2 * hd)
     n, ghn = gi.new_empty(total, hd), gi.new_empty(total, hd)
-    w_rz, w_n = w_hh[: 2 * hd].t(), w_hh[2 * hd:].t()
+    w_rz, w_n = w_hh[: 2 * hd].t(), w_hh[2 * hd :].t()
     gi_rz = gi[:, : 2 * hd] + b_hh[: 2 * hd]  # so that gi_rz + b_hh_rz + h W_hh_rz^T is one addmm
-    b_n = b_hh[2 * hd:]
+    b_n = b_hh[2 * hd :]
     # per-step views made once (split) rather than sliced in the loop; one step (acting): the tensors themselves
-    tensors = (gi_rz, gi[:, 2 * hd:], rz, rz[:, :hd], rz[:, hd:], n, ghn, out)
+    tensors = (gi_rz, gi[:, 2 * hd :], rz, rz[:, :hd], rz[:, hd:], n, ghn, out)
     steps = [tensors + (rows[0],)] if len(rows) == 1 else zip(*(x.split(rows) for x in tensors), rows)
     h = h0
     for gi_rz_t, gi_n_t, rz_t, r_t, z_t, n_t, ghn_t, out_t, r in steps:
@@ -104,7 +104,7 @@ def _previous_rows(h0: torch.Tensor, out: torch.Tensor, rows: list[int]) -> torc
     """The hidden state each packed row started from: [R, H]."""
     parts, s = [h0[: rows[0]]], 0
     for r_prev, r in itertools.pairwise(rows):
-        parts.append(out[s:s + r])
+        parts.append(out[s : s + r])
         s += r_prev
     return torch.cat(parts, 0)
 
@@ -134,8 +134,16 @@ class _GRUFunction(torch.autograd.Function):
         torch.mul(a, r, out=coef[:, 2])
         dgh = torch.empty_like(coef)  # gradient of gh = h W_hh^T + b_hh
         dh_all = torch.empty_like(out)  # total gradient reaching each packed output
-        steps = list(zip(dh_all.split(rows), grad_out.split(rows), coef.split(rows), dgh.split(rows),
-                         z.split(rows), rows))
+        steps = list(
+            zip(
+                dh_all.split(rows),
+                grad_out.split(rows),
+                coef.split(rows),
+                dgh.split(rows),
+                z.split(rows),
+                rows,
+            )
+        )
         carry = None
         for dh, g_t, coef_t, dgh_t, z_t, r_ in reversed(steps):
             if carry is None:
@@ -159,7 +167,9 @@ class _GRUFunction(torch.autograd.Function):
         return dgi.view(total, 3 * hd), grad_h0, grad_w_hh, grad_b_hh, None
 
 
-def gru_packed(rnn: nn.GRU, x: torch.Tensor, rows: list[int], hidden: torch.Tensor | None = None) -> torch.Tensor:
+def gru_packed(
+    rnn: nn.GRU, x: torch.Tensor, rows: list[int], hidden: torch.Tensor | None = None
+) -> torch.Tensor:
     """Run the single-layer, unidirectional ``rnn`` (its parameters) over packed rows.
 
     x [R, I] with step t = the next ``rows[t]`` rows (non-increasing; step t's rows continue the first rows[t]
@@ -169,13 +179,16 @@ def gru_packed(rnn: nn.GRU, x: torch.Tensor, rows: list[int], hidden: torch.Tens
     gi = torch.addmm(rnn.bias_ih_l0, x, rnn.weight_ih_l0.t())
     h0 = x.new_zeros(rows[0], rnn.hidden_size) if hidden is None else hidden
     params = (rnn.weight_hh_l0, rnn.bias_hh_l0)
-    if torch.is_grad_enabled() and (gi.requires_grad or h0.requires_grad or any(p.requires_grad for p in params)):
+    if torch.is_grad_enabled() and (
+        gi.requires_grad or h0.requires_grad or any(p.requires_grad for p in params)
+    ):
         return _GRUFunction.apply(gi, h0, *params, rows)
     return _recurrence(gi, h0, *params, rows)[0]
 
 
-def run_gru(rnn: nn.GRU, x: torch.Tensor, hidden: torch.Tensor | None, packing: Packing | None
-            ) -> tuple[torch.Tensor, torch.Tensor]:
+def run_gru(
+    rnn: nn.GRU, x: torch.Tensor, hidden: torch.Tensor | None, packing: Packing | None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The per-agent GRU over x [B, T, N, d] (or packed [P, N, d]); rows are (sequence, agent) pairs, hidden
     [B*N, H] in (sequence, agent) order -> (out [B, T, N, H] (or [P, N, H]), hidden_out [B*N, H])."""
     n, d = x.shape[-2:]
@@ -183,7 +196,7 @@ def run_gru(rnn: nn.GRU, x: torch.Tensor, hidden: torch.Tensor | None, packing: 
         b, t = x.shape[:2]
         seq = x.transpose(0, 1).reshape(t * b * n, d)  # time-major rows
         out = gru_packed(rnn, seq, [b * n] * t, hidden)
-        return out.view(t, b, n, -1).transpose(0, 1), out[(t - 1) * b * n:]
+        return out.view(t, b, n, -1).transpose(0, 1), out[(t - 1) * b * n :]
     rows = [bs * n for bs in packing.batch_sizes]
     h0 = None if hidden is None else packing.sort_rows(hidden, n)
     out = gru_packed(rnn, x.reshape(packing.size * n, d), rows, h0)

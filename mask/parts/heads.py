@@ -50,7 +50,9 @@ class ScalarHead(nn.Module):
     def forward(self, h: torch.Tensor, taus: torch.Tensor | None = None) -> torch.Tensor:
         return self.fc(h).unsqueeze(-1)
 
-    def forward_actions(self, h: torch.Tensor, taus: torch.Tensor | None, actions: torch.Tensor) -> torch.Tensor:
+    def forward_actions(
+        self, h: torch.Tensor, taus: torch.Tensor | None, actions: torch.Tensor
+    ) -> torch.Tensor:
         return self(h).gather(-2, actions[..., None, None]).squeeze(-2)
 
     def train_taus(self, batch_shape: tuple[int, ...], n: int, generator: torch.Generator | None) -> None:
@@ -58,8 +60,10 @@ class ScalarHead(nn.Module):
 
     def risk_value(self, h: torch.Tensor, risk: RiskMeasure) -> torch.Tensor:
         if not risk.is_neutral:
-            raise ValueError(f"a scalar Q head has no return distribution; risk measure {risk} needs a "
-                             "distributional head (QR or IQN)")
+            raise ValueError(
+                f"a scalar Q head has no return distribution; risk measure {risk} needs a "
+                "distributional head (QR or IQN)"
+            )
         return self.fc(h)
 
 
@@ -80,13 +84,17 @@ class QRHead(nn.Module):
         super().__init__()
         self.n_actions, self.n_quantiles, self.sort = n_actions, n_quantiles, sort
         self.fc = nn.Linear(hidden_dim, n_actions * n_quantiles)
-        self.register_buffer("taus", (2 * torch.arange(n_quantiles, dtype=torch.float32) + 1) / (2 * n_quantiles))
+        self.register_buffer(
+            "taus", (2 * torch.arange(n_quantiles, dtype=torch.float32) + 1) / (2 * n_quantiles)
+        )
 
     def forward(self, h: torch.Tensor, taus: torch.Tensor | None = None) -> torch.Tensor:
         z = self.fc(h).unflatten(-1, (self.n_actions, self.n_quantiles))
         return z.sort(dim=-1).values if self.sort else z
 
-    def forward_actions(self, h: torch.Tensor, taus: torch.Tensor | None, actions: torch.Tensor) -> torch.Tensor:
+    def forward_actions(
+        self, h: torch.Tensor, taus: torch.Tensor | None, actions: torch.Tensor
+    ) -> torch.Tensor:
         """Quantiles of the given actions: only the chosen action's Nq outputs are computed (rows grouped by
         action, one Linear(H, Nq) per action: 1/A of the full layer's work, forward and backward), then sorted
         (sorting acts per action, so this equals gathering the sorted forward)."""
@@ -103,7 +111,9 @@ class QRHead(nn.Module):
         z = grouped.index_select(0, inverse).view(*actions.shape, nq)
         return z.sort(dim=-1).values if self.sort else z
 
-    def train_taus(self, batch_shape: tuple[int, ...], n: int, generator: torch.Generator | None) -> torch.Tensor:
+    def train_taus(
+        self, batch_shape: tuple[int, ...], n: int, generator: torch.Generator | None
+    ) -> torch.Tensor:
         if n != self.n_quantiles:
             raise ValueError(f"a QR head has {self.n_quantiles} fixed fractions, {n} were requested")
         return self.taus.expand(*batch_shape, n)
@@ -172,7 +182,9 @@ class IQNHead(nn.Module):
         out = (phi @ rows.transpose(-1, -2)).transpose(-1, -2)
         return out.reshape(*lead, x.shape[-2], taus.shape[-1])
 
-    def train_taus(self, batch_shape: tuple[int, ...], n: int, generator: torch.Generator | None) -> torch.Tensor:
+    def train_taus(
+        self, batch_shape: tuple[int, ...], n: int, generator: torch.Generator | None
+    ) -> torch.Tensor:
         return torch.rand(*batch_shape, n, generator=generator, device=self.freqs.device)
 
     def risk_value(self, h: torch.Tensor, risk: RiskMeasure, n_approx: int | None = None) -> torch.Tensor:

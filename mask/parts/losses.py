@@ -13,8 +13,14 @@ import torch
 QUANTILE_WEIGHTS = ("pred", "target")  # ``quantile_huber_loss(weight_on=...)``: the config's quantile_weight
 
 
-def quantile_huber_loss(pred: torch.Tensor, pred_taus: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
-                        kappa: float = 1.0, weight_on: str = "pred") -> torch.Tensor:
+def quantile_huber_loss(
+    pred: torch.Tensor,
+    pred_taus: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    kappa: float = 1.0,
+    weight_on: str = "pred",
+) -> torch.Tensor:
     """Quantile Huber loss: delta_kj = sg(y_j) - theta_k, rho = |tau - 1[delta < 0]| * L_kappa(delta) / kappa,
     summed over predicted k, averaged over target j, masked mean over (B, T).
 
@@ -32,14 +38,17 @@ def quantile_huber_loss(pred: torch.Tensor, pred_taus: torch.Tensor, target: tor
         tau = pred_taus.unsqueeze(-1)
     elif weight_on == "target":
         if pred.shape[-1] != target.shape[-1]:
-            raise ValueError("weight_on='target' (RiskQ as released) needs as many target as predicted quantiles")
+            raise ValueError(
+                "weight_on='target' (RiskQ as released) needs as many target as predicted quantiles"
+            )
         tau = pred_taus.unsqueeze(-2)
     else:
         raise ValueError(f"weight_on must be 'pred' or 'target', got {weight_on!r}")
     lead = pred.shape[:-1]
     tau = tau.detach().expand(*lead, *tau.shape[-2:])
-    return _QuantileHuber.apply(pred, tau, target.detach().expand(*lead, target.shape[-1]),
-                                mask.float().expand(lead), float(kappa))
+    return _QuantileHuber.apply(
+        pred, tau, target.detach().expand(*lead, target.shape[-1]), mask.float().expand(lead), float(kappa)
+    )
 
 
 _CHUNK_PAIRS = 1 << 17  # pairwise terms per chunk (512 KiB per float32 temporary)

@@ -67,12 +67,22 @@ class RiskQMixer(nn.Module):
     def from_config(cls, cfg: RunConfig, n_agents: int, state_dim: int) -> RiskQMixer:
         return cls(n_agents, state_dim)
 
-    def __init__(self, n_agents: int, state_dim: int, agent_own_state_size: int = 1, query_hidden: int = 32,
-                 key_dim: int = 16, head_hidden: int = 32, bias_hidden: int = 16) -> None:
+    def __init__(
+        self,
+        n_agents: int,
+        state_dim: int,
+        agent_own_state_size: int = 1,
+        query_hidden: int = 32,
+        key_dim: int = 16,
+        head_hidden: int = 32,
+        bias_hidden: int = 16,
+    ) -> None:
         super().__init__()
         if agent_own_state_size * n_agents > state_dim:
-            raise ValueError(f"agent_own_state_size {agent_own_state_size} x {n_agents} agents exceeds the "
-                             f"state size {state_dim}")
+            raise ValueError(
+                f"agent_own_state_size {agent_own_state_size} x {n_agents} agents exceeds the "
+                f"state size {state_dim}"
+            )
         self.n_agents, self.u_dim = n_agents, agent_own_state_size
         self.query = mlp(state_dim, query_hidden, key_dim)
         self.key = nn.Linear(agent_own_state_size, key_dim)
@@ -110,8 +120,15 @@ class MaskMixer(nn.Module):
     def from_config(cls, cfg: RunConfig, n_agents: int, state_dim: int) -> MaskMixer:
         return cls(n_agents, state_dim, cfg.hypernet_embed, tau_conditioned=cfg.mixer_tau_conditioned)
 
-    def __init__(self, n_agents: int, state_dim: int, hypernet_embed: int = 64, tau_conditioned: bool = False,
-                 n_cos: int = 64, tau_embed: int = 64) -> None:
+    def __init__(
+        self,
+        n_agents: int,
+        state_dim: int,
+        hypernet_embed: int = 64,
+        tau_conditioned: bool = False,
+        n_cos: int = 64,
+        tau_embed: int = 64,
+    ) -> None:
         super().__init__()
         self.tau_conditioned = tau_conditioned
         if tau_conditioned:
@@ -147,4 +164,3 @@ MIXERS: dict[str, type[nn.Module]] = {"qmix": QMixer, "riskq": RiskQMixer, "mask
 def make_mixer(cfg: RunConfig, n_agents: int, state_dim: int) -> nn.Module:
     """The mixer ``cfg.mixer`` names; an unknown name is an error."""
     return lookup(MIXERS, "mixer", cfg.mixer).from_config(cfg, n_agents, state_dim)
-

@@ -10,8 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def build_all(out_dir: str | Path = "reports", profile: str | None = None, tracking_uri: str | None = None,
-              files=None) -> int:
+def build_all(
+    out_dir: str | Path = "reports", profile: str | None = None, tracking_uri: str | None = None, files=None
+) -> int:
     """Build every report into ``out_dir``; returns the exit code (see ``mask.reports.build.build_all``).
 
     Imported lazily so that ``mask.reports.traces`` (used by the trainer) does not pull in matplotlib.

@@ -22,7 +22,9 @@ THRESHOLD = 1.9
 LAST_EVALS = 5
 
 
-def fetch(client, profile: str, results_version: str | None) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+def fetch(
+    client, profile: str, results_version: str | None
+) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
     """series label -> seed -> (steps, values) of the finished runs."""
     exp = client.get_experiment_by_name(EXPERIMENT)
     if exp is None:
@@ -57,25 +59,44 @@ def write(client, profile: str, out_dir: Path, results_version: str | None) -> l
         for i, seed in enumerate(sorted(seeds, key=lambda s: (len(s), s))):
             steps, values = seeds[seed]
             reach = first_reach(steps, values)
-            rows.append(f"| {label} | {seed} | {style.steps_label(reach) if reach is not None else 'never'} | "
-                        f"{values[-1]:.2f} (at {style.steps_label(steps[-1])}) | "
-                        f"{values[-LAST_EVALS:].mean():.2f} |")
-            ax.plot(steps, values, color=colour, linestyle=dashes[i % 4], linewidth=1.1,
-                    label=f"{label}, seed {seed}")
+            rows.append(
+                f"| {label} | {seed} | {style.steps_label(reach) if reach is not None else 'never'} | "
+                f"{values[-1]:.2f} (at {style.steps_label(steps[-1])}) | "
+                f"{values[-LAST_EVALS:].mean():.2f} |"
+            )
+            ax.plot(
+                steps,
+                values,
+                color=colour,
+                linestyle=dashes[i % 4],
+                linewidth=1.1,
+                label=f"{label}, seed {seed}",
+            )
     style.steps_axis(ax)
     ax.set_ylabel("test group-win (0-2)")
     ax.legend(loc="best", frameon=False, fontsize=7)
     n = max(len(s) for s in data.values())
     ax.set_title(style.title("MASK: default losses vs the paper's literal equations", profile, f"{n} seeds"))
     written = style.save(fig, out_dir, "ablation_mask_losses")
-    text = "\n".join([
-        f"# MASK's default losses vs the paper's literal equations [profile: {profile}]", "",
-        ("Default: RiskQ's TD(lambda = 0.6) target with the CVaR argmax on the online network, MASIA's L_repr. "
-        "Literal (`mask_paper`): one-step target, argmax on the target network, L_AE + latent-space L_pred "
-        "(k = 1..H), no reward term. Hallway Group, K = 4, greedy test of 100 episodes every 10k steps."), "",
-        (f"| series | seed | first step with test group-win >= {THRESHOLD} | value at the end | "
-        f"mean of the last {LAST_EVALS} evaluations |"),
-        "|---|---|---|---|---|", *rows, ""])
+    text = "\n".join(
+        [
+            f"# MASK's default losses vs the paper's literal equations [profile: {profile}]",
+            "",
+            (
+                "Default: RiskQ's TD(lambda = 0.6) target with the CVaR argmax on the online network, MASIA's L_repr. "
+                "Literal (`mask_paper`): one-step target, argmax on the target network, L_AE + latent-space L_pred "
+                "(k = 1..H), no reward term. Hallway Group, K = 4, greedy test of 100 episodes every 10k steps."
+            ),
+            "",
+            (
+                f"| series | seed | first step with test group-win >= {THRESHOLD} | value at the end | "
+                f"mean of the last {LAST_EVALS} evaluations |"
+            ),
+            "|---|---|---|---|---|",
+            *rows,
+            "",
+        ]
+    )
     path = out_dir / "ablation_mask_losses.md"
     path.write_text(text)
     return [*written, path]

@@ -40,8 +40,10 @@ from mask.reports.queries import RunRecord
 FINAL_FRACTION = 0.1
 LATE_FRACTION = 0.5
 CONFIDENCE = 0.95
-INTERVAL_METHOD = ("Student's t interval of the mean over seeds (Welch-Satterthwaite degrees of freedom for "
-                   "a combination of several series)")
+INTERVAL_METHOD = (
+    "Student's t interval of the mean over seeds (Welch-Satterthwaite degrees of freedom for "
+    "a combination of several series)"
+)
 SUMMARIES = ("final", "average", "late_mean", "late_std")
 
 
@@ -54,7 +56,9 @@ def series_key(tags: dict[str, str]) -> SeriesKey:
         except (KeyError, ValueError):
             return None
 
-    return SeriesKey(tags.get(schema.TAG_ALGO, "?"), number(schema.TAG_K, int), number(schema.TAG_ERASURE, float))
+    return SeriesKey(
+        tags.get(schema.TAG_ALGO, "?"), number(schema.TAG_K, int), number(schema.TAG_ERASURE, float)
+    )
 
 
 @dataclass
@@ -91,7 +95,9 @@ class Series:
 
     def per_seed(self, metric: str, summary: str) -> np.ndarray:
         """One value per seed that logged ``metric`` (see the module docstring for ``summary``)."""
-        return np.array([summarize(*r.histories[metric], summary) for r in self.runs if metric in r.histories])
+        return np.array(
+            [summarize(*r.histories[metric], summary) for r in self.runs if metric in r.histories]
+        )
 
     def max_step(self, metric: str) -> int | None:
         steps = [int(r.histories[metric][0][-1]) for r in self.runs if metric in r.histories]
@@ -223,8 +229,9 @@ class Estimate:
     df: float = float("nan")  # degrees of freedom of the t quantile (inf: zero spread, the point itself)
 
 
-def estimate(samples: Sequence[np.ndarray], coefs: Sequence[float] | None = None,
-             confidence: float = CONFIDENCE) -> Estimate:
+def estimate(
+    samples: Sequence[np.ndarray], coefs: Sequence[float] | None = None, confidence: float = CONFIDENCE
+) -> Estimate:
     """sum_j coef_j * mean(samples_j), with the t interval of the module docstring."""
     from scipy import stats
 

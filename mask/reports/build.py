@@ -24,8 +24,10 @@ from mask.reports.queries import (
 from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace
 
 PROFILES = ("paper", "short", "quick")
-HOW_TO_MAKE_RUNS = ("Make them with `make reproduce PROFILE=quick` (short budget, minutes) or "
-                    "`make reproduce` (the paper's budget), then run `make figures` again.")
+HOW_TO_MAKE_RUNS = (
+    "Make them with `make reproduce PROFILE=quick` (short budget, minutes) or "
+    "`make reproduce` (the paper's budget), then run `make figures` again."
+)
 
 
 def user_experiments(files=None) -> list:
@@ -34,8 +36,11 @@ def user_experiments(files=None) -> list:
     from mask import robustness, sweep
 
     paper = {s.name for s in EXPERIMENTS}
-    paths = [f for f in files if not robustness.is_robustness(f)] if files else [
-        sweep.studies_dir() / f for f, name, _ in sweep.list_experiments() if name not in paper]
+    paths = (
+        [f for f in files if not robustness.is_robustness(f)]
+        if files
+        else [sweep.studies_dir() / f for f, name, _ in sweep.list_experiments() if name not in paper]
+    )
     return [sweep.load_experiment(p) for p in paths]
 
 
@@ -48,8 +53,13 @@ def robustness_experiments(files=None) -> list:
     return [robustness.load(p) for p in paths]
 
 
-def build_all(out_dir: str | Path = "reports", profile: str | None = None, tracking_uri: str | None = None,
-              echo: Callable[[str], None] = print, files=None) -> int:
+def build_all(
+    out_dir: str | Path = "reports",
+    profile: str | None = None,
+    tracking_uri: str | None = None,
+    echo: Callable[[str], None] = print,
+    files=None,
+) -> int:
     """Build all figures, tables and the claims check into ``out_dir/<profile>/``; returns the exit code.
 
     ``profile``: the budget tag to report on ("quick", "paper", or any other budget); ``None`` builds every
@@ -76,15 +86,21 @@ def build_all(out_dir: str | Path = "reports", profile: str | None = None, track
     rob_specs = tuple(ExperimentSpec(r.name, r.env, tuple(r.metrics), ()) for r in robs)
     try:
         client = MlflowClient(uri)
-        counts = {p: count_runs(client, EXPERIMENTS if not files else (), p) + count_runs(client, user_specs, p)
-                  + count_runs(client, rob_specs, p) for p in ((profile,) if profile else PROFILES)}
+        counts = {
+            p: count_runs(client, EXPERIMENTS if not files else (), p)
+            + count_runs(client, user_specs, p)
+            + count_runs(client, rob_specs, p)
+            for p in ((profile,) if profile else PROFILES)
+        }
     except MlflowException as err:
         echo(f"Cannot read the MLflow store at {uri}: {err}")
         return 1
     chosen = [p for p, n in counts.items() if n]
     if not chosen:
         wanted = " or ".join(counts)
-        echo(f"No runs of the declared experiments ({names}) for profile {wanted} in {uri}. {HOW_TO_MAKE_RUNS}")
+        echo(
+            f"No runs of the declared experiments ({names}) for profile {wanted} in {uri}. {HOW_TO_MAKE_RUNS}"
+        )
         return 0
     for p in chosen:
         if not files:
@@ -103,8 +119,10 @@ def build_all(out_dir: str | Path = "reports", profile: str | None = None, track
 def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[[str], None]) -> list[Path]:
     """Every figure, table and the claims check of one profile, into ``out``; returns the files written."""
     ignored: dict[str, list] = {spec.name: [] for spec in EXPERIMENTS}
-    results = {spec.name: group(spec, profile, fetch_runs(client, spec, profile, ignored[spec.name]))
-               for spec in EXPERIMENTS}
+    results = {
+        spec.name: group(spec, profile, fetch_runs(client, spec, profile, ignored[spec.name]))
+        for spec in EXPERIMENTS
+    }
     out.mkdir(parents=True, exist_ok=True)
     notes = data_notes(results) + version_notes(ignored)
     raster_trace, raster_note = _trace(client, results[FIG2.name].get(MASK_K4), notes)
@@ -121,9 +139,13 @@ def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[
         *fidelity.write(client, profile, out, str(RESULTS_VERSION)),
         *ablation.write(client, profile, out, str(RESULTS_VERSION)),
     ]
-    echo(f"Reports for profile {profile}" + "".join(
-        f"\n  {name}: {r.seed_counts()} in {sum(1 for s in r.series if s.n_seeds)}/{len(r.series)} series"
-        for name, r in results.items()))
+    echo(
+        f"Reports for profile {profile}"
+        + "".join(
+            f"\n  {name}: {r.seed_counts()} in {sum(1 for s in r.series if s.n_seeds)}/{len(r.series)} series"
+            for name, r in results.items()
+        )
+    )
     for note in notes:
         echo(f"  note: {note}")
     echo(f"  wrote {len(written)} files to {out}/")
@@ -152,8 +174,10 @@ def version_notes(ignored: dict[str, list]) -> list[str]:
     for name, runs in ignored.items():
         if runs:
             versions = sorted({r.tags.get(schema.TAG_RESULTS_VERSION, "none") for r in runs})
-            notes.append(f"{name}: {len(runs)} run(s) of another results version ({', '.join(versions)}; "
-                         f"current {current}) left out")
+            notes.append(
+                f"{name}: {len(runs)} run(s) of another results version ({', '.join(versions)}; "
+                f"current {current}) left out"
+            )
     return notes
 
 

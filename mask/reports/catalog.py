@@ -38,7 +38,9 @@ class SeriesSpec:
 
     def matches(self, key: SeriesKey) -> bool:
         k_ok = self.k is None or key.k == self.k
-        erasure_ok = self.erasure is None or (key.erasure is not None and abs(key.erasure - self.erasure) < 1e-9)
+        erasure_ok = self.erasure is None or (
+            key.erasure is not None and abs(key.erasure - self.erasure) < 1e-9
+        )
         return key.algo == self.algo and k_ok and erasure_ok
 
 
@@ -53,8 +55,11 @@ class ExperimentSpec:
 
     def find(self, algo: str, k: int | None = None, erasure: float | None = None) -> SeriesSpec:
         """The one series of ``algo`` (with K ``k`` / erasure ``erasure`` when given); KeyError otherwise."""
-        found = [s for s in self.series if s.algo == algo and (k is None or s.k == k)
-                 and (erasure is None or s.erasure == erasure)]
+        found = [
+            s
+            for s in self.series
+            if s.algo == algo and (k is None or s.k == k) and (erasure is None or s.erasure == erasure)
+        ]
         if len(found) != 1:
             raise KeyError(f"{self.name}: {len(found)} series of algo={algo} k={k} erasure={erasure}")
         return found[0]
@@ -70,8 +75,11 @@ class Figure:
 
 
 FIGURES = (
-    Figure("fig2_hallway_group.toml", "Hallway Group",
-           (schema.M_TEST_WIN_GROUP, schema.M_TEST_COMM_RATE, schema.M_TEST_SCHEDULED_RATE)),
+    Figure(
+        "fig2_hallway_group.toml",
+        "Hallway Group",
+        (schema.M_TEST_WIN_GROUP, schema.M_TEST_COMM_RATE, schema.M_TEST_SCHEDULED_RATE),
+    ),
     Figure("fig3_macf.toml", "MACF", (schema.M_TEST_RETURN, schema.M_TEST_CRASHES)),
     Figure("fig4_k_ablation.toml", "Hallway Group", (schema.M_TEST_WIN_GROUP,)),
 )
@@ -91,7 +99,9 @@ def series_of(file: str) -> tuple[str, tuple[SeriesSpec, ...]]:
             k = cfg.k_effective if registry.get(cfg.algo).uses_k else None
             rows.append((cfg.algo, label, k, float(cfg.erasure_p)))
     shared = {(a, k) for a, _, k, _ in rows if sum(1 for b, _, j, _ in rows if (b, j) == (a, k)) > 1}
-    return exp.name, tuple(SeriesSpec(a, label, k, e if (a, k) in shared else None) for a, label, k, e in rows)
+    return exp.name, tuple(
+        SeriesSpec(a, label, k, e if (a, k) in shared else None) for a, label, k, e in rows
+    )
 
 
 def experiment_spec(figure: Figure) -> ExperimentSpec:

@@ -115,8 +115,10 @@ class Within:
         return NOT_REPRODUCED if hi < self.low or lo > self.high else INCONCLUSIVE
 
     def __str__(self) -> str:
-        return (f"reproduced if {_CI} lies within [{self.low:g}, {self.high:g}]; "
-                "not reproduced if entirely outside")
+        return (
+            f"reproduced if {_CI} lies within [{self.low:g}, {self.high:g}]; "
+            "not reproduced if entirely outside"
+        )
 
 
 # ---- preconditions: learning shown ----------------------------------------------------------------------
@@ -138,14 +140,20 @@ class Learned:
 
     def __str__(self) -> str:
         relation = "above" if self.strict else "at least"
-        return (f"learning shown: the best compared series has a mean {self.summary} {self.metric} {relation} "
-                f"{self.threshold:g} ({self.level}); else inconclusive")
+        return (
+            f"learning shown: the best compared series has a mean {self.summary} {self.metric} {relation} "
+            f"{self.threshold:g} ({self.level}); else inconclusive"
+        )
 
 
-HG_LEARNED = Learned(schema.M_TEST_WIN_GROUP, HALF_OPTIMUM,
-                     f"half the optimum of {HALLWAY_GROUP_OPTIMUM_WIN_GROUP:g} group wins")
-MACF_LEARNED = Learned(schema.M_TEST_RETURN, MACF_RANDOM_RETURN,
-                       "the random-play level, mask/reports/reference.py", strict=True)
+HG_LEARNED = Learned(
+    schema.M_TEST_WIN_GROUP,
+    HALF_OPTIMUM,
+    f"half the optimum of {HALLWAY_GROUP_OPTIMUM_WIN_GROUP:g} group wins",
+)
+MACF_LEARNED = Learned(
+    schema.M_TEST_RETURN, MACF_RANDOM_RETURN, "the random-play level, mask/reports/reference.py", strict=True
+)
 
 
 # ---- claims ------------------------------------------------------------------------------------------
@@ -188,58 +196,165 @@ def _crashes(spec: SeriesSpec, coef: float = 1.0) -> Term:
 
 
 CLAIMS = (
-    Claim("hg_mask_optimal", "MASK (K=4) reaches the optimal group-win rate on Hallway Group", "2.0",
-          "final group-win, MASK (K=4)", (_win(MASK_K4),), AtLeast(1.9)),
-    Claim("hg_masia_optimal", "MASIA (full communication) also reaches the optimal group-win rate", "2.0",
-          "final group-win, MASIA", (_win(MASIA),), AtLeast(1.9)),
-    Claim("hg_mask_matches_masia", "MASK (K=4) matches MASIA", "equal (2.0 and 2.0)",
-          "final group-win, MASK (K=4) - MASIA", (_win(MASK_K4), _win(MASIA, coef=-1.0)), Within(-0.1, 0.1),
-          HG_LEARNED),
-    Claim("hg_qmix_range", "QMIX stays between 0.2 and 0.6 group wins", "0.2-0.6",
-          "final group-win, QMIX", (_win(QMIX),), Within(0.2, 0.6)),
-    Claim("hg_riskq_range", "RiskQ stays between 0.2 and 0.6 group wins", "0.2-0.6",
-          "final group-win, RiskQ", (_win(RISKQ),), Within(0.2, 0.6)),
-    Claim("erasure_win", "Under erasure (p=0.7) MASK (K=4) keeps its group-win rate", "≈1.9",
-          "final group-win, MASK (K=4, p=0.7)", (_win(MASK_K4_ERASURE),), Within(1.8, 2.0)),
-    Claim("erasure_comm", "Under erasure (p=0.7) MASK's post-erasure communication rate", "≈0.6",
-          "final test/comm_rate, MASK (K=4, p=0.7)",
-          (Term(FIG2, MASK_K4_ERASURE, schema.M_TEST_COMM_RATE, "final"),), Within(0.55, 0.65)),
-    Claim("k_improves", "Group-win improves as K increases (K=5 above K=0)", "increasing in K",
-          "group-win averaged over training, MASK K=5 - K=0", (_k(5), _k(0, -1.0)), Above(0.0)),
-    Claim("k_largest_gain_0_2", "The largest gain is between K=0 and K=2", "gain(0->2) > gain(2->5)",
-          "(K=2 - K=0) - (K=5 - K=2), MASK, averaged over training", (_k(2, 2.0), _k(0, -1.0), _k(5, -1.0)),
-          Above(0.0)),
-    Claim("k_plateau_2", "MASK plateaus at K=2", "no gain beyond K=2",
-          "mean of K=3,4,5 - K=2, MASK, averaged over training",
-          (_k(3, 1 / 3), _k(4, 1 / 3), _k(5, 1 / 3), _k(2, -1.0)), Within(-0.2, 0.2), HG_LEARNED),
-    Claim("k2_near_masia", "At K=2 MASK is comparable to full-communication MASIA", "comparable",
-          "MASK K=2 - MASIA, averaged over training (Figure 4 runs)",
-          (_k(2), _win(MASIA, "average", -1.0, FIG4)), Within(-0.2, 0.2), HG_LEARNED),
-    Claim("asig_beats_random", "A-SIG beats Random-K at equal K", "gap > 0",
-          "mean over K=1..4 of MASK(K) - Random-K(K), averaged over training",
-          tuple(t for k in (1, 2, 3, 4) for t in (_k(k, 0.25), _k(k, -0.25, RANDOM_BY_K))), Above(0.0),
-          HG_LEARNED),
-    Claim("macf_mask_above_qmix", "On MACF, MASK has higher returns than QMIX", "higher",
-          "test return averaged over training, MASK (K=1) - QMIX",
-          (_ret(MASK_K1, "average"), _ret(QMIX, "average", -1.0)), Above(0.0)),
-    Claim("macf_mask_above_masia", "On MACF, MASK has higher returns than MASIA", "higher",
-          "test return averaged over training, MASK (K=1) - MASIA",
-          (_ret(MASK_K1, "average"), _ret(MASIA, "average", -1.0)), Above(0.0)),
-    Claim("macf_mask_stable", "On MACF, MASK is stable", "stable",
-          "late-training std of the test-return curve, MASK (K=1)", (_ret(MASK_K1, "late_std"),),
-          AtMost(STABLE_RETURN_STD), MACF_LEARNED),
-    Claim("macf_qmix_unstable", "On MACF, QMIX is unstable", "unstable",
-          "late-training std of the test-return curve, QMIX", (_ret(QMIX, "late_std"),),
-          Above(STABLE_RETURN_STD), MACF_LEARNED),
-    Claim("macf_masia_unstable", "On MACF, MASIA is unstable", "unstable",
-          "late-training std of the test-return curve, MASIA", (_ret(MASIA, "late_std"),),
-          Above(STABLE_RETURN_STD), MACF_LEARNED),
-    Claim("macf_mask_fewer_crashes_qmix", "MASK (K=1) mitigates risk: fewer crashes than QMIX", "fewer",
-          "late-training crashes / episode, QMIX - MASK (K=1)", (_crashes(QMIX), _crashes(MASK_K1, -1.0)),
-          Above(0.0)),
-    Claim("macf_mask_fewer_crashes_masia", "MASK (K=1) mitigates risk: fewer crashes than MASIA", "fewer",
-          "late-training crashes / episode, MASIA - MASK (K=1)", (_crashes(MASIA), _crashes(MASK_K1, -1.0)),
-          Above(0.0)),
+    Claim(
+        "hg_mask_optimal",
+        "MASK (K=4) reaches the optimal group-win rate on Hallway Group",
+        "2.0",
+        "final group-win, MASK (K=4)",
+        (_win(MASK_K4),),
+        AtLeast(1.9),
+    ),
+    Claim(
+        "hg_masia_optimal",
+        "MASIA (full communication) also reaches the optimal group-win rate",
+        "2.0",
+        "final group-win, MASIA",
+        (_win(MASIA),),
+        AtLeast(1.9),
+    ),
+    Claim(
+        "hg_mask_matches_masia",
+        "MASK (K=4) matches MASIA",
+        "equal (2.0 and 2.0)",
+        "final group-win, MASK (K=4) - MASIA",
+        (_win(MASK_K4), _win(MASIA, coef=-1.0)),
+        Within(-0.1, 0.1),
+        HG_LEARNED,
+    ),
+    Claim(
+        "hg_qmix_range",
+        "QMIX stays between 0.2 and 0.6 group wins",
+        "0.2-0.6",
+        "final group-win, QMIX",
+        (_win(QMIX),),
+        Within(0.2, 0.6),
+    ),
+    Claim(
+        "hg_riskq_range",
+        "RiskQ stays between 0.2 and 0.6 group wins",
+        "0.2-0.6",
+        "final group-win, RiskQ",
+        (_win(RISKQ),),
+        Within(0.2, 0.6),
+    ),
+    Claim(
+        "erasure_win",
+        "Under erasure (p=0.7) MASK (K=4) keeps its group-win rate",
+        "≈1.9",
+        "final group-win, MASK (K=4, p=0.7)",
+        (_win(MASK_K4_ERASURE),),
+        Within(1.8, 2.0),
+    ),
+    Claim(
+        "erasure_comm",
+        "Under erasure (p=0.7) MASK's post-erasure communication rate",
+        "≈0.6",
+        "final test/comm_rate, MASK (K=4, p=0.7)",
+        (Term(FIG2, MASK_K4_ERASURE, schema.M_TEST_COMM_RATE, "final"),),
+        Within(0.55, 0.65),
+    ),
+    Claim(
+        "k_improves",
+        "Group-win improves as K increases (K=5 above K=0)",
+        "increasing in K",
+        "group-win averaged over training, MASK K=5 - K=0",
+        (_k(5), _k(0, -1.0)),
+        Above(0.0),
+    ),
+    Claim(
+        "k_largest_gain_0_2",
+        "The largest gain is between K=0 and K=2",
+        "gain(0->2) > gain(2->5)",
+        "(K=2 - K=0) - (K=5 - K=2), MASK, averaged over training",
+        (_k(2, 2.0), _k(0, -1.0), _k(5, -1.0)),
+        Above(0.0),
+    ),
+    Claim(
+        "k_plateau_2",
+        "MASK plateaus at K=2",
+        "no gain beyond K=2",
+        "mean of K=3,4,5 - K=2, MASK, averaged over training",
+        (_k(3, 1 / 3), _k(4, 1 / 3), _k(5, 1 / 3), _k(2, -1.0)),
+        Within(-0.2, 0.2),
+        HG_LEARNED,
+    ),
+    Claim(
+        "k2_near_masia",
+        "At K=2 MASK is comparable to full-communication MASIA",
+        "comparable",
+        "MASK K=2 - MASIA, averaged over training (Figure 4 runs)",
+        (_k(2), _win(MASIA, "average", -1.0, FIG4)),
+        Within(-0.2, 0.2),
+        HG_LEARNED,
+    ),
+    Claim(
+        "asig_beats_random",
+        "A-SIG beats Random-K at equal K",
+        "gap > 0",
+        "mean over K=1..4 of MASK(K) - Random-K(K), averaged over training",
+        tuple(t for k in (1, 2, 3, 4) for t in (_k(k, 0.25), _k(k, -0.25, RANDOM_BY_K))),
+        Above(0.0),
+        HG_LEARNED,
+    ),
+    Claim(
+        "macf_mask_above_qmix",
+        "On MACF, MASK has higher returns than QMIX",
+        "higher",
+        "test return averaged over training, MASK (K=1) - QMIX",
+        (_ret(MASK_K1, "average"), _ret(QMIX, "average", -1.0)),
+        Above(0.0),
+    ),
+    Claim(
+        "macf_mask_above_masia",
+        "On MACF, MASK has higher returns than MASIA",
+        "higher",
+        "test return averaged over training, MASK (K=1) - MASIA",
+        (_ret(MASK_K1, "average"), _ret(MASIA, "average", -1.0)),
+        Above(0.0),
+    ),
+    Claim(
+        "macf_mask_stable",
+        "On MACF, MASK is stable",
+        "stable",
+        "late-training std of the test-return curve, MASK (K=1)",
+        (_ret(MASK_K1, "late_std"),),
+        AtMost(STABLE_RETURN_STD),
+        MACF_LEARNED,
+    ),
+    Claim(
+        "macf_qmix_unstable",
+        "On MACF, QMIX is unstable",
+        "unstable",
+        "late-training std of the test-return curve, QMIX",
+        (_ret(QMIX, "late_std"),),
+        Above(STABLE_RETURN_STD),
+        MACF_LEARNED,
+    ),
+    Claim(
+        "macf_masia_unstable",
+        "On MACF, MASIA is unstable",
+        "unstable",
+        "late-training std of the test-return curve, MASIA",
+        (_ret(MASIA, "late_std"),),
+        Above(STABLE_RETURN_STD),
+        MACF_LEARNED,
+    ),
+    Claim(
+        "macf_mask_fewer_crashes_qmix",
+        "MASK (K=1) mitigates risk: fewer crashes than QMIX",
+        "fewer",
+        "late-training crashes / episode, QMIX - MASK (K=1)",
+        (_crashes(QMIX), _crashes(MASK_K1, -1.0)),
+        Above(0.0),
+    ),
+    Claim(
+        "macf_mask_fewer_crashes_masia",
+        "MASK (K=1) mitigates risk: fewer crashes than MASIA",
+        "fewer",
+        "late-training crashes / episode, MASIA - MASK (K=1)",
+        (_crashes(MASIA), _crashes(MASK_K1, -1.0)),
+        Above(0.0),
+    ),
 )
 
 
@@ -284,8 +399,14 @@ def precondition(claim: Claim, results: dict[str, ExperimentResult]) -> tuple[fl
     if cond.met(best):
         return best, True, ""
     relation = "<=" if cond.strict else "<"
-    return best, False, (f"learning not shown: best compared series {best_name} has mean {cond.summary} "
-                         f"{cond.metric} {best:.4g} {relation} {cond.threshold:g} ({cond.level})")
+    return (
+        best,
+        False,
+        (
+            f"learning not shown: best compared series {best_name} has mean {cond.summary} "
+            f"{cond.metric} {best:.4g} {relation} {cond.threshold:g} ({cond.level})"
+        ),
+    )
 
 
 def evaluate(claim: Claim, results: dict[str, ExperimentResult]) -> ClaimResult:
@@ -343,20 +464,32 @@ def markdown(outcomes: list[ClaimResult], profile: str, notes: list[str]) -> str
     label = "" if profile == "paper" or pipeline else f" ({profile} profile)"
     lines = [f"# Claims check: profile {profile}", ""]
     if pipeline:
-        lines += [(f"**The {profile} profile is a pipeline check: its budget is far too short for the paper's "
-                   f"claims, so every verdict is '{PIPELINE_CHECK}'. The values show that each claim is "
-                   "computed end to end, not whether it holds.**"), ""]
+        lines += [
+            (
+                f"**The {profile} profile is a pipeline check: its budget is far too short for the paper's "
+                f"claims, so every verdict is '{PIPELINE_CHECK}'. The values show that each claim is "
+                "computed end to end, not whether it holds.**"
+            ),
+            "",
+        ]
     elif profile != "paper":
-        lines += [(f"**These are {profile}-profile results, a shorter budget than the paper's: a verdict says "
-                   "whether the claim holds at this budget, not whether the paper's result is reproduced.**"), ""]
+        lines += [
+            (
+                f"**These are {profile}-profile results, a shorter budget than the paper's: a verdict says "
+                "whether the claim holds at this budget, not whether the paper's result is reproduced.**"
+            ),
+            "",
+        ]
     lines += [
-        ("Each criterion and each precondition was written in `mask/reports/claims.py` before looking at any "
-         f"data. Interval: {INTERVAL_METHOD}, 95%, whose coverage holds at the seed counts used (a "
-         "percentile bootstrap over 3 seeds would cover only about 75%). The verdict is a predicate on that "
-         f"interval. Inconclusive when the interval straddles the boundary, a series is missing or has fewer "
-         f"than {MIN_SEEDS} seeds, or the claim presupposes learning and the compared series have not left "
-         "the untrained level (precondition; levels in `mask/reports/reference.py`). Definitions of final / "
-         "averaged over training / late-training: `tables.md`."),
+        (
+            "Each criterion and each precondition was written in `mask/reports/claims.py` before looking at any "
+            f"data. Interval: {INTERVAL_METHOD}, 95%, whose coverage holds at the seed counts used (a "
+            "percentile bootstrap over 3 seeds would cover only about 75%). The verdict is a predicate on that "
+            f"interval. Inconclusive when the interval straddles the boundary, a series is missing or has fewer "
+            f"than {MIN_SEEDS} seeds, or the claim presupposes learning and the compared series have not left "
+            "the untrained level (precondition; levels in `mask/reports/reference.py`). Definitions of final / "
+            "averaged over training / late-training: `tables.md`."
+        ),
         "",
         "| # | claim | paper | reproduced quantity | value [95% CI] | seeds | criterion | precondition | verdict |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -364,8 +497,10 @@ def markdown(outcomes: list[ClaimResult], profile: str, notes: list[str]) -> str
     for i, r in enumerate(outcomes, 1):
         verdict = f"**{r.verdict}**{label}" + (f": {r.reason}" if r.reason else "")
         seeds = "/".join(str(n) for n in r.n_seeds)
-        lines.append(f"| {i} | {r.claim.text} (`{r.claim.id}`) | {r.claim.paper} | {r.claim.quantity} | "
-                     f"{_value_text(r)} | {seeds} | {r.claim.criterion} | {_precondition_text(r)} | {verdict} |")
+        lines.append(
+            f"| {i} | {r.claim.text} (`{r.claim.id}`) | {r.claim.paper} | {r.claim.quantity} | "
+            f"{_value_text(r)} | {seeds} | {r.claim.criterion} | {_precondition_text(r)} | {verdict} |"
+        )
     kinds = (PIPELINE_CHECK,) if pipeline else (REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE)
     counts = {v: sum(r.verdict == v for r in outcomes) for v in kinds}
     lines += ["", "Summary: " + ", ".join(f"{n} {v}" for v, n in counts.items()) + "."]
@@ -378,14 +513,32 @@ def write(outcomes: list[ClaimResult], profile: str, notes: list[str], out_dir: 
     """claims.md (for people) and claims.json (for scripts and CI)."""
     md, js = out_dir / "claims.md", out_dir / "claims.json"
     md.write_text(markdown(outcomes, profile, notes))
-    js.write_text(json.dumps([{
-        "id": r.claim.id, "claim": r.claim.text, "paper": r.claim.paper, "quantity": r.claim.quantity,
-        "criterion": str(r.claim.criterion), "profile": profile, "value": _finite(r.value),
-        "ci_lo": _finite(r.lo), "ci_hi": _finite(r.hi), "interval": INTERVAL_METHOD,
-        "n_seeds": list(r.n_seeds), "verdict": r.verdict, "reason": r.reason,
-        "precondition": None if r.claim.precondition is None else str(r.claim.precondition),
-        "precondition_value": _finite(r.precondition_value), "precondition_met": r.precondition_met,
-    } for r in outcomes], indent=2))
+    js.write_text(
+        json.dumps(
+            [
+                {
+                    "id": r.claim.id,
+                    "claim": r.claim.text,
+                    "paper": r.claim.paper,
+                    "quantity": r.claim.quantity,
+                    "criterion": str(r.claim.criterion),
+                    "profile": profile,
+                    "value": _finite(r.value),
+                    "ci_lo": _finite(r.lo),
+                    "ci_hi": _finite(r.hi),
+                    "interval": INTERVAL_METHOD,
+                    "n_seeds": list(r.n_seeds),
+                    "verdict": r.verdict,
+                    "reason": r.reason,
+                    "precondition": None if r.claim.precondition is None else str(r.claim.precondition),
+                    "precondition_value": _finite(r.precondition_value),
+                    "precondition_met": r.precondition_met,
+                }
+                for r in outcomes
+            ],
+            indent=2,
+        )
+    )
     return [md, js]
 
 

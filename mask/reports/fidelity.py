@@ -41,11 +41,22 @@ class Reference:
 
 
 REFERENCES = (
-    Reference("qmix", "hallway_group", schema.M_TEST_WIN_GROUP, "test_win_group_mean",
-              ("qmix_hallway_group.csv", "qmix_hallway_group_seed2.csv", "qmix_hallway_group_seed3.csv"),
-              "test group-win (0-2)"),
-    Reference("masia", "hallway_group", schema.M_TEST_WIN_GROUP, "test_win_group_mean",
-              ("masia_hallway_group.csv",), "test group-win (0-2)"),
+    Reference(
+        "qmix",
+        "hallway_group",
+        schema.M_TEST_WIN_GROUP,
+        "test_win_group_mean",
+        ("qmix_hallway_group.csv", "qmix_hallway_group_seed2.csv", "qmix_hallway_group_seed3.csv"),
+        "test group-win (0-2)",
+    ),
+    Reference(
+        "masia",
+        "hallway_group",
+        schema.M_TEST_WIN_GROUP,
+        "test_win_group_mean",
+        ("masia_hallway_group.csv",),
+        "test group-win (0-2)",
+    ),
     Reference("qmix", "macf", schema.M_TEST_RETURN, "test_return_mean", ("qmix_macf.csv",), "test return"),
     Reference("riskq", "macf", schema.M_TEST_RETURN, "test_return_mean", ("riskq_macf.csv",), "test return"),
 )
@@ -81,7 +92,9 @@ def load_reference(name: str, metric: str, directory: Path = REFERENCE_DIR) -> t
     return np.asarray(steps, np.int64)[order], np.asarray(values, np.float64)[order]
 
 
-def smooth_at(steps: np.ndarray, values: np.ndarray, at: np.ndarray, window: float = SMOOTH_STEPS) -> np.ndarray:
+def smooth_at(
+    steps: np.ndarray, values: np.ndarray, at: np.ndarray, window: float = SMOOTH_STEPS
+) -> np.ndarray:
     """Centred moving average of (steps, values) evaluated at ``at`` (NaN where no point is within the window)."""
     out = np.full(at.shape, np.nan)
     for i, s in enumerate(at):
@@ -91,8 +104,9 @@ def smooth_at(steps: np.ndarray, values: np.ndarray, at: np.ndarray, window: flo
     return out
 
 
-def compare(ref: Reference, ours: list[tuple[str, np.ndarray, np.ndarray]],
-            directory: Path = REFERENCE_DIR) -> Comparison:
+def compare(
+    ref: Reference, ours: list[tuple[str, np.ndarray, np.ndarray]], directory: Path = REFERENCE_DIR
+) -> Comparison:
     cmp = Comparison(ref, ours=ours)
     for i, name in enumerate(ref.files, 1):
         steps, values = load_reference(name, ref.ref_metric, directory)
@@ -115,8 +129,10 @@ def compare(ref: Reference, ours: list[tuple[str, np.ndarray, np.ndarray]],
 
 def fetch_ours(client, ref: Reference, profile: str, results_version: str | None) -> list:
     """Every finished run of the baseline on the environment for ``profile``, in any experiment."""
-    filt = (f"tags.`{schema.TAG_ALGO}` = '{ref.algo}' and tags.`{schema.TAG_ENV}` = '{ref.env}' and "
-            f"tags.`{schema.TAG_BUDGET}` = '{profile}' and attributes.status = 'FINISHED'")
+    filt = (
+        f"tags.`{schema.TAG_ALGO}` = '{ref.algo}' and tags.`{schema.TAG_ENV}` = '{ref.env}' and "
+        f"tags.`{schema.TAG_BUDGET}` = '{profile}' and attributes.status = 'FINISHED'"
+    )
     if results_version is not None:
         filt += f" and tags.`{schema.TAG_RESULTS_VERSION}` = '{results_version}'"
     exps = [e.experiment_id for e in client.search_experiments()]
@@ -137,16 +153,33 @@ def figure(cmp: Comparison, profile: str, out_dir: Path) -> list[Path]:
     horizon = max([s[-1] for _, s, _ in cmp.ours], default=None)
     for i, (label, s, v) in enumerate(cmp.theirs):
         keep = s <= 1.5 * horizon if horizon else slice(None)
-        ax.plot(s[keep], v[keep], color="0.45", linewidth=1.0, linestyle=("-", "--", ":")[i % 3],
-                label=label, alpha=0.8)
+        ax.plot(
+            s[keep],
+            v[keep],
+            color="0.45",
+            linewidth=1.0,
+            linestyle=("-", "--", ":")[i % 3],
+            label=label,
+            alpha=0.8,
+        )
     for label, s, v in cmp.ours:
         ax.plot(s, v, color=style.color(ref.algo), linewidth=1.2, alpha=0.85, label=label)
     style.steps_axis(ax)
     ax.set_ylabel(ref.label)
     ax.legend(loc="best", frameon=False)
-    note = f"{cmp.verdict}: {len(cmp.separated_steps)}/{cmp.compared} compared steps separated" if cmp.ours else ""
-    ax.set_title(style.title(f"{ref.algo.upper() if ref.algo != 'masia' else 'MASIA'} on {ref.env}: ours vs the "
-                             "original code", profile, f"{len(cmp.ours)} seeds of ours", note))
+    note = (
+        f"{cmp.verdict}: {len(cmp.separated_steps)}/{cmp.compared} compared steps separated"
+        if cmp.ours
+        else ""
+    )
+    ax.set_title(
+        style.title(
+            f"{ref.algo.upper() if ref.algo != 'masia' else 'MASIA'} on {ref.env}: ours vs the original code",
+            profile,
+            f"{len(cmp.ours)} seeds of ours",
+            note,
+        )
+    )
     return style.save(fig, out_dir, f"fidelity_{ref.algo}_{ref.env}")
 
 
@@ -158,16 +191,30 @@ def write(client, profile: str, out_dir: Path, results_version: str | None) -> l
         written += figure(cmp, profile, out_dir)
         where = ", ".join(style.steps_label(s) for s in cmp.separated_steps[:12])
         more = " ..." if len(cmp.separated_steps) > 12 else ""
-        rows.append(f"| {ref.algo} | {ref.env} | {ref.metric} | {len(cmp.theirs)} | {len(cmp.ours)} | "
-                    f"{cmp.compared} | {len(cmp.separated_steps)} | {cmp.verdict} | {where}{more} |")
-    text = "\n".join([
-        f"# Baselines against the original codes [profile: {profile}]", "",
-        __doc__.split("\n\n", 2)[2].strip(), "",
-        ("| baseline | env | metric | original seeds | our seeds | compared steps | separated | verdict | "
-        "separated at |"),
-        "|---|---|---|---|---|---|---|---|---|", *rows, "",
-        ("Figures: `fidelity_<algo>_<env>.png`. The original curves: "
-        "`mask/reports/reference_curves/README.md`."), ""])
+        rows.append(
+            f"| {ref.algo} | {ref.env} | {ref.metric} | {len(cmp.theirs)} | {len(cmp.ours)} | "
+            f"{cmp.compared} | {len(cmp.separated_steps)} | {cmp.verdict} | {where}{more} |"
+        )
+    text = "\n".join(
+        [
+            f"# Baselines against the original codes [profile: {profile}]",
+            "",
+            __doc__.split("\n\n", 2)[2].strip(),
+            "",
+            (
+                "| baseline | env | metric | original seeds | our seeds | compared steps | separated | verdict | "
+                "separated at |"
+            ),
+            "|---|---|---|---|---|---|---|---|---|",
+            *rows,
+            "",
+            (
+                "Figures: `fidelity_<algo>_<env>.png`. The original curves: "
+                "`mask/reports/reference_curves/README.md`."
+            ),
+            "",
+        ]
+    )
     path = out_dir / "fidelity.md"
     path.write_text(text)
     return [*written, path]

@@ -35,11 +35,25 @@ def _draw_curves(ax, result: ExperimentResult, metric: str) -> list:
         dashes = style.EXTRA_LINESTYLE if series.spec is None else style.linestyle(series.erasure)
         colour = style.color(series.algo)
         marker = "o" if c.steps.size <= style.MARKERS_UP_TO else None  # few evaluations: show each one
-        (line,) = ax.plot(c.steps, c.mean, label=_legend_label(series), linewidth=1.4, color=colour,
-                          linestyle=dashes, marker=marker, markersize=3)
+        (line,) = ax.plot(
+            c.steps,
+            c.mean,
+            label=_legend_label(series),
+            linewidth=1.4,
+            color=colour,
+            linestyle=dashes,
+            marker=marker,
+            markersize=3,
+        )
         band = ~np.isnan(c.std)
-        ax.fill_between(c.steps[band], (c.mean - c.std)[band], (c.mean + c.std)[band],
-                        color=colour, alpha=style.BAND_ALPHA, linewidth=0)
+        ax.fill_between(
+            c.steps[band],
+            (c.mean - c.std)[band],
+            (c.mean + c.std)[band],
+            color=colour,
+            alpha=style.BAND_ALPHA,
+            linewidth=0,
+        )
         handles.append(line)
     style.steps_axis(ax)
     return handles
@@ -53,21 +67,37 @@ def _std(values: np.ndarray) -> float:
 def _band_note(result: ExperimentResult) -> str:
     if not any(s.n_seeds for s in result.series):
         return f"no runs of {result.spec.name} for this profile (make reproduce PROFILE={result.profile})"
-    return (f"mean ± std over seeds (band); evaluations binned to the {style.steps_label(result.interval)}-step "
-            "test interval")
+    return (
+        f"mean ± std over seeds (band); evaluations binned to the {style.steps_label(result.interval)}-step "
+        "test interval"
+    )
 
 
 @style.styled
 def fig2(result: ExperimentResult, out_dir: Path) -> list[Path]:
     fig, ax = style.new_figure(6.4, 4.2)
     handles = _draw_curves(ax, result, schema.M_TEST_WIN_GROUP)
-    handles.append(ax.axhline(OPTIMAL_WIN, color="0.5", linewidth=0.8, linestyle=":", zorder=0,
-                              label="optimum (both groups win)"))
+    handles.append(
+        ax.axhline(
+            OPTIMAL_WIN,
+            color="0.5",
+            linewidth=0.8,
+            linestyle=":",
+            zorder=0,
+            label="optimum (both groups win)",
+        )
+    )
     ax.set_ylim(-0.05, OPTIMAL_WIN + 0.1)
     ax.set_ylabel(WIN_LABEL)
     fig.legend(handles=handles, loc="outside lower center", ncols=3, frameon=False)
-    ax.set_title(style.title(f"Figure 2. {result.spec.env_label}: test group-win rate", result.profile,
-                             result.seed_counts(), _band_note(result)))
+    ax.set_title(
+        style.title(
+            f"Figure 2. {result.spec.env_label}: test group-win rate",
+            result.profile,
+            result.seed_counts(),
+            _band_note(result),
+        )
+    )
     return style.save(fig, out_dir, "fig2_hallway_group")
 
 
@@ -82,8 +112,14 @@ def fig3(result: ExperimentResult, out_dir: Path) -> list[Path]:
     ax_crash.set_ylim(bottom=0)
     ax_crash.set_title("crashes per episode (the risk)")
     fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
-    fig.suptitle(style.title(f"Figure 3. {result.spec.env_label}: test return and crashes", result.profile,
-                             result.seed_counts(), _band_note(result)))
+    fig.suptitle(
+        style.title(
+            f"Figure 3. {result.spec.env_label}: test return and crashes",
+            result.profile,
+            result.seed_counts(),
+            _band_note(result),
+        )
+    )
     return style.save(fig, out_dir, "fig3_macf")
 
 
@@ -96,23 +132,46 @@ def fig4(result: ExperimentResult, out_dir: Path) -> list[Path]:
         values = {k: result.get(by_k[k]).per_seed(schema.M_TEST_WIN_GROUP, "average") for k in K_VALUES}
         present = [k for k in K_VALUES if values[k].size]
         if present:
-            handles.append(ax.errorbar(
-                [k + offset for k in present], [values[k].mean() for k in present],
-                yerr=[_std(values[k]) for k in present], color=style.color(algo), marker="o", capsize=3,
-                linewidth=1.4, label=ALGO_NAMES[algo]))
+            handles.append(
+                ax.errorbar(
+                    [k + offset for k in present],
+                    [values[k].mean() for k in present],
+                    yerr=[_std(values[k]) for k in present],
+                    color=style.color(algo),
+                    marker="o",
+                    capsize=3,
+                    linewidth=1.4,
+                    label=ALGO_NAMES[algo],
+                )
+            )
         else:
             handles.append(style.absent_handle(ALGO_NAMES[algo], algo))
         if len(present) < len(K_VALUES):
             absent = ", ".join(str(k) for k in K_VALUES if k not in present)
             notes.append(f"{ALGO_NAMES[algo]}: no runs at K = {absent}")
     if notes:
-        ax.text(0.01, 0.98, "\n".join(notes), ha="left", va="top", transform=ax.transAxes, fontsize=7,
-                color="0.35")
+        ax.text(
+            0.01,
+            0.98,
+            "\n".join(notes),
+            ha="left",
+            va="top",
+            transform=ax.transAxes,
+            fontsize=7,
+            color="0.35",
+        )
     masia = result.get(MASIA).per_seed(schema.M_TEST_WIN_GROUP, "average")
     if masia.size:
         mean, std = masia.mean(), _std(masia)
-        handles.append(ax.axhline(mean, color=style.color("masia"), linestyle="--", linewidth=1.2,
-                                  label=f"MASIA, all transmit (n={masia.size})"))
+        handles.append(
+            ax.axhline(
+                mean,
+                color=style.color("masia"),
+                linestyle="--",
+                linewidth=1.2,
+                label=f"MASIA, all transmit (n={masia.size})",
+            )
+        )
         ax.axhspan(mean - std, mean + std, color=style.color("masia"), alpha=style.BAND_ALPHA, linewidth=0)
     else:
         handles.append(style.absent_handle("MASIA", "masia"))
@@ -121,8 +180,14 @@ def fig4(result: ExperimentResult, out_dir: Path) -> list[Path]:
     ax.set_ylabel("group-win rate averaged over training (0-2)")
     ax.set_ylim(0, OPTIMAL_WIN + 0.1)
     ax.legend(handles=handles, loc="lower right", frameon=False)
-    ax.set_title(style.title(f"Figure 4. {result.spec.env_label}: effect of K", result.profile,
-                             result.seed_counts(), "mean ± std over seeds of each seed's average over training"))
+    ax.set_title(
+        style.title(
+            f"Figure 4. {result.spec.env_label}: effect of K",
+            result.profile,
+            result.seed_counts(),
+            "mean ± std over seeds of each seed's average over training",
+        )
+    )
     return style.save(fig, out_dir, "fig4_k_ablation")
 
 
@@ -131,8 +196,11 @@ def erasure(result: ExperimentResult, out_dir: Path) -> list[Path]:
     """MASK (K=4) with and without erasure: final group-win and post-erasure communication rate."""
     panels = (
         (schema.M_TEST_WIN_GROUP, "final group-win rate (0-2)", {MASK_K4: 2.0, MASK_K4_ERASURE: 1.9}),
-        (schema.M_TEST_COMM_RATE, "post-erasure communication rate\n(fraction of agent-steps)",
-         {MASK_K4_ERASURE: 0.6}),
+        (
+            schema.M_TEST_COMM_RATE,
+            "post-erasure communication rate\n(fraction of agent-steps)",
+            {MASK_K4_ERASURE: 0.6},
+        ),
     )
     fig, axes = style.new_figure(6.4, 3.4, ncols=2)
     for ax, (metric, ylabel, paper) in zip(axes, panels):
@@ -140,24 +208,39 @@ def erasure(result: ExperimentResult, out_dir: Path) -> list[Path]:
             series = result.get(spec)
             values = series.per_seed(metric, "final")
             if values.size:
-                ax.bar(x, values.mean(), yerr=_std(values), capsize=4,
-                       color=style.color("mask"), alpha=1.0 if x == 0 else 0.55,
-                       hatch=None if x == 0 else "//", edgecolor="white")
+                ax.bar(
+                    x,
+                    values.mean(),
+                    yerr=_std(values),
+                    capsize=4,
+                    color=style.color("mask"),
+                    alpha=1.0 if x == 0 else 0.55,
+                    hatch=None if x == 0 else "//",
+                    edgecolor="white",
+                )
                 ax.plot(np.full(values.size, x), values, "o", color="black", markersize=3)
             else:
                 ax.text(x, 0.02, "no runs", ha="center", va="bottom", color="0.35")
             if spec in paper:
                 ax.plot([x - 0.4, x + 0.4], [paper[spec]] * 2, color="black", linestyle=":", linewidth=1.2)
-        ax.set_xticks([0, 1], [f"{result.get(s).label}\n(n={result.get(s).n_seeds})"
-                               for s in (MASK_K4, MASK_K4_ERASURE)])
+        ax.set_xticks(
+            [0, 1],
+            [f"{result.get(s).label}\n(n={result.get(s).n_seeds})" for s in (MASK_K4, MASK_K4_ERASURE)],
+        )
         ax.set_ylabel(ylabel)
         ax.set_xlim(-0.6, 1.6)
         ax.set_ylim(bottom=0)
     axes[0].plot([], [], color="black", linestyle=":", label="paper's value")
     axes[0].plot([], [], "o", color="black", markersize=3, label="seeds")
     fig.legend(loc="outside lower center", ncols=2, frameon=False)
-    fig.suptitle(style.title("Erasure channel (p = 0.7), Hallway Group", result.profile, result.seed_counts(),
-                             "final values (last 10% of training), mean ± std over seeds"))
+    fig.suptitle(
+        style.title(
+            "Erasure channel (p = 0.7), Hallway Group",
+            result.profile,
+            result.seed_counts(),
+            "final values (last 10% of training), mean ± std over seeds",
+        )
+    )
     return style.save(fig, out_dir, "fig_erasure")
 
 
@@ -169,8 +252,13 @@ def schedule_raster(trace: Trace | None, note: str, profile: str, out_dir: Path)
         style.absent_panel(ax, note)
     else:
         steps = np.arange(trace.n_steps)
-        image = ax.imshow(trace.scores.T, aspect="auto", cmap=style.SCORE_CMAP, interpolation="nearest",
-                          extent=(-0.5, trace.n_steps - 0.5, trace.n_agents - 0.5, -0.5))
+        image = ax.imshow(
+            trace.scores.T,
+            aspect="auto",
+            cmap=style.SCORE_CMAP,
+            interpolation="nearest",
+            extent=(-0.5, trace.n_steps - 0.5, trace.n_agents - 0.5, -0.5),
+        )
         fig.colorbar(image, ax=ax, label="importance score $c_i^t$")
         ax.grid(False)
         if trace.transmit is not None:
@@ -178,8 +266,15 @@ def schedule_raster(trace: Trace | None, note: str, profile: str, out_dir: Path)
             ax.plot(steps[t], i, "o", color="white", markeredgecolor="black", markersize=4, label="transmits")
         if trace.scheduled is not None and trace.transmit is not None:
             t, i = np.nonzero(trace.scheduled & ~trace.transmit)
-            ax.plot(steps[t], i, "x", color=style.OKABE_ITO["vermillion"], markersize=5, markeredgewidth=1.5,
-                    label="scheduled, score erased (cannot transmit)")
+            ax.plot(
+                steps[t],
+                i,
+                "x",
+                color=style.OKABE_ITO["vermillion"],
+                markersize=5,
+                markeredgewidth=1.5,
+                label="scheduled, score erased (cannot transmit)",
+            )
         ax.set_yticks(range(trace.n_agents), [f"agent {i}" for i in range(trace.n_agents)])
         ax.set_xlabel("episode step")
         fig.legend(loc="outside lower center", ncols=2, frameon=False)
@@ -190,8 +285,9 @@ def schedule_raster(trace: Trace | None, note: str, profile: str, out_dir: Path)
 @style.styled
 def macf_trajectories(traces: list[tuple[Trace | None, str]], profile: str, out_dir: Path) -> list[Path]:
     """Position and speed of both cars against time, one column per (trace or None, note saying whose)."""
-    fig, axes = style.new_figure(4.0 * len(traces), 4.6, nrows=2, ncols=len(traces), sharex="col",
-                                 squeeze=False)
+    fig, axes = style.new_figure(
+        4.0 * len(traces), 4.6, nrows=2, ncols=len(traces), sharex="col", squeeze=False
+    )
     car_styles = ("-", "--")
     for col, (trace, note) in enumerate(traces):
         ax_pos, ax_vel = axes[0, col], axes[1, col]
@@ -204,7 +300,10 @@ def macf_trajectories(traces: list[tuple[Trace | None, str]], profile: str, out_
         for i in range(trace.n_agents):
             ax_pos.plot(trace.time, trace.positions[:, i], car_styles[i % 2], color=colour, label=f"car {i}")
             ax_vel.plot(trace.time, trace.velocities[:, i], car_styles[i % 2], color=colour, label=f"car {i}")
-        for ax, key, name in ((ax_pos, "goal", "goal"), (ax_vel, "speed_limit", "speed limit (crash risk above)")):
+        for ax, key, name in (
+            (ax_pos, "goal", "goal"),
+            (ax_vel, "speed_limit", "speed limit (crash risk above)"),
+        ):
             if key in trace.env_params:
                 ax.axhline(trace.env_params[key], color="0.4", linestyle=":", linewidth=1, label=name)
         ax_pos.set_ylabel("position (track units)")

@@ -65,11 +65,23 @@ def _figure(exp, series: list[Series], metric: str, interval: float, profile: st
             continue
         i = seen[s.algo] = seen.get(s.algo, -1) + 1
         colour = style.color(s.algo)
-        ax.plot(c.steps, c.mean, color=colour, linestyle=dashes[i % 4], linewidth=1.4,
-                label=f"{s.label} (n={s.n_seeds})")
+        ax.plot(
+            c.steps,
+            c.mean,
+            color=colour,
+            linestyle=dashes[i % 4],
+            linewidth=1.4,
+            label=f"{s.label} (n={s.n_seeds})",
+        )
         band = ~np.isnan(c.std)
-        ax.fill_between(c.steps[band], (c.mean - c.std)[band], (c.mean + c.std)[band], color=colour,
-                        alpha=style.BAND_ALPHA, linewidth=0)
+        ax.fill_between(
+            c.steps[band],
+            (c.mean - c.std)[band],
+            (c.mean + c.std)[band],
+            color=colour,
+            alpha=style.BAND_ALPHA,
+            linewidth=0,
+        )
     style.steps_axis(ax)
     ax.set_ylabel(metric)
     ax.legend(loc="best", frameon=False, fontsize=7)
@@ -99,14 +111,27 @@ def build(client, exp, profile: str, out_root: Path) -> list[Path]:
             ests = {k: estimate([s.per_seed(metric, k)]) for k in SUMMARY_KINDS}
             rows.append((s.label, metric, ests))
     head = "| series | metric | seeds | final | average over training |"
-    md = [f"# {exp.name} [profile: {profile}]", "", exp.description, "",
-          (f"Mean over seeds with a 95% interval ({INTERVAL_METHOD}); final = the last "
-          "10% of training steps, average = every evaluation."), "", head, "|---|---|---|---|---|"]
+    md = [
+        f"# {exp.name} [profile: {profile}]",
+        "",
+        exp.description,
+        "",
+        (
+            f"Mean over seeds with a 95% interval ({INTERVAL_METHOD}); final = the last "
+            "10% of training steps, average = every evaluation."
+        ),
+        "",
+        head,
+        "|---|---|---|---|---|",
+    ]
     tex = ["\\begin{tabular}{llrll}", "series & metric & seeds & final & average \\\\", "\\hline"]
     for label, metric, e in rows:
         md.append(f"| {label} | `{metric}` | {e['final'].n[0]} | {_fmt(e['final'])} | {_fmt(e['average'])} |")
-        tex.append(f"{label} & {metric} & {e['final'].n[0]} & {_fmt(e['final'])} & {_fmt(e['average'])} \\\\"
-                   .replace("_", "\\_").replace("%", "\\%"))
+        tex.append(
+            f"{label} & {metric} & {e['final'].n[0]} & {_fmt(e['final'])} & {_fmt(e['average'])} \\\\".replace(
+                "_", "\\_"
+            ).replace("%", "\\%")
+        )
     tex.append("\\end{tabular}")
     (out / "summary.md").write_text("\n".join(md) + "\n")
     (out / "summary.tex").write_text("\n".join(tex) + "\n")
@@ -115,8 +140,17 @@ def build(client, exp, profile: str, out_root: Path) -> list[Path]:
         w.writerow(["series", "metric", "n_seeds", "summary", "mean", "ci_lo", "ci_hi"])
         for label, metric, e in rows:
             for kind in SUMMARY_KINDS:
-                w.writerow([label, metric, e[kind].n[0], kind, f"{e[kind].value:.6g}", f"{e[kind].lo:.6g}",
-                            f"{e[kind].hi:.6g}"])
+                w.writerow(
+                    [
+                        label,
+                        metric,
+                        e[kind].n[0],
+                        kind,
+                        f"{e[kind].value:.6g}",
+                        f"{e[kind].lo:.6g}",
+                        f"{e[kind].hi:.6g}",
+                    ]
+                )
     with (out / "curves.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["series", "seed", "step", "metric", "value"])

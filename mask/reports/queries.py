@@ -117,8 +117,9 @@ def count_runs(client: MlflowClient, experiments: tuple[ExperimentSpec, ...], pr
     return total
 
 
-def fetch_runs(client: MlflowClient, spec: ExperimentSpec, profile: str,
-               ignored: list[RunRecord] | None = None) -> list[RunRecord]:
+def fetch_runs(
+    client: MlflowClient, spec: ExperimentSpec, profile: str, ignored: list[RunRecord] | None = None
+) -> list[RunRecord]:
     """All runs of ``spec`` with budget ``profile`` and the current results version, with the histories of
     ``spec.metrics``; runs of another results version are appended to ``ignored`` (without histories)."""
     exp = client.get_experiment_by_name(spec.name)

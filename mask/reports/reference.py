@@ -35,8 +35,9 @@ HALLWAY_GROUP_RANDOM_WIN_GROUP = 0.029
 MACF_RANDOM_RETURN = -2572.89
 
 
-def random_play(env: str, n_episodes: int = RANDOM_PLAY_EPISODES, action_seed: int = RANDOM_PLAY_ACTION_SEED,
-                **params) -> dict[str, tuple[float, float]]:
+def random_play(
+    env: str, n_episodes: int = RANDOM_PLAY_EPISODES, action_seed: int = RANDOM_PLAY_ACTION_SEED, **params
+) -> dict[str, tuple[float, float]]:
     """Per-episode metrics of uniform random play: ``{metric: (mean, standard error)}`` over ``n_episodes``
     episodes reset with seeds ``0 .. n_episodes - 1`` (one batched copy per episode)."""
     from mask import envs

@@ -47,7 +47,8 @@ def evaluations(client, rob, profile: str) -> dict[str, dict[str, dict[str, dict
     for run in latest.values():
         tags = run.data.tags
         out[tags.get(schema.TAG_SERIES, "?")][tags[TAG_VALUE]][tags.get(schema.TAG_SEED, "?")] = {
-            m: float(v) for m, v in run.data.metrics.items()}
+            m: float(v) for m, v in run.data.metrics.items()
+        }
     return {s: dict(v) for s, v in out.items()}
 
 
@@ -112,7 +113,9 @@ def _figure(rob, rows, metric: str, profile: str, out: Path) -> list[Path]:
     counts = set()
     series_names = list(dict.fromkeys(r[0] for r in rows))
     for i, series in enumerate(series_names):
-        pts = sorted((_x(v), e) for s, v, m, e in rows if s == series and m == metric and not math.isnan(e.value))
+        pts = sorted(
+            (_x(v), e) for s, v, m, e in rows if s == series and m == metric and not math.isnan(e.value)
+        )
         if not pts:
             continue
         xs = np.array([p[0] for p in pts])
@@ -126,18 +129,34 @@ def _figure(rob, rows, metric: str, profile: str, out: Path) -> list[Path]:
         if colour in used:
             colour = next((c for c in spare if c not in used), style.OTHER_COLOR)
         used.add(colour)
-        ax.plot(xs, ys, color=colour, linestyle=dashes[i % 4], marker="o", markersize=4, linewidth=1.4,
-                label=series)
+        ax.plot(
+            xs,
+            ys,
+            color=colour,
+            linestyle=dashes[i % 4],
+            marker="o",
+            markersize=4,
+            linewidth=1.4,
+            label=series,
+        )
         bar = ~np.isnan(lo)
         if bar.any():
-            ax.errorbar(xs[bar], ys[bar], yerr=[ys[bar] - lo[bar], hi[bar] - ys[bar]], fmt="none", ecolor=colour,
-                        capsize=3, linewidth=1)
+            ax.errorbar(
+                xs[bar],
+                ys[bar],
+                yerr=[ys[bar] - lo[bar], hi[bar] - ys[bar]],
+                fmt="none",
+                ecolor=colour,
+                capsize=3,
+                linewidth=1,
+            )
     ax.set_xlabel(_axis_label(rob.axis))
     ax.set_ylabel(metric)
     ax.legend(loc="best", frameon=False, fontsize=7)
-    seeds = ("-".join(str(c) for c in sorted(counts)[::max(1, len(counts) - 1)]) or "0") + " seeds"
-    ax.set_title(style.title(f"{rob.name}: {metric}", profile, seeds,
-                             "mean over training seeds, bar: 95% t interval"))
+    seeds = ("-".join(str(c) for c in sorted(counts)[:: max(1, len(counts) - 1)]) or "0") + " seeds"
+    ax.set_title(
+        style.title(f"{rob.name}: {metric}", profile, seeds, "mean over training seeds, bar: 95% t interval")
+    )
     return style.save(fig, out, metric.replace("/", "_"))
 
 
@@ -152,16 +171,28 @@ def build(client, rob, profile: str, out_root: Path) -> list[Path]:
     written: list[Path] = []
     for metric in rob.metrics:
         written += _figure(rob, rows, metric, profile, out)
-    md = [f"# {rob.name} [profile: {profile}]", "", rob.description, "",
-          (f"Trained runs of `{rob.source.name}` ({rob.source.path.name}) evaluated greedily at each `{rob.axis}` "
-          f"(evaluation seed {rob.eval_seed}, the same episodes at every value). Mean over training seeds with a "
-          f"95% interval ({INTERVAL_METHOD})."), "",
-          "| series | " + rob.axis + " | metric | seeds | mean [95% interval] |", "|---|---|---|---|---|"]
+    md = [
+        f"# {rob.name} [profile: {profile}]",
+        "",
+        rob.description,
+        "",
+        (
+            f"Trained runs of `{rob.source.name}` ({rob.source.path.name}) evaluated greedily at each `{rob.axis}` "
+            f"(evaluation seed {rob.eval_seed}, the same episodes at every value). Mean over training seeds with a "
+            f"95% interval ({INTERVAL_METHOD})."
+        ),
+        "",
+        "| series | " + rob.axis + " | metric | seeds | mean [95% interval] |",
+        "|---|---|---|---|---|",
+    ]
     tex = ["\\begin{tabular}{lllrl}", f"series & {rob.axis} & metric & seeds & mean \\\\", "\\hline"]
     for series, value, metric, e in rows:
         md.append(f"| {series} | {value} | `{metric}` | {e.n[0]} | {_fmt(e)} |")
-        tex.append(f"{series} & {value} & {metric} & {e.n[0]} & {_fmt(e)} \\\\".replace("_", "\\_")
-                   .replace("%", "\\%"))
+        tex.append(
+            f"{series} & {value} & {metric} & {e.n[0]} & {_fmt(e)} \\\\".replace("_", "\\_").replace(
+                "%", "\\%"
+            )
+        )
     tex.append("\\end{tabular}")
     (out / "summary.md").write_text("\n".join(md) + "\n")
     (out / "summary.tex").write_text("\n".join(tex) + "\n")

@@ -33,10 +33,15 @@ def separation(trials: list[Any], direction: str) -> tuple[bool, str]:
     others = [t for t in done if t.number != best.number]
     beaten = sum(1 for t in others if worst_of_best > max(sign * v for v in t.user_attrs["seed_objectives"]))
     ok = beaten >= math.ceil(len(others) / 2)
-    text = (f"the best trial ({best.number}) has every seed above every seed of {beaten} of the {len(others)} "
-            "other completed trials")
-    return ok, text + (": the objective separates the trials" if ok else
-                       ": the differences are within the seed spread, so no best value is named")
+    text = (
+        f"the best trial ({best.number}) has every seed above every seed of {beaten} of the {len(others)} "
+        "other completed trials"
+    )
+    return ok, text + (
+        ": the objective separates the trials"
+        if ok
+        else ": the differences are within the seed spread, so no best value is named"
+    )
 
 
 @style.styled
@@ -59,15 +64,20 @@ def _param_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
             ax.set_xscale("log")
         ax.set_xlabel(name)
         ax.set_ylabel(f"objective ({study.objective} of {study.metric})")
-    fig.suptitle(f"study {study.name}: objective per trial (diamond: mean, dots: seeds, x: pruned at its last "
-                 "intermediate value)", fontsize=8)
+    fig.suptitle(
+        f"study {study.name}: objective per trial (diamond: mean, dots: seeds, x: pruned at its last "
+        "intermediate value)",
+        fontsize=8,
+    )
     return style.save(fig, out_dir, f"study_{study.name}_params")
 
 
 @style.styled
 def _late_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
     done = [t for t in trials if t.state.name == "COMPLETE"]
-    fig, axes = style.new_figure(4.2 * len(study.late_metrics), 3.4, ncols=len(study.late_metrics), squeeze=False)
+    fig, axes = style.new_figure(
+        4.2 * len(study.late_metrics), 3.4, ncols=len(study.late_metrics), squeeze=False
+    )
     pname = next(iter(study.params))
     values = np.array([t.params.get(pname, np.nan) for t in done], dtype=float)
     for ax, metric in zip(axes[0], study.late_metrics):
@@ -79,8 +89,10 @@ def _late_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
         ax.set_xlabel(f"{metric}, last {int(100 * 0.25)}% of evaluations (mean over seeds)")
         ax.set_ylabel(f"objective ({study.objective} of {study.metric})")
         fig.colorbar(sc, ax=ax, label=pname)
-    fig.suptitle(f"study {study.name}: objective against late-training metrics, one point per completed trial",
-                 fontsize=8)
+    fig.suptitle(
+        f"study {study.name}: objective against late-training metrics, one point per completed trial",
+        fontsize=8,
+    )
     return style.save(fig, out_dir, f"study_{study.name}_late")
 
 
@@ -122,26 +134,50 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
     cfg = config.resolve({"env": study.env, "algo": study.algo, **study.fixed, "seed": study.seeds[0]})
     separates, sep_text = separation(trials, study.direction)
     md = out_dir / f"study_{study.name}.md"
-    lines = [f"# Study `{study.name}`", "", study.description, "",
-             f"- file: `{study.path.name}` (profile `{study.profile}`); env `{study.env}`, algo `{study.algo}`",
-             (f"- budget: {cfg.t_max:,} env steps per run, greedy test every {cfg.test_interval:,} steps over "
-             f"{cfg.test_episodes} episodes; {len(study.seeds)} seeds per trial ({study.seeds})"),
-             f"- objective: {study.direction} {study.objective} of `{study.metric}` (mean over seeds)",
-             (f"- Optuna {optuna.__version__}, TPESampler(seed={study.sampler_seed}, "
-             f"n_startup_trials={study.n_startup_trials}, multivariate=True); pruner {study.pruner or 'none'}; "
-             f"storage `{storage}`"),
-             (f"- trials: {outcome.n_complete} complete, {outcome.n_pruned} pruned "
-             f"({outcome.steps_saved:,} env steps saved by stopping their seeds), {outcome.n_failed} failed"), "",
-             f"Separation (rule in `mask/reports/study.py`): {sep_text}.", ""]
+    lines = [
+        f"# Study `{study.name}`",
+        "",
+        study.description,
+        "",
+        f"- file: `{study.path.name}` (profile `{study.profile}`); env `{study.env}`, algo `{study.algo}`",
+        (
+            f"- budget: {cfg.t_max:,} env steps per run, greedy test every {cfg.test_interval:,} steps over "
+            f"{cfg.test_episodes} episodes; {len(study.seeds)} seeds per trial ({study.seeds})"
+        ),
+        f"- objective: {study.direction} {study.objective} of `{study.metric}` (mean over seeds)",
+        (
+            f"- Optuna {optuna.__version__}, TPESampler(seed={study.sampler_seed}, "
+            f"n_startup_trials={study.n_startup_trials}, multivariate=True); pruner {study.pruner or 'none'}; "
+            f"storage `{storage}`"
+        ),
+        (
+            f"- trials: {outcome.n_complete} complete, {outcome.n_pruned} pruned "
+            f"({outcome.steps_saved:,} env steps saved by stopping their seeds), {outcome.n_failed} failed"
+        ),
+        "",
+        f"Separation (rule in `mask/reports/study.py`): {sep_text}.",
+        "",
+    ]
     if outcome.best_params is not None and separates:
-        lines += [f"Best value: **{outcome.best_value:.4g}** (trial {ostudy.best_trial.number})", "",
-                  "| parameter | best |", "|---|---|"]
-        lines += [f"| `{k}` | {v:.6g} |" if isinstance(v, float) else f"| `{k}` | {v} |"
-                  for k, v in outcome.best_params.items()]
+        lines += [
+            f"Best value: **{outcome.best_value:.4g}** (trial {ostudy.best_trial.number})",
+            "",
+            "| parameter | best |",
+            "|---|---|",
+        ]
+        lines += [
+            f"| `{k}` | {v:.6g} |" if isinstance(v, float) else f"| `{k}` | {v} |"
+            for k, v in outcome.best_params.items()
+        ]
         lines.append("")
     elif outcome.best_params is not None:
-        lines += [(f"Highest trial mean: {outcome.best_value:.4g} (trial {ostudy.best_trial.number}), not named "
-                  "a best value: see the separation above."), ""]
+        lines += [
+            (
+                f"Highest trial mean: {outcome.best_value:.4g} (trial {ostudy.best_trial.number}), not named "
+                "a best value: see the separation above."
+            ),
+            "",
+        ]
     if outcome.importances:
         lines += ["| parameter | importance |", "|---|---|"]
         lines += [f"| `{k}` | {v:.3f} |" for k, v in outcome.importances.items()]
@@ -149,16 +185,23 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
     if imp_note:
         lines += [imp_note.strip("; "), ""]
     late = [f"late {m}" for m in study.late_metrics]
-    lines += ["| trial | state | value | seeds | " + " | ".join([*study.params, *late]) + " |",
-              "|---|---|---|---|" + "---|" * (len(study.params) + len(late))]
+    lines += [
+        "| trial | state | value | seeds | " + " | ".join([*study.params, *late]) + " |",
+        "|---|---|---|---|" + "---|" * (len(study.params) + len(late)),
+    ]
     for t in trials:
         val = f"{t.value:.4g}" if t.value is not None else ""
         if t.state.name == "PRUNED" and t.intermediate_values:
             val = f"pruned at {style.steps_label(max(t.intermediate_values))}"
         seeds = ", ".join(f"{v:.3g}" for v in t.user_attrs.get("seed_objectives", []))
-        ps = [f"{t.params[k]:.4g}" if isinstance(t.params.get(k), float) else str(t.params.get(k, ""))
-              for k in study.params]
-        ls = [f"{t.user_attrs[f'late:{m}']:.3g}" if f"late:{m}" in t.user_attrs else "" for m in study.late_metrics]
+        ps = [
+            f"{t.params[k]:.4g}" if isinstance(t.params.get(k), float) else str(t.params.get(k, ""))
+            for k in study.params
+        ]
+        ls = [
+            f"{t.user_attrs[f'late:{m}']:.3g}" if f"late:{m}" in t.user_attrs else ""
+            for m in study.late_metrics
+        ]
         lines.append(f"| {t.number} | {t.state.name} | {val} | {seeds} | " + " | ".join(ps + ls) + " |")
     lines += ["", "Plots: " + ", ".join(f"`{p.name}`" for p in paths), ""]
     md.write_text("\n".join(lines) + "\n")

@@ -45,17 +45,29 @@ WIN_AVERAGE = Column("group-win averaged over training", schema.M_TEST_WIN_GROUP
 COMM_FINAL = Column("final comm. rate (post-erasure)", schema.M_TEST_COMM_RATE, "final")
 SCHED_FINAL = Column("final scheduled rate", schema.M_TEST_SCHEDULED_RATE, "final")
 TABLES = (
-    TableSpec("fig2", "Hallway Group (Figure 2)", FIG2.name, (WIN_FINAL, WIN_AVERAGE, COMM_FINAL, SCHED_FINAL)),
-    TableSpec("fig3", "MACF (Figure 3)", FIG3.name, (
-        Column("final return", schema.M_TEST_RETURN, "final"),
-        Column("return averaged over training", schema.M_TEST_RETURN, "average"),
-        Column("late-training return std", schema.M_TEST_RETURN, "late_std"),
-        Column("final crashes / episode", schema.M_TEST_CRASHES, "final"),
-        Column("crashes / episode averaged over training", schema.M_TEST_CRASHES, "average"),
-    )),
+    TableSpec(
+        "fig2", "Hallway Group (Figure 2)", FIG2.name, (WIN_FINAL, WIN_AVERAGE, COMM_FINAL, SCHED_FINAL)
+    ),
+    TableSpec(
+        "fig3",
+        "MACF (Figure 3)",
+        FIG3.name,
+        (
+            Column("final return", schema.M_TEST_RETURN, "final"),
+            Column("return averaged over training", schema.M_TEST_RETURN, "average"),
+            Column("late-training return std", schema.M_TEST_RETURN, "late_std"),
+            Column("final crashes / episode", schema.M_TEST_CRASHES, "final"),
+            Column("crashes / episode averaged over training", schema.M_TEST_CRASHES, "average"),
+        ),
+    ),
     TableSpec("fig4", "Hallway Group, effect of K (Figure 4)", FIG4.name, (WIN_AVERAGE, WIN_FINAL)),
-    TableSpec("erasure", "Erasure channel, p = 0.7 (Hallway Group, from Figure 2's runs)", FIG2.name,
-              (WIN_FINAL, COMM_FINAL, SCHED_FINAL), only=(MASK_K4, MASK_K4_ERASURE)),
+    TableSpec(
+        "erasure",
+        "Erasure channel, p = 0.7 (Hallway Group, from Figure 2's runs)",
+        FIG2.name,
+        (WIN_FINAL, COMM_FINAL, SCHED_FINAL),
+        only=(MASK_K4, MASK_K4_ERASURE),
+    ),
 )
 DEFINITIONS = (
     f"Cells: mean ± std (ddof = 1) over seeds [95% interval of the mean: {INTERVAL_METHOD}, "
@@ -126,15 +138,25 @@ def _cells(row: Row) -> list[str]:
 
 def markdown(table: TableSpec, result: ExperimentResult, table_rows: list[Row]) -> str:
     headers = _headers(table)
-    lines = [f"### {_caption(table, result)}", "", "| " + " | ".join(headers) + " |",
-             "|" + "---|" * len(headers)]
+    lines = [
+        f"### {_caption(table, result)}",
+        "",
+        "| " + " | ".join(headers) + " |",
+        "|" + "---|" * len(headers),
+    ]
     lines += ["| " + " | ".join(_cells(row)) + " |" for row in table_rows]
     return "\n".join(lines) + "\n"
 
 
 def _tex(text: str) -> str:
-    replacements = (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"), ("#", r"\#"),
-                    ("±", r"$\pm$"))
+    replacements = (
+        ("\\", r"\textbackslash{}"),
+        ("&", r"\&"),
+        ("%", r"\%"),
+        ("_", r"\_"),
+        ("#", r"\#"),
+        ("±", r"$\pm$"),
+    )
     for char, escaped in replacements:
         text = text.replace(char, escaped)
     return text
@@ -143,11 +165,15 @@ def _tex(text: str) -> str:
 def latex(table: TableSpec, result: ExperimentResult, table_rows: list[Row]) -> str:
     headers = _headers(table)
     lines = [
-        r"\begin{table}[t]", r"\centering", r"\scriptsize",
+        r"\begin{table}[t]",
+        r"\centering",
+        r"\scriptsize",
         rf"\caption{{{_tex(_caption(table, result))} {_tex(DEFINITIONS)}}}",
         rf"\label{{tab:{table.name}}}",
-        r"\begin{tabular}{l" + "r" * (len(headers) - 1) + "}", r"\toprule",
-        " & ".join(_tex(h) for h in headers) + r" \\", r"\midrule",
+        r"\begin{tabular}{l" + "r" * (len(headers) - 1) + "}",
+        r"\toprule",
+        " & ".join(_tex(h) for h in headers) + r" \\",
+        r"\midrule",
     ]
     lines += [" & ".join(_tex(c) for c in _cells(row)) + r" \\" for row in table_rows]
     lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
@@ -167,12 +193,22 @@ def write(results: dict[str, ExperimentResult], out_dir: Path) -> list[Path]:
         tex.append(latex(table, result, table_rows))
         for row in table_rows:
             for column, e in zip(table.columns, row.cells):
-                csv_rows.append({
-                    "table": table.name, "experiment": table.experiment, "profile": result.profile,
-                    "series": row.series.label, "algo": row.series.algo, "metric": column.metric,
-                    "summary": column.summary, "n_seeds": e.n[0], "mean": e.value, "std": e.std,
-                    "ci_lo": e.lo, "ci_hi": e.hi,
-                })
+                csv_rows.append(
+                    {
+                        "table": table.name,
+                        "experiment": table.experiment,
+                        "profile": result.profile,
+                        "series": row.series.label,
+                        "algo": row.series.algo,
+                        "metric": column.metric,
+                        "summary": column.summary,
+                        "n_seeds": e.n[0],
+                        "mean": e.value,
+                        "std": e.std,
+                        "ci_lo": e.lo,
+                        "ci_hi": e.hi,
+                    }
+                )
     paths = [out_dir / "tables.md", out_dir / "tables.tex", out_dir / "summary.csv"]
     paths[0].write_text("\n".join(md))
     paths[1].write_text("\n".join(tex))

@@ -74,8 +74,13 @@ def make_trace(
     n_steps, n_agents = obs.shape[:2]
     actions = _checked("actions", actions, (n_steps, n_agents), np.int64)
     rewards = _checked("rewards", rewards, (n_steps,), np.float64)
-    per_agent = {"scores": scores, "scheduled": scheduled, "transmit": transmit,
-                 "positions": positions, "velocities": velocities}
+    per_agent = {
+        "scores": scores,
+        "scheduled": scheduled,
+        "transmit": transmit,
+        "positions": positions,
+        "velocities": velocities,
+    }
     trace = {
         "format": TRACE_FORMAT,
         "env": env,
@@ -138,13 +143,20 @@ def parse_trace(data: Mapping) -> Trace:
         raise ValueError(f"not a {TRACE_FORMAT} trace (format {data.get('format')!r})")
     shape = (data["n_steps"], data["n_agents"])
     fields = {
-        name: None if data.get(name) is None
+        name: None
+        if data.get(name) is None
         else _checked(name, data[name], shape, bool if name in _BOOL else np.float64)
         for name in _PER_AGENT
     }
     return Trace(
-        env=data["env"], algo=data["algo"], n_agents=data["n_agents"], n_steps=data["n_steps"],
-        t_env=data.get("t_env"), k=data.get("k"), erasure_p=data.get("erasure_p"), dt=data.get("dt"),
+        env=data["env"],
+        algo=data["algo"],
+        n_agents=data["n_agents"],
+        n_steps=data["n_steps"],
+        t_env=data.get("t_env"),
+        k=data.get("k"),
+        erasure_p=data.get("erasure_p"),
+        dt=data.get("dt"),
         env_params=dict(data.get("env_params") or {}),
         actions=_checked("actions", data["actions"], shape, np.int64),
         rewards=_checked("rewards", data["rewards"], shape[:1], np.float64),

@@ -55,9 +55,15 @@ def make_runs(home: Path) -> None:
         "    cfg = resolve({'algo': 'mask', 'env': 'hallway_group', 'k': 4, 'seed': seed, 't_max': 400,\n"
         "                   'batch_size': 2, 'buffer_size': 20, 'test_interval': 100, 'test_episodes': 2,\n"
         "                   'log_interval': 100, 'checkpoint_interval': 10_000})\n"
-        f"    train(cfg, experiment={EXPERIMENT!r}, tags={{'mask.series': 'MASK (K=4)'}})\n")
-    subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "MASK_HOME": str(home)},
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        f"    train(cfg, experiment={EXPERIMENT!r}, tags={{'mask.series': 'MASK (K=4)'}})\n"
+    )
+    subprocess.run(
+        [sys.executable, "-c", code],
+        check=True,
+        env={**os.environ, "MASK_HOME": str(home)},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
 
 
 def wait_http(url: str, timeout: float = 180.0) -> None:
@@ -87,8 +93,12 @@ def check(browser: str, out: Path) -> list[str]:
     make_runs(home)
     port = free_port()
     log = (home / "ui.log").open("w+")
-    ui = subprocess.Popen([sys.executable, "-m", "mask.cli", "ui", "--port", str(port)], stdout=log,
-                          stderr=subprocess.STDOUT, env={**os.environ, "MASK_HOME": str(home)})
+    ui = subprocess.Popen(
+        [sys.executable, "-m", "mask.cli", "ui", "--port", str(port)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env={**os.environ, "MASK_HOME": str(home)},
+    )
     try:
         wait_http(f"http://127.0.0.1:{port}/")
         log.seek(0)
@@ -99,7 +109,9 @@ def check(browser: str, out: Path) -> list[str]:
         url = links[0]
         print(f"ui-check: mask ui on port {port}; opening {url}", flush=True)
         with sync_playwright() as p:
-            b = p.chromium.launch(executable_path=browser, headless=True, args=["--no-sandbox", "--disable-gpu"])
+            b = p.chromium.launch(
+                executable_path=browser, headless=True, args=["--no-sandbox", "--disable-gpu"]
+            )
             page = b.new_page(viewport={"width": 1400, "height": 1000})
             page.goto(url, timeout=120_000)
             try:
@@ -115,10 +127,12 @@ def check(browser: str, out: Path) -> list[str]:
             search.wait_for(timeout=90_000)
             page.locator(".js-plotly-plot").first.wait_for(state="attached", timeout=90_000)  # charts loaded
             query = METRIC.split("/", 1)[1]
-            one_chart = ("([q, n]) => { const box = document.querySelector('input[placeholder=\"Search metric charts\"]');"
-                         " const plots = document.querySelectorAll('.js-plotly-plot');"
-                         " return box && box.value === q && plots.length === 1 &&"
-                         " plots[0].querySelectorAll('.scatterlayer .trace').length >= n; }")
+            one_chart = (
+                "([q, n]) => { const box = document.querySelector('input[placeholder=\"Search metric charts\"]');"
+                " const plots = document.querySelectorAll('.js-plotly-plot');"
+                " return box && box.value === q && plots.length === 1 &&"
+                " plots[0].querySelectorAll('.scatterlayer .trace').length >= n; }"
+            )
             try:
                 for _ in range(3):  # the chart view may re-render and drop the first keystrokes
                     search.fill(query)
@@ -126,7 +140,9 @@ def check(browser: str, out: Path) -> list[str]:
                         page.wait_for_function(one_chart, arg=[query, len(RUN_NAMES)], timeout=30_000)
                         break
                     except Exception as exc:  # noqa: BLE001
-                        print(f"ui-check: the search has not left one chart yet ({type(exc).__name__}); again")
+                        print(
+                            f"ui-check: the search has not left one chart yet ({type(exc).__name__}); again"
+                        )
                 else:
                     raise TimeoutError("the chart search never left one chart")
             except Exception as exc:  # noqa: BLE001
@@ -168,14 +184,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         import playwright  # noqa: F401
     except ImportError:
-        print("ui-check: playwright is not installed: pip install -e '.[browser]' (make ui-check does it)",
-              file=sys.stderr)
+        print(
+            "ui-check: playwright is not installed: pip install -e '.[browser]' (make ui-check does it)",
+            file=sys.stderr,
+        )
         return 2
     failures = check(browser, args.out)
     for f in failures:
         print(f"ui-check FAILED: {f}", file=sys.stderr)
     if not failures:
-        print("ui-check passed: runs table and test/win_group_mean chart rendered; mask ui stopped on SIGTERM")
+        print(
+            "ui-check passed: runs table and test/win_group_mean chart rendered; mask ui stopped on SIGTERM"
+        )
     return 1 if failures else 0
 
 
