@@ -28,7 +28,7 @@ $(VENV)/.setup-stamp: pyproject.toml
 # (tests/conftest.py).
 PYTEST_WORKERS ?= auto
 test: setup
-	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup tests
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --durations=15 tests
 
 # The rule set is [tool.ruff.lint] in pyproject.toml; CI (.ci/run) runs this beside `make test`.
 lint: setup

@@ -216,7 +216,7 @@ def test_ui_stops_its_server_on_sigterm(home):
         with socket.socket() as s:
             return s.connect_ex(("127.0.0.1", port)) == 0
 
-    deadline = time.time() + 90
+    deadline = time.time() + 240  # the MLflow server starts in 5-60 s, slower on a loaded machine
     while time.time() < deadline and not listening():
         time.sleep(0.5)
     assert listening(), "the UI server should be up"
