@@ -88,7 +88,7 @@ def _rows(rob, data):
             per_seed = data[series][value]
             for metric in rob.metrics:
                 samples = np.array([m[metric] for m in per_seed.values() if metric in m])
-                rows.append((series, value, metric, estimate([samples])))
+                rows.append((series, value, metric, estimate([samples]), samples))
     return rows
 
 
@@ -114,7 +114,12 @@ def _figure(rob, rows, metric: str, profile: str, out: Path) -> list[Path]:
     series_names = list(dict.fromkeys(r[0] for r in rows))
     for i, series in enumerate(series_names):
         pts = sorted(
-            (_x(v), e) for s, v, m, e in rows if s == series and m == metric and not math.isnan(e.value)
+            (
+                (_x(v), e, smp)
+                for s, v, m, e, smp in rows
+                if s == series and m == metric and not math.isnan(e.value)
+            ),
+            key=lambda p: p[0],
         )
         if not pts:
             continue
@@ -129,6 +134,8 @@ def _figure(rob, rows, metric: str, profile: str, out: Path) -> list[Path]:
         if colour in used:
             colour = next((c for c in spare if c not in used), style.OTHER_COLOR)
         used.add(colour)
+        for x, p in zip(xs, pts):  # every training seed's evaluation, beside its series' mean
+            ax.scatter(np.full(p[2].size, x), p[2], s=10, color=colour, alpha=0.45, linewidths=0, zorder=3)
         ax.plot(
             xs,
             ys,
@@ -152,10 +159,27 @@ def _figure(rob, rows, metric: str, profile: str, out: Path) -> list[Path]:
             )
     ax.set_xlabel(_axis_label(rob.axis))
     ax.set_ylabel(metric)
+    shown = [v for s_, _, m, e, smp in rows if m == metric for v in (e.value, *smp) if not math.isnan(v)]
+    clipped = False
+    if shown:  # a t interval over 2-3 seeds can be many times the data's range: keep the data readable
+        lo_d, hi_d = min(shown), max(shown)
+        pad = 0.2 * (hi_d - lo_d or 1.0)
+        lows = [e.lo for _, _, m, e, _ in rows if m == metric and not math.isnan(e.lo)]
+        highs = [e.hi for _, _, m, e, _ in rows if m == metric and not math.isnan(e.hi)]
+        if (lows and min(lows) < lo_d - pad) or (highs and max(highs) > hi_d + pad):
+            ax.set_ylim(lo_d - pad, hi_d + pad)
+            clipped = True
     ax.legend(loc="best", frameon=False, fontsize=7)
     seeds = ("-".join(str(c) for c in sorted(counts)[:: max(1, len(counts) - 1)]) or "0") + " seeds"
     ax.set_title(
-        style.title(f"{rob.name}: {metric}", profile, seeds, "mean over training seeds, bar: 95% t interval")
+        style.title(
+            f"{rob.name}: {metric}",
+            profile,
+            seeds,
+            "line: mean over training seeds, bar: 95% t interval"
+            + (" (clipped at the axes)" if clipped else "")
+            + ", dots: the seeds",
+        )
     )
     return style.save(fig, out, metric.replace("/", "_"))
 
@@ -186,7 +210,7 @@ def build(client, rob, profile: str, out_root: Path) -> list[Path]:
         "|---|---|---|---|---|",
     ]
     tex = ["\\begin{tabular}{lllrl}", f"series & {rob.axis} & metric & seeds & mean \\\\", "\\hline"]
-    for series, value, metric, e in rows:
+    for series, value, metric, e, _ in rows:
         md.append(f"| {series} | {value} | `{metric}` | {e.n[0]} | {_fmt(e)} |")
         tex.append(
             f"{series} & {value} & {metric} & {e.n[0]} & {_fmt(e)} \\\\".replace("_", "\\_").replace(
@@ -199,7 +223,7 @@ def build(client, rob, profile: str, out_root: Path) -> list[Path]:
     with (out / "summary.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["series", rob.axis, "metric", "n_seeds", "mean", "ci_lo", "ci_hi"])
-        for series, value, metric, e in rows:
+        for series, value, metric, e, _ in rows:
             w.writerow([series, value, metric, e.n[0], f"{e.value:.6g}", f"{e.lo:.6g}", f"{e.hi:.6g}"])
     with (out / "evaluations.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
