@@ -22,24 +22,31 @@ from typing import Any
 
 from mask.progress import fmt_duration
 
-# (algorithm, environment) -> env steps/s per core with training. Estimated on 2026-12-14 from the previous
-# benchmark (Hallway Group 160-380, MACF 240-980 steps/s per core at commit ff80b6d) times the speed-up the
-# cheaper update measured by CPU time (`bench_train.py --vs-rev ff80b6d`, issue 9's closing note); re-measure
-# with `make bench-train` on an idle machine and update.
+# (algorithm, environment) -> env steps/s per run with training, one run per core: the fallback for pairs a
+# store has not measured. The bench-derived figures of 2026-12-14 (from `bench_train.py --vs-rev ff80b6d`: QMIX
+# 460, RiskQ 345, MASIA 260, MASK 215 on Hallway Group; 1040, 820, 435, 285 on MACF) were 2.9x what the short
+# sweep then achieved: MASK (K=4) on Hallway Group ran at 74 steps/s per run over its two finished 300k runs (2
+# runs on 2 cores, `observed_rates`), a run's episodes shorten as it learns (one update per episode) and the
+# greedy tests count. The table is those figures x 74/215, so that an estimate on a new machine is not
+# optimistic by a factor of three; the store's own measurements replace it as runs finish.
+_SCALE = 74.0 / 215.0
 STEPS_PER_S: dict[tuple[str, str], float] = {
-    ("qmix", "hallway_group"): 460.0,
-    ("riskq", "hallway_group"): 345.0,
-    ("masia", "hallway_group"): 260.0,
-    ("mask", "hallway_group"): 215.0,
-    ("random_k", "hallway_group"): 215.0,
-    ("qmix", "macf"): 1040.0,
-    ("riskq", "macf"): 820.0,
-    ("masia", "macf"): 435.0,
-    ("mask", "macf"): 285.0,
-    ("random_k", "macf"): 285.0,
+    k: round(v * _SCALE, 1)
+    for k, v in {
+        ("qmix", "hallway_group"): 460.0,
+        ("riskq", "hallway_group"): 345.0,
+        ("masia", "hallway_group"): 260.0,
+        ("mask", "hallway_group"): 215.0,
+        ("random_k", "hallway_group"): 215.0,
+        ("qmix", "macf"): 1040.0,
+        ("riskq", "macf"): 820.0,
+        ("masia", "macf"): 435.0,
+        ("mask", "macf"): 285.0,
+        ("random_k", "macf"): 285.0,
+    }.items()
 }
 SAME_COST = {"mask_paper": "mask"}  # variants that cost what their base costs
-DEFAULT_STEPS_PER_S = 150.0  # an algorithm or environment not measured
+DEFAULT_STEPS_PER_S = 75.0  # an algorithm or environment not measured (about MASK on Hallway Group)
 
 
 MIN_OBSERVED_STEPS = 50_000  # shorter runs are dominated by the warm-up (no updates before 32 episodes)
