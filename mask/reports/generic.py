@@ -46,7 +46,8 @@ def group_by_label(runs) -> list[Series]:
     return [by_label[k] for k in sorted(by_label)]
 
 
-def _fmt(e) -> str:
+def fmt_estimate(e) -> str:
+    """An ``Estimate`` as table text: "mean [lo, hi]", "mean (n=1)" without an interval, "-" without data."""
     if math.isnan(e.value):
         return "-"
     if math.isnan(e.lo):
@@ -126,9 +127,11 @@ def build(client, exp, profile: str, out_root: Path) -> list[Path]:
     ]
     tex = ["\\begin{tabular}{llrll}", "series & metric & seeds & final & average \\\\", "\\hline"]
     for label, metric, e in rows:
-        md.append(f"| {label} | `{metric}` | {e['final'].n[0]} | {_fmt(e['final'])} | {_fmt(e['average'])} |")
+        md.append(
+            f"| {label} | `{metric}` | {e['final'].n[0]} | {fmt_estimate(e['final'])} | {fmt_estimate(e['average'])} |"
+        )
         tex.append(
-            f"{label} & {metric} & {e['final'].n[0]} & {_fmt(e['final'])} & {_fmt(e['average'])} \\\\".replace(
+            f"{label} & {metric} & {e['final'].n[0]} & {fmt_estimate(e['final'])} & {fmt_estimate(e['average'])} \\\\".replace(
                 "_", "\\_"
             ).replace("%", "\\%")
         )

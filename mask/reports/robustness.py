@@ -24,6 +24,7 @@ import numpy as np
 from mask import schema
 from mask.reports import style
 from mask.reports.aggregate import INTERVAL_METHOD, estimate
+from mask.reports.generic import fmt_estimate
 from mask.reports.queries import _search, budget_filter, is_current
 
 
@@ -67,14 +68,6 @@ def _x(value_text: str) -> float:
     if isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v):
         return float(sum(v))  # e.g. Hallway Group corridor lengths: their total
     return math.nan
-
-
-def _fmt(e) -> str:
-    if math.isnan(e.value):
-        return "-"
-    if math.isnan(e.lo):
-        return f"{e.value:.3g} (n={e.n[0]})"
-    return f"{e.value:.3g} [{e.lo:.3g}, {e.hi:.3g}]"
 
 
 def _rows(rob, data):
@@ -211,9 +204,9 @@ def build(client, rob, profile: str, out_root: Path) -> list[Path]:
     ]
     tex = ["\\begin{tabular}{lllrl}", f"series & {rob.axis} & metric & seeds & mean \\\\", "\\hline"]
     for series, value, metric, e, _ in rows:
-        md.append(f"| {series} | {value} | `{metric}` | {e.n[0]} | {_fmt(e)} |")
+        md.append(f"| {series} | {value} | `{metric}` | {e.n[0]} | {fmt_estimate(e)} |")
         tex.append(
-            f"{series} & {value} & {metric} & {e.n[0]} & {_fmt(e)} \\\\".replace("_", "\\_").replace(
+            f"{series} & {value} & {metric} & {e.n[0]} & {fmt_estimate(e)} \\\\".replace("_", "\\_").replace(
                 "%", "\\%"
             )
         )
