@@ -41,22 +41,21 @@ def tiny():
 
 
 # `make test` runs the suite on every core (pytest-xdist, --dist loadgroup). The modules below start a local Ray
-# (or a `ray start --head` cluster with its own temp dir and ports, or a sweep from a built wheel). They form two
-# groups, each run one test after the other on one worker: at most two Ray clusters at once (one per worker on
-# two cores), and the two groups take about the same time (the study tests are the slowest module; measured with
-# `make test`'s --durations on 2026-12-14: study 370 s, the sweep modules and the wheel test about 450 s).
-RAY_GROUPS = {
-    "test_study.py": "ray-study",
-    "test_cli.py": "ray-study",
-    "test_sweep.py": "ray-sweep",
-    "test_sweep_cluster.py": "ray-sweep",
-    "test_sweep_concurrent.py": "ray-sweep",
-    "test_packaging.py": "ray-sweep",
+# (or a `ray start --head` cluster, or a sweep from a built wheel): they run one after the other on one worker,
+# so that two Ray clusters never compete for the same two cores while their runs are timed or killed. (Two
+# groups, one per worker, were tried on 2026-12-14: no faster on 2 cores, and the cluster test's servers then
+# started too slowly.) This group is the suite's critical path: about 850 of the 945 s measured from a fresh clone.
+RAY_MODULES = {
+    "test_sweep.py",
+    "test_sweep_cluster.py",
+    "test_sweep_concurrent.py",
+    "test_study.py",
+    "test_cli.py",
+    "test_packaging.py",
 }
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        group = RAY_GROUPS.get(item.path.name)
-        if group:
-            item.add_marker(pytest.mark.xdist_group(group))
+        if item.path.name in RAY_MODULES:
+            item.add_marker(pytest.mark.xdist_group("ray"))

@@ -116,7 +116,7 @@ def cluster(tmp_path_factory):
         url = f"http://127.0.0.1:{mlflow_port}"
         wait_until(
             lambda: urllib.request.urlopen(url + "/health", timeout=2).status == 200,
-            90,
+            240,  # 5-60 s on an idle machine; several minutes beside other Ray tests on a loaded one
             "mlflow server",
             server,
         )
@@ -131,7 +131,7 @@ def cluster(tmp_path_factory):
                 ).returncode
                 == 0
             ),
-            90,
+            240,
             "ray head",
             ray_head,
         )
