@@ -279,7 +279,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
     p.add_argument("--retry-failed", "--force", action="store_true", dest="retry_failed", help=_RETRY_HELP)
-    p.add_argument("files", nargs="*", help="experiment files (default: studies/fig*.toml)")
+    p.add_argument(
+        "files",
+        nargs="*",
+        help="experiment or robustness files (default: the paper experiments, then their robustness evaluations)",
+    )
     p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("study", help="an Optuna study declared in a TOML file")

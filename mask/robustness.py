@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import sys
 import time
@@ -259,14 +258,18 @@ def load(path: str | os.PathLike) -> Robustness:
     )
 
 
+def series_algos(source: experiments.Experiment) -> dict[str, str]:
+    """label -> algorithm of every series the source file declares (after ``k`` lists expand), in order."""
+    out = {}
+    for i, raw in enumerate(source.series):
+        for e in experiments.series_variants(raw, f"{source.path}: series[{i}]"):
+            out[e["label"].strip()] = str(e["algo"])
+    return out
+
+
 def source_labels(source: experiments.Experiment) -> list[str]:
     """The series labels the source file declares (after ``k`` lists expand)."""
-    labels = []
-    for i, raw in enumerate(source.series):
-        labels += [
-            e["label"].strip() for e in experiments.series_variants(raw, f"{source.path}: series[{i}]")
-        ]
-    return labels
+    return list(series_algos(source))
 
 
 def eval_key(run_key: str, axis: str, value: Any, episodes: int | None, eval_seed: int) -> str:
@@ -355,10 +358,6 @@ def _done_keys(rob: Robustness) -> set[str]:
         return set()
     runs = tracking.search_runs([exp.experiment_id], "attributes.status = 'FINISHED'")
     return {r.data.tags.get(TAG_EVAL_KEY, "") for r in runs}
-
-
-def _fmt_value(value: Any) -> str:
-    return f"{value:g}" if isinstance(value, float) else json.dumps(value)
 
 
 def run(path: str | os.PathLike, profile: str, echo: Callable[[str], None] = print) -> Result:
@@ -459,14 +458,6 @@ def run_files(files: Sequence[str | os.PathLike], profile: str) -> int:
     return max(codes)
 
 
-def value_of(tags: dict[str, str]) -> Any:
-    """The axis value an evaluation run was made at (NaN when the tag is missing or unreadable)."""
-    try:
-        return json.loads(tags[TAG_VALUE])
-    except (KeyError, ValueError):
-        return math.nan
-
-
 __all__ = [
     "KIND",
     "Result",
@@ -481,5 +472,4 @@ __all__ = [
     "plan",
     "run",
     "run_files",
-    "value_of",
 ]

@@ -26,6 +26,7 @@ from mask.reports import style
 from mask.reports.aggregate import INTERVAL_METHOD, estimate
 from mask.reports.generic import fmt_estimate
 from mask.reports.queries import _search, budget_filter, is_current
+from mask.robustness import series_algos
 
 
 def evaluations(client, rob, profile: str) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
@@ -85,21 +86,10 @@ def _rows(rob, data):
     return rows
 
 
-def _series_algos(rob) -> dict[str, str]:
-    """series label -> algorithm, from the source experiment file."""
-    from mask import experiments
-
-    out = {}
-    for i, raw in enumerate(rob.source.series):
-        for e in experiments.series_variants(raw, f"{rob.source.path}: series[{i}]"):
-            out[e["label"].strip()] = str(e["algo"])
-    return out
-
-
 @style.styled
 def _figure(rob, rows, metric: str, profile: str, out: Path) -> list[Path]:
     fig, ax = style.new_figure(6.4, 3.6)
-    algos = _series_algos(rob)
+    algos = series_algos(rob.source)
     used: set[str] = set()
     spare = [style.OKABE_ITO[k] for k in ("blue", "bluish_green", "reddish_purple", "orange", "black")]
     dashes = ("-", "--", "-.", ":")
