@@ -319,8 +319,6 @@ def test_a_run_declared_by_two_experiments_is_trained_once_and_copied(home, tmp_
 def test_a_stop_request_stops_a_running_run_resumably(home):
     """request_stop (what the sweep's controller uses for a pruned trial): the run checkpoints, ends KILLED
     with the reason and returns STOPPED; a later train() resumes it to the end; stale requests are ignored."""
-    import threading
-
     from mask import config
     from mask import tracked_run as train
 
@@ -328,10 +326,17 @@ def test_a_stop_request_stops_a_running_run_resumably(home):
     key = config.run_key(cfg)
     stale = train.request_stop("stopme", key, "old request")
     os.utime(stale, (time.time() - 3600, time.time() - 3600))  # older than the run: ignored
-    timer = threading.Timer(6.0, train.request_stop, ("stopme", key, "pruned by the test"))
-    timer.start()
-    res = train.train(cfg, experiment="stopme")
-    timer.join()
+    requested: list[int] = []
+
+    def ask_once_running(p) -> None:
+        # The request is made from inside the running trainer (its first progress report, ~2 s in), so it is
+        # newer than the run's start however slow the store's setup is; a wall-clock timer raced that setup.
+        if not requested:
+            requested.append(p.t_env)
+            train.request_stop("stopme", key, "pruned by the test")
+
+    res = train.train(cfg, experiment="stopme", progress=ask_once_running)
+    assert requested, "the run never reported progress"
     assert res.status == "STOPPED" and "pruned by the test" in res.reason
     run = tracking.get_run(res.run_id)
     stopped_at = int(run.data.tags[schema.TAG_STOPPED_AT])
