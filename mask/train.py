@@ -169,7 +169,9 @@ class Trainer:
         noise = rng.random((b, self.n, 2), dtype=np.float32)
         mac = self.learner.mac
         last = _last_action_onehot(last_actions, self.a)[:, None] if mac.uses_last_action else None
-        with torch.no_grad():
+        # inference mode, not only no_grad: the same ops without version counters and autograd metadata (~15%
+        # cheaper per acting step here); the returned hidden state is an inference tensor (reset under it too)
+        with torch.inference_mode():
             out = mac(torch.from_numpy(obs).float()[:, None], torch.from_numpy(noise)[:, None], last, hidden)
             values = mac.risk_values(out.h[:, 0], self.learner.risk)
             u = torch.from_numpy(rng.random((2, b, self.n), dtype=np.float32))
@@ -218,9 +220,10 @@ class Trainer:
                     cb(self, metrics)
             self.ep_t[done], self.ep_return[done], self.last_actions[done] = 0, 0.0, NO_ACTION
             hidden_rows = torch.from_numpy(np.repeat(done, self.n))
-            self.hidden.agent[hidden_rows] = 0
-            if self.hidden.encoder is not None:
-                self.hidden.encoder[hidden_rows] = 0
+            with torch.inference_mode():  # the acting hidden state is an inference tensor (``_act``)
+                self.hidden.agent[hidden_rows] = 0
+                if self.hidden.encoder is not None:
+                    self.hidden.encoder[hidden_rows] = 0
             c.episodes += int(done.sum())
             c.since_update += int(done.sum())
         self.obs, self.state = res.obs, res.state

@@ -101,6 +101,9 @@ def test_straight_through_gradient_reaches_scorer_and_forward_is_hard(ste: str) 
     z.pow(2).sum().backward()
     grads = [p.grad for p in ch.scorer.parameters()]
     assert all(g is not None and g.abs().sum() > 0 for g in grads)
+    with torch.no_grad():  # no surrogate without autograd: the same schedule and gate values
+        quiet = ch(obs, noise)
+    assert torch.equal(quiet.gate, out.gate.detach()) and torch.equal(quiet.transmit, out.transmit)
 
 
 def test_gumbel_noise_only_in_training_and_replayable() -> None:

@@ -198,7 +198,9 @@ class ASIGChannel(Channel):
         scheduled = top_k_mask(ranked.detach(), self.k)
         transmit = scheduled & delivered
         hard = transmit.float()
-        if self.k in (0, self.n_agents):
+        if self.k in (0, self.n_agents) or not torch.is_grad_enabled():
+            # K = 0 or N: no gradient to pass. Without autograd (acting, the target pass) hard + (s - sg(s)) is
+            # hard exactly (s - s = 0 for the finite surrogate), so the surrogate is not computed.
             gate = hard
         else:
             soft = self._surrogate(ranked)

@@ -100,6 +100,16 @@ def _recurrence(gi: torch.Tensor, h0: torch.Tensor, w_hh: torch.Tensor, b_hh: to
     return out, rz, n, ghn
 
 
+def _one_step(gi: torch.Tensor, h: torch.Tensor, w_hh: torch.Tensor, b_hh: torch.Tensor) -> torch.Tensor:
+    """``_recurrence`` for a single step without saved gates (acting): the same ops in the same order, hence
+    the same values, without its buffers and per-step views (about 18 dispatched ops instead of 29)."""
+    hd = h.shape[1]
+    rz = torch.addmm(gi[:, : 2 * hd] + b_hh[: 2 * hd], h, w_hh[: 2 * hd].t()).sigmoid_()
+    ghn = torch.addmm(b_hh[2 * hd :], h, w_hh[2 * hd :].t())
+    n = torch.addcmul(gi[:, 2 * hd :], rz[:, :hd], ghn).tanh_()
+    return torch.addcmul(n, h - n, rz[:, hd:])
+
+
 def _previous_rows(h0: torch.Tensor, out: torch.Tensor, rows: list[int]) -> torch.Tensor:
     """The hidden state each packed row started from: [R, H]."""
     parts, s = [h0[: rows[0]]], 0
@@ -183,6 +193,8 @@ def gru_packed(
         gi.requires_grad or h0.requires_grad or any(p.requires_grad for p in params)
     ):
         return _GRUFunction.apply(gi, h0, *params, rows)
+    if len(rows) == 1 and hidden is not None:
+        return _one_step(gi, h0, *params)
     return _recurrence(gi, h0, *params, rows)[0]
 
 
@@ -194,6 +206,9 @@ def run_gru(
     n, d = x.shape[-2:]
     if packing is None:
         b, t = x.shape[:2]
+        if t == 1:  # one step (acting): [B, 1, N, d] is already in time-major row order
+            out = gru_packed(rnn, x.reshape(b * n, d), [b * n], hidden)
+            return out.view(b, 1, n, -1), out
         seq = x.transpose(0, 1).reshape(t * b * n, d)  # time-major rows
         out = gru_packed(rnn, seq, [b * n] * t, hidden)
         return out.view(t, b, n, -1).transpose(0, 1), out[(t - 1) * b * n :]
