@@ -230,10 +230,21 @@ _RETRY_HELP = (
 )
 
 
+def _add_max_retries(p: argparse.ArgumentParser) -> None:
+    from mask.sweep import DEFAULT_MAX_RETRIES
+
+    p.add_argument(
+        "--max-retries",
+        type=int,
+        default=DEFAULT_MAX_RETRIES,
+        dest="max_retries",
+        help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     from mask import __version__, envs, registry
     from mask.config import BUDGETS
-    from mask.sweep import DEFAULT_MAX_RETRIES
 
     parser = argparse.ArgumentParser(prog="mask", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__} (mask-repro)")
@@ -270,13 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a profile the experiment files declare: quick, short, paper, or your own (default paper)",
     )
     p.add_argument("--address", help="Ray cluster address (default: RAY_ADDRESS or a local Ray)")
-    p.add_argument(
-        "--max-retries",
-        type=int,
-        default=DEFAULT_MAX_RETRIES,
-        dest="max_retries",
-        help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})",
-    )
+    _add_max_retries(p)
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
     p.add_argument("--retry-failed", "--force", action="store_true", dest="retry_failed", help=_RETRY_HELP)
     p.add_argument(
@@ -290,13 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file")
     p.add_argument("--address", help="Ray cluster address")
     p.add_argument("--n-trials", type=int, dest="n_trials", help="override the study file's n_trials")
-    p.add_argument(
-        "--max-retries",
-        type=int,
-        default=DEFAULT_MAX_RETRIES,
-        dest="max_retries",
-        help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})",
-    )
+    _add_max_retries(p)
     p.add_argument(
         "--profile",
         default="default",

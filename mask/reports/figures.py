@@ -45,15 +45,7 @@ def _draw_curves(ax, result: ExperimentResult, metric: str) -> list:
             marker=marker,
             markersize=3,
         )
-        band = ~np.isnan(c.std)
-        ax.fill_between(
-            c.steps[band],
-            (c.mean - c.std)[band],
-            (c.mean + c.std)[band],
-            color=colour,
-            alpha=style.BAND_ALPHA,
-            linewidth=0,
-        )
+        style.std_band(ax, c.steps, c.mean, c.std, colour)
         handles.append(line)
     style.steps_axis(ax)
     return handles

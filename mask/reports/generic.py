@@ -17,8 +17,6 @@ import csv
 import math
 from pathlib import Path
 
-import numpy as np
-
 from mask import schema
 from mask.reports import style
 from mask.reports.aggregate import INTERVAL_METHOD, Series, curve, estimate, test_interval
@@ -74,15 +72,7 @@ def _figure(exp, series: list[Series], metric: str, interval: float, profile: st
             linewidth=1.4,
             label=f"{s.label} (n={s.n_seeds})",
         )
-        band = ~np.isnan(c.std)
-        ax.fill_between(
-            c.steps[band],
-            (c.mean - c.std)[band],
-            (c.mean + c.std)[band],
-            color=colour,
-            alpha=style.BAND_ALPHA,
-            linewidth=0,
-        )
+        style.std_band(ax, c.steps, c.mean, c.std, colour)
     style.steps_axis(ax)
     ax.set_ylabel(metric)
     ax.legend(loc="best", frameon=False, fontsize=7)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
+import numpy as np
 from matplotlib import rc_context
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -75,6 +76,14 @@ def new_figure(width: float = 6.4, height: float = 3.6, **subplots) -> tuple[Fig
     fig = Figure(figsize=(width, height), layout="constrained")
     FigureCanvasAgg(fig)
     return fig, fig.subplots(**subplots)
+
+
+def std_band(ax, steps, mean, std, colour: str) -> None:
+    """The mean +- one standard deviation band of a curve (left out where the deviation is undefined)."""
+    band = ~np.isnan(std)
+    ax.fill_between(
+        steps[band], (mean - std)[band], (mean + std)[band], color=colour, alpha=BAND_ALPHA, linewidth=0
+    )
 
 
 def steps_axis(ax) -> None:
