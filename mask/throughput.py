@@ -106,9 +106,12 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
                 continue
             rate = run_rate([(m.step, m.value) for m in sorted(hist, key=lambda m: (m.step, m.timestamp))])
             if rate is not None:
-                rates.setdefault((tags.get(schema.TAG_ALGO, "?"), tags.get(schema.TAG_ENV, "?")), []).append(
-                    rate
-                )
+                algo = tags.get(schema.TAG_ALGO, "?")
+                key = (
+                    SAME_COST.get(algo, algo),
+                    tags.get(schema.TAG_ENV, "?"),
+                )  # a variant measures its base
+                rates.setdefault(key, []).append(rate)
         return {k: float(statistics.median(v)) for k, v in rates.items()}
     except Exception:  # noqa: BLE001 - an estimate must never stop a sweep
         return {}

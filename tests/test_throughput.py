@@ -30,8 +30,9 @@ def _run(exp, algo, rates, status="FINISHED", **tags):
 
 def test_observed_rates_take_the_median_of_finished_current_runs(home):
     exp = tracking.get_or_create_experiment("tp")
-    for rate in (100.0, 120.0, 400.0):
+    for rate in (100.0, 400.0):
         _run(exp, "mask", [rate] * 6)
+    _run(exp, "mask_paper", [120.0] * 6)  # a variant of the same cost measures its base
     _run(exp, "mask", [1.0] * 6, status="FAILED")  # not finished
     _run(exp, "mask", [1.0] * 6, **{schema.TAG_COPIED_FROM: "x"})  # a copy: its times are the original's
     _run(exp, "mask", [1.0] * 6, **{schema.TAG_RESULTS_VERSION: "0"})  # older code
