@@ -6,8 +6,10 @@ greedy tests, one run per core. Two sources, the first that knows the (algorithm
 1. **this store's finished runs** (``observed_rates``): every FINISHED training run of at least
    ``MIN_OBSERVED_STEPS`` steps and the current results version logs ``perf/env_steps_per_s`` per log interval
    (wall time of the interval, evaluations included); a run's rate is total steps / total time over its intervals
-   (``run_rate``: downtime between sessions excluded), and the estimate takes the median over runs.
-   It is what this machine, at the concurrency its sweeps ran with, actually did;
+   (``run_rate``: downtime between sessions excluded), and the estimate takes the median over the
+   ``RECENT_RUNS`` runs that finished last. It is what this machine, at the concurrency its sweeps ran with,
+   actually did; the latest runs, because a store outlives the machine and the load it was made under (the
+   first short runs here ran beside three helper processes at 74 steps/s, the next ones alone at 125);
 2. the table ``STEPS_PER_S`` below, for pairs the store has not seen.
 
 The estimate is runs x remaining budget / these rates, scheduled first-come first-served on the available CPUs
@@ -50,6 +52,7 @@ DEFAULT_STEPS_PER_S = 75.0  # an algorithm or environment not measured (about MA
 
 
 MIN_OBSERVED_STEPS = 50_000  # shorter runs are dominated by the warm-up (no updates before 32 episodes)
+RECENT_RUNS = 3  # per (algorithm, environment): the median over the runs that finished last
 
 
 def steps_per_s(algo: str, env: str, observed: dict[tuple[str, str], float] | None = None) -> float:
@@ -79,8 +82,8 @@ def run_rate(points: Sequence[tuple[int, float]]) -> float | None:
 
 
 def observed_rates(client=None) -> dict[tuple[str, str], float]:
-    """(algorithm, environment) -> median env steps/s of this store's finished training runs (see module doc);
-    {} when the store cannot be read."""
+    """(algorithm, environment) -> median env steps/s of this store's ``RECENT_RUNS`` last finished training runs
+    (see module doc); {} when the store cannot be read."""
     import statistics
 
     from mask import schema, tracking
@@ -90,7 +93,7 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
         c = client or tracking.client()
         ids = [e.experiment_id for e in tracking.retry(c.search_experiments)]
         runs = tracking.search_runs(ids, "attributes.status = 'FINISHED'", c=c) if ids else []
-        rates: dict[tuple[str, str], list[float]] = {}
+        rates: dict[tuple[str, str], list[tuple[int, int, float]]] = {}  # key -> (end, start, rate)
         for run in runs:
             tags = run.data.tags
             if (
@@ -111,8 +114,10 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
                     SAME_COST.get(algo, algo),
                     tags.get(schema.TAG_ENV, "?"),
                 )  # a variant measures its base
-                rates.setdefault(key, []).append(rate)
-        return {k: float(statistics.median(v)) for k, v in rates.items()}
+                rates.setdefault(key, []).append((run.info.end_time or 0, run.info.start_time or 0, rate))
+        return {
+            k: float(statistics.median(r for *_, r in sorted(v)[-RECENT_RUNS:])) for k, v in rates.items()
+        }
     except Exception:  # noqa: BLE001 - an estimate must never stop a sweep
         return {}
 

@@ -39,6 +39,9 @@ def test_observed_rates_take_the_median_of_finished_current_runs(home):
     _run(exp, "qmix", [1.0] * 2)  # too short to measure training
     observed = throughput.observed_rates()
     assert observed == {("mask", "hallway_group"): pytest.approx(120.0)}
+    for rate in (200.0, 210.0, 220.0):  # three later runs (a new machine, less load): they decide
+        _run(exp, "mask", [rate] * 6)
+    assert throughput.observed_rates() == {("mask", "hallway_group"): pytest.approx(210.0)}
     runs = [
         ({"algo": "mask", "env": "hallway_group"}, 120_000),
         ({"algo": "qmix", "env": "hallway_group"}, 0),
