@@ -75,6 +75,10 @@ def test_reports_from_imported_runs_are_identical(exported):
     assert (after / "summary.csv").read_bytes() == (before / "summary.csv").read_bytes()
     assert (after / "claims.json").read_bytes() == (before / "claims.json").read_bytes()
     assert sorted(p.name for p in after.iterdir()) == sorted(p.name for p in before.iterdir())
+    pdfs = sorted(p.name for p in before.glob("*.pdf"))
+    assert pdfs and all(
+        (after / n).read_bytes() == (before / n).read_bytes() for n in pdfs
+    )  # no dates inside
     assert "imported" in stdout and "0 already present" in stdout
 
 

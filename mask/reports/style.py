@@ -119,7 +119,9 @@ def title(text: str, profile: str, seeds: str, note: str = "") -> str:
 
 
 def save(fig: Figure, out_dir: Path, name: str) -> list[Path]:
-    paths = [out_dir / f"{name}.png", out_dir / f"{name}.pdf"]
-    for path in paths:
-        fig.savefig(path)
-    return paths
+    """PNG and PDF. The PDF without a creation date, so that the same figure is the same file (committed
+    reports rebuilt from the same runs do not change)."""
+    png, pdf = out_dir / f"{name}.png", out_dir / f"{name}.pdf"
+    fig.savefig(png)
+    fig.savefig(pdf, metadata={"CreationDate": None})
+    return [png, pdf]
