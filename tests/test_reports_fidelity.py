@@ -32,6 +32,17 @@ def test_curves_on_top_of_the_reference_are_inside_and_far_ones_outside():
     assert fidelity.compare(ref, []).verdict == "no runs of ours"
 
 
+def test_one_seed_against_one_original_seed_is_undecided_and_two_are_judged():
+    ref = fidelity.REFERENCES[1]  # MASIA on Hallway Group: one original seed
+    steps, values = fidelity.load_reference(ref.files[0], ref.ref_metric)
+    one = fidelity.compare(ref, [("1", steps, values + 0.05)])  # no spread on either side: never "inside"
+    assert one.verdict == fidelity.UNDECIDED and one.separated_steps
+    two = fidelity.compare(ref, [("1", steps, values + 0.05), ("2", steps, values - 0.05)])
+    assert two.verdict == "inside the spread" and not two.separated_steps
+    far = fidelity.compare(ref, [("1", steps, values + 3.0), ("2", steps, values + 3.1)])
+    assert far.verdict == "outside the spread"
+
+
 def test_smoothing_averages_within_the_window_only():
     steps = np.array([0, 10, 20, 100])
     values = np.array([1.0, 2.0, 3.0, 10.0])

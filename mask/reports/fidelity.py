@@ -10,7 +10,10 @@ The comparison, stated before any data: both sides are smoothed with a centred m
 step up to the shorter horizon the range of our seeds and the range of the reference seeds are compared. A step
 where the two ranges do not overlap is *separated*. Verdict per baseline: "inside the spread" when at most
 ``MAX_SEPARATED`` of the compared steps are separated, else "outside", with the steps where it happens. With a
-single reference seed its range is one curve: then the question is whether our seeds' range contains it.
+single reference seed its range is one curve: then the question is whether our seeds' range contains it. With a
+single seed on *each* side there is no spread to be inside of (two noisy curves are never equal, so every step
+would be "separated"): the verdict is then "undecided (one seed each)", with the separated steps still listed;
+it takes a second seed of ours.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from mask.reports.queries import history
 REFERENCE_DIR = Path(__file__).with_name("reference_curves")
 SMOOTH_STEPS = 50_000
 MAX_SEPARATED = 0.25
+UNDECIDED = "undecided (one seed each)"
 
 
 @dataclass(frozen=True)
@@ -76,6 +80,8 @@ class Comparison:
             return "no runs of ours"
         if not self.compared:
             return "no overlapping steps"
+        if len(self.ours) == 1 and len(self.theirs) == 1:
+            return UNDECIDED
         share = len(self.separated_steps) / self.compared
         return "inside the spread" if share <= MAX_SEPARATED else "outside the spread"
 
