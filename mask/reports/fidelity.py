@@ -168,8 +168,16 @@ def figure(cmp: Comparison, profile: str, out_dir: Path) -> list[Path]:
             label=label,
             alpha=0.8,
         )
-    for label, s, v in cmp.ours:
-        ax.plot(s, v, color=style.color(ref.algo), linewidth=1.2, alpha=0.85, label=label)
+    for i, (label, s, v) in enumerate(cmp.ours):
+        ax.plot(
+            s,
+            v,
+            color=style.color(ref.algo),
+            linewidth=1.2,
+            linestyle=("-", "--", ":", "-.")[i % 4],
+            alpha=0.85,
+            label=label,
+        )
     style.steps_axis(ax)
     ax.set_ylabel(ref.label)
     ax.legend(loc="best", frameon=False)
