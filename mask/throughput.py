@@ -55,8 +55,13 @@ MIN_OBSERVED_STEPS = 50_000  # shorter runs are dominated by the warm-up (no upd
 RECENT_RUNS = 3  # per (algorithm, environment): the median over the runs that finished last
 
 
+def cost_key(algo: str, env: str) -> tuple[str, str]:
+    """The (algorithm, environment) whose rate a run costs: a variant (``SAME_COST``) is measured by its base."""
+    return SAME_COST.get(algo, algo), env
+
+
 def steps_per_s(algo: str, env: str, observed: dict[tuple[str, str], float] | None = None) -> float:
-    key = (SAME_COST.get(algo, algo), env)
+    key = cost_key(algo, env)
     if observed and key in observed:
         return observed[key]
     return STEPS_PER_S.get(key, DEFAULT_STEPS_PER_S)
@@ -109,11 +114,7 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
                 continue
             rate = run_rate([(m.step, m.value) for m in sorted(hist, key=lambda m: (m.step, m.timestamp))])
             if rate is not None:
-                algo = tags.get(schema.TAG_ALGO, "?")
-                key = (
-                    SAME_COST.get(algo, algo),
-                    tags.get(schema.TAG_ENV, "?"),
-                )  # a variant measures its base
+                key = cost_key(tags.get(schema.TAG_ALGO, "?"), tags.get(schema.TAG_ENV, "?"))
                 rates.setdefault(key, []).append((run.info.end_time or 0, run.info.start_time or 0, rate))
         return {
             k: float(statistics.median(r for *_, r in sorted(v)[-RECENT_RUNS:])) for k, v in rates.items()
@@ -146,10 +147,7 @@ def estimate_line(
     """'[title] estimate: ...' for runs given as (overrides, t_max, remaining steps)."""
     total = sum(r for _, _, r in runs)
     observed = observed_rates()
-    pairs = {
-        (SAME_COST.get(o.get("algo", "mask"), o.get("algo", "mask")), o.get("env", "hallway_group"))
-        for o, _, _ in runs
-    }
+    pairs = {cost_key(o.get("algo", "mask"), o.get("env", "hallway_group")) for o, _, _ in runs}
     seen = sorted(pairs & set(observed))
     seconds = estimate_seconds([(o, r) for o, _, r in runs], cpus, observed)
     source = (

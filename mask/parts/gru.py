@@ -85,7 +85,7 @@ def _recurrence(gi: torch.Tensor, h0: torch.Tensor, w_hh: torch.Tensor, b_hh: to
     w_rz, w_n = w_hh[: 2 * hd].t(), w_hh[2 * hd :].t()
     gi_rz = gi[:, : 2 * hd] + b_hh[: 2 * hd]  # so that gi_rz + b_hh_rz + h W_hh_rz^T is one addmm
     b_n = b_hh[2 * hd :]
-    # per-step views made once (split) rather than sliced in the loop; one step (acting): the tensors themselves
+    # per-step views made once (split) rather than sliced in the loop; one step: the tensors themselves
     tensors = (gi_rz, gi[:, 2 * hd :], rz, rz[:, :hd], rz[:, hd:], n, ghn, out)
     steps = [tensors + (rows[0],)] if len(rows) == 1 else zip(*(x.split(rows) for x in tensors), rows)
     h = h0
@@ -193,7 +193,7 @@ def gru_packed(
         gi.requires_grad or h0.requires_grad or any(p.requires_grad for p in params)
     ):
         return _GRUFunction.apply(gi, h0, *params, rows)
-    if len(rows) == 1 and hidden is not None:
+    if len(rows) == 1:
         return _one_step(gi, h0, *params)
     return _recurrence(gi, h0, *params, rows)[0]
 
