@@ -144,6 +144,9 @@ def job_runtime_env() -> dict[str, Any]:
     return renv
 
 
+CLIENT_CONNECT_TRIES = 3  # Ray Client (ray://) connections: a per-client server that died at start is retried
+
+
 def connect(address: str | None = None, num_cpus: int | None = None) -> bool:
     """Connect to Ray; returns True if this call started/connected it (and should shut it down).
     Without an address (nor RAY_ADDRESS): a local instance over this machine's CPUs, bound to 127.0.0.1."""
@@ -155,12 +158,26 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> bool:
     log_to_driver = os.environ.get("MASK_RAY_LOG_TO_DRIVER", "0") in ("1", "true", "yes")
     if address:
         print(f"Connecting to the Ray cluster at {address}", flush=True)
-        ray.init(
-            address=address,
-            namespace=RAY_NAMESPACE,
-            log_to_driver=log_to_driver,
-            runtime_env=job_runtime_env(),
-        )
+        for attempt in range(1, CLIENT_CONNECT_TRIES + 1):
+            try:
+                ray.init(
+                    address=address,
+                    namespace=RAY_NAMESPACE,
+                    log_to_driver=log_to_driver,
+                    runtime_env=job_runtime_env(),
+                )
+                break
+            except ConnectionAbortedError as exc:
+                # Ray Client's proxy starts one server process per client; under load that process can die at
+                # start (seen here: grpc "epoll_wait error: Bad file descriptor"), which the proxy reports as
+                # "Starting Ray client server failed". A fresh connection gets a fresh server.
+                if not address.startswith("ray://") or attempt == CLIENT_CONNECT_TRIES:
+                    raise
+                print(
+                    f"Ray Client connection failed ({exc}); retrying ({attempt}/{CLIENT_CONNECT_TRIES})",
+                    flush=True,
+                )
+                time.sleep(2.0 * attempt)
     else:
         # "local": always a new instance of our own, never a cluster some earlier `ray start` left running
         # (ray.init() without an address would connect to the latter).
