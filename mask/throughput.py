@@ -1,7 +1,7 @@
 """Measured training throughput, for the wall-time estimate a sweep prints before it starts.
 
 Env steps/s per run with training at the paper cadence (B = 1, one update on 32 episodes per episode) and the
-greedy tests, one run per core. Two sources, the first that knows the (algorithm, environment):
+greedy tests, one run per core. Three sources, the first that knows the (algorithm, environment):
 
 1. **this store's finished runs** (``observed_rates``): every FINISHED training run of at least
    ``MIN_OBSERVED_STEPS`` steps and the current results version logs ``perf/env_steps_per_s`` per log interval
@@ -10,7 +10,9 @@ greedy tests, one run per core. Two sources, the first that knows the (algorithm
    ``RECENT_RUNS`` runs that finished last. It is what this machine, at the concurrency its sweeps ran with,
    actually did; the latest runs, because a store outlives the machine and the load it was made under (the
    first short runs here ran beside three helper processes at 74 steps/s, the next ones alone at 125);
-2. the table ``STEPS_PER_S`` below, for pairs the store has not seen.
+2. for an algorithm the store has not measured, the measured rate of its proxy (``PROXY_COST``: Random-K costs
+   what MASK costs);
+3. the table ``STEPS_PER_S`` below, for pairs the store has not seen.
 
 The estimate is runs x remaining budget / these rates, scheduled first-come first-served on the available CPUs
 (Ray's order).
@@ -47,7 +49,11 @@ STEPS_PER_S: dict[tuple[str, str], float] = {
         ("random_k", "macf"): 285.0,
     }.items()
 }
-SAME_COST = {"mask_paper": "mask"}  # variants that cost what their base costs
+SAME_COST = {"mask_paper": "mask"}  # variants that cost what their base costs (measured as their base)
+# Algorithms whose cost is close to another's: until the store has measured them, the other's measured rate is a
+# better guess than the table (Random-K is MASK's declaration with the scorer replaced by a uniform draw; its own
+# finished runs replace the proxy).
+PROXY_COST = {"random_k": "mask"}
 DEFAULT_STEPS_PER_S = 75.0  # an algorithm or environment not measured (about MASK on Hallway Group)
 
 
@@ -60,8 +66,19 @@ def cost_key(algo: str, env: str) -> tuple[str, str]:
     return SAME_COST.get(algo, algo), env
 
 
-def steps_per_s(algo: str, env: str, observed: dict[tuple[str, str], float] | None = None) -> float:
+def rate_key(algo: str, env: str, observed: dict[tuple[str, str], float] | None = None) -> tuple[str, str]:
+    """The measured (algorithm, environment) a run's rate comes from: its own cost key if the store measured it,
+    else its proxy's (``PROXY_COST``) if that is measured, else its own (the table)."""
     key = cost_key(algo, env)
+    if observed and key not in observed and key[0] in PROXY_COST:
+        proxy = cost_key(PROXY_COST[key[0]], env)
+        if proxy in observed:
+            return proxy
+    return key
+
+
+def steps_per_s(algo: str, env: str, observed: dict[tuple[str, str], float] | None = None) -> float:
+    key = rate_key(algo, env, observed)
     if observed and key in observed:
         return observed[key]
     return STEPS_PER_S.get(key, DEFAULT_STEPS_PER_S)
@@ -147,7 +164,7 @@ def estimate_line(
     """'[title] estimate: ...' for runs given as (overrides, t_max, remaining steps)."""
     total = sum(r for _, _, r in runs)
     observed = observed_rates()
-    pairs = {cost_key(o.get("algo", "mask"), o.get("env", "hallway_group")) for o, _, _ in runs}
+    pairs = {rate_key(o.get("algo", "mask"), o.get("env", "hallway_group"), observed) for o, _, _ in runs}
     seen = sorted(pairs & set(observed))
     seconds = estimate_seconds([(o, r) for o, _, r in runs], cpus, observed)
     source = (

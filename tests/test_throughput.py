@@ -52,3 +52,14 @@ def test_observed_rates_take_the_median_of_finished_current_runs(home):
     assert throughput.steps_per_s("mask_paper", "hallway_group", observed) == pytest.approx(
         120.0
     )  # same cost
+    # Random-K has no runs of its own yet: MASK's measured rate stands in; its own runs then replace it
+    assert throughput.steps_per_s("random_k", "hallway_group", observed) == pytest.approx(120.0)
+    assert (
+        throughput.steps_per_s("random_k", "macf", observed) == throughput.STEPS_PER_S[("random_k", "macf")]
+    )
+    line = throughput.estimate_line("t", [({"algo": "random_k", "env": "hallway_group"}, 10, 10)], 1)
+    assert "this store's finished runs for mask/hallway_group" in line and "for the rest" not in line
+    _run(exp, "random_k", [90.0] * 6)
+    assert throughput.steps_per_s("random_k", "hallway_group", throughput.observed_rates()) == pytest.approx(
+        90.0
+    )
