@@ -359,7 +359,7 @@ class _TrialFailed(Exception):
 def _make_study(study: StudySpec, storage: str):
     """The Optuna study on its storage. An RDB storage (SQLite by default, PostgreSQL on a cluster) records a
     heartbeat of every running trial; a trial whose driver died (no heartbeat for ``3 * HEARTBEAT_S``) is failed
-    by Optuna's own mechanism and ``RetryFailedTrialCallback`` enqueues its parameters again, so the study
+    by Optuna's own mechanism and ``RetryHeartbeatStaleTrialCallback`` enqueues its parameters again, so the study
     re-runs it (its runs resume from their checkpoints)."""
     import optuna
 
@@ -374,12 +374,15 @@ def _make_study(study: StudySpec, storage: str):
             n_startup_trials=int(pr.get("n_startup_trials", 3)),
             n_warmup_steps=int(pr.get("n_warmup_steps", 0)),
         )
-    rdb = optuna.storages.RDBStorage(
-        storage,
-        heartbeat_interval=HEARTBEAT_S,
-        grace_period=3 * HEARTBEAT_S,
-        heartbeat_stale_trial_callback=optuna.storages.RetryFailedTrialCallback(max_retry=3),
-    )
+    with warnings.catch_warnings():
+        # Optuna's heartbeat API (the supported way to recover a killed trial) is marked experimental.
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        rdb = optuna.storages.RDBStorage(
+            storage,
+            heartbeat_interval=HEARTBEAT_S,
+            grace_period=3 * HEARTBEAT_S,
+            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=3),
+        )
     return optuna.create_study(
         study_name=study.name,
         storage=rdb,
@@ -404,11 +407,11 @@ def _recover_stale(ostudy) -> int:
 
 def _retried(ostudy) -> set[int]:
     """Numbers of the trials that were failed as stale and enqueued again."""
-    from optuna.storages import RetryFailedTrialCallback
+    from optuna.storages import RetryHeartbeatStaleTrialCallback
 
     out = set()
     for t in ostudy.get_trials(deepcopy=False):
-        n = RetryFailedTrialCallback.retried_trial_number(t)
+        n = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
         if n is not None:
             out.add(n)
     return out
@@ -439,13 +442,19 @@ def estimate_line(study: StudySpec, remaining: int, cpus: int) -> str:
             study.seeds[0],
         )
     )
+    observed = throughput.observed_rates()
+    key = throughput.rate_key(study.algo, study.env, observed)
     per_trial = throughput.estimate_seconds(
-        [({"algo": study.algo, "env": study.env}, cfg.t_max)] * len(study.seeds), cpus
+        [({"algo": study.algo, "env": study.env}, cfg.t_max)] * len(study.seeds), cpus, observed
+    )
+    source = (
+        f"this store's finished {key[0]}/{key[1]} runs" if key in observed else "mask/throughput.py's table"
     )
     return (
         f"[study {study.name}] estimate: {remaining} trial(s) x {len(study.seeds)} seed(s) x "
         f"{cfg.t_max / 1e3:g}k steps, at most {progress.fmt_duration(remaining * per_trial)} on {cpus} CPU(s) "
-        "at the measured throughput (less when trials are pruned)"
+        f"at {throughput.steps_per_s(study.algo, study.env, observed):.0f} env steps/s per run ({source}; "
+        "less when trials are pruned)"
     )
 
 
