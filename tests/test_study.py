@@ -133,6 +133,36 @@ def test_study_runs_resumes_and_records_runs(home, tmp_path, capsys):
     assert f"Optuna {optuna.__version__}" in md and "TPESampler(seed=3" in md and "Separation" in md
     assert ("Best value" in md) != ("not named a best value" in md)
     assert "budget: 400 env steps per run" in md and "2 seeds per trial" in md
+    assert "Learning: the untrained level of `test/return_mean`" in md and "over 4 runs" in md
+    assert "of 2 completed trials moved above it" in md
+
+
+def test_the_report_says_which_trials_moved_above_the_untrained_level(monkeypatch):
+    """The untrained level is the mean of every run's step-0 evaluation; a completed trial counts as having
+    moved above it only when its objective and its late value both exceed it."""
+    from types import SimpleNamespace as NS
+
+    from mask.reports import study as report
+
+    curves = {  # run id -> {t_env: test group-win}
+        "a1": {0: 0.2, 10: 1.0, 20: 2.0, 30: 2.0},
+        "a2": {0: 0.0, 10: 0.5, 20: 1.0, 30: 1.5},
+        "b1": {0: 0.2, 10: 0.0, 20: 0.0, 30: 0.0},
+        "b2": {0: 0.2, 10: 0.1, 20: 0.0, 30: 0.1},
+    }
+    monkeypatch.setattr(study, "seed_curves", lambda ids, metric: [curves[i] for i in ids])
+    spec = NS(metric=schema.M_TEST_WIN_GROUP, env="hallway_group", direction="maximize")
+    trials = [
+        NS(number=0, state=NS(name="COMPLETE"), value=0.9, user_attrs={"run_ids": ["a1", "a2"]}),
+        NS(number=1, state=NS(name="COMPLETE"), value=0.075, user_attrs={"run_ids": ["b1", "b2"]}),
+        NS(number=2, state=NS(name="RUNNING"), value=None, user_attrs={}),
+    ]
+    per_trial, lines = report.learning(spec, trials)
+    assert per_trial[0] == (pytest.approx(0.1), pytest.approx(1.75))
+    assert per_trial[1][1] == pytest.approx(0.05)
+    text = " ".join(lines)
+    assert "is 0.15" in text and "over 4 runs" in text and "random play scores 0.029" in text
+    assert "1 of 2 completed trials moved above it" in text
 
 
 def test_objective_statistics():

@@ -44,6 +44,50 @@ def separation(trials: list[Any], direction: str) -> tuple[bool, str]:
     )
 
 
+def learning(study, trials: list[Any]) -> tuple[dict[int, tuple[float, float]], list[str]]:
+    """Whether the trials learned: per trial with runs, (first evaluation, late value) of the study's metric,
+    mean over its seeds; and the report's lines on it. The untrained level is the mean of every run's first
+    evaluation (step 0, before any update); uniform random play (``mask/reports/reference.py``) is shown
+    beside it where it is known. A completed trial *moved above the untrained level* when its objective and
+    its late value both exceed it (for a minimised metric: both below it)."""
+    from mask import study as study_mod
+    from mask.reports import reference
+
+    per_trial: dict[int, tuple[float, float]] = {}
+    firsts: list[float] = []
+    for t in trials:
+        run_ids = [r for r in t.user_attrs.get("run_ids", []) if r]
+        if not run_ids:
+            continue
+        curves = [c for c in study_mod.seed_curves(run_ids, study.metric) if c]
+        if not curves:
+            continue
+        first = [c[min(c)] for c in curves]
+        firsts += first
+        per_trial[t.number] = (sum(first) / len(first), study_mod.late_value(curves))
+    if not firsts:
+        return per_trial, []
+    level = sum(firsts) / len(firsts)
+    sign = 1.0 if study.direction == "maximize" else -1.0
+    done = [t for t in trials if t.state.name == "COMPLETE" and t.number in per_trial]
+    above = [t for t in done if sign * (t.value - level) > 0 and sign * (per_trial[t.number][1] - level) > 0]
+    rand = {
+        ("hallway_group", "test/win_group_mean"): reference.HALLWAY_GROUP_RANDOM_WIN_GROUP,
+        ("macf", "test/return_mean"): reference.MACF_RANDOM_RETURN,
+    }.get((study.env, study.metric))
+    lines = [
+        (
+            f"Learning: the untrained level of `{study.metric}` (every run's first evaluation, at step 0 "
+            f"before any update, mean over {len(firsts)} runs) is {level:.4g}"
+            + (f"; uniform random play scores {rand:.4g}" if rand is not None else "")
+            + f". {len(above)} of {len(done)} completed trials moved above it (objective and late value, the "
+            f"mean over the last {int(100 * study_mod.LATE_FRACTION)}% of evaluations, both beyond it)."
+        ),
+        "",
+    ]
+    return per_trial, lines
+
+
 @style.styled
 def _param_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
     names = list(study.params)
@@ -158,6 +202,8 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
         f"Separation (rule in `mask/reports/study.py`): {sep_text}.",
         "",
     ]
+    per_trial, learn_lines = learning(study, trials)
+    lines += learn_lines
     if outcome.best_params is not None and separates:
         lines += [
             f"Best value: **{outcome.best_value:.4g}** (trial {ostudy.best_trial.number})",
@@ -186,8 +232,10 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
         lines += [imp_note.strip("; "), ""]
     late = [f"late {m}" for m in study.late_metrics]
     lines += [
-        "| trial | state | value | seeds | " + " | ".join([*study.params, *late]) + " |",
-        "|---|---|---|---|" + "---|" * (len(study.params) + len(late)),
+        "| trial | state | value | seeds | "
+        + " | ".join([*study.params, *late])
+        + f" | first / late {study.metric} |",
+        "|---|---|---|---|" + "---|" * (len(study.params) + len(late) + 1),
     ]
     for t in trials:
         val = f"{t.value:.4g}" if t.value is not None else ""
@@ -202,6 +250,8 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
             f"{t.user_attrs[f'late:{m}']:.3g}" if f"late:{m}" in t.user_attrs else ""
             for m in study.late_metrics
         ]
+        fl = per_trial.get(t.number)
+        ls.append(f"{fl[0]:.3g} / {fl[1]:.3g}" if fl else "")
         lines.append(f"| {t.number} | {t.state.name} | {val} | {seeds} | " + " | ".join(ps + ls) + " |")
     lines += ["", "Plots: " + ", ".join(f"`{p.name}`" for p in paths), ""]
     md.write_text("\n".join(lines) + "\n")
