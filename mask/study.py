@@ -410,10 +410,12 @@ def _retried(ostudy) -> set[int]:
     from optuna.storages import RetryHeartbeatStaleTrialCallback
 
     out = set()
-    for t in ostudy.get_trials(deepcopy=False):
-        n = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
-        if n is not None:
-            out.add(n)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the heartbeat API is marked experimental
+        for t in ostudy.get_trials(deepcopy=False):
+            n = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
+            if n is not None:
+                out.add(n)
     return out
 
 

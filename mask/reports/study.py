@@ -33,9 +33,15 @@ def separation(trials: list[Any], direction: str) -> tuple[bool, str]:
     others = [t for t in done if t.number != best.number]
     beaten = sum(1 for t in others if worst_of_best > max(sign * v for v in t.user_attrs["seed_objectives"]))
     ok = beaten >= math.ceil(len(others) / 2)
+    close = [
+        str(t.number)
+        for t in others
+        if worst_of_best <= max(sign * v for v in t.user_attrs["seed_objectives"])
+    ]
     text = (
         f"the best trial ({best.number}) has every seed above every seed of {beaten} of the {len(others)} "
         "other completed trials"
+        + (f" (not of trial(s) {', '.join(close)}: within the seed spread of the best)" if close else "")
     )
     return ok, text + (
         ": the objective separates the trials"
@@ -91,7 +97,7 @@ def learning(study, trials: list[Any]) -> tuple[dict[int, tuple[float, float]], 
 @style.styled
 def _param_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
     names = list(study.params)
-    fig, axes = style.new_figure(4.0 * len(names), 3.2, ncols=len(names), squeeze=False)
+    fig, axes = style.new_figure(max(6.0, 4.0 * len(names)), 3.6, ncols=len(names), squeeze=False)
     for ax, name in zip(axes[0], names):
         for t in trials:
             if name not in t.params:
@@ -107,9 +113,9 @@ def _param_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
         if study.params[name].get("log"):
             ax.set_xscale("log")
         ax.set_xlabel(name)
-        ax.set_ylabel(f"objective ({study.objective} of {study.metric})")
+        ax.set_ylabel(f"objective\n({study.objective} of {study.metric})", fontsize=7)
     fig.suptitle(
-        f"study {study.name}: objective per trial (diamond: mean, dots: seeds, x: pruned at its last "
+        f"study {study.name}: objective per trial\n(diamond: mean, dots: seeds, x: pruned at its last "
         "intermediate value)",
         fontsize=8,
     )
@@ -131,13 +137,23 @@ def _late_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
         for t, xi, yi in zip(done, x, y):
             ax.annotate(str(t.number), (xi, yi), fontsize=6, xytext=(3, 3), textcoords="offset points")
         ax.set_xlabel(f"{metric}, last {int(100 * 0.25)}% of evaluations (mean over seeds)")
-        ax.set_ylabel(f"objective ({study.objective} of {study.metric})")
+        ax.set_ylabel(f"objective\n({study.objective} of {study.metric})", fontsize=7)
         fig.colorbar(sc, ax=ax, label=pname)
     fig.suptitle(
-        f"study {study.name}: objective against late-training metrics, one point per completed trial",
+        f"study {study.name}: objective against late-training metrics,\none point per completed trial",
         fontsize=8,
     )
     return style.save(fig, out_dir, f"study_{study.name}_late")
+
+
+def _pruner_text(study) -> str:
+    if study.pruner is None or study.pruner is False:
+        return "none"
+    pr = dict(study.pruner) if isinstance(study.pruner, dict) else {}
+    return (
+        f"MedianPruner(n_startup_trials={int(pr.get('n_startup_trials', 3))}, "
+        f"n_warmup_steps={int(pr.get('n_warmup_steps', 0))})"
+    )
 
 
 def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) -> list[Path]:
@@ -191,9 +207,11 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
         f"- objective: {study.direction} {study.objective} of `{study.metric}` (mean over seeds)",
         (
             f"- Optuna {optuna.__version__}, TPESampler(seed={study.sampler_seed}, "
-            f"n_startup_trials={study.n_startup_trials}, multivariate=True); pruner {study.pruner or 'none'}; "
+            f"n_startup_trials={study.n_startup_trials}, multivariate=True); pruner {_pruner_text(study)}; "
             f"storage `{storage}`"
         ),
+        "- defaults of the searched parameters in MASK's config: "
+        + ", ".join(f"`{k}` = {getattr(cfg, k, '?')}" for k in study.params),
         (
             f"- trials: {outcome.n_complete} complete, {outcome.n_pruned} pruned "
             f"({outcome.steps_saved:,} env steps saved by stopping their seeds), {outcome.n_failed} failed"
