@@ -350,6 +350,10 @@ class StudyOutcome:
     parent_run_id: str | None = None
     new_trials: int = 0
     steps_saved: int = 0
+    # whether the report names the best value (the objective separates the trials and the best trial moved
+    # above the untrained level: mask/reports/study.py best_verdict), and why not when it does not
+    best_named: bool = False
+    best_why_not: str = ""
 
 
 class _TrialFailed(Exception):
@@ -688,6 +692,8 @@ def optimize(
     from mask.reports import study as study_report
 
     outcome.reports = study_report.write(study, ostudy, outcome, _redact(storage), imp_note, reports_dir())
+    if outcome.best_params is not None:
+        tracking.set_tags(parent, {"mask.best.named": str(outcome.best_named).lower()})
     for p in outcome.reports:
         tracking.log_artifact(parent, p, "reports")
     tracking.set_terminated(parent, "FINISHED")
@@ -778,8 +784,13 @@ def run_study(
         f"[study {study.name}] {res.n_complete} complete, {res.n_pruned} pruned "
         f"({res.steps_saved:,} env steps saved), {res.n_failed} failed ({res.new_trials} new this time)"
     )
-    if res.best_params is not None:
+    if res.best_params is not None and res.best_named:
         print(f"[study {study.name}] best value {res.best_value:.4g} with {res.best_params}")
+    elif res.best_params is not None:
+        print(
+            f"[study {study.name}] highest trial mean {res.best_value:.4g} with {res.best_params}, not named a "
+            f"best value: {res.best_why_not}"
+        )
     if res.importances:
         print(
             f"[study {study.name}] importances: "

@@ -157,12 +157,27 @@ def test_the_report_says_which_trials_moved_above_the_untrained_level(monkeypatc
         NS(number=1, state=NS(name="COMPLETE"), value=0.075, user_attrs={"run_ids": ["b1", "b2"]}),
         NS(number=2, state=NS(name="RUNNING"), value=None, user_attrs={}),
     ]
-    per_trial, lines = report.learning(spec, trials)
+    learned = report.learning(spec, trials)
+    per_trial, lines = learned.per_trial, learned.lines
+    assert learned.moved == {0} and learned.level == pytest.approx(0.15)
     assert per_trial[0] == (pytest.approx(0.1), pytest.approx(1.75))
     assert per_trial[1][1] == pytest.approx(0.05)
     text = " ".join(lines)
     assert "is 0.15" in text and "over 4 runs" in text and "random play scores 0.029" in text
     assert "1 of 2 completed trials moved above it" in text
+
+
+def test_no_best_value_is_named_for_trials_that_never_left_the_untrained_level():
+    """A separated best trial that did not move above the untrained level is not named: inconclusive."""
+    from mask.reports import study as report
+
+    assert report.best_verdict(True, 3, {3, 1}) == (True, "")
+    assert report.best_verdict(True, 3, None) == (True, "")  # no evaluation: the level is unknown
+    named, why = report.best_verdict(True, 3, {1})
+    assert not named and "inconclusive" in why and "separation" not in why
+    named, why = report.best_verdict(False, 3, set())
+    assert not named and "separation" in why and "inconclusive" in why
+    assert report.best_verdict(False, 3, {3}) == (False, "see the separation above")
 
 
 def test_objective_statistics():

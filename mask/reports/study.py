@@ -7,13 +7,16 @@ training metrics (``late_metrics``, e.g. MACF crashes), the objective against ea
 Whether the objective separates the trials is decided by a rule fixed before any data: the best trial is
 *separated* from another completed trial when its worst seed scored above that trial's best seed; the study
 *separates* the trials when the best trial is separated from at least half of the other completed trials.
-Otherwise the differences are within the seed spread and the report names no best value.
+Otherwise the differences are within the seed spread and the report names no best value. Nor does it name one
+when the best trial did not move above the untrained level (``learning``): a comparison of runs that never left
+the untrained level is inconclusive, whatever the spread says (``best_verdict``).
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,29 +53,55 @@ def separation(trials: list[Any], direction: str) -> tuple[bool, str]:
     )
 
 
-def learning(study, trials: list[Any]) -> tuple[dict[int, tuple[float, float]], list[str]]:
+def first_and_late(trial, metric: str) -> tuple[list[float], float] | None:
+    """A trial's first evaluation of ``metric`` per seed (step 0, before any update) and its late value (mean
+    over seeds of the last ``LATE_FRACTION`` of evaluations); None when its runs logged no ``metric``."""
+    from mask import study as study_mod
+
+    run_ids = [r for r in trial.user_attrs.get("run_ids", []) if r]
+    curves = [c for c in study_mod.seed_curves(run_ids, metric) if c] if run_ids else []
+    if not curves:
+        return None
+    return [c[min(c)] for c in curves], study_mod.late_value(curves)
+
+
+def num(v: float) -> str:
+    """A value for the tables: four significant digits, whole numbers from 10,000 on (MACF returns), no
+    exponent."""
+    return f"{v:.0f}" if abs(v) >= 1e4 else f"{v:.4g}"
+
+
+@dataclass
+class Learning:
+    """Whether the trials learned (``learning``)."""
+
+    per_trial: dict[int, tuple[float, float]]  # trial -> (first evaluation, late value), means over its seeds
+    lines: list[str]  # the report's lines on it
+    moved: set[int] | None  # completed trials that moved above the untrained level; None: level unknown
+    level: float | None  # the untrained level; None when no run has an evaluation
+
+
+def learning(study, trials: list[Any]) -> Learning:
     """Whether the trials learned: per trial with runs, (first evaluation, late value) of the study's metric,
-    mean over its seeds; and the report's lines on it. The untrained level is the mean of every run's first
-    evaluation (step 0, before any update); uniform random play (``mask/reports/reference.py``) is shown
-    beside it where it is known. A completed trial *moved above the untrained level* when its objective and
-    its late value both exceed it (for a minimised metric: both below it)."""
+    mean over its seeds; the report's lines on it; the completed trials that moved above the untrained level.
+    The untrained level is the mean of every run's first evaluation (step 0, before any update); uniform random
+    play (``mask/reports/reference.py``) is shown beside it where it is known. A completed trial *moved above
+    the untrained level* when its objective and its late value both exceed it (for a minimised metric: both
+    below it)."""
     from mask import study as study_mod
     from mask.reports import reference
 
     per_trial: dict[int, tuple[float, float]] = {}
     firsts: list[float] = []
     for t in trials:
-        run_ids = [r for r in t.user_attrs.get("run_ids", []) if r]
-        if not run_ids:
+        fl = first_and_late(t, study.metric)
+        if fl is None:
             continue
-        curves = [c for c in study_mod.seed_curves(run_ids, study.metric) if c]
-        if not curves:
-            continue
-        first = [c[min(c)] for c in curves]
+        first, late = fl
         firsts += first
-        per_trial[t.number] = (sum(first) / len(first), study_mod.late_value(curves))
+        per_trial[t.number] = (sum(first) / len(first), late)
     if not firsts:
-        return per_trial, []
+        return Learning(per_trial, [], None, None)
     level = sum(firsts) / len(firsts)
     sign = 1.0 if study.direction == "maximize" else -1.0
     done = [t for t in trials if t.state.name == "COMPLETE" and t.number in per_trial]
@@ -91,11 +120,35 @@ def learning(study, trials: list[Any]) -> tuple[dict[int, tuple[float, float]], 
         ),
         "",
     ]
-    return per_trial, lines
+    return Learning(per_trial, lines, {t.number for t in above}, level)
+
+
+def best_verdict(separates: bool, best_number: int, learned: set[int] | None) -> tuple[bool, str]:
+    """(name the best value, why not when it is not named): a best value is named only when the objective
+    separates the trials and the best trial moved above the untrained level (unknown level: not held against)."""
+    moved = learned is None or best_number in learned
+    if separates and moved:
+        return True, ""
+    why = []
+    if not separates:
+        why.append("see the separation above")
+    if not moved:
+        why.append(
+            "the best trial did not move above the untrained level, so the comparison is inconclusive "
+            "(runs that never left the untrained level decide nothing)"
+        )
+    return False, "; ".join(why)
+
+
+def _level_line(ax, level: float | None) -> None:
+    """The untrained level (step-0 evaluation) as a dashed line, in the objective's units."""
+    if level is not None:
+        ax.axhline(level, color="0.35", lw=0.8, ls="--", label="untrained level (step-0 evaluation)")
+        ax.legend(fontsize=6, loc="best")
 
 
 @style.styled
-def _param_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
+def _param_plot(study, trials: list[Any], out_dir: Path, level: float | None) -> list[Path]:
     names = list(study.params)
     fig, axes = style.new_figure(max(6.0, 4.0 * len(names)), 3.6, ncols=len(names), squeeze=False)
     for ax, name in zip(axes[0], names):
@@ -110,6 +163,7 @@ def _param_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
             elif t.state.name == "PRUNED" and t.intermediate_values:
                 step = max(t.intermediate_values)
                 ax.scatter([x], [t.intermediate_values[step]], s=30, marker="x", color="0.4")
+        _level_line(ax, level)
         if study.params[name].get("log"):
             ax.set_xscale("log")
         ax.set_xlabel(name)
@@ -123,7 +177,7 @@ def _param_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
 
 
 @style.styled
-def _late_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
+def _late_plot(study, trials: list[Any], out_dir: Path, level: float | None) -> list[Path]:
     done = [t for t in trials if t.state.name == "COMPLETE"]
     fig, axes = style.new_figure(
         4.2 * len(study.late_metrics), 3.4, ncols=len(study.late_metrics), squeeze=False
@@ -138,6 +192,10 @@ def _late_plot(study, trials: list[Any], out_dir: Path) -> list[Path]:
             ax.annotate(str(t.number), (xi, yi), fontsize=6, xytext=(3, 3), textcoords="offset points")
         ax.set_xlabel(f"{metric}, last {int(100 * 0.25)}% of evaluations (mean over seeds)")
         ax.set_ylabel(f"objective\n({study.objective} of {study.metric})", fontsize=7)
+        firsts = [v for t in done for v in (first_and_late(t, metric) or ([], 0.0))[0]]
+        if firsts:  # where the metric stood at step 0, before any update
+            ax.axvline(sum(firsts) / len(firsts), color="0.35", lw=0.8, ls=":", label=f"{metric} at step 0")
+        _level_line(ax, level)
         fig.colorbar(sc, ax=ax, label=pname)
     fig.suptitle(
         f"study {study.name}: objective against late-training metrics,\none point per completed trial",
@@ -157,6 +215,8 @@ def _pruner_text(study) -> str:
 
 
 def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) -> list[Path]:
+    """Write the report and its plots to ``out_dir``; return the files. Sets ``outcome.best_named`` and
+    ``outcome.best_why_not`` (whether the report names a best value), so that the CLI's summary agrees."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -187,10 +247,11 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
             fig.savefig(p, dpi=120)
             plt.close(fig)
             paths.append(p)
+    learned = learning(study, trials)
     if any(t.state.name in ("COMPLETE", "PRUNED") for t in trials):
-        paths += [p for p in _param_plot(study, trials, out_dir) if p.suffix == ".png"]
+        paths += [p for p in _param_plot(study, trials, out_dir, learned.level) if p.suffix == ".png"]
         if study.late_metrics and any(t.state.name == "COMPLETE" for t in trials):
-            paths += [p for p in _late_plot(study, trials, out_dir) if p.suffix == ".png"]
+            paths += [p for p in _late_plot(study, trials, out_dir, learned.level) if p.suffix == ".png"]
     cfg = config.resolve({"env": study.env, "algo": study.algo, **study.fixed, "seed": study.seeds[0]})
     separates, sep_text = separation(trials, study.direction)
     md = out_dir / f"study_{study.name}.md"
@@ -220,9 +281,15 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
         f"Separation (rule in `mask/reports/study.py`): {sep_text}.",
         "",
     ]
-    per_trial, learn_lines = learning(study, trials)
-    lines += learn_lines
-    if outcome.best_params is not None and separates:
+    per_trial = learned.per_trial
+    lines += learned.lines
+    name_best, why_not = (
+        best_verdict(separates, ostudy.best_trial.number, learned.moved)
+        if outcome.best_params is not None
+        else (False, "")
+    )
+    outcome.best_named, outcome.best_why_not = name_best, why_not  # the CLI's summary line says the same
+    if outcome.best_params is not None and name_best:
         lines += [
             f"Best value: **{outcome.best_value:.4g}** (trial {ostudy.best_trial.number})",
             "",
@@ -238,7 +305,7 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
         lines += [
             (
                 f"Highest trial mean: {outcome.best_value:.4g} (trial {ostudy.best_trial.number}), not named "
-                "a best value: see the separation above."
+                f"a best value: {why_not}."
             ),
             "",
         ]
@@ -246,9 +313,11 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
         lines += ["| parameter | importance |", "|---|---|"]
         lines += [f"| `{k}` | {v:.3f} |" for k, v in outcome.importances.items()]
         lines.append("")
+        if len(outcome.importances) == 1:
+            lines += ["(One searched parameter: its importance is 1 by construction, not a finding.)", ""]
     if imp_note:
         lines += [imp_note.strip("; "), ""]
-    late = [f"late {m}" for m in study.late_metrics]
+    late = [f"first / late {m}" for m in study.late_metrics]
     lines += [
         "| trial | state | value | seeds | "
         + " | ".join([*study.params, *late])
@@ -256,20 +325,21 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
         "|---|---|---|---|" + "---|" * (len(study.params) + len(late) + 1),
     ]
     for t in trials:
-        val = f"{t.value:.4g}" if t.value is not None else ""
+        val = num(t.value) if t.value is not None else ""
         if t.state.name == "PRUNED" and t.intermediate_values:
             val = f"pruned at {style.steps_label(max(t.intermediate_values))}"
-        seeds = ", ".join(f"{v:.3g}" for v in t.user_attrs.get("seed_objectives", []))
+        seeds = ", ".join(num(v) for v in t.user_attrs.get("seed_objectives", []))
         ps = [
             f"{t.params[k]:.4g}" if isinstance(t.params.get(k), float) else str(t.params.get(k, ""))
             for k in study.params
         ]
-        ls = [
-            f"{t.user_attrs[f'late:{m}']:.3g}" if f"late:{m}" in t.user_attrs else ""
-            for m in study.late_metrics
-        ]
+        ls = []
+        for m in study.late_metrics:
+            mfl = first_and_late(t, m)
+            first = num(sum(mfl[0]) / len(mfl[0])) if mfl else "?"
+            ls.append(f"{first} / {num(t.user_attrs[f'late:{m}'])}" if f"late:{m}" in t.user_attrs else "")
         fl = per_trial.get(t.number)
-        ls.append(f"{fl[0]:.3g} / {fl[1]:.3g}" if fl else "")
+        ls.append(f"{num(fl[0])} / {num(fl[1])}" if fl else "")
         lines.append(f"| {t.number} | {t.state.name} | {val} | {seeds} | " + " | ".join(ps + ls) + " |")
     lines += ["", "Plots: " + ", ".join(f"`{p.name}`" for p in paths), ""]
     md.write_text("\n".join(lines) + "\n")
