@@ -27,27 +27,34 @@ from typing import Any
 from mask.progress import fmt_duration
 
 # (algorithm, environment) -> env steps/s per run with training, one run per core: the fallback for pairs a
-# store has not measured. The bench-derived figures of 2026-12-14 (from `bench_train.py --vs-rev ff80b6d`: QMIX
-# 460, RiskQ 345, MASIA 260, MASK 215 on Hallway Group; 1040, 820, 435, 285 on MACF) were 2.9x what the short
-# sweep then achieved: MASK (K=4) on Hallway Group ran at 74 steps/s per run over its two finished 300k runs (2
-# runs on 2 cores, `observed_rates`), a run's episodes shorten as it learns (one update per episode) and the
-# greedy tests count. The table is those figures x 74/215, so that an estimate on a new machine is not
-# optimistic by a factor of three; the store's own measurements replace it as runs finish.
+# store has not measured.
+# Hallway Group: the bench-derived figures of 2026-12-14 (from `bench_train.py --vs-rev ff80b6d`: QMIX 460, RiskQ
+# 345, MASIA 260, MASK 215) were 2.9x what the short sweep then achieved: MASK (K=4) on Hallway Group ran at 74
+# steps/s per run over its two finished 300k runs (2 runs on 2 cores, `observed_rates`), a run's episodes
+# shorten as it learns (one update per episode) and the greedy tests count. The table is those figures x 74/215,
+# so that an estimate on a new machine is not optimistic by a factor of three.
+# MACF: that scale does not carry over (MACF episodes run up to 200 steps, so an update comes less often; the
+# table's MASK figure, 98, was 3.7x too low for the alpha study). These are rates measured per run with two runs
+# on the 2 cores (`run_rate` over their logs), 2026-12-15: MASK (K=1) 362 (the 10 runs of the alpha study, 200k
+# steps each), MASIA 399, QMIX 478, RiskQ 282 (short-profile Figure 3 runs, 500k steps each).
+# The store's own measurements replace the table as runs finish.
 _SCALE = 74.0 / 215.0
 STEPS_PER_S: dict[tuple[str, str], float] = {
-    k: round(v * _SCALE, 1)
-    for k, v in {
-        ("qmix", "hallway_group"): 460.0,
-        ("riskq", "hallway_group"): 345.0,
-        ("masia", "hallway_group"): 260.0,
-        ("mask", "hallway_group"): 215.0,
-        ("random_k", "hallway_group"): 215.0,
-        ("qmix", "macf"): 1040.0,
-        ("riskq", "macf"): 820.0,
-        ("masia", "macf"): 435.0,
-        ("mask", "macf"): 285.0,
-        ("random_k", "macf"): 285.0,
-    }.items()
+    **{
+        k: round(v * _SCALE, 1)
+        for k, v in {
+            ("qmix", "hallway_group"): 460.0,
+            ("riskq", "hallway_group"): 345.0,
+            ("masia", "hallway_group"): 260.0,
+            ("mask", "hallway_group"): 215.0,
+            ("random_k", "hallway_group"): 215.0,
+        }.items()
+    },
+    ("qmix", "macf"): 478.0,
+    ("riskq", "macf"): 282.0,
+    ("masia", "macf"): 399.0,
+    ("mask", "macf"): 362.0,
+    ("random_k", "macf"): 362.0,
 }
 SAME_COST = {"mask_paper": "mask"}  # variants that cost what their base costs (measured as their base)
 # Algorithms whose cost is close to another's: until the store has measured them, the other's measured rate is a
