@@ -123,10 +123,10 @@ def learning(study, trials: list[Any]) -> Learning:
     return Learning(per_trial, lines, {t.number for t in above}, level)
 
 
-def best_verdict(separates: bool, best_number: int, learned: set[int] | None) -> tuple[bool, str]:
+def best_verdict(separates: bool, best_number: int, moved_above: set[int] | None) -> tuple[bool, str]:
     """(name the best value, why not when it is not named): a best value is named only when the objective
     separates the trials and the best trial moved above the untrained level (unknown level: not held against)."""
-    moved = learned is None or best_number in learned
+    moved = moved_above is None or best_number in moved_above
     if separates and moved:
         return True, ""
     why = []
@@ -178,6 +178,8 @@ def _param_plot(study, trials: list[Any], out_dir: Path, level: float | None) ->
 
 @style.styled
 def _late_plot(study, trials: list[Any], out_dir: Path, level: float | None) -> list[Path]:
+    from mask import study as study_mod
+
     done = [t for t in trials if t.state.name == "COMPLETE"]
     fig, axes = style.new_figure(
         4.2 * len(study.late_metrics), 3.4, ncols=len(study.late_metrics), squeeze=False
@@ -190,7 +192,9 @@ def _late_plot(study, trials: list[Any], out_dir: Path, level: float | None) -> 
         sc = ax.scatter(x, y, c=values, cmap=style.SCORE_CMAP, s=30)
         for t, xi, yi in zip(done, x, y):
             ax.annotate(str(t.number), (xi, yi), fontsize=6, xytext=(3, 3), textcoords="offset points")
-        ax.set_xlabel(f"{metric}, last {int(100 * 0.25)}% of evaluations (mean over seeds)")
+        ax.set_xlabel(
+            f"{metric}, last {int(100 * study_mod.LATE_FRACTION)}% of evaluations (mean over seeds)"
+        )
         ax.set_ylabel(f"objective\n({study.objective} of {study.metric})", fontsize=7)
         firsts = [v for t in done for v in (first_and_late(t, metric) or ([], 0.0))[0]]
         if firsts:  # where the metric stood at step 0, before any update
