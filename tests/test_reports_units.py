@@ -231,6 +231,10 @@ def test_every_learning_claim_declares_its_precondition():
         "macf_mask_stable",
         "macf_qmix_unstable",
         "macf_masia_unstable",
+        "macf_mask_above_qmix",
+        "macf_mask_above_masia",
+        "macf_mask_fewer_crashes_qmix",
+        "macf_mask_fewer_crashes_masia",
     }
     assert {c.id for c in claims.CLAIMS if c.precondition is not None} == needing
 

@@ -7,7 +7,10 @@ is a predicate on that interval only. A claim is *inconclusive* when the interva
 boundary, when a series it needs has no runs or when one has fewer than ``MIN_SEEDS`` seeds.
 
 Learning preconditions. A claim that presupposes learning (a plateau, "comparable", "matches", "beats", the
-MACF stability claims) would pass on untrained, flat and equal curves. Such a claim declares a
+MACF stability claims) would pass on untrained, flat and equal curves; a comparison of returns or crashes
+between MACF policies that never left the untrained level says nothing about the methods either (a car that
+never moves never crashes), so the MACF return and crash comparisons declare it too (added 2026-12-15, after
+seeing MACF runs that had not learned at 500k steps: it can only turn a verdict into *inconclusive*). Such a claim declares a
 ``Learned`` precondition, fixed here with its criterion: the best of the series it compares (mean over seeds
 of the *final* value) must have left the untrained level, on Hallway Group at least half the optimum
 (``HALF_OPTIMUM`` = 1.0 of 2.0 group wins), on MACF a test return above the random-play level
@@ -303,6 +306,7 @@ CLAIMS = (
         "test return averaged over training, MASK (K=1) - QMIX",
         (_ret(MASK_K1, "average"), _ret(QMIX, "average", -1.0)),
         Above(0.0),
+        MACF_LEARNED,
     ),
     Claim(
         "macf_mask_above_masia",
@@ -311,6 +315,7 @@ CLAIMS = (
         "test return averaged over training, MASK (K=1) - MASIA",
         (_ret(MASK_K1, "average"), _ret(MASIA, "average", -1.0)),
         Above(0.0),
+        MACF_LEARNED,
     ),
     Claim(
         "macf_mask_stable",
@@ -346,6 +351,7 @@ CLAIMS = (
         "late-training crashes / episode, QMIX - MASK (K=1)",
         (_crashes(QMIX), _crashes(MASK_K1, -1.0)),
         Above(0.0),
+        MACF_LEARNED,
     ),
     Claim(
         "macf_mask_fewer_crashes_masia",
@@ -354,6 +360,7 @@ CLAIMS = (
         "late-training crashes / episode, MASIA - MASK (K=1)",
         (_crashes(MASIA), _crashes(MASK_K1, -1.0)),
         Above(0.0),
+        MACF_LEARNED,
     ),
 )
 
