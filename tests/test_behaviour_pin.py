@@ -39,7 +39,23 @@ def test_a_pinned_config_gives_the_recorded_run_key_and_metric_history(home, nam
     assert sorted(got["history"]) == sorted(want["history"])
     for key, history in want["history"].items():
         assert _same_history(got["history"][key], history), key
-    assert got["trace_sha256"] == want["trace_sha256"]
+    assert got["trace_sha256"] == want["trace_sha256"]  # the trace but the networks' float outputs: exact
+    assert _same_floats(got["trace_network"], want["trace_network"])  # those: within a relative 1e-5
+
+
+def _same_floats(got, want) -> bool:
+    """Nested lists (or dicts) of the same shape, with the same None and bool entries, floats within 1e-5."""
+    if isinstance(want, dict):
+        return (
+            isinstance(got, dict)
+            and got.keys() == want.keys()
+            and all(_same_floats(got[k], want[k]) for k in want)
+        )
+    if isinstance(want, list):
+        return isinstance(got, list) and len(got) == len(want) and all(map(_same_floats, got, want))
+    if isinstance(want, float) and isinstance(got, float):
+        return math.isclose(got, want, rel_tol=1e-5, abs_tol=1e-6)
+    return got == want
 
 
 def test_every_declared_experiment_keeps_its_run_keys():
