@@ -177,7 +177,10 @@ def _param_plot(study, trials: list[Any], out_dir: Path, level: float | None) ->
 
 
 @style.styled
-def _late_plot(study, trials: list[Any], out_dir: Path, level: float | None) -> list[Path]:
+def _late_plot(
+    study, trials: list[Any], out_dir: Path, level: float | None, firsts: dict[str, dict[int, list[float]]]
+) -> list[Path]:
+    """``firsts``: per late metric, per trial, its seeds' step-0 values (``late_firsts``)."""
     from mask import study as study_mod
 
     done = [t for t in trials if t.state.name == "COMPLETE"]
@@ -196,9 +199,9 @@ def _late_plot(study, trials: list[Any], out_dir: Path, level: float | None) -> 
             f"{metric}, last {int(100 * study_mod.LATE_FRACTION)}% of evaluations (mean over seeds)"
         )
         ax.set_ylabel(f"objective\n({study.objective} of {study.metric})", fontsize=7)
-        firsts = [v for t in done for v in (first_and_late(t, metric) or ([], 0.0))[0]]
-        if firsts:  # where the metric stood at step 0, before any update
-            ax.axvline(sum(firsts) / len(firsts), color="0.35", lw=0.8, ls=":", label=f"{metric} at step 0")
+        at0 = [v for t in done for v in firsts[metric].get(t.number, [])]
+        if at0:  # where the metric stood at step 0, before any update
+            ax.axvline(sum(at0) / len(at0), color="0.35", lw=0.8, ls=":", label=f"{metric} at step 0")
         _level_line(ax, level)
         fig.colorbar(sc, ax=ax, label=pname)
     fig.suptitle(
@@ -252,10 +255,18 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
             plt.close(fig)
             paths.append(p)
     learned = learning(study, trials)
+    late_firsts = {  # per late metric, per trial with runs: its seeds' step-0 values (read once)
+        m: {t.number: fl[0] for t in trials if (fl := first_and_late(t, m)) is not None}
+        for m in study.late_metrics
+    }
     if any(t.state.name in ("COMPLETE", "PRUNED") for t in trials):
         paths += [p for p in _param_plot(study, trials, out_dir, learned.level) if p.suffix == ".png"]
         if study.late_metrics and any(t.state.name == "COMPLETE" for t in trials):
-            paths += [p for p in _late_plot(study, trials, out_dir, learned.level) if p.suffix == ".png"]
+            paths += [
+                p
+                for p in _late_plot(study, trials, out_dir, learned.level, late_firsts)
+                if p.suffix == ".png"
+            ]
     cfg = config.resolve({"env": study.env, "algo": study.algo, **study.fixed, "seed": study.seeds[0]})
     separates, sep_text = separation(trials, study.direction)
     md = out_dir / f"study_{study.name}.md"
@@ -339,8 +350,8 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
         ]
         ls = []
         for m in study.late_metrics:
-            mfl = first_and_late(t, m)
-            first = num(sum(mfl[0]) / len(mfl[0])) if mfl else "?"
+            at0 = late_firsts[m].get(t.number)
+            first = num(sum(at0) / len(at0)) if at0 else "?"
             ls.append(f"{first} / {num(t.user_attrs[f'late:{m}'])}" if f"late:{m}" in t.user_attrs else "")
         fl = per_trial.get(t.number)
         ls.append(f"{num(fl[0])} / {num(fl[1])}" if fl else "")
