@@ -47,6 +47,12 @@ REFERENCE = {
 }
 
 
+def _counter(tr, name: str) -> int:
+    """A trainer counter; revisions before the ``Counters`` dataclass kept them in a dict (``--vs-rev``)."""
+    c = tr.counters
+    return c[name] if isinstance(c, dict) else getattr(c, name)
+
+
 def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
     import torch
 
@@ -59,7 +65,7 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
     cfg = config.resolve(overrides)
     torch.set_num_threads(cfg.torch_threads)
     tr = Trainer(cfg)
-    while tr.counters.episodes < warmup:  # fill the replay (updates start at batch_size episodes)
+    while _counter(tr, "episodes") < warmup:  # fill the replay (updates start at batch_size episodes)
         tr.collect_step()
         tr.maybe_update()
     learner, buffer = tr.learner, tr.buffer
@@ -75,7 +81,7 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
         return out
 
     buffer.sample = timed_sample
-    t_env0, upd0, ep0 = tr.counters.t_env, tr.counters.updates, tr.counters.episodes
+    t_env0, upd0, ep0 = _counter(tr, "t_env"), _counter(tr, "updates"), _counter(tr, "episodes")
     t0, cpu0 = time.perf_counter(), time.process_time()
     update_cpu = 0.0
     original_update = learner.update
@@ -88,25 +94,25 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
         return out
 
     learner.update = cpu_update
-    while tr.counters.episodes - ep0 < episodes:
+    while _counter(tr, "episodes") - ep0 < episodes:
         tr.collect_step()
         tr.maybe_update()
     wall = time.perf_counter() - t0
     tm = learner.timings
     update_s = tm["total"] + sample_s
-    n_up = max(tr.counters.updates - upd0, 1)
+    n_up = max(_counter(tr, "updates") - upd0, 1)
     full_buffer = sum(a.nbytes for a in buffer.data.values())
     return {
         "algo": algo,
         "env": env,
-        "env_steps_per_s": (tr.counters.t_env - t_env0) / wall,
-        "updates_per_s": (tr.counters.updates - upd0) / wall,
+        "env_steps_per_s": (_counter(tr, "t_env") - t_env0) / wall,
+        "updates_per_s": (_counter(tr, "updates") - upd0) / wall,
         "update_ms": 1000 * update_s / n_up,
         "forward_ms": 1000 * tm["forward"] / n_up,
         "backward_ms": 1000 * tm["backward"] / n_up,
         "outside_ms": 1000 * (update_s - tm["forward"] - tm["backward"]) / n_up,
         "update_cpu_ms": 1000 * update_cpu / n_up,
-        "env_steps_per_cpu_s": (tr.counters.t_env - t_env0) / (time.process_time() - cpu0),
+        "env_steps_per_cpu_s": (_counter(tr, "t_env") - t_env0) / (time.process_time() - cpu0),
         "outside_share": (update_s - tm["forward"] - tm["backward"]) / max(update_s, 1e-9),
         "update_share_of_wall": update_s / wall,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
