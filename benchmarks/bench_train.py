@@ -7,6 +7,7 @@ gradient step on 32 episodes per finished episode, the algorithm's own hyperpara
 - env steps/s and updates/s over the measured window (collection and learning together, as a run sees them);
 - the share of update time spent outside the networks' forward and backward passes (replay sampling,
   tensor conversion, gradient clipping, the optimiser step);
+- the part of the update spent in the GRU recurrences (``rnn ms``: sequential over time, the lever's bound);
 - peak resident memory of the process, and the bytes the replay buffer needs once full (5000 episodes).
 
 Reference (../shared/reference-curves/README.md): the original codes run at about 125-134 env steps/s with
@@ -53,6 +54,42 @@ def _counter(tr, name: str) -> int:
     return c[name] if isinstance(c, dict) else getattr(c, name)
 
 
+def _time_recurrences() -> dict[str, float] | None:
+    """Accumulate the wall time of the GRU recurrences (``mask.parts.gru``: forward of the online and target
+    passes including the input projection, and the hand-written backward), or None for a revision without them.
+
+    It bounds the recurrence lever: the recurrences are sequential over time, so their share of the update is
+    what fusing the non-recurrent work cannot touch."""
+    import torch
+
+    try:
+        from mask.parts import gru
+    except ImportError:
+        return None
+    if not hasattr(gru, "gru_packed") or not hasattr(gru, "_GRUFunction"):
+        return None
+    acc = {"rnn": 0.0}
+    forward, backward = gru.gru_packed, gru._GRUFunction.backward
+
+    def timed_forward(*args, **kwargs):
+        if torch.is_inference_mode_enabled():  # acting and greedy tests: not part of the update
+            return forward(*args, **kwargs)
+        t0 = time.perf_counter()
+        out = forward(*args, **kwargs)
+        acc["rnn"] += time.perf_counter() - t0
+        return out
+
+    def timed_backward(ctx, grad_out):
+        t0 = time.perf_counter()
+        out = backward(ctx, grad_out)
+        acc["rnn"] += time.perf_counter() - t0
+        return out
+
+    gru.gru_packed = timed_forward  # run_gru looks it up in the module at call time
+    gru._GRUFunction.backward = staticmethod(timed_backward)
+    return acc
+
+
 def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
     import torch
 
@@ -94,6 +131,7 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
         return out
 
     learner.update = cpu_update
+    rnn = _time_recurrences()
     while _counter(tr, "episodes") - ep0 < episodes:
         tr.collect_step()
         tr.maybe_update()
@@ -111,6 +149,7 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
         "forward_ms": 1000 * tm["forward"] / n_up,
         "backward_ms": 1000 * tm["backward"] / n_up,
         "outside_ms": 1000 * (update_s - tm["forward"] - tm["backward"]) / n_up,
+        "rnn_ms": 1000 * rnn["rnn"] / n_up if rnn is not None else None,
         "update_cpu_ms": 1000 * update_cpu / n_up,
         "env_steps_per_cpu_s": (_counter(tr, "t_env") - t_env0) / (time.process_time() - cpu0),
         "outside_share": (update_s - tm["forward"] - tm["backward"]) / max(update_s, 1e-9),
@@ -172,11 +211,13 @@ def _merge(runs: list[dict]) -> dict:
 
 def _print_row(label: str, r: dict, ratio: str, cpu_ratio: str) -> None:
     ref = REFERENCE.get((r["algo"], r["env"]))
+    rnn = f"{r['rnn_ms']:.1f}" if r.get("rnn_ms") is not None else "-"
     vs_orig = f"{r['env_steps_per_s'] / ref:.1f}x" if ref else "-"
     print(
         f"{r['algo']:<9} {r['env']:<14} {label:<9} {r['env_steps_per_s']:>9.0f} {ratio:>7} "
         f"{r['env_steps_per_cpu_s']:>9.0f} {cpu_ratio:>7} {vs_orig:>8} "
         f"{r['update_ms']:>9.1f} {r['forward_ms']:>7.1f} {r['backward_ms']:>7.1f} {r['outside_ms']:>7.1f} "
+        f"{rnn:>7} "
         f"{r['update_cpu_ms']:>9.1f} {100 * r['update_share_of_wall']:>6.0f}% {r['peak_rss_mb']:>8.0f} "
         f"{r['full_buffer_mb']:>8.0f}"
     )
@@ -238,7 +279,7 @@ def main() -> int:
     head = (
         f"{'algorithm':<9} {'env':<14} {'code':<9} {'steps/s':>9} {'vs rev':>7} {'steps/cpu':>9} {'vs rev':>7} "
         f"{'vs orig':>8} {'ms/update':>9} "
-        f"{'fwd ms':>7} {'bwd ms':>7} {'out ms':>7} {'cpu ms/up':>9} {'upd %':>7} {'peak MB':>8} {'buf MB':>8}"
+        f"{'fwd ms':>7} {'bwd ms':>7} {'out ms':>7} {'rnn ms':>7} {'cpu ms/up':>9} {'upd %':>7} {'peak MB':>8} {'buf MB':>8}"
     )
     print(head)
     print("-" * len(head))
@@ -250,7 +291,7 @@ def main() -> int:
                 f"{'':<24} {'cheaper':<9} {'':>9} {'':>7} {'':>9} {'':>7} {'':>8} "
                 f"{rev['update_ms'] / this['update_ms']:>8.2f}x "
                 f"{rev['forward_ms'] / this['forward_ms']:>6.2f}x {rev['backward_ms'] / this['backward_ms']:>6.2f}x "
-                f"{rev['outside_ms'] / max(this['outside_ms'], 1e-9):>6.2f}x "
+                f"{rev['outside_ms'] / max(this['outside_ms'], 1e-9):>6.2f}x {'':>7} "
                 f"{rev['update_cpu_ms'] / this['update_cpu_ms']:>8.2f}x"
             )
     print(
@@ -258,7 +299,9 @@ def main() -> int:
         "sensitive to other load on the machine). vs rev: this checkout over the revision (median of the paired "
         "ratios). 'cheaper' row: "
         "how many times cheaper this checkout's update is (ms/update, forward, backward, outside = sampling, "
-        "clipping, optimiser step; cpu = process CPU time per update). vs orig: against the original code's "
+        "clipping, optimiser step; cpu = process CPU time per update). rnn ms: of the update, the GRU recurrences (online and "
+        "target forward with their input projections, and the backward; sequential over time, so fusing the rest "
+        "cannot touch them); '-' for a revision without mask.parts.gru. vs orig: against the original code's "
         "throughput with training on this kind of machine (../shared/reference-curves/README.md); '-' where no "
         "reference was measured."
     )
