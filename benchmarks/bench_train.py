@@ -54,40 +54,14 @@ def _counter(tr, name: str) -> int:
     return c[name] if isinstance(c, dict) else getattr(c, name)
 
 
-def _time_recurrences() -> dict[str, float] | None:
-    """Accumulate the wall time of the GRU recurrences (``mask.parts.gru``: forward of the online and target
-    passes including the input projection, and the hand-written backward), or None for a revision without them.
-
-    It bounds the recurrence lever: the recurrences are sequential over time, so their share of the update is
-    what fusing the non-recurrent work cannot touch."""
-    import torch
-
+def _recurrence_clock():
+    """``profile_update._RecurrenceClock`` (the GRU recurrences' share of the update), or None for a revision
+    without ``mask.parts.gru`` (``--vs-rev``: the revision's ``mask`` is the one imported)."""
     try:
-        from mask.parts import gru
+        from profile_update import _RecurrenceClock  # benchmarks/ is sys.path[0] when run as a script
     except ImportError:
         return None
-    if not hasattr(gru, "gru_packed") or not hasattr(gru, "_GRUFunction"):
-        return None
-    acc = {"rnn": 0.0}
-    forward, backward = gru.gru_packed, gru._GRUFunction.backward
-
-    def timed_forward(*args, **kwargs):
-        if torch.is_inference_mode_enabled():  # acting and greedy tests: not part of the update
-            return forward(*args, **kwargs)
-        t0 = time.perf_counter()
-        out = forward(*args, **kwargs)
-        acc["rnn"] += time.perf_counter() - t0
-        return out
-
-    def timed_backward(ctx, grad_out):
-        t0 = time.perf_counter()
-        out = backward(ctx, grad_out)
-        acc["rnn"] += time.perf_counter() - t0
-        return out
-
-    gru.gru_packed = timed_forward  # run_gru looks it up in the module at call time
-    gru._GRUFunction.backward = staticmethod(timed_backward)
-    return acc
+    return _RecurrenceClock()
 
 
 def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
@@ -131,7 +105,9 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
         return out
 
     learner.update = cpu_update
-    rnn = _time_recurrences()
+    rnn = _recurrence_clock()
+    if rnn is not None:
+        rnn.__enter__()  # left installed: the process ends with the measurement
     while _counter(tr, "episodes") - ep0 < episodes:
         tr.collect_step()
         tr.maybe_update()
@@ -149,7 +125,7 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
         "forward_ms": 1000 * tm["forward"] / n_up,
         "backward_ms": 1000 * tm["backward"] / n_up,
         "outside_ms": 1000 * (update_s - tm["forward"] - tm["backward"]) / n_up,
-        "rnn_ms": 1000 * rnn["rnn"] / n_up if rnn is not None else None,
+        "rnn_ms": 1000 * rnn.seconds / n_up if rnn is not None else None,
         "update_cpu_ms": 1000 * update_cpu / n_up,
         "env_steps_per_cpu_s": (_counter(tr, "t_env") - t_env0) / (time.process_time() - cpu0),
         "outside_share": (update_s - tm["forward"] - tm["backward"]) / max(update_s, 1e-9),

@@ -1,0 +1,170 @@
+"""Where one learning step's time goes (prints figures; docs/PERFORMANCE.md): per algorithm on one environment,
+at the paper cadence's batch (32 replayed episodes), one thread:
+
+- ms per update (process CPU time, over ``--updates`` updates on replayed batches);
+- GFLOP of matrix products per update (``torch.utils.flop_counter.FlopCounterMode``) and the floor they set at
+  ``--gflops`` GFLOP/s;
+- the part of the update spent in the GRU recurrences (online and target forward including the input
+  projection, and the hand-written backward): sequential over time, so fusing the other work cannot touch it;
+- with ``--recurrence``: one packed recurrence of the replay's typical shape, whole, its GEMMs alone and its
+  elementwise ops alone (how much of it is kernel time rather than per-op overhead).
+
+    python benchmarks/profile_update.py [--algos masia,mask,qmix] [--env hallway_group] [--recurrence]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from mask import config
+from mask.parts import gru
+from mask.train import Trainer
+
+
+def _trainer(algo: str, env: str, warmup: int) -> Trainer:
+    overrides = {"algo": algo, "env": env, "seed": 1, "budget": "paper"}
+    if algo in ("mask", "random_k"):
+        overrides["k"] = 4 if env == "hallway_group" else 1
+    cfg = config.resolve(overrides)
+    torch.set_num_threads(cfg.torch_threads)
+    tr = Trainer(cfg)
+    while tr.counters.episodes < warmup:
+        tr.collect_step()
+        tr.maybe_update()
+    return tr
+
+
+class _RecurrenceClock:
+    """Accumulates the wall time of ``mask.parts.gru``'s recurrences outside inference mode (the update)."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+        self._forward, self._backward = gru.gru_packed, gru._GRUFunction.backward
+
+    def __enter__(self) -> _RecurrenceClock:
+        forward, backward = self._forward, self._backward
+
+        def timed_forward(*args, **kwargs):
+            if torch.is_inference_mode_enabled():
+                return forward(*args, **kwargs)
+            t0 = time.perf_counter()
+            out = forward(*args, **kwargs)
+            self.seconds += time.perf_counter() - t0
+            return out
+
+        def timed_backward(ctx, grad_out):
+            t0 = time.perf_counter()
+            out = backward(ctx, grad_out)
+            self.seconds += time.perf_counter() - t0
+            return out
+
+        gru.gru_packed = timed_forward  # run_gru looks it up in the module at call time
+        gru._GRUFunction.backward = staticmethod(timed_backward)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        gru.gru_packed = self._forward
+        gru._GRUFunction.backward = staticmethod(self._backward)
+
+
+def profile_update(algo: str, env: str, updates: int, gflops: float) -> None:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    tr = _trainer(algo, env, warmup=40)
+    learner, batch_size = tr.learner, tr.cfg.batch_size
+    batches = [tr.buffer.sample(batch_size) for _ in range(updates + 5)]
+    for b in batches[:5]:
+        learner.update(b)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        learner.update(batches[0])
+    flops = counter.get_total_flops()
+    with _RecurrenceClock() as clock:
+        t0, c0 = time.perf_counter(), time.process_time()
+        for b in batches[5:]:
+            learner.update(b)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(
+        f"{algo:<9} {env:<14} {1000 * cpu / updates:8.1f} ms/update (cpu)  {flops / 1e9:6.3f} GFLOP  "
+        f"floor {flops / (gflops * 1e6):5.1f} ms at {gflops:g} GFLOP/s  "
+        f"GRU recurrences {1000 * clock.seconds / updates:6.1f} ms ({100 * clock.seconds / wall:3.0f}% of the update)"
+    )
+
+
+def profile_recurrence(algo: str, env: str) -> None:
+    """The typical packed recurrence of the replay: the agent GRU's rows of one sampled batch."""
+    tr = _trainer(algo, env, warmup=40)
+    batch = tr.buffer.sample(tr.cfg.batch_size)
+    n = tr.learner.n_agents
+    lengths = sorted((batch.filled.sum(1) + 1).tolist(), reverse=True)
+    rows = [sum(1 for length in lengths if length > t) * n for t in range(int(lengths[0]))]
+    total = sum(rows)
+    gen = torch.Generator().manual_seed(0)
+    for hidden in (tr.cfg.hidden_dim, 32):
+        whole, gemms, elementwise = _split_recurrence(rows, hidden, gen)
+        print(
+            f"recurrence H={hidden}, {total} packed rows over {len(rows)} steps: whole {whole:.2f} ms, "
+            f"its GEMMs alone {gemms:.2f} ms, its elementwise ops alone {elementwise:.2f} ms"
+        )
+
+
+def _split_recurrence(rows: list[int], hidden: int, gen: torch.Generator) -> tuple[float, float, float]:
+    """ms of ``gru._recurrence`` over packed ``rows``, of its per-step GEMMs alone, of its elementwise ops alone."""
+    w = torch.randn(3 * hidden, hidden, generator=gen) * 0.1
+    b = torch.randn(3 * hidden, generator=gen) * 0.1
+    gi = torch.randn(sum(rows), 3 * hidden, generator=gen)
+    h0 = torch.zeros(rows[0], hidden)
+    w_rz, w_n, b_n = w[: 2 * hidden].t(), w[2 * hidden :].t(), b[2 * hidden :]
+    hs = [torch.randn(r, hidden, generator=gen) for r in rows]
+    gis = [torch.randn(r, 2 * hidden, generator=gen) for r in rows]
+    outs = [(torch.empty(r, 2 * hidden), torch.empty(r, hidden), torch.empty(r, hidden)) for r in rows]
+
+    def gemms():
+        for h, g, (rz, ghn, _) in zip(hs, gis, outs, strict=True):
+            torch.addmm(g, h, w_rz, out=rz)
+            torch.addmm(b_n, h, w_n, out=ghn)
+
+    def elementwise():
+        for h, (rz, ghn, n) in zip(hs, outs, strict=True):
+            rz.sigmoid_()
+            torch.addcmul(ghn, rz[:, :hidden], ghn, out=n)
+            n.tanh_()
+            torch.addcmul(n, h - n, rz[:, hidden:], out=ghn)
+
+    return _best_ms(lambda: gru._recurrence(gi, h0, w, b, rows)), _best_ms(gemms), _best_ms(elementwise)
+
+
+def _best_ms(fn, n: int = 100, rounds: int = 5) -> float:
+    for _ in range(10):
+        fn()
+    best = float("inf")
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, 1000 * (time.perf_counter() - t0) / n)
+    return best
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algos", default="masia,mask,qmix")
+    parser.add_argument("--env", default="hallway_group")
+    parser.add_argument("--updates", type=int, default=30, help="timed updates per algorithm")
+    parser.add_argument("--gflops", type=float, default=88.0, help="sustained GEMM rate of one core")
+    parser.add_argument(
+        "--recurrence", action="store_true", help="also split one recurrence into its kernels"
+    )
+    args = parser.parse_args()
+    for algo in args.algos.split(","):
+        profile_update(algo, args.env, args.updates, args.gflops)
+    if args.recurrence:
+        profile_recurrence(args.algos.split(",")[0], args.env)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
