@@ -64,7 +64,9 @@ def _recurrence_clock():
     return _RecurrenceClock()
 
 
-def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
+def paper_trainer(algo: str, env: str, warmup: int):
+    """A trainer of the paper configuration of (algo, env) (MASK and Random-K at K = 4 on Hallway Group, 1 on
+    MACF; seed 1) whose replay holds ``warmup`` episodes (updates start at batch_size episodes)."""
     import torch
 
     from mask import config
@@ -76,9 +78,14 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
     cfg = config.resolve(overrides)
     torch.set_num_threads(cfg.torch_threads)
     tr = Trainer(cfg)
-    while _counter(tr, "episodes") < warmup:  # fill the replay (updates start at batch_size episodes)
+    while _counter(tr, "episodes") < warmup:
         tr.collect_step()
         tr.maybe_update()
+    return tr
+
+
+def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
+    tr = paper_trainer(algo, env, warmup)
     learner, buffer = tr.learner, tr.buffer
     learner.timings = dict.fromkeys(learner.timings, 0.0)
     sample_s = 0.0

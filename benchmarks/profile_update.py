@@ -18,23 +18,9 @@ import argparse
 import time
 
 import torch
+from bench_train import paper_trainer  # benchmarks/ is sys.path[0] when run as a script
 
-from mask import config
 from mask.parts import gru
-from mask.train import Trainer
-
-
-def _trainer(algo: str, env: str, warmup: int) -> Trainer:
-    overrides = {"algo": algo, "env": env, "seed": 1, "budget": "paper"}
-    if algo in ("mask", "random_k"):
-        overrides["k"] = 4 if env == "hallway_group" else 1
-    cfg = config.resolve(overrides)
-    torch.set_num_threads(cfg.torch_threads)
-    tr = Trainer(cfg)
-    while tr.counters.episodes < warmup:
-        tr.collect_step()
-        tr.maybe_update()
-    return tr
 
 
 class _RecurrenceClock:
@@ -73,7 +59,7 @@ class _RecurrenceClock:
 def profile_update(algo: str, env: str, updates: int, gflops: float) -> None:
     from torch.utils.flop_counter import FlopCounterMode
 
-    tr = _trainer(algo, env, warmup=40)
+    tr = paper_trainer(algo, env, warmup=40)
     learner, batch_size = tr.learner, tr.cfg.batch_size
     batches = [tr.buffer.sample(batch_size) for _ in range(updates + 5)]
     for b in batches[:5]:
@@ -96,7 +82,7 @@ def profile_update(algo: str, env: str, updates: int, gflops: float) -> None:
 
 def profile_recurrence(algo: str, env: str) -> None:
     """The typical packed recurrence of the replay: the agent GRU's rows of one sampled batch."""
-    tr = _trainer(algo, env, warmup=40)
+    tr = paper_trainer(algo, env, warmup=40)
     batch = tr.buffer.sample(tr.cfg.batch_size)
     n = tr.learner.n_agents
     lengths = sorted((batch.filled.sum(1) + 1).tolist(), reverse=True)
