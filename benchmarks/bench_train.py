@@ -26,6 +26,7 @@ update is printed too (less sensitive to other work on the machine than wall tim
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -113,11 +114,10 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
 
     learner.update = cpu_update
     rnn = _recurrence_clock()
-    if rnn is not None:
-        rnn.__enter__()  # left installed: the process ends with the measurement
-    while _counter(tr, "episodes") - ep0 < episodes:
-        tr.collect_step()
-        tr.maybe_update()
+    with rnn if rnn is not None else contextlib.nullcontext():
+        while _counter(tr, "episodes") - ep0 < episodes:
+            tr.collect_step()
+            tr.maybe_update()
     wall = time.perf_counter() - t0
     tm = learner.timings
     update_s = tm["total"] + sample_s

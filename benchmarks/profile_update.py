@@ -56,10 +56,10 @@ class _RecurrenceClock:
         gru._GRUFunction.backward = staticmethod(self._backward)
 
 
-def profile_update(algo: str, env: str, updates: int, gflops: float) -> None:
+def profile_update(tr, updates: int, gflops: float) -> None:
     from torch.utils.flop_counter import FlopCounterMode
 
-    tr = paper_trainer(algo, env, warmup=40)
+    algo, env = tr.cfg.algo, tr.cfg.env
     learner, batch_size = tr.learner, tr.cfg.batch_size
     batches = [tr.buffer.sample(batch_size) for _ in range(updates + 5)]
     for b in batches[:5]:
@@ -80,16 +80,17 @@ def profile_update(algo: str, env: str, updates: int, gflops: float) -> None:
     )
 
 
-def profile_recurrence(algo: str, env: str) -> None:
-    """The typical packed recurrence of the replay: the agent GRU's rows of one sampled batch."""
-    tr = paper_trainer(algo, env, warmup=40)
+def profile_recurrence(tr) -> None:
+    """The typical packed recurrence of the replay: the rows of one sampled batch, at the agent GRU's hidden
+    size and (with an encoder) the encoder GRU's."""
     batch = tr.buffer.sample(tr.cfg.batch_size)
     n = tr.learner.n_agents
     lengths = sorted((batch.filled.sum(1) + 1).tolist(), reverse=True)
     rows = [sum(1 for length in lengths if length > t) * n for t in range(int(lengths[0]))]
     total = sum(rows)
     gen = torch.Generator().manual_seed(0)
-    for hidden in (tr.cfg.hidden_dim, 32):
+    encoder = tr.learner.mac.encoder
+    for hidden in (tr.cfg.hidden_dim, *((encoder.hidden_dim,) if encoder is not None else ())):
         whole, gemms, elementwise = _split_recurrence(rows, hidden, gen)
         print(
             f"recurrence H={hidden}, {total} packed rows over {len(rows)} steps: whole {whole:.2f} ms, "
@@ -145,10 +146,11 @@ def main() -> int:
         "--recurrence", action="store_true", help="also split one recurrence into its kernels"
     )
     args = parser.parse_args()
-    for algo in args.algos.split(","):
-        profile_update(algo, args.env, args.updates, args.gflops)
-    if args.recurrence:
-        profile_recurrence(args.algos.split(",")[0], args.env)
+    for i, algo in enumerate(args.algos.split(",")):
+        tr = paper_trainer(algo, args.env, warmup=40)
+        profile_update(tr, args.updates, args.gflops)
+        if args.recurrence and i == 0:
+            profile_recurrence(tr)
     return 0
 
 
