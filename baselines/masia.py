@@ -10,6 +10,8 @@ Deliberate deviations: none intended. The target encoder of L_pred is the target
 released code keeps a separate momentum copy, hard-copied at the same moments: the same weights).
 """
 
+from dataclasses import replace
+
 from mask.registry import EPYMARL_DEFAULTS, AlgorithmSpec, register
 
 SPEC = register(
@@ -35,5 +37,21 @@ SPEC = register(
                 "algorithm there"
             ),
         ),
+    )
+)
+
+# MASIA with A-SIG: MASIA's head, mixer, losses and defaults, with MASK's learned scorer and central top-K arbiter
+# in place of the broadcast. Not a published method: the first rung of the component ladder from MASIA to MASK
+# (studies/ablation_mask_components.toml), which isolates what the channel constraint costs MASIA's learner.
+ASIG_SPEC = register(
+    replace(
+        SPEC,
+        name="masia_asig",
+        channel="asig",
+        uses_k=True,
+        defaults={**SPEC.defaults, "ste": "sigmoid"},
+        source="MASIA (Guan et al. 2022) with MASK's A-SIG channel (Aydin & Ceran): a ladder variant",
+        deviations=SPEC.deviations
+        + ("the broadcast is replaced by A-SIG: learned scores, central top-K arbiter, sigmoid straight-through",),
     )
 )

@@ -58,6 +58,18 @@ NON_RESULT_KEYS = frozenset({"log_interval", "checkpoint_interval"})
 #      every other algorithm there.
 RESULTS_VERSION = 2
 
+# Keys added to RunConfig after results version 2, with the value under which a run computes what it computed
+# before the key existed. At that value a key stays out of the run key (`run_key`): a new option is not a new
+# experiment for the runs that do not use it. A new default of an algorithm (a value other than this one) does
+# change that algorithm's run keys, and only its.
+ADDED_KEYS: dict[str, Any] = {
+    "silence": "zero",
+    "repr_balance": "fixed",
+    "repr_grad_ratio": 1.0,
+    "grad_share_interval": 50,
+    "rew_pred_target": "raw",
+}
+
 
 @dataclass
 class RunConfig:
@@ -111,12 +123,17 @@ class RunConfig:
     # -- encoder and representation loss -------------------------------------------------------------
     encoder: bool = True  # MASIA attention aggregator over the (gated) observations
     mask_ids: bool = False  # also gate the agent-id one-hot of silent agents
+    silence: str = "zero"  # a silent agent's encoder slot: zero (paper, b_i o_i) or flag (b_i o_i and the bit b_i)
     key_mask: bool = False  # remove silent agents from the attention keys (MASIA has no key mask)
     state_repre_dim: int = 8  # per-agent latent size; z has N * state_repre_dim entries
-    lambda_repr: float = 1.0  # weight of L_repr in L_total
+    lambda_repr: float = 1.0  # weight of L_repr in L_total (repr_balance=grad_ratio: its upper bound)
+    repr_balance: str = "fixed"  # fixed: L_repr weighted lambda_repr | grad_ratio: weight set from gradient norms
+    repr_grad_ratio: float = 1.0  # grad_ratio: target |lambda grad L_repr| / |grad L_RL| on the encoder and scorer
+    grad_share_interval: int = 50  # updates between measurements of each loss's gradient on the shared modules
     lambda_pred: float = 1.0  # weight of the multi-step latent prediction in L_repr
     lambda_rew: float = 1.0  # weight of MASIA's reward prediction in L_repr (0 = paper's L_repr only)
     pred_len: int = 2  # prediction horizon H
+    rew_pred_target: str = "raw"  # reward prediction target: raw rewards (MASIA) or rl (those the RL loss sees)
     repr_loss: str = "masia"  # representation loss (mask.parts.encoder.REPR_LOSSES)
     # -- per-agent head ------------------------------------------------------------------------------
     head: str = "iqn"  # per-agent output head (mask.parts.heads.HEADS)
@@ -185,6 +202,9 @@ def choices() -> dict[str, tuple[str, ...]]:
         "optimizer": tuple(OPTIMIZERS),
         "quantile_weight": QUANTILE_WEIGHTS,
         "tau_sample": ("episode", "step"),
+        "silence": ("zero", "flag"),
+        "repr_balance": ("fixed", "grad_ratio"),
+        "rew_pred_target": ("raw", "rl"),
         "target_update_unit": ("updates", "episodes"),
     }
 
@@ -402,6 +422,7 @@ def validate(cfg: RunConfig) -> None:
         "hypernet_embed",
         "torch_threads",
         "scorer_hidden",
+        "grad_share_interval",
     )
     for key in positive_ints:
         if getattr(cfg, key) < 1:
@@ -416,6 +437,14 @@ def validate(cfg: RunConfig) -> None:
     for key in ("gamma", "td_lambda", "epsilon_start", "epsilon_end"):
         if not 0.0 <= getattr(cfg, key) <= 1.0:
             raise ConfigError(f"config key '{key}' must lie in [0, 1], got {getattr(cfg, key)}")
+    if cfg.head == "iqn" and cfg.tau_sample == "step" and cfg.td_lambda > 0:
+        raise ConfigError(
+            "tau_sample='step' draws new quantile fractions at every step, so TD(lambda) returns would mix "
+            f"quantiles of different fractions across steps: use tau_sample='episode' or td_lambda=0 "
+            f"(got td_lambda={cfg.td_lambda})"
+        )
+    if not (cfg.repr_grad_ratio > 0 and math.isfinite(cfg.repr_grad_ratio)):
+        raise ConfigError(f"config key 'repr_grad_ratio' must be a finite number > 0, got {cfg.repr_grad_ratio}")
     for key in ("lambda_repr", "lambda_pred", "lambda_rew", "grad_clip"):
         if getattr(cfg, key) < 0 or not math.isfinite(getattr(cfg, key)):
             raise ConfigError(f"config key '{key}' must be a finite number >= 0, got {getattr(cfg, key)}")
@@ -450,8 +479,14 @@ def _check_parts(cfg: RunConfig) -> None:
 
 
 def run_key(cfg: RunConfig) -> str:
-    """A stable hash of everything that can change the run's numbers."""
-    payload = {k: v for k, v in cfg.to_dict().items() if k not in NON_RESULT_KEYS}
+    """A stable hash of everything that can change the run's numbers. A key added to `RunConfig` after results
+    version 2 enters the hash only when it differs from its `ADDED_KEYS` value (what the code computed before the
+    key existed), so that adding an option keeps the keys of every run that does not use it."""
+    payload = {
+        k: v
+        for k, v in cfg.to_dict().items()
+        if k not in NON_RESULT_KEYS and not (k in ADDED_KEYS and v == ADDED_KEYS[k])
+    }
     payload["results_version"] = RESULTS_VERSION
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -10,7 +10,20 @@ The steps (spec algorithms.md 1.3, 2.5, 3.4-3.5; paper Algorithm 1):
 6. L_repr (encoder algorithms): L_AE + lambda_pred L_pred + lambda_rew L_rew against the target encoder
    (``repr_loss="masia"``), or the paper's literal L_AE + lambda_pred latent-space L_pred (``"paper"``), both over
    MASIA's mask of the T+1 observations (the bootstrap observation after a terminal step is left out);
-7. L_total = L_RL + lambda_repr L_repr; clip the global gradient norm; one optimiser step.
+7. L_total = L_RL + w L_repr, w = lambda_repr (``repr_balance="fixed"``) or the balanced weight below; clip the
+   global gradient norm; one optimiser step.
+
+Loss balance on the shared modules. The encoder (and A-SIG's scorer, whose gate feeds the encoder) receive the
+gradient of both losses. The quantile Huber loss has bounded gradients while L_repr is an uncapped MSE on raw
+states and rewards, so a fixed weight sets a share that depends on the environment's scales: on Hallway Group at
+lambda_repr = 1 the RL part was 1-3% of the gradient on the encoder and scorer, on MACF 0.1-0.2%. Every
+``grad_share_interval`` updates the learner measures each loss's gradient on the shared modules (an extra
+``autograd.grad`` of each loss, about one backward pass: ~1% of the update time at the default interval) and
+returns the norms, their cosine and the RL share per module (``grad_*`` metrics). ``repr_balance="grad_ratio"``
+uses the same measurements: w = min(lambda_repr, repr_grad_ratio * |g_RL| / |g_repr|) over the union of the
+shared parameters, from exponential moving averages (0.9) of the measured norms, so that L_repr's weighted
+gradient is ``repr_grad_ratio`` times the RL gradient whatever the scales. The measurement does not change the
+update itself: with ``repr_balance="fixed"`` the numbers are those of an unmeasured update.
 """
 
 from __future__ import annotations
@@ -149,6 +162,63 @@ class Learner(nn.Module):
         self.params = [p for m in (self.mac, self.mixer, self.repr) if m is not None for p in m.parameters()]
         self.optimiser = lookup(OPTIMIZERS, "optimizer", cfg.optimizer)(self.params, cfg)
         self.timings = {"forward": 0.0, "backward": 0.0, "total": 0.0}
+        self._updates = 0  # measurement cadence when the caller does not give it (``update(measure=None)``)
+        if cfg.repr_balance == "grad_ratio" and self.repr is not None:
+            # moving averages of |g_RL| and |g_repr| on the shared modules and the number of measurements:
+            # part of the state (checkpointed), only for the balanced weight
+            self.register_buffer("grad_ema", torch.zeros(3, dtype=torch.float64))
+
+    def shared_params(self) -> dict[str, list[nn.Parameter]]:
+        """The modules both L_RL and L_repr train: the encoder, and the A-SIG scorer when the channel has one."""
+        out: dict[str, list[nn.Parameter]] = {}
+        if self.mac.encoder is not None:
+            out["encoder"] = list(self.mac.encoder.parameters())
+        scorer = getattr(self.mac.channel, "scorer", None)
+        if scorer is not None:
+            out["scorer"] = list(scorer.parameters())
+        return out
+
+    def measure_grads(self, loss_rl: torch.Tensor, loss_repr: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Each loss's gradient on the shared modules (graph kept for the update's own backward): per module the
+        norms |g_RL| and |g_repr| (unweighted) and their cosine, and the norms over the union ("all")."""
+        groups = self.shared_params()
+        params = [p for ps in groups.values() for p in ps]
+        grads = {}
+        for name, loss in (("rl", loss_rl), ("repr", loss_repr)):
+            got = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+            grads[name] = [torch.zeros_like(p) if g is None else g for p, g in zip(params, got, strict=True)]
+        out: dict[str, torch.Tensor] = {}
+        start, dot_all = 0, 0.0
+        sq = {"rl": 0.0, "repr": 0.0}
+        for module, ps in groups.items():
+            sl = slice(start, start + len(ps))
+            start += len(ps)
+            g_rl = torch.cat([g.double().flatten() for g in grads["rl"][sl]])
+            g_repr = torch.cat([g.double().flatten() for g in grads["repr"][sl]])
+            n_rl, n_repr = g_rl.norm(), g_repr.norm()
+            out[f"rl_{module}"], out[f"repr_{module}"] = n_rl, n_repr
+            if n_rl > 0 and n_repr > 0:
+                out[f"cos_{module}"] = g_rl.dot(g_repr) / (n_rl * n_repr)
+            sq["rl"] += float(n_rl) ** 2
+            sq["repr"] += float(n_repr) ** 2
+            dot_all += float(g_rl.dot(g_repr))
+        out["rl_all"] = torch.tensor(math.sqrt(sq["rl"]), dtype=torch.float64)
+        out["repr_all"] = torch.tensor(math.sqrt(sq["repr"]), dtype=torch.float64)
+        return out
+
+    def repr_weight(self, measured: dict[str, torch.Tensor] | None) -> float:
+        """The weight of L_repr in this update (``repr_balance``), after folding in this update's measurement."""
+        cfg = self.cfg
+        if cfg.repr_balance == "fixed":
+            return cfg.lambda_repr
+        ema = self.grad_ema
+        if measured is not None:
+            x = torch.stack([measured["rl_all"], measured["repr_all"]])
+            ema[:2] = x if ema[2] == 0 else 0.9 * ema[:2] + 0.1 * x
+            ema[2] += 1
+        if ema[2] == 0 or ema[1] <= 0:
+            return cfg.lambda_repr
+        return min(cfg.lambda_repr, cfg.repr_grad_ratio * float(ema[0]) / float(ema[1]))
 
     def update_targets(self) -> None:
         """Hard copy of controller and mixer (and MASIA's momentum encoder/projection, momentum_tau = 1)."""
@@ -164,8 +234,14 @@ class Learner(nn.Module):
         onehot = F.one_hot(actions, self.n_actions).float()
         return torch.cat([torch.zeros_like(onehot[:, :1]), onehot[:, :-1]], dim=1)
 
-    def update(self, batch: Batch, inject_nan: bool = False) -> dict[str, float]:
+    def update(self, batch: Batch, inject_nan: bool = False, measure: bool | None = None) -> dict[str, float]:
+        """One gradient step. ``measure``: whether to measure each loss's gradient on the shared modules this
+        update (None: every ``grad_share_interval``-th call of this learner; the trainer passes its own update
+        counter's verdict, so that the cadence survives a resume)."""
         cfg, t0 = self.cfg, time.perf_counter()
+        if measure is None:
+            measure = self._updates % cfg.grad_share_interval == 0
+        self._updates += 1
         b, t = batch.reward.shape
         obs, state, avail, noise = batch.obs, batch.state, batch.avail, batch.noise
         actions, filled = batch.actions, batch.filled.float()
@@ -223,7 +299,8 @@ class Learner(nn.Module):
             else:  # MASIA's, against the target encoder's projection
                 with torch.no_grad():
                     target_proj = self.target_repr.project(target.z)
-                reward_pad = torch.cat([batch.reward, torch.zeros_like(batch.reward[:, :1])], dim=1)
+                rew_target = rewards if cfg.rew_pred_target == "rl" else batch.reward
+                reward_pad = torch.cat([rew_target, torch.zeros_like(rew_target[:, :1])], dim=1)
                 reward_mask = torch.cat([filled, torch.zeros_like(filled[:, :1])], dim=1)
                 repr_losses = self.repr.loss(
                     online.z,
@@ -235,7 +312,21 @@ class Learner(nn.Module):
                     cfg.pred_len,
                     reward_mask=reward_mask,
                 )
-            loss = loss + cfg.lambda_repr * repr_losses["total"]
+            measured = None
+            if measure and self.shared_params():
+                measured = self.measure_grads(loss_rl, repr_losses["total"])
+            weight = self.repr_weight(measured)
+            loss = loss + weight * repr_losses["total"]
+            if measured is not None:
+                for module in self.shared_params():
+                    n_rl, n_repr = measured[f"rl_{module}"], measured[f"repr_{module}"]
+                    stats[f"grad_rl_{module}"] = n_rl
+                    stats[f"grad_repr_{module}"] = n_repr
+                    if f"cos_{module}" in measured:
+                        stats[f"grad_cos_{module}"] = measured[f"cos_{module}"]
+                    if n_rl + weight * n_repr > 0:
+                        stats[f"grad_rl_share_{module}"] = n_rl / (n_rl + weight * n_repr)
+            stats["repr_weight"] = torch.tensor(weight)
             stats.update(
                 loss_repr=repr_losses["total"],
                 loss_ae=repr_losses["ae"],

@@ -64,7 +64,12 @@ class Controller(nn.Module):
         self.channel = channel_from_config(cfg, n_agents, obs_dim)
         self.encoder = (
             AttentionEncoder(
-                n_agents, obs_dim, repr_dim=cfg.state_repre_dim, mask_ids=cfg.mask_ids, key_mask=cfg.key_mask
+                n_agents,
+                obs_dim,
+                repr_dim=cfg.state_repre_dim,
+                mask_ids=cfg.mask_ids,
+                key_mask=cfg.key_mask,
+                silence_flag=cfg.silence == "flag",
             )
             if cfg.encoder
             else None

@@ -79,6 +79,7 @@ class Accumulators:
     updates: int
     wall: float = field(default_factory=time.perf_counter)
     losses: dict[str, float] = field(default_factory=dict)  # sums of the learner's losses over the updates
+    loss_counts: dict[str, int] = field(default_factory=dict)  # updates that returned each value
     n_updates: int = 0
     returns: list[float] = field(default_factory=list)  # returns of the episodes completed
     scheduled: float = 0.0  # (step, agent) pairs granted a channel while acting
@@ -239,14 +240,19 @@ class Trainer:
             for _ in range(cfg.updates_per_collect):
                 t0 = time.perf_counter()
                 inject = 0 < cfg.debug_nan_at_step <= c.t_env
-                losses = self.learner.update(self.buffer.sample(cfg.batch_size), inject_nan=inject)
+                losses = self.learner.update(
+                    self.buffer.sample(cfg.batch_size),
+                    inject_nan=inject,
+                    measure=c.updates % cfg.grad_share_interval == 0,
+                )
                 c.updates += 1
                 since = c.updates if cfg.target_update_unit == "updates" else c.episodes
                 if since - c.last_target >= cfg.target_update_interval:
                     self.learner.update_targets()
                     c.last_target = since
-                for k, v in losses.items():
+                for k, v in losses.items():  # the gradient measurements come every grad_share_interval-th update
                     self.acc.losses[k] = self.acc.losses.get(k, 0.0) + v
+                    self.acc.loss_counts[k] = self.acc.loss_counts.get(k, 0) + 1
                 self.acc.n_updates += 1
                 self.acc.update_s += time.perf_counter() - t0
                 for cb in self.callbacks.on_update:
@@ -321,7 +327,7 @@ class Trainer:
             out[schema.M_SCHEDULED_RATE] = acc.scheduled / acc.agent_steps
             out[schema.M_COMM_RATE] = acc.transmitted / acc.agent_steps
         for k, v in acc.losses.items():
-            out[schema.train_metric(k)] = v / max(acc.n_updates, 1)
+            out[schema.train_metric(k)] = v / max(acc.loss_counts.get(k, 0), 1)
         return out
 
     # -- checkpoints -----------------------------------------------------------------------------------

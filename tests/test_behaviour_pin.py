@@ -36,7 +36,11 @@ def test_a_pinned_config_gives_the_recorded_run_key_and_metric_history(home, nam
     want = PIN["runs"][name]
     got = record_behaviour.record_run(want["overrides"])
     assert got["run_key"] == want["run_key"]
-    assert sorted(got["history"]) == sorted(want["history"])
+    # every pinned metric is still logged; the only new ones are the loss-balance diagnostics, which measure
+    # the update without changing it (their histories are pinned by the tests of the learner)
+    assert set(want["history"]) <= set(got["history"])
+    new = set(got["history"]) - set(want["history"])
+    assert all(k.startswith("train/grad_") or k == "train/repr_weight" for k in new), sorted(new)
     for key, history in want["history"].items():
         assert _same_history(got["history"][key], history), key
     assert got["trace_sha256"] == want["trace_sha256"]  # the trace but the networks' float outputs: exact

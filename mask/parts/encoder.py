@@ -9,6 +9,11 @@ Deviations from MASIA, deliberate:
 * inputs are gated: x_i = concat(gate_i * o_i, onehot(i)); ``mask_ids=True`` also gates the id one-hot, and
   ``key_mask=True`` removes non-transmitting agents from the attention keys (MASIA has neither; both default
   off, so with gate = 1 this is exactly MASIA). With ``key_mask`` an all-silent step attends to nothing (U = 0).
+* ``silence_flag=True`` (config ``silence="flag"``) appends the gate bit itself: x_i = concat(gate_i * o_i,
+  gate_i, onehot(i)). With the paper's zero-fill (``silence="zero"``) a silent agent's slot equals the slot of
+  an agent whose observation is zero (on Hallway Group an agent at the goal of a finished group, on MACF both
+  cars at t = 0), and a granted slot whose observation is zero passes its gate no gradient. With the flag the two
+  read differently, and the straight-through gradient reaches the gate through the bit as well.
 * the GRUCell loop is one GRU over the whole sequence (``nn.GRU`` parameters and equations, run by
   ``mask.parts.gru``), so training unrolls in one call (on the packed valid steps in the learner).
 * the reward term takes its own mask (``reward_mask``, default ``mask``) because the bootstrap step has no reward.
@@ -45,8 +50,10 @@ class AttentionEncoder(nn.Module):
         repr_dim: int = 8,
         mask_ids: bool = False,
         key_mask: bool = False,
+        silence_flag: bool = False,
     ) -> None:
         super().__init__()
+        self.silence_flag = silence_flag
         self.n_agents, self.hidden_dim, self.mask_ids, self.key_mask = (
             n_agents,
             hidden_dim,
@@ -54,13 +61,21 @@ class AttentionEncoder(nn.Module):
             key_mask,
         )
         self.out_dim = n_agents * repr_dim
-        d_x = obs_dim + n_agents
+        d_x = obs_dim + n_agents + int(silence_flag)
         self.query, self.key = nn.Linear(d_x, attn_dim), nn.Linear(d_x, attn_dim)
         self.value = nn.Linear(d_x, hidden_dim)
         self.scale = 1.0 / math.sqrt(attn_dim)
         self.rnn = nn.GRU(hidden_dim, hidden_dim, batch_first=True)
         self.head = nn.Linear(hidden_dim, repr_dim)
         self.register_buffer("ids", torch.eye(n_agents))
+
+    def inputs(self, obs: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
+        """The per-agent slot x_i the attention reads: obs [..., N, d_o], gate [..., N] -> [..., N, d_x]."""
+        n = obs.shape[-2]
+        g = gate.unsqueeze(-1)
+        ids = self.ids.expand(*obs.shape[:-1], n)
+        parts = [g * obs] + ([g] if self.silence_flag else []) + [g * ids if self.mask_ids else ids]
+        return torch.cat(parts, dim=-1)
 
     def forward(
         self,
@@ -71,10 +86,7 @@ class AttentionEncoder(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """obs [B, T, N, d_o], gate [B, T, N], hidden [B*N, hidden_dim] | None -> (z [B, T, Dz], hidden_out).
         With ``packing``: packed valid steps obs [P, N, d_o], gate [P, N] -> z [P, Dz]."""
-        n = obs.shape[-2]
-        g = gate.unsqueeze(-1)
-        ids = self.ids.expand(*obs.shape[:-1], n)
-        x = torch.cat([g * obs, g * ids if self.mask_ids else ids], dim=-1)
+        x = self.inputs(obs, gate)
         logits = self.query(x) @ self.key(x).transpose(-1, -2) * self.scale  # [..., N(query), N(key)]
         if self.key_mask:
             keep = (gate.detach() > 0.5).unsqueeze(-2)
