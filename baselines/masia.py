@@ -52,6 +52,8 @@ ASIG_SPEC = register(
         defaults={**SPEC.defaults, "ste": "sigmoid"},
         source="MASIA (Guan et al. 2022) with MASK's A-SIG channel (Aydin & Ceran): a ladder variant",
         deviations=SPEC.deviations
-        + ("the broadcast is replaced by A-SIG: learned scores, central top-K arbiter, sigmoid straight-through",),
+        + (
+            "the broadcast is replaced by A-SIG: learned scores, central top-K arbiter, sigmoid straight-through",
+        ),
     )
 )

@@ -123,17 +123,27 @@ class RunConfig:
     # -- encoder and representation loss -------------------------------------------------------------
     encoder: bool = True  # MASIA attention aggregator over the (gated) observations
     mask_ids: bool = False  # also gate the agent-id one-hot of silent agents
-    silence: str = "zero"  # a silent agent's encoder slot: zero (paper, b_i o_i) or flag (b_i o_i and the bit b_i)
+    silence: str = (
+        "zero"  # a silent agent's encoder slot: zero (paper, b_i o_i) or flag (b_i o_i and the bit b_i)
+    )
     key_mask: bool = False  # remove silent agents from the attention keys (MASIA has no key mask)
     state_repre_dim: int = 8  # per-agent latent size; z has N * state_repre_dim entries
     lambda_repr: float = 1.0  # weight of L_repr in L_total (repr_balance=grad_ratio: its upper bound)
-    repr_balance: str = "fixed"  # fixed: L_repr weighted lambda_repr | grad_ratio: weight set from gradient norms
-    repr_grad_ratio: float = 1.0  # grad_ratio: target |lambda grad L_repr| / |grad L_RL| on the encoder and scorer
-    grad_share_interval: int = 50  # updates between measurements of each loss's gradient on the shared modules
+    repr_balance: str = (
+        "fixed"  # fixed: L_repr weighted lambda_repr | grad_ratio: weight set from gradient norms
+    )
+    repr_grad_ratio: float = (
+        1.0  # grad_ratio: target |lambda grad L_repr| / |grad L_RL| on the encoder and scorer
+    )
+    grad_share_interval: int = (
+        50  # updates between measurements of each loss's gradient on the shared modules
+    )
     lambda_pred: float = 1.0  # weight of the multi-step latent prediction in L_repr
     lambda_rew: float = 1.0  # weight of MASIA's reward prediction in L_repr (0 = paper's L_repr only)
     pred_len: int = 2  # prediction horizon H
-    rew_pred_target: str = "raw"  # reward prediction target: raw rewards (MASIA) or rl (those the RL loss sees)
+    rew_pred_target: str = (
+        "raw"  # reward prediction target: raw rewards (MASIA) or rl (those the RL loss sees)
+    )
     repr_loss: str = "masia"  # representation loss (mask.parts.encoder.REPR_LOSSES)
     # -- per-agent head ------------------------------------------------------------------------------
     head: str = "iqn"  # per-agent output head (mask.parts.heads.HEADS)
@@ -444,7 +454,9 @@ def validate(cfg: RunConfig) -> None:
             f"(got td_lambda={cfg.td_lambda})"
         )
     if not (cfg.repr_grad_ratio > 0 and math.isfinite(cfg.repr_grad_ratio)):
-        raise ConfigError(f"config key 'repr_grad_ratio' must be a finite number > 0, got {cfg.repr_grad_ratio}")
+        raise ConfigError(
+            f"config key 'repr_grad_ratio' must be a finite number > 0, got {cfg.repr_grad_ratio}"
+        )
     for key in ("lambda_repr", "lambda_pred", "lambda_rew", "grad_clip"):
         if getattr(cfg, key) < 0 or not math.isfinite(getattr(cfg, key)):
             raise ConfigError(f"config key '{key}' must be a finite number >= 0, got {getattr(cfg, key)}")

@@ -186,7 +186,10 @@ class Learner(nn.Module):
         grads = {}
         for name, loss in (("rl", loss_rl), ("repr", loss_repr)):
             got = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
-            grads[name] = [torch.zeros_like(p) if g is None else g for p, g in zip(params, got, strict=True)]
+            grads[name] = [
+                torch.zeros_like(p).detach() if g is None else g.detach()
+                for p, g in zip(params, got, strict=True)
+            ]
         out: dict[str, torch.Tensor] = {}
         start, dot_all = 0, 0.0
         sq = {"rl": 0.0, "repr": 0.0}
@@ -326,7 +329,7 @@ class Learner(nn.Module):
                         stats[f"grad_cos_{module}"] = measured[f"cos_{module}"]
                     if n_rl + weight * n_repr > 0:
                         stats[f"grad_rl_share_{module}"] = n_rl / (n_rl + weight * n_repr)
-            stats["repr_weight"] = torch.tensor(weight)
+            stats["repr_weight"] = torch.tensor(weight, dtype=torch.float64)
             stats.update(
                 loss_repr=repr_losses["total"],
                 loss_ae=repr_losses["ae"],

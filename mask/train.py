@@ -250,7 +250,10 @@ class Trainer:
                 if since - c.last_target >= cfg.target_update_interval:
                     self.learner.update_targets()
                     c.last_target = since
-                for k, v in losses.items():  # the gradient measurements come every grad_share_interval-th update
+                for (
+                    k,
+                    v,
+                ) in losses.items():  # the gradient measurements come every grad_share_interval-th update
                     self.acc.losses[k] = self.acc.losses.get(k, 0.0) + v
                     self.acc.loss_counts[k] = self.acc.loss_counts.get(k, 0) + 1
                 self.acc.n_updates += 1
