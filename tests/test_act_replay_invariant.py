@@ -1,6 +1,7 @@
 """What the agents act on is what the learner replays.
 
-For every registered algorithm on every built-in environment (plus MASK under erasure and with the Gumbel STE),
+For every registered algorithm on every built-in environment (plus MASK under erasure, with the Gumbel STE and with
+its calibration options),
 episodes are collected by the real trainer, with gradient updates between them, while every acting step's
 controller output is recorded. Each stored episode is then replayed through the controller with the weights it
 was collected with, as the learner replays it (``Learner._last_actions``, the stored channel noise). The
@@ -27,6 +28,9 @@ CASES += [
     ("mask", "macf", {"erasure_p": 0.7}),
     ("mask", "hallway_group", {"ste": "gumbel"}),
     ("random_k", "hallway_group", {"erasure_p": 0.7}),
+    # the calibration options: the gate bit in the encoder slots and the balanced L_repr weight
+    ("mask", "hallway_group", {"silence": "flag", "repr_balance": "grad_ratio", "grad_share_interval": 2}),
+    ("mask", "macf", {"silence": "flag", "standardise_rewards": True, "rew_pred_target": "rl"}),
 ]
 
 
