@@ -6,10 +6,13 @@ at the paper cadence's batch (32 replayed episodes), one thread:
   ``--gflops`` GFLOP/s;
 - the part of the update spent in the GRU recurrences (online and target forward including the input
   projection, and the hand-written backward): sequential over time, so fusing the other work cannot touch it;
+- with ``--measure``: the cost of measuring each loss's gradient on the shared modules (``Learner.update(measure=
+  True)``, the ``train/grad_*`` metrics): ms of a measured and of a plain update, alternating on the same batches,
+  and what it adds to the average update at the configured ``grad_share_interval``;
 - with ``--recurrence``: one packed recurrence of the replay's typical shape, whole, its GEMMs alone and its
   elementwise ops alone (how much of it is kernel time rather than per-op overhead).
 
-    python benchmarks/profile_update.py [--algos masia,mask,qmix] [--env hallway_group] [--recurrence]
+    python benchmarks/profile_update.py [--algos masia,mask,qmix] [--env hallway_group] [--recurrence] [--measure]
 """
 
 from __future__ import annotations
@@ -80,6 +83,28 @@ def profile_update(tr, updates: int, gflops: float) -> None:
     )
 
 
+def profile_measurement(tr, updates: int) -> None:
+    """CPU ms of a plain and of a measured update, alternating on the same batches (the learner's state moves on
+    with every update, so both see the same mix), and the share the measurement adds at its interval."""
+    learner, cfg = tr.learner, tr.cfg
+    if not learner.shared_params() or learner.repr is None:
+        print(f"{cfg.algo:<9} {cfg.env:<14} no encoder: nothing is measured")
+        return
+    batches = [tr.buffer.sample(cfg.batch_size) for _ in range(updates)]
+    spent = {False: 0.0, True: 0.0}
+    for i, b in enumerate(batches):
+        for measure in (False, True) if i % 2 == 0 else (True, False):
+            c0 = time.process_time()
+            learner.update(b, measure=measure)
+            spent[measure] += time.process_time() - c0
+    plain, measured = (1000 * spent[m] / updates for m in (False, True))
+    extra = (measured - plain) / cfg.grad_share_interval
+    print(
+        f"{cfg.algo:<9} {cfg.env:<14} plain {plain:7.1f} ms  measured {measured:7.1f} ms  "
+        f"every {cfg.grad_share_interval} updates: +{extra:5.2f} ms per update ({100 * extra / plain:4.1f}%)"
+    )
+
+
 def profile_recurrence(tr) -> None:
     """The typical packed recurrence of the replay: the rows of one sampled batch, at the agent GRU's hidden
     size and (with an encoder) the encoder GRU's."""
@@ -145,10 +170,15 @@ def main() -> int:
     parser.add_argument(
         "--recurrence", action="store_true", help="also split one recurrence into its kernels"
     )
+    parser.add_argument(
+        "--measure", action="store_true", help="also time the gradient measurement of the shared modules"
+    )
     args = parser.parse_args()
     for i, algo in enumerate(args.algos.split(",")):
         tr = paper_trainer(algo, args.env, warmup=40)
         profile_update(tr, args.updates, args.gflops)
+        if args.measure:
+            profile_measurement(tr, args.updates)
         if args.recurrence and i == 0:
             profile_recurrence(tr)
     return 0
