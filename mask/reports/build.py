@@ -10,7 +10,7 @@ from mlflow.exceptions import MlflowException
 
 from mask import schema
 from mask.config import RESULTS_VERSION
-from mask.reports import ablation, claims, fidelity, figures, tables
+from mask.reports import ablation, claims, diagnosis, fidelity, figures, ladder, tables
 from mask.reports.aggregate import ExperimentResult, Series, group
 from mask.reports.catalog import EXPERIMENTS, FIG2, FIG3, FIG4, MASK_K1, MASK_K4, QMIX
 from mask.reports.queries import (
@@ -138,6 +138,8 @@ def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[
         *claims.write(claims.evaluate_all(results, profile), profile, notes, out),
         *fidelity.write(client, profile, out, str(RESULTS_VERSION)),
         *ablation.write(client, profile, out, str(RESULTS_VERSION)),
+        *ladder.write(client, profile, out, str(RESULTS_VERSION)),
+        *diagnosis.write(client, profile, out, str(RESULTS_VERSION)),
     ]
     echo(
         f"Reports for profile {profile}"

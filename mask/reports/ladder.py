@@ -38,7 +38,9 @@ from mask.reports.aggregate import Series, curve, summarize, test_interval
 from mask.reports.queries import RunRecord, history
 
 LADDER_FILES = ("ablation_mask_components.toml", "ablation_mask_components_macf.toml")
-REFERENCE_PREFIX = "MASK as it was"  # the series every rung is also compared with (the defaults before the fixes)
+REFERENCE_PREFIX = (
+    "MASK as it was"  # the series every rung is also compared with (the defaults before the fixes)
+)
 ENV_LABELS = {"hallway_group": "Hallway Group", "macf": "MACF"}
 METRICS = {
     "hallway_group": (schema.M_TEST_WIN_GROUP,),
@@ -102,7 +104,9 @@ class Rung:
         return float(np.mean(crashes))
 
 
-def seed_result(seed: str, histories: dict[str, tuple[np.ndarray, np.ndarray]], env: str) -> SeedResult | None:
+def seed_result(
+    seed: str, histories: dict[str, tuple[np.ndarray, np.ndarray]], env: str
+) -> SeedResult | None:
     """The per-seed numbers of one run from its metric histories; None when it logged no main metric."""
     main = METRICS.get(env, (schema.M_TEST_RETURN,))[0]
     if main not in histories or not histories[main][0].size:
@@ -129,7 +133,9 @@ def declared_rungs(exp: experiments.Experiment, profile: str) -> list[Rung]:
     """The file's series in its order, each with the seeds it declares under ``profile`` (the series' own
     ``seeds``, else the profile's, else the file's)."""
     prof_seeds = exp.profiles.get(profile, {}).get("seeds")
-    default = experiments.int_list(prof_seeds, f"{exp.path} [profiles.{profile}]") if prof_seeds else exp.seeds
+    default = (
+        experiments.int_list(prof_seeds, f"{exp.path} [profiles.{profile}]") if prof_seeds else exp.seeds
+    )
     rungs = []
     for i, raw in enumerate(exp.series):
         for entry in experiments.series_variants(raw, f"{exp.path}: series[{i}]"):
@@ -139,17 +145,17 @@ def declared_rungs(exp: experiments.Experiment, profile: str) -> list[Rung]:
     return rungs
 
 
-def fetch(
-    client, exp: experiments.Experiment, profile: str, results_version: str | None
-) -> tuple[list[Rung], list[str]]:
-    """The declared rungs filled with the experiment's runs of ``profile`` (and ``results_version``, as
-    ``ablation.fetch`` selects them); finished runs make the numbers, the others are named. Also returns the
-    labels of runs outside the declared series."""
-    rungs = declared_rungs(exp, profile)
-    mlflow_exp = client.get_experiment_by_name(exp.name)
+def profile_runs(
+    client, experiment: str, profile: str, results_version: str | None, finished_only: bool = False
+) -> list:
+    """The MLflow runs of ``experiment`` tagged with budget ``profile`` and ``results_version`` (None: any), the
+    selection of ``ablation.fetch``; with ``finished_only`` the FINISHED ones only."""
+    mlflow_exp = client.get_experiment_by_name(experiment)
     if mlflow_exp is None:
-        return rungs, []
+        return []
     filt = f"tags.`{schema.TAG_BUDGET}` = '{profile}'"
+    if finished_only:
+        filt += " and attributes.status = 'FINISHED'"
     if results_version is not None:
         filt += f" and tags.`{schema.TAG_RESULTS_VERSION}` = '{results_version}'"
     runs, token = [], None
@@ -158,7 +164,17 @@ def fetch(
         runs.extend(page)
         token = page.token
         if not token:
-            break
+            return runs
+
+
+def fetch(
+    client, exp: experiments.Experiment, profile: str, results_version: str | None
+) -> tuple[list[Rung], list[str]]:
+    """The declared rungs filled with the experiment's runs of ``profile`` (and ``results_version``, as
+    ``ablation.fetch`` selects them); finished runs make the numbers, the others are named. Also returns the
+    labels of runs outside the declared series."""
+    rungs = declared_rungs(exp, profile)
+    runs = profile_runs(client, exp.name, profile, results_version)
     by_label = {r.label: r for r in rungs}
     extra: set[str] = set()
     finished = RunStatus.to_string(RunStatus.FINISHED)
@@ -180,7 +196,9 @@ def fetch(
             rung.unfinished.append((seed, f"{run.info.status}, no {metrics[0]}"))
             continue
         rung.seeds.append(result)
-        rung.records.append(RunRecord(run.info.run_id, run.info.run_name or "", run.info.status, tags, histories))
+        rung.records.append(
+            RunRecord(run.info.run_id, run.info.run_name or "", run.info.status, tags, histories)
+        )
     for rung in rungs:
         rung.seeds.sort(key=lambda s: _seed_order(s.seed))
         rung.records.sort(key=lambda r: _seed_order(r.seed))
@@ -259,12 +277,21 @@ def _rule_text(env: str) -> list[str]:
         ]
     return [
         (
-            'Rule (the Hallway Group ladder\'s, on MACF\'s metrics), each rung against the one above it: "better" '
+            "Rule (the Hallway Group ladder's, on MACF's metrics), each rung against the one above it: \"better\" "
             "when the test return averaged over training is higher AND the final crashes per episode are not "
             'higher; "worse" when the return is lower AND the final crashes are higher; else "no separation". '
             "Where a series logged no crashes the return decides alone."
         ),
     ]
+
+
+def _file_label(exp: experiments.Experiment) -> str:
+    """``studies/<file>`` for a declared file, else the path as it is."""
+    return (
+        f"studies/{exp.path.name}"
+        if exp.path.parent == experiments.studies_dir().resolve()
+        else str(exp.path)
+    )
 
 
 def markdown(exp: experiments.Experiment, rungs: list[Rung], extra: list[str], profile: str) -> str:
@@ -276,13 +303,13 @@ def markdown(exp: experiments.Experiment, rungs: list[Rung], extra: list[str], p
     lines = [
         f"# Component ladder, {env_label} [profile: {profile}]",
         "",
-        f"{exp.description}. Declared in `studies/{exp.path.name}`; the rungs are its series in the file's order.",
+        f"{exp.description.rstrip('.')}. Declared in `{_file_label(exp)}`; the rungs are its series in the file's order.",
         "",
         *_rule_text(env),
         "",
         (
             f'Against "{ref_label}": a series is "{SUPPORTED}" when the same rule calls it better than '
-            f"{ref_label}, else \"{NOT_SUPPORTED}\" (with the rule's verdict)."
+            f'{ref_label}, else "{NOT_SUPPORTED}" (with the rule\'s verdict).'
             if ref_label
             else f'The file declares no series "{REFERENCE_PREFIX} (...)": no comparison with the defaults.'
         ),
@@ -369,7 +396,7 @@ def markdown(exp: experiments.Experiment, rungs: list[Rung], extra: list[str], p
             "",
             "Not run yet: "
             + "; ".join(f"{r.label} ({len(r.declared_seeds)} seeds declared)" for r in not_run)
-            + f". Make them with `mask reproduce --profile {profile} studies/{exp.path.name}`.",
+            + f". Make them with `mask reproduce --profile {profile} {_file_label(exp)}`.",
         ]
     if extra:
         lines += ["", "Runs outside the declared series (not in the ladder): " + ", ".join(extra) + "."]
@@ -393,18 +420,18 @@ def _panel(ax, rung: Rung, metric: str, interval: float) -> None:
     if c is not None:
         ax.plot(c.steps, c.mean, color=colour, linewidth=2.0)
     else:
-        why = (
-            f"not run yet\n({len(rung.declared_seeds)} seeds declared)" if not rung.n else f"no {metric} logged"
-        )
+        why = f"{len(rung.declared_seeds)} seeds declared" if not rung.n else f"no {metric} logged"
         ax.text(0.5, 0.5, why, ha="center", va="center", transform=ax.transAxes, color="0.35", fontsize=8)
 
 
 def _panel_title(i: int, rung: Rung, env: str) -> str:
     head = f"{i + 1}. {rung.label}"
     if not rung.n:
-        return head
+        return f"{head}\nnot run yet"
     seeds = f"{rung.n} of {len(rung.declared_seeds)} seeds"
-    return f"{head}\n{seeds}, {rung.reached} reach {THRESHOLD}" if env == "hallway_group" else f"{head}\n{seeds}"
+    return (
+        f"{head}\n{seeds}, {rung.reached} reach {THRESHOLD}" if env == "hallway_group" else f"{head}\n{seeds}"
+    )
 
 
 @style.styled
@@ -445,7 +472,9 @@ def figure(exp: experiments.Experiment, rungs: list[Rung], profile: str, out_dir
     for ax in axes[-1]:
         if ax.get_visible():
             style.steps_axis(ax)
-    if env == "hallway_group" and len(rungs) % ncols:  # a short last row: the panels above its gaps get x labels
+    if (
+        env == "hallway_group" and len(rungs) % ncols
+    ):  # a short last row: the panels above its gaps get x labels
         for ax in axes.flat[len(rungs) - ncols : len(rungs)]:
             style.steps_axis(ax)
             ax.xaxis.set_tick_params(labelbottom=True)
@@ -454,7 +483,9 @@ def figure(exp: experiments.Experiment, rungs: list[Rung], profile: str, out_dir
         Line2D([], [], color="0.3", linewidth=2.0, label="mean over seeds"),
     ]
     if env == "hallway_group":
-        handles.append(Line2D([], [], color="0.4", linestyle=":", linewidth=1, label=f"threshold {THRESHOLD}"))
+        handles.append(
+            Line2D([], [], color="0.4", linestyle=":", linewidth=1, label=f"threshold {THRESHOLD}")
+        )
     fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
     fig.suptitle(
         style.title(
