@@ -257,3 +257,28 @@ def test_random_play_levels_are_what_the_environment_gives():
     hg = reference.random_play("hallway_group")
     assert hg["win_group"][0] == pytest.approx(reference.HALLWAY_GROUP_RANDOM_WIN_GROUP, abs=1e-9)
     assert reference.HALLWAY_GROUP_RANDOM_WIN_GROUP < reference.HALLWAY_GROUP_OPTIMUM_WIN_GROUP / 2
+
+
+def test_useful_grant_share_counts_grants_to_open_groups_away_from_the_goal():
+    from mask.reports.traces import make_trace, parse_trace, useful_grant_share
+
+    # 2 steps, 3 agents, obs [distance, group open]: step 0 all useful; step 1 agent 0 at the goal, agent 2 closed
+    obs = [[[2, 1], [3, 1], [1, 1]], [[0, 1], [2, 1], [4, 0]]]
+    scheduled = [[True, False, True], [True, True, False]]  # grants: useful, useful, useless, useful
+    trace = parse_trace(
+        make_trace(
+            env="hallway_group",
+            algo="mask",
+            obs=obs,
+            actions=[[0, 0, 0], [0, 0, 0]],
+            rewards=[0.0, 0.0],
+            scheduled=scheduled,
+            transmit=scheduled,
+        )
+    )
+    granted, everyone = useful_grant_share(trace)
+    assert granted == 3 / 4 and everyone == 4 / 6
+    none = parse_trace(
+        make_trace(env="hallway_group", algo="qmix", obs=obs, actions=[[0, 0, 0]] * 2, rewards=[0.0, 0.0])
+    )
+    assert useful_grant_share(none) is None

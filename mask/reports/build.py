@@ -12,7 +12,17 @@ from mask import schema
 from mask.config import RESULTS_VERSION
 from mask.reports import ablation, claims, diagnosis, fidelity, figures, ladder, tables
 from mask.reports.aggregate import ExperimentResult, Series, group
-from mask.reports.catalog import EXPERIMENTS, FIG2, FIG3, FIG4, MASK_K1, MASK_K4, QMIX
+from mask.reports.catalog import (
+    EXPERIMENTS,
+    FIG2,
+    FIG3,
+    FIG4,
+    MASK_BY_K,
+    MASK_K1,
+    MASK_K4,
+    QMIX,
+    RANDOM_BY_K,
+)
 from mask.reports.queries import (
     count_runs,
     fetch_runs,
@@ -21,7 +31,7 @@ from mask.reports.queries import (
     results_version,
     store_missing,
 )
-from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace
+from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace, useful_grant_share
 
 PROFILES = ("paper", "short", "quick")
 HOW_TO_MAKE_RUNS = (
@@ -130,7 +140,7 @@ def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[
     written = [
         *figures.fig2(results[FIG2.name], out),
         *figures.fig3(results[FIG3.name], out),
-        *figures.fig4(results[FIG4.name], out),
+        *figures.fig4(results[FIG4.name], out, _schedule_shares(client, results[FIG4.name], notes)),
         *figures.erasure(results[FIG2.name], out),
         *figures.schedule_raster(raster_trace, raster_note, profile, out),
         *figures.macf_trajectories(macf, profile, out),
@@ -181,6 +191,28 @@ def version_notes(ignored: dict[str, list]) -> list[str]:
                 f"current {current}) left out"
             )
     return notes
+
+
+def _schedule_shares(
+    client: MlflowClient, result: ExperimentResult, notes: list[str]
+) -> dict[str, dict[int, list[tuple[float, float]]]]:
+    """Figure 4's schedule panel: per algorithm and K, each finished run's ``useful_grant_share`` of its traced
+    final episode (seed order)."""
+    out: dict[str, dict[int, list[tuple[float, float]]]] = {}
+    for algo, by_k in (("mask", MASK_BY_K), ("random_k", RANDOM_BY_K)):
+        for k, spec in by_k.items():
+            for run in result.get(spec).runs:
+                data = fetch_trace(client, run.run_id)
+                if data is None:
+                    continue
+                try:
+                    share = useful_grant_share(parse_trace(data))
+                except (ValueError, KeyError, TypeError) as err:
+                    notes.append(f"invalid {TRACE_ARTIFACT} in {run.describe()}: {err}")
+                    continue
+                if share is not None:
+                    out.setdefault(algo, {}).setdefault(k, []).append(share)
+    return out
 
 
 def _trace(client: MlflowClient, series: Series, notes: list[str]) -> tuple[Trace | None, str]:

@@ -116,11 +116,19 @@ def fig3(result: ExperimentResult, out_dir: Path) -> list[Path]:
 
 
 @style.styled
-def fig4(result: ExperimentResult, out_dir: Path) -> list[Path]:
-    """Group-win averaged over training against K, error bars = std over seeds, MASIA as a reference."""
-    fig, ax = style.new_figure(5.6, 3.8)
+def fig4(
+    result: ExperimentResult,
+    out_dir: Path,
+    schedule: dict[str, dict[int, list[tuple[float, float]]]] | None = None,
+) -> list[Path]:
+    """Left: group-win averaged over training against K (mean and std over seeds, each seed a dot beside it),
+    MASIA as a reference line. Right: how informative the schedule is, per K, from each run's traced final
+    episode (``traces.useful_grant_share``): the share of granted slots that went to an agent of a group still
+    open and away from the goal, beside the share of all agent-steps that were (a uniformly random grant's
+    expectation). ``schedule``: algo -> K -> one (granted share, all share) per seed."""
+    fig, (ax, ax_s) = style.new_figure(9.6, 3.9, ncols=2, width_ratios=(1.35, 1))
     handles, notes = [], []
-    for offset, algo, by_k in ((-0.06, "mask", MASK_BY_K), (0.06, "random_k", RANDOM_BY_K)):
+    for offset, algo, by_k in ((-0.08, "mask", MASK_BY_K), (0.08, "random_k", RANDOM_BY_K)):
         values = {k: result.get(by_k[k]).per_seed(schema.M_TEST_WIN_GROUP, "average") for k in K_VALUES}
         present = [k for k in K_VALUES if values[k].size]
         if present:
@@ -136,6 +144,16 @@ def fig4(result: ExperimentResult, out_dir: Path) -> list[Path]:
                     label=ALGO_NAMES[algo],
                 )
             )
+            for k in present:  # every seed, a small hollow dot just outside its mean
+                ax.scatter(
+                    np.full(values[k].size, k + 2.2 * offset),
+                    values[k],
+                    s=12,
+                    facecolors="none",
+                    edgecolors=style.color(algo),
+                    linewidths=0.8,
+                    zorder=3,
+                )
         else:
             handles.append(style.absent_handle(ALGO_NAMES[algo], algo))
         if len(present) < len(K_VALUES):
@@ -167,11 +185,14 @@ def fig4(result: ExperimentResult, out_dir: Path) -> list[Path]:
         ax.axhspan(mean - std, mean + std, color=style.color("masia"), alpha=style.BAND_ALPHA, linewidth=0)
     else:
         handles.append(style.absent_handle("MASIA", "masia"))
+    handles.append(
+        ax.scatter([], [], s=12, facecolors="none", edgecolors="0.4", linewidths=0.8, label="one seed")
+    )
     ax.set_xticks(K_VALUES)
     ax.set_xlabel("K (agents allowed to transmit per step, of N = 5)")
     ax.set_ylabel("group-win rate averaged over training (0-2)")
     ax.set_ylim(0, OPTIMAL_WIN + 0.1)
-    ax.legend(handles=handles, loc="lower right", frameon=False)
+    ax.legend(handles=handles, loc="lower right", frameon=False, fontsize=7)
     ax.set_title(
         style.title(
             f"Figure 4. {result.spec.env_label}: effect of K",
@@ -180,7 +201,63 @@ def fig4(result: ExperimentResult, out_dir: Path) -> list[Path]:
             "mean ± std over seeds of each seed's average over training",
         )
     )
+    _schedule_panel(ax_s, schedule or {})
     return style.save(fig, out_dir, "fig4_k_ablation")
+
+
+def _schedule_panel(ax, schedule: dict[str, dict[int, list[tuple[float, float]]]]) -> None:
+    drawn = False
+    for offset, algo in ((-0.08, "mask"), (0.08, "random_k")):
+        by_k = schedule.get(algo, {})
+        ks = [k for k in K_VALUES if by_k.get(k)]
+        if not ks:
+            continue
+        drawn = True
+        granted = {k: np.array([g for g, _ in by_k[k]]) for k in ks}
+        ax.plot(
+            [k + offset for k in ks],
+            [granted[k].mean() for k in ks],
+            color=style.color(algo),
+            marker="o",
+            linewidth=1.4,
+            label=f"{ALGO_NAMES[algo]}: granted slots",
+        )
+        for k in ks:
+            ax.scatter(
+                np.full(granted[k].size, k + 2.2 * offset),
+                granted[k],
+                s=12,
+                facecolors="none",
+                edgecolors=style.color(algo),
+                linewidths=0.8,
+                zorder=3,
+            )
+        base = [float(np.mean([b for _, b in by_k[k]])) for k in ks]
+        ax.plot(
+            [k + offset for k in ks],
+            base,
+            color=style.color(algo),
+            linestyle=":",
+            linewidth=1.0,
+            label=f"{ALGO_NAMES[algo]}: all agent-steps",
+        )
+    if not drawn:
+        ax.text(
+            0.5,
+            0.5,
+            "no traced episodes of Figure 4's runs",
+            ha="center",
+            va="center",
+            transform=ax.transAxes,
+        )
+    ax.set_xticks(K_VALUES)
+    ax.set_xlim(K_VALUES[0] - 0.5, K_VALUES[-1] + 0.5)
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel("K")
+    ax.set_ylabel("share useful (group open, agent away from the goal)")
+    ax.set_title("Who is granted: the traced final episode of each run", fontsize=9)
+    if drawn:
+        ax.legend(loc="lower right", frameon=False, fontsize=7)
 
 
 @style.styled

@@ -130,6 +130,7 @@ class Trace:
     transmit: np.ndarray | None
     positions: np.ndarray | None
     velocities: np.ndarray | None
+    obs: np.ndarray | None = None  # [T, N, d_o]
 
     @property
     def time(self) -> np.ndarray:
@@ -160,5 +161,30 @@ def parse_trace(data: Mapping) -> Trace:
         env_params=dict(data.get("env_params") or {}),
         actions=_checked("actions", data["actions"], shape, np.int64),
         rewards=_checked("rewards", data["rewards"], shape[:1], np.float64),
+        obs=None if data.get("obs") is None else _observations(data["obs"], shape),
         **fields,
     )
+
+
+def _observations(value, shape: tuple[int, int]) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 3 or arr.shape[:2] != shape:
+        raise ValueError(f"'obs' has shape {arr.shape}, expected {shape} x d_o")
+    return arr
+
+
+def useful_grant_share(trace: Trace) -> tuple[float, float] | None:
+    """Hallway Group: how informative the schedule of a traced episode was.
+
+    An agent-step is *useful* when the agent's group is still open and the agent is not at the goal (its
+    observation [distance to the goal, group open] reads distance > 0 and open = 1): only then does its
+    observation say something the team can still act on. Returns (share of the granted agent-steps that were
+    useful, share of all agent-steps that were useful: what a uniformly random grant gets in expectation in the
+    same episode), or None without grants or outside Hallway Group."""
+    if trace.env != "hallway_group" or trace.obs is None or trace.scheduled is None:
+        return None
+    useful = (trace.obs[..., 0] > 0) & (trace.obs[..., 1] > 0)
+    granted = trace.scheduled
+    if not granted.any():
+        return None
+    return float(useful[granted].mean()), float(useful.mean())
