@@ -354,4 +354,11 @@ class Learner(nn.Module):
         out["loss"] = float(loss.detach())
         out["grad_norm"] = float(grad_norm) if math.isfinite(float(grad_norm)) else float("nan")
         out["scheduled_rate"] = float(rate(online.channel.scheduled[:, :-1], filled))
+        scores = online.channel.scores
+        if scores is not None:  # the scale the straight-through surrogate sees (its temperature is absolute)
+            with torch.no_grad():
+                c, m = scores[:, :-1].double(), filled.double()
+                denom = m.sum().clamp_min(1.0)
+                out["score_abs"] = float((c.abs().mean(-1) * m).sum() / denom)
+                out["score_spread"] = float((c.std(-1, unbiased=False) * m).sum() / denom)
         return out

@@ -40,7 +40,8 @@ def test_a_pinned_config_gives_the_recorded_run_key_and_metric_history(home, nam
     # the update without changing it (their histories are pinned by the tests of the learner)
     assert set(want["history"]) <= set(got["history"])
     new = set(got["history"]) - set(want["history"])
-    assert all(k.startswith("train/grad_") or k == "train/repr_weight" for k in new), sorted(new)
+    diagnostics = ("train/repr_weight", "train/score_abs", "train/score_spread")
+    assert all(k.startswith("train/grad_") or k in diagnostics for k in new), sorted(new)
     for key, history in want["history"].items():
         assert _same_history(got["history"][key], history), key
     assert got["trace_sha256"] == want["trace_sha256"]  # the trace but the networks' float outputs: exact

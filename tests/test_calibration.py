@@ -80,6 +80,8 @@ def test_the_update_reports_each_share_on_the_shared_modules():
         assert share == pytest.approx(n_rl / (n_rl + w * n_repr), rel=1e-6)
         assert -1.0 <= out[f"grad_cos_{module}"] <= 1.0
     assert out["repr_weight"] == tr.cfg.lambda_repr  # fixed balance: the weight is lambda_repr
+    assert out["score_abs"] >= 0 and out["score_spread"] >= 0  # the A-SIG scores' scale
+    assert "score_abs" not in _trainer("masia").learner.update(tr.buffer.sample(6))  # no scorer
 
 
 def test_balanced_weight_follows_the_measured_norms_and_is_capped():
