@@ -68,6 +68,7 @@ ADDED_KEYS: dict[str, Any] = {
     "repr_grad_ratio": 1.0,
     "grad_share_interval": 50,
     "rew_pred_target": "raw",
+    "ste_scale": "absolute",
 }
 
 
@@ -119,6 +120,7 @@ class RunConfig:
     erasure_p: float = 1.0  # probability that a score reaches the arbiter (1 = perfect channel)
     ste: str = "sigmoid"  # straight-through variant of the A-SIG gate (mask.parts.channel.STE_KINDS)
     ste_temperature: float = 1.0  # temperature of the straight-through surrogate (> 0)
+    ste_scale: str = "absolute"  # sigmoid surrogate's scale: absolute (temperature in score units) | spread
     scorer_hidden: int = 64  # hidden size of the A-SIG score network
     # -- encoder and representation loss -------------------------------------------------------------
     encoder: bool = True  # MASIA attention aggregator over the (gated) observations
@@ -192,7 +194,7 @@ def choices() -> dict[str, tuple[str, ...]]:
     registry, beside the parts (imported here, not at module import: they import torch)."""
     from mask import registry
     from mask.learner import OPTIMIZERS
-    from mask.parts.channel import CHANNELS, STE_KINDS
+    from mask.parts.channel import CHANNELS, STE_KINDS, STE_SCALES
     from mask.parts.encoder import REPR_LOSSES
     from mask.parts.heads import HEADS
     from mask.parts.losses import QUANTILE_WEIGHTS
@@ -215,6 +217,7 @@ def choices() -> dict[str, tuple[str, ...]]:
         "silence": ("zero", "flag"),
         "repr_balance": ("fixed", "grad_ratio"),
         "rew_pred_target": ("raw", "rl"),
+        "ste_scale": STE_SCALES,
         "target_update_unit": ("updates", "episodes"),
     }
 

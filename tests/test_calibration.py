@@ -208,3 +208,22 @@ def test_reward_prediction_target_follows_the_rl_rewards_when_asked():
     assert got_raw["loss_rl"] == got_rl["loss_rl"]
     # MACF's raw rewards are in the hundreds: the standardised target's prediction error is far smaller
     assert got_rl["loss_rew"] < 0.1 * got_raw["loss_rew"]
+
+
+def test_the_spread_scaled_surrogate_does_not_saturate_when_the_scores_grow():
+    from mask.parts.channel import ASIGChannel
+
+    torch.manual_seed(0)
+    grads = {}
+    for scale in ("absolute", "spread"):
+        ch = ASIGChannel(5, 2, k=3, scale=scale)
+        for factor in (1.0, 1000.0):  # the same ranking, scores 1000 times further apart
+            c = (torch.tensor([0.3, -0.2, 0.9, 0.1, -0.5]) * factor).requires_grad_(True)
+            ch._surrogate(c).sum().backward()
+            grads[scale, factor] = c.grad * factor  # the gradient with respect to the unscaled scores
+    # absolute temperature: 1000x apart, the surrogate is flat (the scorer learns nothing)
+    assert grads["absolute", 1000.0].abs().max() < 1e-6 * grads["absolute", 1.0].abs().max()
+    # spread-relative: the same gradient in the scores' own units
+    assert torch.allclose(grads["spread", 1000.0], grads["spread", 1.0], rtol=1e-4)
+    with pytest.raises(ConfigError, match="ste_scale"):
+        resolve({"algo": "mask", "ste_scale": "log"})

@@ -41,7 +41,9 @@ if TYPE_CHECKING:
     from mask.config import RunConfig
 
 STE_KINDS = ("identity", "sigmoid", "gumbel")
+STE_SCALES = ("absolute", "spread")  # the sigmoid surrogate's width: T, or T times the scores' spread
 _EPS = 1e-6
+_SPREAD_FLOOR = 1e-3  # width floor of scale="spread" when every received score is (nearly) equal
 
 
 @dataclass
@@ -148,7 +150,11 @@ class ASIGChannel(Channel):
     * "identity" (Bengio et al. 2013): s = c.
     * "sigmoid" (default): s = sigmoid((c - t) / T), t = sg(midpoint of the K-th and (K+1)-th largest received
       scores). Bounded and centred on the decision boundary: agents near the cut get the largest gradient, and
-      the gradient does not grow with the raw score scale (unlike identity), so it is the default.
+      the gradient does not grow with the raw score scale (unlike identity), so it is the default. Its
+      temperature is in score units (``scale="absolute"``): once the scores drift thousands apart (Adam's
+      normalised steps keep moving weights along a vanishing gradient) the surrogate saturates and the scorer
+      stops learning. ``scale="spread"`` divides by sg(std of the received scores over the agents), so T is
+      relative to the scores' own spread and the surrogate cannot saturate by scale alone.
     * "gumbel" (ST Gumbel top-K): in training mode c + Gumbel noise (from noise[..., 1]) is ranked and
       s = sum of K successive softmaxes; in eval mode no noise.
 
@@ -166,6 +172,7 @@ class ASIGChannel(Channel):
             ste=cfg.ste,
             temperature=cfg.ste_temperature,
             scorer_hidden=cfg.scorer_hidden,
+            scale=cfg.ste_scale,
         )
 
     def __init__(
@@ -177,8 +184,12 @@ class ASIGChannel(Channel):
         ste: str = "sigmoid",
         temperature: float = 1.0,
         scorer_hidden: int = 64,
+        scale: str = "absolute",
     ) -> None:
         super().__init__(n_agents, k, erasure_p)
+        if scale not in STE_SCALES:
+            raise ValueError(f"unknown surrogate scale {scale!r}; expected one of {STE_SCALES}")
+        self.scale = scale
         if ste not in STE_KINDS:
             raise ValueError(f"unknown straight-through estimator {ste!r}; expected one of {STE_KINDS}")
         if temperature <= 0:
@@ -232,7 +243,10 @@ class ASIGChannel(Channel):
         if self.ste == "sigmoid":
             top = torch.sort(c.detach(), dim=-1, descending=True).values
             threshold = 0.5 * (top[..., self.k - 1] + top[..., self.k])
-            return torch.sigmoid((c - threshold.unsqueeze(-1)) / self.temperature)
+            width = self.temperature
+            if self.scale == "spread":
+                width = width * c.detach().std(-1, unbiased=False, keepdim=True).clamp_min(_SPREAD_FLOOR)
+            return torch.sigmoid((c - threshold.unsqueeze(-1)) / width)
         alpha, soft = c, torch.zeros_like(c)
         for _ in range(self.k):
             p = torch.softmax(alpha / self.temperature, dim=-1)
