@@ -144,16 +144,7 @@ def fig4(
                     label=ALGO_NAMES[algo],
                 )
             )
-            for k in present:  # every seed, a small hollow dot just outside its mean
-                ax.scatter(
-                    np.full(values[k].size, k + 2.2 * offset),
-                    values[k],
-                    s=12,
-                    facecolors="none",
-                    edgecolors=style.color(algo),
-                    linewidths=0.8,
-                    zorder=3,
-                )
+            _seed_dots(ax, values, offset, style.color(algo))
         else:
             handles.append(style.absent_handle(ALGO_NAMES[algo], algo))
         if len(present) < len(K_VALUES):
@@ -205,6 +196,21 @@ def fig4(
     return style.save(fig, out_dir, "fig4_k_ablation")
 
 
+def _seed_dots(ax, values: dict[int, np.ndarray], offset: float, colour: str) -> None:
+    """Every seed's value at each K, a small hollow dot just outside the mean's marker."""
+    for k, v in values.items():
+        if v.size:
+            ax.scatter(
+                np.full(v.size, k + 2.2 * offset),
+                v,
+                s=12,
+                facecolors="none",
+                edgecolors=colour,
+                linewidths=0.8,
+                zorder=3,
+            )
+
+
 def _schedule_panel(ax, schedule: dict[str, dict[int, list[tuple[float, float]]]]) -> None:
     drawn = False
     for offset, algo in ((-0.08, "mask"), (0.08, "random_k")):
@@ -222,16 +228,7 @@ def _schedule_panel(ax, schedule: dict[str, dict[int, list[tuple[float, float]]]
             linewidth=1.4,
             label=f"{ALGO_NAMES[algo]}: granted slots",
         )
-        for k in ks:
-            ax.scatter(
-                np.full(granted[k].size, k + 2.2 * offset),
-                granted[k],
-                s=12,
-                facecolors="none",
-                edgecolors=style.color(algo),
-                linewidths=0.8,
-                zorder=3,
-            )
+        _seed_dots(ax, granted, offset, style.color(algo))
         base = [float(np.mean([b for _, b in by_k[k]])) for k in ks]
         ax.plot(
             [k + offset for k in ks],
