@@ -16,6 +16,7 @@ minus the settings that cannot change the numbers (logging and checkpoint cadenc
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import difflib
 import hashlib
@@ -282,14 +283,17 @@ def _coerce(key: str, value: Any, typ: type) -> Any:
     if typ is float:
         if isinstance(value, bool):
             raise ConfigError(f"config key '{key}' expects a number, got {value!r}")
+        number = None
         if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
-            try:
-                return float(value)
-            except ValueError:
-                pass
-        raise ConfigError(f"config key '{key}' expects a number, got {value!r}")
+            number = float(value)
+        elif isinstance(value, str):
+            with contextlib.suppress(ValueError):
+                number = float(value)
+        if number is None:
+            raise ConfigError(f"config key '{key}' expects a number, got {value!r}")
+        if not math.isfinite(number):  # inf and nan pass every comparison a range check makes, or none
+            raise ConfigError(f"config key '{key}' expects a finite number, got {value!r}")
+        return number
     if typ is str:
         if isinstance(value, str):
             return value
@@ -392,12 +396,29 @@ def _choice(cfg: RunConfig, key: str, options: tuple[str, ...]) -> None:
         raise ConfigError(f"config key '{key}' must be one of {', '.join(options)}, got {value!r}")
 
 
+def _all_finite(value: Any) -> bool:
+    """False if ``value`` is, or holds (lists, tables), a float that is infinite or NaN."""
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, (list, tuple)):
+        return all(_all_finite(v) for v in value)
+    if isinstance(value, dict):
+        return all(_all_finite(v) for v in value.values())
+    return True
+
+
 def validate(cfg: RunConfig) -> None:
     """Reject impossible settings, naming the key."""
     from mask import registry
 
     if cfg.algo not in registry.names():
         raise ConfigError(f"unknown algorithm '{cfg.algo}'; registered: {', '.join(registry.names())}")
+    for name, typ in _TYPES.items():  # a RunConfig built directly, not through resolve()
+        if typ is float and not _all_finite(getattr(cfg, name)):
+            raise ConfigError(f"config key '{name}' expects a finite number, got {getattr(cfg, name)!r}")
+    for name, value in cfg.env_params.items():
+        if not _all_finite(value):
+            raise ConfigError(f"environment parameter 'env.{name}' must be finite, got {value!r}")
     try:
         spec = envs.spec(cfg.env, **cfg.env_params)
     except (TypeError, ValueError) as exc:

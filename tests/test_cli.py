@@ -31,6 +31,8 @@ def mask(*args: str, env_home) -> subprocess.CompletedProcess:
         (["train", "--set", "alpha=0.5"], "unknown config key 'alpha'"),
         (["train", "--set", "risk_param=1.5"], "CVaR alpha"),
         (["train", "--env", "macf", "--k", "3"], "0..2"),
+        (["train", "--set", "lr=inf"], "'lr' expects a finite number"),
+        (["train", "--erasure", "nan"], "'erasure_p' expects a finite number"),
     ],
 )
 def test_bad_train_input_exits_2_naming_the_problem(tmp_path, args, message):

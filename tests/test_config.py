@@ -73,3 +73,31 @@ def test_run_key_ignores_logging_cadence_only():
     )
     assert config.run_key(a) != config.run_key(resolve({"seed": 2}))
     assert config.run_key(a) != config.run_key(resolve({"seed": 1, "lambda_repr": 0.5}))
+
+
+@pytest.mark.parametrize("text", ["inf", "-inf", "Infinity", "-Infinity", "1e999", "nan", "NaN"])
+@pytest.mark.parametrize("key", ["lr", "gamma", "erasure_p", "risk_param", "grad_clip", "repr_grad_ratio"])
+def test_non_finite_floats_are_refused_for_every_float_key(key, text):
+    """`--set lr=inf` passed every range check (inf > 0) and trained into a FAILED run."""
+    with pytest.raises(ConfigError) as err:
+        resolve(config.parse_set([f"{key}={text}"]))
+    assert f"'{key}' expects a finite number" in str(err.value)
+
+
+def test_every_float_key_refuses_inf_and_nan():
+    import dataclasses
+    import math
+
+    floats = [f.name for f in dataclasses.fields(config.RunConfig) if config._TYPES[f.name] is float]
+    assert "lr" in floats and len(floats) > 10
+    for key in floats:
+        for value in (math.inf, -math.inf, math.nan, "inf"):
+            with pytest.raises(ConfigError, match="finite"):
+                resolve({key: value})
+    with pytest.raises(ConfigError, match="finite"):
+        config.validate(config.RunConfig(lr=math.inf))  # built directly, not through resolve()
+
+
+def test_non_finite_environment_parameters_are_refused():
+    with pytest.raises(ConfigError, match=r"'env\.lengths' must be finite"):
+        resolve(config.parse_set(["env.lengths=[3, Infinity]"]))
