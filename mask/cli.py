@@ -88,7 +88,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     )
     try:
         result = train(
-            cfg, experiment=experiment, progress=_progress_printer(), retry_failed=args.retry_failed
+            cfg,
+            experiment=experiment,
+            progress=_progress_printer(),
+            retry_failed=args.retry_failed,
+            from_checkpoint=args.from_checkpoint,
         )
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -181,11 +185,20 @@ def cmd_export(args: argparse.Namespace) -> int:
     if db is not None and not db.exists():
         print(f"No MLflow store at {uri}: nothing to export.")
         return 0
-    result = transfer.export_runs(args.out, profile=args.profile)
+    try:
+        result = transfer.export_runs(args.out, profile=args.profile)
+    except transfer.TransferError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     folders = sorted({str(f.parent) for f in result.files})
+    weights = (
+        f"; {result.weights} with their policy ({result.weight_bytes / 1024:.0f} KiB in all)"
+        if result.weights
+        else ""
+    )
     print(
         f"exported {len(result.files)} finished run(s) ({len(result.written)} written, "
-        f"{len(result.unchanged)} unchanged) to {', '.join(folders) or 'nowhere (no finished runs)'}"
+        f"{len(result.unchanged)} unchanged{weights}) to {', '.join(folders) or 'nowhere (no finished runs)'}"
     )
     return 0
 
@@ -203,7 +216,13 @@ def cmd_import(args: argparse.Namespace) -> int:
     print(
         f"imported {len(result.imported)} run(s); {len(result.present)} already present"
         + (f"; {len(result.conflicts)} not imported (see warnings)" if result.conflicts else "")
+        + (f"; weights added to {result.weights_added} present run(s)" if result.weights_added else "")
     )
+    if result.without_weights:
+        print(
+            f"note: {len(result.without_weights)} imported training run(s) carry no weights (exported before "
+            "policies travelled with their runs): `mask eval` and robustness evaluations need them trained"
+        )
     return 0
 
 
@@ -244,6 +263,7 @@ def _add_max_retries(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from mask import __version__, envs, registry
+    from mask.checkpoint import RESUME_CHOICES
     from mask.config import BUDGETS
 
     parser = argparse.ArgumentParser(prog="mask", description=__doc__.splitlines()[0])
@@ -272,6 +292,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--experiment", help="MLflow experiment name (default 'adhoc'; letters, digits, _ - .)")
     p.add_argument("--retry-failed", "--force", action="store_true", dest="retry_failed", help=_RETRY_HELP)
     p.add_argument("--threads", type=int, help="torch threads (default 1)")
+    p.add_argument(
+        "--from-checkpoint",
+        choices=RESUME_CHOICES,
+        default="latest",
+        dest="from_checkpoint",
+        help="what an unfinished run resumes from: its newest checkpoint that passes its checksum (default), "
+        "the previous one, or none (a fresh start into the same MLflow run)",
+    )
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("reproduce", help="run every declared paper experiment through Ray")
@@ -328,7 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
         "eval", help="evaluate a trained policy greedily (other channel or env settings), render an episode"
     )
     p.add_argument(
-        "run", metavar="RUN", help="an MLflow run id, a run key, or a model.pt / checkpoint.pt path"
+        "run",
+        metavar="RUN",
+        help="an MLflow run id, a run key, or a model.pt / checkpoint.pt / *.policy.pt.xz path",
     )
     p.add_argument("--episodes", type=int, help="greedy episodes (default: the paper's test protocol)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
@@ -341,9 +371,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-log", action="store_true", dest="no_log", help="do not log an evaluation run")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("export", help="write every finished run of fig2-4 to reports/<profile>/runs/*.json")
+    p = sub.add_parser(
+        "export",
+        help="write every finished run of the declared experiments and of `mask train` (adhoc) to "
+        "reports/<profile>/runs/*.json, each with its policy when the store has its weights",
+    )
     p.add_argument("--profile", help="only runs of this budget tag (default: every profile)")
-    p.add_argument("--out", default="reports", help="folder that gets <profile>/runs/ (default: reports)")
+    p.add_argument(
+        "--out",
+        help="folder that gets <profile>/runs/ (default: $MASK_HOME/reports, MASK_HOME = the working "
+        "directory unless set)",
+    )
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("import", help="load exported run files (or folders of them) into the MLflow store")

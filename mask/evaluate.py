@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from mask import config, schema, tracking
+from mask.policy import POLICY_ARTIFACT, POLICY_SUFFIX
 
 EVAL_INDEX_BASE = 2 * 10**6  # evaluation indices of `mask eval` (the training grid uses 0.., the trace 10**6)
 RENDERS = ("none", "ansi", "gif")
@@ -39,9 +40,10 @@ class EvalError(ValueError):
 @dataclass
 class Source:
     config: dict[str, Any]
-    learner_state: dict[str, Any]
+    learner_state: dict[str, Any] | None  # every network of the learner (model.pt, a checkpoint) ...
     run: Any | None  # the MLflow training run, if known
     where: str
+    controller_state: dict[str, Any] | None = None  # ... or the acting networks only (a policy file)
 
 
 def _load_torch(path: Path) -> dict:
@@ -73,6 +75,10 @@ def _run_by_key(run_key: str):
 def load_source(ref: str) -> Source:
     """The config and weights of ``ref`` (run id, run key, or a model/checkpoint path)."""
     path = Path(ref)
+    if path.name.endswith(POLICY_SUFFIX) or path.name == POLICY_ARTIFACT:
+        if not path.is_file():
+            raise EvalError(f"no such policy file: {path}")
+        return _policy_source(path.read_bytes(), None, str(path))
     if path.suffix == ".pt" or path.exists():
         if not path.is_file():
             raise EvalError(f"no such model or checkpoint file: {path}")
@@ -104,7 +110,17 @@ def load_source(ref: str) -> Source:
             f"unknown run {ref!r}: not an MLflow run id, a run key or a model file in {tracking.tracking_uri()}"
         )
     names = {f.path for f in tracking.retry(c.list_artifacts, run.info.run_id)}
+    if "model.pt" not in names and POLICY_ARTIFACT in names:  # an imported run: its policy travelled with it
+        with tempfile.TemporaryDirectory() as tmp:
+            local = Path(tracking.retry(c.download_artifacts, run.info.run_id, POLICY_ARTIFACT, tmp))
+            return _policy_source(local.read_bytes(), run, f"run {run.info.run_id}")
     if "model.pt" not in names:
+        if run.info.status == "FINISHED":
+            raise EvalError(
+                f"run {run.info.run_id} ({run.info.run_name}, FINISHED) has no weights: it was imported from "
+                "a run file exported without them (before policies travelled with their runs); train it again "
+                "(`mask reproduce`) or import a run file that carries its policy"
+            )
         raise EvalError(
             f"run {run.info.run_id} ({run.info.run_name}, {run.info.status}) has no model.pt: "
             "it has not finished training"
@@ -113,6 +129,16 @@ def load_source(ref: str) -> Source:
         local = Path(tracking.retry(c.download_artifacts, run.info.run_id, "model.pt", tmp))
         state = _load_torch(local)
     return Source(state.get("config") or _logged_config(run), state["learner"], run, f"run {run.info.run_id}")
+
+
+def _policy_source(data: bytes, run, where: str) -> Source:
+    from mask.policy import PolicyError, read_policy
+
+    try:
+        state = read_policy(data, where)
+    except PolicyError as exc:
+        raise EvalError(str(exc)) from None
+    return Source(state["config"], None, run, where, controller_state=state["controller"])
 
 
 def _logged_config(run) -> dict:
@@ -149,7 +175,10 @@ def build(source: Source, overrides: dict[str, Any]):
         raise EvalError(str(exc)) from None
     trainer = Trainer(cfg)
     try:
-        trainer.learner.load_state_dict(source.learner_state)
+        if source.learner_state is not None:
+            trainer.learner.load_state_dict(source.learner_state)
+        else:  # acting needs the controller only; the rest of the learner stays as built
+            trainer.learner.mac.load_state_dict(source.controller_state)
     except (RuntimeError, KeyError) as exc:
         first = str(exc).strip().splitlines()[0]
         raise EvalError(f"the model in {source.where} does not match its config: {first[:200]}") from None

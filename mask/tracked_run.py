@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from mask import envs, schema, tracking
-from mask.checkpoint import CHECKPOINT_NAME, CHECKPOINT_VERSION, atomic_save, checkpoint_dir, load_checkpoint
+from mask.checkpoint import CHECKPOINT_NAME, CHECKPOINT_VERSION, checkpoint_dir, resume_state, save_checkpoint
 from mask.config import RESULTS_VERSION, RunConfig, run_key
 from mask.learner import DivergenceError
 from mask.provenance import git_commit, package_versions
@@ -164,13 +164,16 @@ def train(
     progress: Callable[[Progress], None] | None = None,
     callbacks: Callbacks | None = None,
     retry_failed: bool = False,
+    from_checkpoint: str = "latest",
 ) -> RunResult:
     """Run (or resume, or skip) one training run and record it in MLflow. See the module doc.
 
     The run is trained under its lease (``tracking.lease``: an exclusive lock on ``runs/leases/<run key>.lock``):
     if another process holds it (another sweep is training the same run key), nothing is done and the result
     has status HELD. ``retry_failed``: a run that FAILED by diverging is trained again (resumed from its last
-    checkpoint into the same MLflow run, its failure tag removed) instead of being reported as failed."""
+    checkpoint into the same MLflow run, its failure tag removed) instead of being reported as failed.
+    ``from_checkpoint``: which checkpoint an unfinished run resumes from (``checkpoint.resume_state``: latest,
+    previous, none); a damaged one is a CheckpointError and nothing is changed."""
     key = run_key(cfg)
     ckpt_path = checkpoint_dir(experiment, key) / CHECKPOINT_NAME  # validates the experiment name first
     tracking.ensure_store()
@@ -185,7 +188,9 @@ def train(
                 {},
                 f"being trained by another process ({tracking.lease_holder(key) or 'unknown'})",
             )
-        return _train_leased(cfg, key, exp_id, ckpt_path, client, tags, progress, callbacks, retry_failed)
+        return _train_leased(
+            cfg, key, exp_id, ckpt_path, client, tags, progress, callbacks, retry_failed, from_checkpoint
+        )
 
 
 def _train_leased(
@@ -198,6 +203,7 @@ def _train_leased(
     progress,
     callbacks,
     retry_failed: bool,
+    from_checkpoint: str = "latest",
 ) -> RunResult:
     run = tracking.find_run(exp_id, key)
     if run is not None and run.info.status == "FINISHED":
@@ -212,8 +218,9 @@ def _train_leased(
     floor: dict[str, int] = {}  # per metric: the last step already in MLflow (resume: never log twice)
     if run is not None:
         run_id = run.info.run_id
-        if ckpt_path.exists():
-            trainer.load_state_dict(load_checkpoint(ckpt_path))
+        state = resume_state(ckpt_path, from_checkpoint)  # a damaged file: one line, nothing changed
+        if state is not None:
+            trainer.load_state_dict(state)
         for k in run.data.metrics:
             steps = tracking.metric_steps(run_id, k, c=client)
             if steps:
@@ -241,7 +248,7 @@ def _train_leased(
             tracking.log_metrics(run_id, clean, step, c=client)
 
     def checkpoint() -> None:
-        atomic_save(trainer.state_dict(), ckpt_path)
+        save_checkpoint(trainer.state_dict(), ckpt_path)
 
     try:
         final = trainer.run(log, checkpoint, _stop_watch(ckpt_path.parent / STOP_NAME, progress))

@@ -80,12 +80,13 @@ class BadNameError(ValueError):
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
 
 
-def check_name(name: object, what: str = "experiment name") -> str:
-    """``name`` if it is a usable experiment name, else BadNameError saying what is allowed."""
+def check_name(name: object, what: str = "experiment name", under: str = "runs/") -> str:
+    """``name`` if it is a usable experiment name (or run key, budget: any name that becomes a folder or a file
+    under ``under``), else BadNameError saying what is allowed."""
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name) or ".." in name:
         raise BadNameError(
             f"bad {what} {name!r}: use 1-100 letters, digits, '_', '-' or '.', starting with a letter or digit "
-            "(no path separators, no '..'): it becomes a folder under runs/"
+            f"(no path separators, no '..'): it becomes a folder under {under}"
         )
     return name
 

@@ -44,7 +44,7 @@ import contextlib
 import json
 import re
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -173,6 +173,8 @@ def dumps(doc: dict[str, Any]) -> str:
         for k in ("format", "experiment", "run_key", "run_name", "status", "start_time", "end_time")
     ]
     tables = [table(k, doc[k]) for k in ("tags", "params", "metrics", "artifacts")]
+    if "weights" in doc:
+        tables.append(f' "weights": {one(doc["weights"])}')
     return "{\n" + ",\n".join(scalars + tables) + "\n}\n"
 
 
@@ -185,26 +187,120 @@ def file_name(doc: dict[str, Any]) -> str:
 class ExportResult:
     written: list[Path]
     unchanged: list[Path]
+    weights: int = 0  # run files that carry the run's policy
+    weight_bytes: int = 0  # their policy files' total size
 
     @property
     def files(self) -> list[Path]:
         return sorted(self.written + self.unchanged)
 
 
+def exported_experiments() -> tuple[str, ...]:
+    """What ``mask export`` writes: every declared experiment and the ad-hoc runs of ``mask train``."""
+    return tuple(dict.fromkeys((*declared_experiments(), schema.DEFAULT_EXPERIMENT)))
+
+
+def default_out_dir() -> Path:
+    """``$MASK_HOME/reports`` (the working directory's ``reports`` when MASK_HOME is unset)."""
+    return tracking.project_home() / "reports"
+
+
+def _inside(folder: Path, path: Path) -> bool:
+    import os
+
+    base = Path(os.path.abspath(folder))
+    return Path(os.path.abspath(path)).is_relative_to(base)
+
+
+def run_policy(client, run, experiment: str) -> bytes | None:
+    """The compressed policy of a finished run, or None if the store has no weights of it: the run's own
+    ``model.pt`` (the final networks the trainer logs), else the policy an import logged, else the run's
+    final checkpoint in the store's run folder (``runs/checkpoints/<experiment>/<run key>/checkpoint.pt``)."""
+    import os
+    import tempfile
+    from unittest import mock
+
+    from mask import checkpoint, policy
+
+    run_id = run.info.run_id
+    names = {f.path for f in tracking.retry(client.list_artifacts, run_id) if not f.is_dir}
+    quiet = mock.patch.dict(os.environ, {"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"})
+    with tempfile.TemporaryDirectory() as tmp, quiet:
+        if policy.POLICY_ARTIFACT in names:
+            local = tracking.retry(client.download_artifacts, run_id, policy.POLICY_ARTIFACT, tmp)
+            return Path(local).read_bytes()
+        state = None
+        if "model.pt" in names:
+            import torch
+
+            local = tracking.retry(client.download_artifacts, run_id, "model.pt", tmp)
+            state = torch.load(local, map_location="cpu", weights_only=True)
+        else:
+            key = run.data.tags.get(schema.TAG_RUN_KEY, "")
+            try:
+                path = checkpoint.checkpoint_dir(experiment, key) / checkpoint.CHECKPOINT_NAME
+            except tracking.BadNameError:
+                return None
+            if not path.is_file():
+                return None
+            state = checkpoint.load_checkpoint(path)
+            if state.get("run_key") != key:
+                return None
+    cfg = state.get("config") or _logged_config(client, run_id)
+    if cfg is None or "learner" not in state:
+        return None
+    return policy.policy_bytes(cfg, policy.controller_state(state["learner"]))
+
+
+def _logged_config(client, run_id: str) -> dict | None:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            local = tracking.retry(client.download_artifacts, run_id, "config.json", tmp)
+        except Exception:  # noqa: BLE001 - no config artifact: no policy either
+            return None
+        return json.loads(Path(local).read_text())
+
+
+def policy_file_name(doc: dict[str, Any]) -> str:
+    """The policy file beside a run file: ``<experiment>-<run key>.policy.pt.xz``."""
+    from mask.policy import POLICY_SUFFIX
+
+    return file_name(doc)[: -len(".json")] + POLICY_SUFFIX
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    tmp.replace(path)
+
+
 def export_runs(
-    out_dir: str | Path = "reports",
+    out_dir: str | Path | None = None,
     profile: str | None = None,
     uri: str | None = None,
     echo: Callable[[str], None] = print,
+    weights: bool = True,
+    experiments: Sequence[str] | None = None,
 ) -> ExportResult:
-    """Write every FINISHED run of the declared experiments (of budget ``profile``, or all budgets) to
-    ``out_dir/<budget>/runs/<experiment>-<run key>.json``. A file whose text would not change is left as is."""
+    """Write every FINISHED run of the exported experiments (of budget ``profile``, or all budgets) to
+    ``out_dir/<budget>/runs/<experiment>-<run key>.json`` (``out_dir`` default ``$MASK_HOME/reports``), with
+    the run's policy beside it when the store has its weights (``weights``). A file whose content would not
+    change is left as is. Every path is worked out and checked before the first file is written: a budget tag
+    that is not a plain folder name, or a path that would leave ``out_dir``, is a ``TransferError`` and
+    nothing is written. ``experiments``: these experiment names instead of ``exported_experiments()``."""
+    from mask import policy
+
+    out = Path(out_dir) if out_dir is not None else default_out_dir()
     c = tracking.client(uri)
     result = ExportResult([], [])
     query = f"attributes.status = '{_FINISHED}'"
     if profile:
+        _check_path_name(profile, "profile", "reports/")
         query += f" and tags.`{schema.TAG_BUDGET}` = {tracking.quote(profile)}"
-    for name in declared_experiments():
+    planned: list[tuple[Path, str, bytes | None]] = []
+    for name in experiments if experiments is not None else exported_experiments():
         exp = tracking.retry(c.get_experiment_by_name, name)
         if exp is None or exp.lifecycle_stage != "active":
             continue
@@ -212,19 +308,45 @@ def export_runs(
             if not run.data.tags.get(schema.TAG_RUN_KEY):
                 echo(f"  skipped run {run.info.run_id} of {name}: no {schema.TAG_RUN_KEY} tag")
                 continue
+            budget = run.data.tags.get(schema.TAG_BUDGET, "untagged")
+            try:
+                _check_path_name(budget, f"tag {schema.TAG_BUDGET} of run {run.info.run_id}", "reports/")
+                _check_path_name(run.data.tags[schema.TAG_RUN_KEY], f"run key of run {run.info.run_id}")
+            except TransferError as exc:
+                raise TransferError(f"nothing exported: {exc}") from None
             doc = run_document(c, run)
             doc["experiment"] = name
-            folder = Path(out_dir) / run.data.tags.get(schema.TAG_BUDGET, "untagged") / RUNS_DIRNAME
-            path = folder / file_name(doc)
-            text = dumps(doc)
-            if path.exists() and path.read_text(encoding="utf-8") == text:
-                result.unchanged.append(path)
-                continue
-            folder.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".json.tmp")
-            tmp.write_text(text, encoding="utf-8")
-            tmp.replace(path)
-            result.written.append(path)
+            data = None
+            if weights and run.data.tags.get(schema.TAG_ROLE) != "eval":
+                data = run_policy(c, run, run.data.tags.get(schema.TAG_EXPERIMENT) or name)
+            if data is not None:
+                doc["weights"] = {
+                    "file": policy_file_name(doc),
+                    "format": policy.POLICY_FORMAT,
+                    "bytes": len(data),
+                    "sha256": policy.sha256(data),
+                }
+            path = out / budget / RUNS_DIRNAME / file_name(doc)
+            if not _inside(out, path):
+                raise TransferError(
+                    f"nothing exported: run {run.info.run_id} would be written to {path}, outside {out}"
+                )
+            planned.append((path, dumps(doc), data))
+    for path, text, data in planned:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        changed = not (path.exists() and path.read_text(encoding="utf-8") == text)
+        if data is not None:
+            result.weights += 1
+            result.weight_bytes += len(data)
+            beside = path.with_name(policy_file_name(json.loads(text)))
+            if not (beside.exists() and beside.read_bytes() == data):
+                _write_atomic(beside, data)
+                changed = True
+        if not changed:
+            result.unchanged.append(path)
+            continue
+        _write_atomic(path, text.encode("utf-8"))
+        result.written.append(path)
     return result
 
 
@@ -267,13 +389,20 @@ def _metrics(value: Any) -> dict[str, dict[str, list]]:
     return value
 
 
+def _check_path_name(value: str, what: str, under: str = "runs/") -> str:
+    try:
+        return tracking.check_name(value, what, under)
+    except tracking.BadNameError as exc:
+        raise TransferError(str(exc)) from None
+
+
 def validate(doc: Any) -> dict[str, Any]:
     """A ``mask.run.v1`` document checked completely; raises ``TransferError`` naming the first problem."""
     if not isinstance(doc, dict):
         raise TransferError("not a run file (expected a JSON object)")
     if doc.get("format") != FORMAT:
         raise TransferError(f"not a {FORMAT} run file (format {doc.get('format')!r})")
-    missing, unknown = _KEYS - set(doc), set(doc) - _KEYS
+    missing, unknown = _KEYS - set(doc), set(doc) - _KEYS - {"weights"}
     if missing:
         raise TransferError(f"missing key(s) {sorted(missing)}")
     if unknown:
@@ -281,6 +410,11 @@ def validate(doc: Any) -> dict[str, Any]:
     for key in ("experiment", "run_key"):
         if not isinstance(doc[key], str) or not doc[key].strip():
             raise TransferError(f"'{key}' must be a non-empty string")
+    # Every field that later names a folder or a file is checked as `mask train` checks it: the experiment
+    # (runs/checkpoints/<experiment>/), the run key (runs/leases/<run key>.lock, the checkpoint folder) and the
+    # budget tag (reports/<budget>/ of `mask export` and `mask figures`).
+    _check_path_name(doc["experiment"], "experiment")
+    _check_path_name(doc["run_key"], "run_key")
     if not isinstance(doc["run_name"], str):
         raise TransferError("'run_name' must be a string")
     if doc["status"] != _FINISHED:
@@ -296,11 +430,15 @@ def validate(doc: Any) -> dict[str, Any]:
             f"tag {schema.TAG_RUN_KEY} ({tags.get(schema.TAG_RUN_KEY)!r}) differs from "
             f"run_key {doc['run_key']!r}"
         )
+    if schema.TAG_BUDGET in tags:
+        _check_path_name(tags[schema.TAG_BUDGET], f"tag {schema.TAG_BUDGET}", "reports/")
     if tags.get(schema.TAG_EXPERIMENT, doc["experiment"]) != doc["experiment"]:
         raise TransferError(
             f"tag {schema.TAG_EXPERIMENT} ({tags[schema.TAG_EXPERIMENT]!r}) differs from "
             f"experiment {doc['experiment']!r}"
         )
+    if "weights" in doc:
+        _weights_entry(doc)
     artifacts = doc["artifacts"]
     if not isinstance(artifacts, dict):
         raise TransferError("'artifacts' must be an object")
@@ -310,6 +448,48 @@ def validate(doc: Any) -> dict[str, Any]:
         if not isinstance(content, dict):
             raise TransferError(f"artifact {path!r} must be a JSON object")
     return doc
+
+
+def _weights_entry(doc: dict[str, Any]) -> dict[str, Any]:
+    from mask.policy import POLICY_FORMAT
+
+    w = doc["weights"]
+    if not isinstance(w, dict) or set(w) != {"file", "format", "bytes", "sha256"}:
+        raise TransferError("'weights' must be an object with exactly 'file', 'format', 'bytes', 'sha256'")
+    if w["file"] != policy_file_name(doc):  # a plain name beside the run file, never a path
+        raise TransferError(f"'weights' file must be {policy_file_name(doc)!r}, got {w['file']!r}")
+    if w["format"] != POLICY_FORMAT:
+        raise TransferError(f"'weights' format must be {POLICY_FORMAT!r}, got {w['format']!r}")
+    if not (_is_int(w["bytes"]) and w["bytes"] > 0):
+        raise TransferError("'weights' bytes must be a positive integer")
+    if not (isinstance(w["sha256"], str) and re.fullmatch(r"[0-9a-f]{64}", w["sha256"])):
+        raise TransferError("'weights' sha256 must be 64 hexadecimal digits")
+    return w
+
+
+def read_weights(path: str | Path, doc: dict[str, Any]) -> bytes | None:
+    """The policy file a validated run file names (beside it), checked against its size and SHA-256 and read
+    as a policy; None if the run file carries no weights. ``TransferError`` names the file."""
+    from mask import policy
+
+    if "weights" not in doc:
+        return None
+    w = doc["weights"]
+    beside = Path(path).with_name(w["file"])
+    try:
+        data = beside.read_bytes()
+    except OSError as exc:
+        raise TransferError(f"{path}: its weights {beside} cannot be read ({exc.strerror or exc})") from None
+    if len(data) != w["bytes"] or policy.sha256(data) != w["sha256"]:
+        raise TransferError(
+            f"{beside}: checksum mismatch ({len(data)} bytes, expected {w['bytes']} with the SHA-256 its run "
+            "file names): damaged or replaced"
+        )
+    try:
+        policy.read_policy(data, str(beside))
+    except policy.PolicyError as exc:
+        raise TransferError(str(exc)) from None
+    return data
 
 
 def read(path: str | Path) -> dict[str, Any]:
@@ -350,15 +530,21 @@ class ImportResult:
     imported: list[Path]
     present: list[Path]  # a FINISHED run with that key is already in the store
     conflicts: list[str]  # a run in another state has that key: not imported (one line each)
+    without_weights: list[Path] = field(default_factory=list)  # imported training runs with no policy file
+    weights_added: int = 0  # runs already present without weights that got the policy their file carries
 
 
-def load_all(paths: Sequence[str | Path]) -> list[tuple[Path, dict[str, Any]]]:
-    """Every file read and validated before anything is written; one error line naming every bad file."""
+def load_all(paths: Sequence[str | Path]) -> list[tuple[Path, dict[str, Any], bytes | None]]:
+    """Every file (and the policy file it names) read and validated before anything is written; one error
+    line naming every bad file. Returns (file, document, policy bytes or None) per distinct run."""
     files = expand_paths(paths)
     docs, errors = [], []
+    weights: dict[Path, bytes | None] = {}
     for f in files:
         try:
-            docs.append((f, read(f)))
+            doc = read(f)
+            weights[f] = read_weights(f, doc)
+            docs.append((f, doc))
         except TransferError as exc:
             errors.append(str(exc))
     if errors:
@@ -382,7 +568,7 @@ def load_all(paths: Sequence[str | Path]) -> list[tuple[Path, dict[str, Any]]]:
                 )
             continue
         seen[key] = (f, doc)
-        unique.append((f, doc))
+        unique.append((f, doc, weights[f]))
     return unique
 
 
@@ -396,8 +582,27 @@ def _batches(tags: list, params: list, metrics: list):
         yield t, p, m
 
 
-def _create(c, experiment_id: str, doc: dict[str, Any]) -> str:
-    """One run with everything in the document; FINISHED last; deleted again if the store fails half-way."""
+def _has_weights(c, run_id: str) -> bool:
+    from mask.policy import POLICY_ARTIFACT
+
+    names = {f.path for f in tracking.retry(c.list_artifacts, run_id)}
+    return bool(names & {POLICY_ARTIFACT, "model.pt"})
+
+
+def _log_policy(c, run_id: str, weights: bytes) -> None:
+    import tempfile
+
+    from mask.policy import POLICY_ARTIFACT
+
+    with tempfile.TemporaryDirectory() as tmp:
+        local = Path(tmp) / POLICY_ARTIFACT
+        local.write_bytes(weights)
+        tracking.retry(c.log_artifact, run_id, str(local))
+
+
+def _create(c, experiment_id: str, doc: dict[str, Any], weights: bytes | None = None) -> str:
+    """One run with everything in the document (and its policy, as the artifact ``POLICY_ARTIFACT``);
+    FINISHED last; deleted again if the store fails half-way."""
     from mlflow.entities import Metric, Param, RunTag
 
     run_name = doc["run_name"] or doc["tags"].get(_RUN_NAME_TAG) or None
@@ -415,6 +620,8 @@ def _create(c, experiment_id: str, doc: dict[str, Any]) -> str:
             tracking.retry(c.log_batch, run_id, metrics=m, params=p, tags=t)
         for path, content in sorted(doc["artifacts"].items()):
             tracking.retry(c.log_dict, run_id, content, path)
+        if weights is not None:
+            _log_policy(c, run_id, weights)
         tracking.retry(c.set_terminated, run_id, _FINISHED, end_time=doc["end_time"])
     except BaseException:
         with contextlib.suppress(Exception):
@@ -439,22 +646,27 @@ def import_runs(paths: Sequence[str | Path], uri: str | None = None) -> ImportRe
     if not docs:
         return result
     c = tracking.client(uri)
-    names = sorted({doc["experiment"] for _, doc in docs})
+    names = sorted({doc["experiment"] for _, doc, _ in docs})
     exp_ids = {name: tracking.get_or_create_experiment(name, c=c) for name in names}
     runs = {name: _existing(c, exp_id) for name, exp_id in exp_ids.items()}
     todo = []
-    for f, doc in docs:
+    for f, doc, weights in docs:
         existing = runs[doc["experiment"]].get(doc["run_key"])
         if existing is None:
-            todo.append((f, doc))
+            todo.append((f, doc, weights))
         elif existing.info.status == _FINISHED:
             result.present.append(f)
+            if weights is not None and not _has_weights(c, existing.info.run_id):
+                _log_policy(c, existing.info.run_id, weights)
+                result.weights_added += 1
         else:
             result.conflicts.append(
                 f"{f}: a {existing.info.status} run with run key {doc['run_key']} is already "
                 f"in experiment {doc['experiment']} (run {existing.info.run_id}); not imported"
             )
-    for f, doc in todo:
-        _create(c, exp_ids[doc["experiment"]], doc)
+    for f, doc, weights in todo:
+        _create(c, exp_ids[doc["experiment"]], doc, weights)
         result.imported.append(f)
+        if weights is None and doc["tags"].get(schema.TAG_ROLE) != "eval":
+            result.without_weights.append(f)
     return result

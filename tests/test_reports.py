@@ -60,7 +60,7 @@ class Store:
             schema.TAG_SERIES: label,
             schema.TAG_EXPERIMENT: experiment,
             schema.TAG_ROLE: "run",
-            schema.TAG_RUN_KEY: f"{algo}-k{k}-p{erasure}-s{seed}-{budget}-{status}",
+            schema.TAG_RUN_KEY: f"{algo}-k{k}-p{erasure}-s{seed}-{budget}-{status}".replace("/", "_"),
             schema.TAG_RESULTS_VERSION: str(config.RESULTS_VERSION),
         }
         if status == "FAILED":

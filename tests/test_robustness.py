@@ -163,3 +163,82 @@ def test_declared_robustness_file_plans_against_the_paper_source():
         tasks = robustness.plan(rob, profile)
         keys = {s.run_key for s in sweep.expand(rob.source, profile) if s.series in rob.from_series}
         assert {t.run_key for t in tasks} == keys and len(tasks) == len(keys) * len(rob.values)
+
+
+def test_exported_weights_make_an_imported_run_evaluable_and_robustness_rerunnable(
+    files, tmp_path, monkeypatch
+):
+    """A run file travels with its policy (the controller, float32, compressed, SHA-256 in the run file): in a
+    fresh store the imported run renders a GIF and its robustness evaluations run without training."""
+    import lzma
+
+    from mask import evaluate, policy
+
+    src, rob = files
+    _train(src, seeds={1})
+    out = tmp_path / "export"
+    result = transfer.export_runs(out, experiments=["src_exp"])
+    assert len(result.files) == 1 and result.weights == 1
+    doc = json.loads(result.files[0].read_text())
+    weights = result.files[0].with_name(doc["weights"]["file"])
+    data = weights.read_bytes()
+    assert doc["weights"]["bytes"] == len(data) == result.weight_bytes and len(data) < 200_000
+    assert doc["weights"]["sha256"] == policy.sha256(data)
+    state = policy.read_policy(data, "x")
+    assert state["config"]["algo"] == "mask" and all(
+        v.dtype == torch_float32() for v in state["controller"].values() if v.is_floating_point()
+    )
+    assert not any(k.startswith(("mixer", "target", "repr")) for k in state["controller"])
+    # a second export of the same store changes nothing
+    again = transfer.export_runs(out, experiments=["src_exp"])
+    assert again.written == [] and weights.read_bytes() == data
+
+    monkeypatch.setenv("MASK_HOME", str(tmp_path / "fresh"))
+    imported = transfer.import_runs([out / "tiny" / "runs"])
+    assert len(imported.imported) == 1 and imported.without_weights == []
+    run = tracking.search_runs(
+        [tracking.client().get_experiment_by_name("src_exp").experiment_id], "", max_results=1
+    )[0]
+    res = evaluate.evaluate(run.info.run_id, render="gif", out_dir=tmp_path / "gif", episodes=2)
+    assert res["artifact"].name == "episode.gif" and res["artifact"].read_bytes()[:6] in (
+        b"GIF89a",
+        b"GIF87a",
+    )
+    done = robustness.run(rob, "tiny")
+    assert (done.done, len(done.errors), len(done.waiting)) == (2, 0, 2)  # seed 2 was never trained
+    # re-exported from the imported store: the same policy file, byte for byte
+    back = transfer.export_runs(tmp_path / "back", experiments=["src_exp"])
+    assert back.files[0].with_name(doc["weights"]["file"]).read_bytes() == data
+
+    # a damaged policy: refused on import with one line naming it, nothing imported
+    monkeypatch.setenv("MASK_HOME", str(tmp_path / "third"))
+    damaged = bytearray(data)
+    damaged[len(damaged) // 2] ^= 0xFF
+    weights.write_bytes(bytes(damaged))
+    with pytest.raises(transfer.TransferError, match="checksum mismatch") as err:
+        transfer.import_runs([out / "tiny" / "runs"])
+    assert str(weights) in str(err.value)
+    assert not (tmp_path / "third" / "runs").exists()
+    # a matching checksum over bytes that are not a policy (the run file edited too): still refused
+    junk = lzma.compress(b"not a policy")
+    weights.write_bytes(junk)
+    doc["weights"].update(bytes=len(junk), sha256=policy.sha256(junk))
+    result.files[0].write_text(transfer.dumps(doc))
+    with pytest.raises(transfer.TransferError, match="not a readable policy"):
+        transfer.import_runs([out / "tiny" / "runs"])
+
+    # a run file without weights (exported before they travelled): imported, and eval says so in one line
+    del doc["weights"]
+    result.files[0].write_text(transfer.dumps(doc))
+    weights.unlink()
+    imported = transfer.import_runs([out / "tiny" / "runs"])
+    assert imported.without_weights == imported.imported and len(imported.imported) == 1
+    with pytest.raises(evaluate.EvalError, match="has no weights") as err:
+        evaluate.evaluate(doc["run_key"], log=False)
+    assert "not finished" not in str(err.value) and "\n" not in str(err.value)
+
+
+def torch_float32():
+    import torch
+
+    return torch.float32

@@ -162,3 +162,102 @@ def test_evaluation_never_changes_the_training_stream(home, tiny):
     assert len(tracking.metric_history(rarely.run_id, schema.M_TEST_RETURN)) == 2
     for key in (schema.M_LOSS, schema.M_COMM_RATE, schema.M_TRAIN_RETURN):
         assert _history(often.run_id, key) == _history(rarely.run_id, key), key
+
+
+def _interrupted_run(cfg, experiment, at):
+    """Train ``cfg`` until t_env == ``at``, then die as a killed process would (no status update)."""
+    from mask import train as train_module
+
+    original = train_module.Trainer.collect_step
+
+    def dying(self):
+        if self.counters.t_env == at:
+            raise _Stop()
+        original(self)
+
+    train_module.Trainer.collect_step = dying
+    try:
+        with pytest.raises(_Stop):
+            train(cfg, experiment=experiment)
+    finally:
+        train_module.Trainer.collect_step = original
+
+
+def test_a_checkpoint_damaged_in_the_middle_is_refused_and_the_previous_one_offered(home, tiny, capsys):
+    """Bytes overwritten in the middle of checkpoint.pt loaded without error (torch does not check) and the
+    run trained on garbage; now its checksum says so in one line and the previous good checkpoint resumes."""
+    from mask import checkpoint, cli
+
+    overrides = {"algo": "qmix", "env": "hallway", "seed": 7, **tiny, "t_max": 1000}
+    cfg = resolve(overrides)
+    reference = train(cfg, experiment="clean")
+    _interrupted_run(cfg, "damaged", at=730)  # checkpoints at 200, 400, 600: newest 600, previous 400
+    folder = checkpoint_dir("damaged", cfg_key := reference.run_key)
+    path = folder / CHECKPOINT_NAME
+    assert {p.name for p in folder.iterdir()} >= {
+        CHECKPOINT_NAME,
+        checkpoint.PREVIOUS_NAME,
+        checkpoint.SUMS_NAME,
+    }
+    assert checkpoint.verify(path) and checkpoint.verify(folder / checkpoint.PREVIOUS_NAME)
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 64] = b"\x5a" * 64
+    path.write_bytes(bytes(data))
+    torch.load(path, weights_only=True)  # the reason for checksums: torch itself reads it without complaint
+    damaged = path.read_bytes()
+    run_before = tracking.find_run(tracking.get_or_create_experiment("damaged"), cfg_key)
+
+    with pytest.raises(CheckpointError, match="--from-checkpoint previous"):
+        train(cfg, experiment="damaged")
+    capsys.readouterr()  # (MLflow's own lines while the store was made)
+    code = cli.main(
+        [
+            "train",
+            "--experiment",
+            "damaged",
+            *(f"--set={k}={v}" for k, v in overrides.items() if k != "algo"),
+            "--algo",
+            "qmix",
+        ]
+    )
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 2 and len(err) == 1 and str(path) in err[0] and "SHA-256" in err[0], err
+    assert path.read_bytes() == damaged  # left as it was
+    after = tracking.get_run(run_before.info.run_id)
+    assert after.info.status == run_before.info.status and after.data.metrics == run_before.data.metrics
+
+    resumed = train(cfg, experiment="damaged", from_checkpoint="previous")
+    assert resumed.status == "FINISHED" and resumed.run_id == run_before.info.run_id
+    assert _history(resumed.run_id, schema.M_TEST_RETURN) == _history(reference.run_id, schema.M_TEST_RETURN)
+    assert checkpoint.verify(path)  # the damaged file was dropped, a good one written
+
+
+def test_a_kill_between_the_checkpoint_renames_resumes_from_the_previous_one(home, tiny):
+    from mask import checkpoint
+
+    cfg = resolve({"algo": "qmix", "env": "hallway", "seed": 8, **tiny, "t_max": 1000})
+    _interrupted_run(cfg, "renames", at=730)
+    from mask.config import run_key
+
+    folder = checkpoint_dir("renames", run_key(cfg))
+    # killed after the newest file moved to prev, before the new one was renamed into place
+    (folder / CHECKPOINT_NAME).replace(folder / checkpoint.PREVIOUS_NAME)
+    state = checkpoint.resume_state(folder / CHECKPOINT_NAME)
+    assert state is not None and state["counters"]["t_env"] == 600
+    assert train(cfg, experiment="renames").status == "FINISHED"
+
+
+def test_a_checkpoint_folder_from_before_checksums_still_resumes(home, tiny):
+    """Runs in progress when checksums were introduced have no sums file: read unverified, as before."""
+    from mask import checkpoint
+    from mask.config import run_key
+
+    cfg = resolve({"algo": "qmix", "env": "hallway", "seed": 9, **tiny, "t_max": 1000})
+    _interrupted_run(cfg, "legacy", at=730)
+    folder = checkpoint_dir("legacy", run_key(cfg))
+    (folder / checkpoint.SUMS_NAME).unlink()
+    (folder / checkpoint.PREVIOUS_NAME).unlink()
+    assert checkpoint.verify(folder / CHECKPOINT_NAME) is None
+    assert train(cfg, experiment="legacy").status == "FINISHED"
+    assert checkpoint.verify(folder / CHECKPOINT_NAME) is True

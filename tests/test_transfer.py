@@ -199,3 +199,101 @@ def test_a_real_trained_run_round_trips_exactly(home, tiny, tmp_path):
     assert len(transfer.import_runs(first.files, uri=dst).imported) == 1
     second = transfer.export_runs(tmp_path / "b", uri=dst)
     assert second.files[0].read_bytes() == first.files[0].read_bytes()
+
+
+# ---- names that become paths ---------------------------------------------------------------------------
+
+KEY = "0123456789abcdef"
+
+
+def _doc(**changes) -> dict:
+    """A minimal valid run file: the fields that later name folders and files are the ones varied."""
+    doc = {
+        "format": transfer.FORMAT,
+        "experiment": "fig2",
+        "run_key": KEY,
+        "run_name": "r",
+        "status": "FINISHED",
+        "start_time": 1,
+        "end_time": 2,
+        "tags": {schema.TAG_RUN_KEY: KEY, schema.TAG_BUDGET: "short"},
+        "params": {},
+        "metrics": {},
+        "artifacts": {},
+    }
+    for key, value in changes.items():
+        if key == "budget":
+            doc["tags"][schema.TAG_BUDGET] = value
+        elif key == "run_key":
+            doc["run_key"] = doc["tags"][schema.TAG_RUN_KEY] = value
+        else:
+            doc[key] = value
+    return doc
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"budget": "../evil"}, "bad tag mask.budget '../evil'"),
+        ({"budget": "/tmp/evil"}, "bad tag mask.budget '/tmp/evil'"),
+        ({"budget": ".."}, "bad tag mask.budget"),
+        ({"run_key": "../../x"}, "bad run_key '../../x'"),
+        ({"run_key": "a/b"}, "bad run_key 'a/b'"),
+        ({"experiment": "../fig2"}, "bad experiment '../fig2'"),
+        ({"experiment": "/abs"}, "bad experiment '/abs'"),
+    ],
+)
+def test_import_refuses_names_that_would_become_paths(home, tmp_path, capsys, changes, message):
+    """An imported budget tag became reports/<budget>/runs/ of a later export, anywhere on disk; a run key or
+    experiment with '../' reached the checkpoint and lease folders."""
+    from mask import cli as mask_cli
+
+    good, bad = tmp_path / "in" / "good.json", tmp_path / "in" / "bad.json"
+    good.parent.mkdir()
+    good.write_text(transfer.dumps(_doc(run_key="fedcba9876543210")))
+    bad.write_text(json.dumps(_doc(**changes)))
+    with pytest.raises(transfer.TransferError, match="nothing imported") as err:
+        transfer.import_runs([good.parent])
+    assert message in str(err.value) and str(bad) in str(err.value)
+    assert mask_cli.main(["import", str(good.parent)]) == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and message in lines[0]
+    assert not (home / "runs").exists()  # not even the store was created
+
+
+def test_export_refuses_a_path_outside_its_folder(home, tmp_path, capsys):
+    """A store that already holds a run with a bad budget tag (written by other tools): export writes nothing."""
+    from mask import cli as mask_cli
+    from mask import tracking
+
+    c = tracking.client()
+    exp = tracking.get_or_create_experiment("fig2", c=c)
+    ok = tracking.create_run(exp, "ok", {schema.TAG_RUN_KEY: "fedcba9876543210", schema.TAG_BUDGET: "short"})
+    tracking.set_terminated(ok, "FINISHED")
+    evil = tracking.create_run(exp, "evil", {schema.TAG_RUN_KEY: KEY, schema.TAG_BUDGET: "../../evil"})
+    tracking.set_terminated(evil, "FINISHED")
+    capsys.readouterr()  # (MLflow's own lines while the store was made)
+    out = tmp_path / "deep" / "out"
+    with pytest.raises(transfer.TransferError, match=r"nothing exported: bad tag mask\.budget"):
+        transfer.export_runs(out)
+    assert mask_cli.main(["export", "--out", str(out)]) == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "'../../evil'" in lines[0] and evil in lines[0]
+    assert not (tmp_path / "deep").exists() and not (tmp_path / "evil").exists()
+    assert mask_cli.main(["export", "--out", str(out), "--profile", "../x"]) == 2
+
+
+def test_export_goes_under_mask_home_and_includes_adhoc_runs(home, tmp_path, monkeypatch, capsys):
+    """`mask export` wrote to ./reports of the working folder and never exported `mask train` runs."""
+    from mask import cli as mask_cli
+    from mask import tracking
+
+    exp = tracking.get_or_create_experiment(schema.DEFAULT_EXPERIMENT)
+    rid = tracking.create_run(exp, "r", {schema.TAG_RUN_KEY: KEY, schema.TAG_BUDGET: "custom"})
+    tracking.set_terminated(rid, "FINISHED")
+    elsewhere = tmp_path / "cwd"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert mask_cli.main(["export"]) == 0
+    assert (home / "reports" / "custom" / "runs" / f"adhoc-{KEY}.json").is_file()
+    assert list(elsewhere.iterdir()) == []
