@@ -60,6 +60,7 @@ def _progress_printer(prefix: str = ""):
 def cmd_train(args: argparse.Namespace) -> int:
     from mask import config, schema, tracking
     from mask.checkpoint import CheckpointError
+    from mask.signals import Terminated, signal_handlers
     from mask.tracked_run import train
 
     overrides = config.parse_set(args.set or [])
@@ -87,16 +88,26 @@ def cmd_train(args: argparse.Namespace) -> int:
         flush=True,
     )
     try:
-        result = train(
-            cfg,
-            experiment=experiment,
-            progress=_progress_printer(),
-            retry_failed=args.retry_failed,
-            from_checkpoint=args.from_checkpoint,
-        )
+        with signal_handlers():
+            result = train(
+                cfg,
+                experiment=experiment,
+                progress=_progress_printer(),
+                retry_failed=args.retry_failed,
+                from_checkpoint=args.from_checkpoint,
+            )
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except Terminated as exc:
+        run = tracking.find_run(tracking.get_or_create_experiment(experiment), key)
+        what = f"run {run.info.run_id} marked {run.info.status}" if run is not None else "no run recorded"
+        print(
+            f"stopped by {exc.name}: {what} ({run.data.tags.get(schema.TAG_FAILURE, '') if run else ''}); "
+            "the same command resumes it",
+            file=sys.stderr,
+        )
+        return exc.exit_code
     summary = " ".join(f"{k}={v:.4g}" for k, v in sorted(result.metrics.items()) if k.endswith("_mean"))
     print(f"{result.status}: run {result.run_id} ({result.reason or 'ok'}) {summary}")
     return 0 if result.status in ("FINISHED", "SKIPPED", "HELD") else EXIT_FAILED
@@ -408,6 +419,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, BadNameError, TrackingError) as exc:  # one line naming the problem, nothing changed
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except KeyboardInterrupt:  # Ctrl-C outside a training loop: nothing half-done to report
+        print("interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

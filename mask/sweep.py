@@ -16,8 +16,10 @@ an MLflow server; the driver passes ``MASK_HOME`` and the resolved tracking URI 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
+import signal
 import sys
 import time
 import traceback
@@ -41,7 +43,9 @@ from mask.experiments import (
     source_root,
     studies_dir,
 )
+from mask.signals import Terminated, signal_handlers
 
+STOP_GRACE_S = 30.0  # interrupted sweep: how long the runs in flight get to checkpoint and end KILLED
 DEFAULT_MAX_RETRIES = 3  # retries of a run whose worker died: `mask reproduce`, `mask study` and the API
 RAY_NAMESPACE = "mask"
 
@@ -77,14 +81,22 @@ def execute(spec: dict[str, Any], board=None, attempt: int = 1, retry_failed: bo
         reporter = progress.Reporter(board, uid, attempt=attempt)
         reporter.send(t_max=int(cfg.t_max))
         callbacks = train.Callbacks(on_evaluation=[reporter.evaluation])
-        res = tracked_run.train(
-            cfg,
-            experiment=spec["experiment"],
-            tags=dict(spec["tags"]),
-            progress=reporter,
-            callbacks=callbacks,
-            retry_failed=retry_failed,
-        )
+        try:
+            # SIGTERM (Ray stopping the worker, a node draining): checkpoint, the run KILLED with the reason,
+            # then the worker ends as a killed one would, so that the driver retries the run from there
+            with signal_handlers((signal.SIGTERM,)):
+                res = tracked_run.train(
+                    cfg,
+                    experiment=spec["experiment"],
+                    tags=dict(spec["tags"]),
+                    progress=reporter,
+                    callbacks=callbacks,
+                    retry_failed=retry_failed,
+                )
+        except Terminated as exc:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(exc.exit_code)
         out.update(
             run_id=res.run_id,
             status=res.status,
@@ -469,9 +481,20 @@ def run_specs(
                     )
                     say(st.line)
                     last_line = now
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated) as exc:
+        # the runs in flight are asked to stop as a pruned trial is (checkpoint, KILLED with the reason) and
+        # given a moment to do it before Ray is shut down under them
+        why = exc.name if isinstance(exc, Terminated) else "Ctrl-C"
+        from mask.tracked_run import request_stop
+
+        for s, _, _ in list(inflight.values()) if "inflight" in locals() else []:
+            with contextlib.suppress(Exception):
+                request_stop(s.experiment, s.run_key, f"sweep interrupted ({why})")
+        if "inflight" in locals() and inflight:
+            with contextlib.suppress(BaseException):
+                ray.wait(list(inflight), num_returns=len(inflight), timeout=STOP_GRACE_S)
         say(
-            f"[{title}] interrupted: run the same command again to resume (finished runs are skipped, "
+            f"[{title}] interrupted ({why}): run the same command again to resume (finished runs are skipped, "
             "unfinished ones resume from their checkpoints)"
         )
         raise
@@ -540,16 +563,19 @@ def sweep(
     code = 0
     if specs:
         try:
-            result = run_specs(
-                specs,
-                title=title,
-                address=address,
-                max_retries=max_retries,
-                num_cpus=num_cpus,
-                retry_failed=retry_failed,
-            )
+            with signal_handlers((signal.SIGTERM,)):  # the driver: stop the runs in flight, then end
+                result = run_specs(
+                    specs,
+                    title=title,
+                    address=address,
+                    max_retries=max_retries,
+                    num_cpus=num_cpus,
+                    retry_failed=retry_failed,
+                )
         except KeyboardInterrupt:
             return 130
+        except Terminated as exc:
+            return exc.exit_code
         except tracking.TrackingError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2

@@ -13,6 +13,13 @@ the ``config.json`` artifact, every metric with step = t_env, and at the end the
 
 Stopping: ``request_stop(experiment, key, reason)`` writes a file beside the run's checkpoint; the running
 trainer checkpoints and ends its MLflow run KILLED with the reason (status STOPPED, resumable).
+
+Signals (``signal_handlers``, installed by ``mask train`` and by every sweep worker): SIGTERM (what a cluster
+scheduler or Ray sends before it kills a process) and, in ``mask train``, SIGINT (Ctrl-C) raise ``Terminated``.
+While the training loop runs the signal is only noted and raised at the next safe point (between two steps, at
+the trainer's progress callback, at most a couple of seconds later), so the checkpoint then written is the
+state of a whole step and the run resumes exactly. Anywhere else it is raised at once. Either way the MLflow
+run ends KILLED with the signal and t_env as its reason, and the caller exits 128 + the signal number.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ from mask.config import RESULTS_VERSION, RunConfig, run_key
 from mask.learner import DivergenceError
 from mask.provenance import git_commit, package_versions
 from mask.registry import get as get_algorithm
+from mask.signals import Terminated, deferred_signals, raise_pending
 from mask.train import Callbacks, Progress, Trainer
 
 TRACE_EVAL_INDEX = 10**6  # evaluation index of the traced episode (its own seed, outside the test series)
@@ -73,6 +81,7 @@ def _stop_watch(path: Path, progress: Callable[[Progress], None] | None) -> Call
     started, last = time.time(), [0.0]
 
     def watch(p: Progress) -> None:
+        raise_pending()  # a signal noted since the last call: end the run here, between two steps
         if progress is not None:
             progress(p)
         now = time.time()
@@ -251,7 +260,9 @@ def _train_leased(
         save_checkpoint(trainer.state_dict(), ckpt_path)
 
     try:
-        final = trainer.run(log, checkpoint, _stop_watch(ckpt_path.parent / STOP_NAME, progress))
+        with deferred_signals():
+            final = trainer.run(log, checkpoint, _stop_watch(ckpt_path.parent / STOP_NAME, progress))
+            raise_pending()
         checkpoint()
         _log_final_artifacts(trainer, run_id, client)
     except DivergenceError as exc:
@@ -264,6 +275,17 @@ def _train_leased(
         tracking.set_tags(run_id, {schema.TAG_STOPPED_AT: str(trainer.counters.t_env)}, c=client)
         tracking.set_terminated(run_id, "KILLED", reason, c=client)
         return RunResult(run_id, key, "STOPPED", {"t_env": float(trainer.counters.t_env)}, reason)
+    except Terminated as exc:
+        at = trainer.counters.t_env
+        with deferred_signals():  # a second signal must not cut the checkpoint or the status short
+            if exc.safe:
+                checkpoint()
+                tracking.set_tags(run_id, {schema.TAG_STOPPED_AT: str(at)}, c=client)
+            kept = "checkpoint written" if exc.safe else "last checkpoint kept"
+            tracking.set_terminated(
+                run_id, "KILLED", f"terminated by {exc.name} at t_env={at} ({kept})", c=client
+            )
+        raise
     except KeyboardInterrupt:
         tracking.set_terminated(run_id, "KILLED", "interrupted", c=client)
         raise

@@ -287,6 +287,41 @@ def test_sweep_survives_killed_worker_and_divergence(home, tmp_path):
     assert "diverged" in run_b.data.tags[schema.TAG_FAILURE]
 
 
+def test_a_worker_stopped_by_sigterm_checkpoints_and_marks_its_run_killed(home, tmp_path):
+    """A Ray worker that gets SIGTERM (Ray stopping it, a node draining) ended with its MLflow run left
+    RUNNING; now it checkpoints, ends the run KILLED with the reason and dies as a killed worker does."""
+    from mask import checkpoint
+
+    budget = dict(TINY, t_max=40000, checkpoint_interval=20000, test_interval=20000)
+    f = write_experiment(
+        tmp_path / "term.toml", "term", [{"label": "A", "algo": "qmix"}], seeds=[1], budget=budget
+    )
+    (a,) = sweep.expand(sweep.load_experiment(f), "tiny")
+    sent: list[dict] = []
+
+    def monitor(running):
+        info = running.get(a.uid)
+        if not sent and info and 600 <= info.get("t_env", 0) <= 30000:
+            os.kill(info["pid"], signal.SIGTERM)
+            sent.append(dict(info))
+
+    out = io.StringIO()
+    res = sweep.run_specs(
+        [a], title="term", num_cpus=1, max_retries=0, monitor=monitor, out=out, interval_s=3
+    )
+    assert sent, "the worker was never seen mid-run"
+    (oa,) = res.outcomes
+    assert oa.status == "DIED", (oa, out.getvalue())
+    exp = tracking.client().get_experiment_by_name("term").experiment_id
+    run = tracking.find_run(exp, a.run_key)
+    assert run.info.status == "KILLED"
+    reason = run.data.tags[schema.TAG_FAILURE]
+    assert reason.startswith("terminated by SIGTERM at t_env=") and "checkpoint written" in reason
+    at = int(run.data.tags[schema.TAG_STOPPED_AT])
+    state = checkpoint.resume_state(checkpoint.checkpoint_dir("term", a.run_key) / checkpoint.CHECKPOINT_NAME)
+    assert state["counters"]["t_env"] == at > 0
+
+
 def test_a_run_declared_by_two_experiments_is_trained_once_and_copied(home, tmp_path, capsys):
     series = [{"label": "MASK (K=2)", "algo": "mask", "k": 2}]
     a = write_experiment(tmp_path / "a.toml", "exp_a", series, budget={**TINY, "seeds": [1]})

@@ -261,3 +261,88 @@ def test_a_checkpoint_folder_from_before_checksums_still_resumes(home, tiny):
     assert checkpoint.verify(folder / CHECKPOINT_NAME) is None
     assert train(cfg, experiment="legacy").status == "FINISHED"
     assert checkpoint.verify(folder / CHECKPOINT_NAME) is True
+
+
+@pytest.mark.parametrize("sig, code, name", [("SIGTERM", 143, "SIGTERM"), ("SIGINT", 130, "SIGINT")])
+def test_a_signal_on_mask_train_checkpoints_marks_the_run_killed_and_exits_with_one_line(
+    home, sig, code, name
+):
+    """SIGTERM (a cluster scheduler) ended `mask train` silently with its MLflow run left RUNNING; Ctrl-C printed
+    a 55-line traceback. Both: checkpoint, KILLED with the reason in MLflow, one line, exit 128 + signal."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from mask import checkpoint
+    from mask.config import run_key
+
+    overrides = [
+        "--set=t_max=200000",
+        "--set=test_interval=100000",
+        "--set=log_interval=1000",
+        "--set=checkpoint_interval=100000",
+        "--set=buffer_size=50",
+        "--set=batch_size=2",
+    ]
+    env = {**os.environ, "MASK_HOME": str(home)}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mask.cli",
+            "train",
+            "--algo",
+            "qmix",
+            "--env",
+            "hallway",
+            *overrides,
+            "--experiment",
+            "signals",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    cfg = resolve(
+        {
+            "algo": "qmix",
+            "env": "hallway",
+            "t_max": 200000,
+            "test_interval": 100000,
+            "log_interval": 1000,
+            "checkpoint_interval": 100000,
+            "buffer_size": 50,
+            "batch_size": 2,
+        }
+    )
+    deadline = time.time() + 240
+    exp_id = None
+    while time.time() < deadline:  # wait until it trains: its first training metrics are in MLflow
+        time.sleep(1.0)
+        assert proc.poll() is None, proc.communicate()
+        exp = (
+            tracking.client().get_experiment_by_name("signals")
+            if (home / "runs" / "mlflow.db").exists()
+            else None
+        )
+        run = tracking.find_run(exp.experiment_id, run_key(cfg)) if exp else None
+        if run is not None and schema.M_EPSILON in run.data.metrics:
+            exp_id = exp.experiment_id
+            break
+    assert exp_id is not None, "the run never started training"
+    proc.send_signal(getattr(signal, sig))
+    _, err = proc.communicate(timeout=120)
+    lines = [ln for ln in err.splitlines() if ln.strip() and " INFO " not in ln]
+    assert proc.returncode == code, err
+    assert len(lines) == 1 and f"stopped by {name}" in lines[0] and "Traceback" not in err, err
+    run = tracking.find_run(exp_id, run_key(cfg))
+    assert run.info.status == "KILLED"
+    reason = run.data.tags[schema.TAG_FAILURE]
+    assert reason.startswith(f"terminated by {name} at t_env=") and "checkpoint written" in reason
+    at = int(run.data.tags[schema.TAG_STOPPED_AT])
+    state = checkpoint.resume_state(checkpoint_dir("signals", run_key(cfg)) / CHECKPOINT_NAME)
+    assert 0 < at < 200000 and state["counters"]["t_env"] == at  # the checkpoint is of where it stopped
