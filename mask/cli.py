@@ -422,6 +422,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # Ctrl-C outside a training loop: nothing half-done to report
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        from mask.tracking import store_error
+
+        damaged = store_error(exc)  # a damaged store met by a query: one line, not a traceback or SQL
+        if damaged is None:
+            raise
+        print(f"error: {damaged}", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

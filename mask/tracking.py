@@ -277,6 +277,66 @@ def _check_sqlite_file(db: Path, uri: str) -> None:
             f"{_store_label(uri)}: {db} is an SQLite database but not an MLflow store (tables: "
             f"{', '.join(sorted(tables)[:5])}); point MASK_HOME or MLFLOW_TRACKING_URI elsewhere"
         )
+    _quick_check(db, uri)
+
+
+_checked: set[Path] = set()
+
+
+def _quick_check(db: Path, uri: str) -> None:
+    """``PRAGMA quick_check`` (every page's structure, not the indexes' contents: linear in the file's size)
+    over a read-only connection, once per process and database: a store damaged past its header is reported
+    before anything writes into it. A connection that respects the writers' locks, not ``immutable``, so that
+    a checkpoint of the write-ahead log in progress in another process is never read half-done; a store
+    busy beyond the timeout is not checked (the next process will)."""
+    import sqlite3
+
+    with _lock:
+        if db in _checked:
+            return
+    try:
+        con = sqlite3.connect(f"{db.as_uri()}?mode=ro", uri=True, timeout=10.0)
+        try:
+            rows = [r[0] for r in con.execute("PRAGMA quick_check(5)")]
+        finally:
+            con.close()
+    except sqlite3.DatabaseError as exc:
+        text = str(exc)
+        if "locked" in text or "busy" in text:
+            return
+        rows = [text]
+    if rows != ["ok"]:
+        raise TrackingError(
+            f"{_store_label(uri)}: {db} is corrupt (SQLite quick_check: {' '.join(' '.join(rows).split())[:200]}); "
+            "nothing was written to it: move it aside (or restore a backup) to start a new store, or try "
+            "`sqlite3 <file> .recover` on a copy"
+        )
+    with _lock:
+        _checked.add(db)
+
+
+def store_error(exc: BaseException) -> TrackingError | None:
+    """A TrackingError (one line) for an exception that says the SQLite store is damaged, found in ``exc``'s
+    chain (a malformed page that quick_check could not see, met by a query), else None."""
+    import sqlite3
+
+    import sqlalchemy.exc
+    from mlflow.exceptions import MlflowException
+
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        text = str(getattr(e, "orig", None) or e)
+        damaged = any(w in text for w in ("malformed", "not a database", "disk image"))
+        if damaged and isinstance(e, (sqlite3.DatabaseError, sqlalchemy.exc.DatabaseError, MlflowException)):
+            uri = tracking_uri()
+            return TrackingError(
+                f"{_store_label(uri)} is corrupt ({_one_line(e)}); move it aside (or restore a backup) to "
+                "start a new store"
+            )
+        e = e.__cause__ or e.__context__
+    return None
 
 
 def check_store(uri: str | None = None) -> str:

@@ -173,3 +173,69 @@ def test_bad_experiment_names(tmp_path, monkeypatch, capsys, name):
         checkpoint.checkpoint_dir(name, "0123456789abcdef")
     with pytest.raises(tracking.BadNameError):
         tracking.home_path("checkpoints", "..", "..", "x")
+
+
+def test_a_store_damaged_past_its_header_is_refused_before_anything_writes(tmp_path, monkeypatch, capsys):
+    """Random bytes over a few pages in the middle of mlflow.db: `mask train`, `eval` and `export` exited 0
+    and wrote into the malformed database, `export` printed a traceback. Now every command that opens the
+    store refuses it in one line naming the file, and the file stays byte for byte as it was."""
+    import json
+    import random
+    import sqlite3
+
+    from mlflow.entities import Metric
+
+    from mask import cli, schema, tracking
+
+    monkeypatch.setenv("MASK_HOME", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    c = tracking.client()
+    exp = tracking.get_or_create_experiment("fig2", c=c)
+    for i in range(12):  # enough rows that the middle of the file is tables and indexes, not free pages
+        rid = tracking.create_run(exp, f"r{i}", {schema.TAG_RUN_KEY: f"{i:016x}", schema.TAG_BUDGET: "short"})
+        c.log_batch(rid, metrics=[Metric(f"test/m{j % 40}", float(j), 0, j) for j in range(800)])
+        tracking.set_terminated(rid, "FINISHED")
+    db = tmp_path / "runs" / "mlflow.db"
+    con = sqlite3.connect(db)
+    con.execute("PRAGMA wal_checkpoint(TRUNCATE)")  # everything into the main file
+    con.close()
+    size, page = db.stat().st_size, 4096
+    data = bytearray(db.read_bytes())
+    first = (size // page) // 2
+    data[first * page : (first + 3) * page] = random.Random(0).randbytes(3 * page)
+    db.write_bytes(bytes(data))
+    before = db.read_bytes()
+    run_file = tmp_path / "in" / "fig2-fedcba9876543210.json"
+    run_file.parent.mkdir()
+    doc = {
+        "format": "mask.run.v1",
+        "experiment": "fig2",
+        "run_key": "fedcba9876543210",
+        "run_name": "x",
+        "status": "FINISHED",
+        "start_time": 1,
+        "end_time": 2,
+        "params": {},
+        "metrics": {},
+        "artifacts": {},
+        "tags": {schema.TAG_RUN_KEY: "fedcba9876543210"},
+    }
+    run_file.write_text(json.dumps(doc))
+    capsys.readouterr()
+    for args in (
+        ["train", "--set", "t_max=100"],
+        ["eval", "0000000000000001"],
+        ["export", "--out", str(tmp_path / "out")],
+        ["import", str(run_file)],
+        ["figures", "--out", str(tmp_path / "figs")],
+    ):
+        # a new process each time, as a user's commands are: the check runs once per process and store
+        monkeypatch.setattr(tracking, "_ensured", set())
+        monkeypatch.setattr(tracking, "_checked", set(), raising=False)
+        monkeypatch.setattr(tracking, "_clients", {})
+        assert cli.main(args) == 2, args
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(err) == 1 and str(db) in err[0] and "corrupt" in err[0], (args, err)
+    assert db.read_bytes() == before
+    assert not (tmp_path / "out").exists() and not (tmp_path / "figs").exists()
+    assert not (tmp_path / "runs" / "checkpoints").exists()
