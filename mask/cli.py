@@ -16,15 +16,46 @@ EXIT_BAD_INPUT = 2
 EXIT_FAILED = 1
 
 
-def _train_help() -> str:
-    from mask import registry
+def _train_help(algo: str | None = None, env: str | None = None) -> str:
+    """The epilog of `mask train --help`: every config key with its default and meaning; with ``--algo`` (and
+    ``--env``) also the value that algorithm runs at where its declaration changes the default; every
+    environment's parameters with their defaults; the registered algorithms."""
+    from mask import config, envs, registry
     from mask.config import RunConfig, field_docs
 
     docs, defaults = field_docs(), RunConfig()
-    lines = ["every config key (set with --set key=value; env parameters with --set env.<name>=value):", ""]
+    chosen = None
+    if algo in registry.names():
+        try:
+            chosen = config.resolve({"algo": algo, **({"env": env} if env else {})})
+        except config.ConfigError:
+            chosen = None
+    head = "every config key (set with --set key=value; environment parameters with --set env.<name>=value)"
+    if chosen is not None:
+        head += (
+            f"; '{algo}' column: the value {algo} runs at"
+            + (f" on {env}" if env else "")
+            + ", where it differs"
+        )
+    lines = [head + ":", ""]
     for name, doc in docs.items():
-        lines.append(f"  {name:<24} default {getattr(defaults, name)!r:<14} {doc}")
-    lines += ["", "algorithms (their declarations override the defaults above):"]
+        generic = getattr(defaults, name)
+        mine = getattr(chosen, name) if chosen is not None else generic
+        if chosen is None:
+            lines.append(f"  {name:<24} default {generic!r:<14} {doc}".rstrip())
+            continue
+        column = f"{algo}: {mine!r}" if mine != generic and name not in ("algo", "env") else ""
+        lines.append(f"  {name:<24} default {generic!r:<14} {column:<24} {doc}".rstrip())
+    lines += ["", "environment parameters (--set env.<name>=value; `mask eval --set` takes them too):"]
+    for name in [env] if env in envs.names() else envs.names():
+        lines.append(f"  {name}:")
+        meaning = envs.param_docs(name)
+        for key, value in envs.spec(name).params.items():
+            lines.append(f"    env.{key:<20} default {value!r:<18} {meaning.get(key, '')}".rstrip())
+    lines += [
+        "",
+        "algorithms (their declarations override the defaults above; --algo NAME --help shows them):",
+    ]
     for name in registry.names():
         spec = registry.get(name)
         lines.append(
@@ -32,6 +63,16 @@ def _train_help() -> str:
             f"mixer={spec.mixer} risk={spec.risk}({spec.risk_param:g})"
         )
     return "\n".join(lines)
+
+
+def _flag_value(argv: list[str], flag: str) -> str | None:
+    """The value given to ``flag`` in ``argv`` (``--flag V`` or ``--flag=V``), before argparse has run."""
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(flag + "="):
+            return arg.split("=", 1)[1]
+    return None
 
 
 def _progress_printer(prefix: str = ""):
@@ -272,25 +313,33 @@ def _add_max_retries(p: argparse.ArgumentParser) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; ``argv`` (default: the command line) only chooses what `mask train --help` shows
+    (``--algo`` / ``--env``)."""
     from mask import __version__, envs, registry
     from mask.checkpoint import RESUME_CHOICES
     from mask.config import BUDGETS
 
-    parser = argparse.ArgumentParser(prog="mask", description=__doc__.splitlines()[0])
+    argv = sys.argv[1:] if argv is None else argv
+    description = " ".join(__doc__.split("\n\n", 1)[0].split())  # the whole first paragraph
+    parser = argparse.ArgumentParser(prog="mask", description=description)
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__} (mask-repro)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser(
         "train",
         help="train one run",
-        epilog=_train_help(),
+        epilog=_train_help(_flag_value(argv, "--algo"), _flag_value(argv, "--env")),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--algo", help=f"registered algorithm ({', '.join(registry.names())})")
     p.add_argument("--env", help=f"environment ({', '.join(envs.names())})")
     p.add_argument("--k", type=int, help="channel access constraint K (0..N)")
-    p.add_argument("--seed", type=int)
+    p.add_argument(
+        "--seed",
+        type=int,
+        help="seeds the environment, the networks, exploration and the channel noise (default 1)",
+    )
     p.add_argument("--erasure", type=float, help="probability that a score reaches the arbiter (default 1)")
     g = p.add_mutually_exclusive_group()
     g.add_argument(
@@ -413,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
     from mask.config import ConfigError
     from mask.tracking import BadNameError, TrackingError
 
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv).parse_args(argv)
     try:
         return args.func(args)
     except (ConfigError, BadNameError, TrackingError) as exc:  # one line naming the problem, nothing changed

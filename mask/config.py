@@ -228,11 +228,11 @@ def field_docs() -> dict[str, str]:
     import tokenize
 
     docs: dict[str, str] = {}
-    line_field: dict[int, str] = {}
     source = inspect.getsource(RunConfig)
     tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
-    for i, tok in enumerate(tokens[:-1]):  # `name :` at the start of a logical line is a field
-        if (
+    current = None  # the field whose logical line is being read: its comment may sit on a continuation line
+    for i, tok in enumerate(tokens[:-1]):
+        if (  # `name :` at the start of a logical line is a field
             tok.type == tokenize.NAME
             and tok.string in _FIELDS
             and tokens[i + 1].string == ":"
@@ -242,10 +242,11 @@ def field_docs() -> dict[str, str]:
                 in (tokenize.INDENT, tokenize.NEWLINE, tokenize.DEDENT, tokenize.COMMENT, tokenize.NL)
             )
         ):
-            line_field[tok.start[0]] = tok.string
-    for tok in tokens:
-        if tok.type == tokenize.COMMENT and tok.start[0] in line_field:
-            docs[line_field[tok.start[0]]] = tok.string.lstrip("#").strip()
+            current = tok.string
+        elif tok.type == tokenize.COMMENT and current is not None and current not in docs:
+            docs[current] = tok.string.lstrip("#").strip()
+        elif tok.type == tokenize.NEWLINE:
+            current = None
     allowed = choices()
     return {
         name: docs.get(name, "") + (f": {' | '.join(allowed[name])}" if name in allowed else "")

@@ -61,6 +61,37 @@ def test_help_lists_every_config_key_with_its_default(tmp_path):
         assert flag in out.stdout
 
 
+def test_help_explains_every_key_flag_and_environment_parameter(tmp_path):
+    """`quantile_weight` and `tau_sample` (comments on a continuation line) showed no meaning, `--seed` had no
+    help, environment parameters were not listed, the description stopped at "browse runs, and", and the
+    default column showed the generic default where the chosen algorithm runs at another value."""
+    from mask import envs
+    from mask.config import field_docs
+
+    docs = field_docs()
+    assert docs["quantile_weight"].startswith("quantile Huber weighting")
+    assert docs["tau_sample"].startswith("IQN fractions drawn per replayed episode")
+    out = mask("train", "--help", env_home=tmp_path)
+    assert out.returncode == 0
+    text = " ".join(out.stdout.split())
+    assert "--seed SEED seeds the environment" in text
+    for env in envs.names():
+        for param in envs.spec(env).params:
+            line = next((ln for ln in out.stdout.splitlines() if ln.split()[:1] == [f"env.{param}"]), None)
+            assert line is not None and "default" in line, f"env.{param} of {env} missing"
+    assert "corridor length of each agent" in out.stdout
+    top = mask("--help", env_home=tmp_path)
+    assert "export / import finished runs as small text files that travel in git" in " ".join(
+        top.stdout.split()
+    )
+    mine = mask("train", "--algo", "mask", "--help", env_home=tmp_path)
+    td = next(ln for ln in mine.stdout.splitlines() if ln.split()[:1] == ["td_lambda"])
+    assert "default 0.0" in td and "mask: 0.6" in td
+    lr = next(ln for ln in mine.stdout.splitlines() if ln.split()[:1] == ["gamma"])
+    assert "mask:" not in lr  # only where the algorithm differs
+    assert not (tmp_path / "runs").exists()
+
+
 def test_version_and_retry_flags(tmp_path):
     from mask import __version__
     from mask.cli import build_parser

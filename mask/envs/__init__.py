@@ -99,6 +99,14 @@ def env_fn(name: str, **params) -> Callable[[], ParallelFace]:
     return lambda: make(name, **params)
 
 
+def param_docs(name: str) -> dict[str, str]:
+    """What each parameter of environment ``name`` means (empty for one that documents none)."""
+    _load_plugins()
+    if name in _USER:
+        return {}
+    return dict(getattr(_core_class(name), "param_docs", {}))
+
+
 def spec(name: str, **params) -> EnvSpec:
     """Validated :class:`EnvSpec` of ``name`` with ``params``, without building the environment (a registered
     environment is built once to read its sizes)."""
@@ -130,6 +138,7 @@ __all__ = [
     "make",
     "make_batched",
     "names",
+    "param_docs",
     "register",
     "spec",
 ]

@@ -42,6 +42,16 @@ HALLWAY_GROUP_DEFAULTS = {  # MASIA hallway_group.yaml (spec 2.1)
     "penalty_factor": 1.5,
 }
 HALLWAY_DEFAULTS = {"lengths": (6, 6), "reward": 1.0, "episode_limit": 16}  # MASIA hallway.yaml (spec 1.1)
+# What each parameter means (`mask train --help` lists them with their defaults).
+HALLWAY_GROUP_DOCS = {
+    "lengths": "corridor length of each agent (one entry per agent: N = len(lengths))",
+    "group_ids": "group of each agent, 0..G-1 (a group wins when all its members reach the goal together)",
+    "reward": "reward R of a group's win",
+    "episode_limit": "steps before the episode is cut off (a truncation)",
+    "simultaneous": "two groups completing in one step: shipped (as released) | retry (the intended reading)",
+    "penalty_factor": "penalty factor of a simultaneous completion (-0.5 * k * R as shipped)",
+}
+HALLWAY_DOCS = {k: HALLWAY_GROUP_DOCS[k] for k in HALLWAY_DEFAULTS}
 _HINTS = {
     "n_agents": "the number of agents is len(lengths)",
     "n_groups": "groups are given by group_ids",
@@ -89,6 +99,7 @@ class HallwayGroupCore(ArrayCore):
     """B copies of Hallway Group. Observation ``[position_i, active_i]``, state ``[pos_0, act_0, ...]`` (spec 2.4)."""
 
     name = "hallway_group"
+    param_docs = HALLWAY_GROUP_DOCS
     n_actions = 3
     metric_names = ("return", "length", "win_group", "battle_won")
     STATE_FIELDS = ("pos", "agent_active", "group_active", "wins", "fails", "t", "ret")
@@ -251,6 +262,7 @@ class HallwayCore(HallwayGroupCore):
     """B copies of the two-agent Hallway (spec 1): one group, observation ``[position_i]``, state = positions."""
 
     name = "hallway"
+    param_docs = HALLWAY_DOCS
     metric_names = ("return", "length", "battle_won")
     _validate = staticmethod(hallway_params)
 

@@ -32,6 +32,7 @@ REACH_BONUS, CRASH_COST, PROXIMITY_BONUS, COMPLETION_BONUS, STEP_COST = 5.0, 1.0
 _OWN_PAIR = np.array([[True, True, False, False], [False, False, True, True]])
 
 MACF_DEFAULTS = {"episode_limit": 200}
+MACF_DOCS = {"episode_limit": "steps before the episode is cut off (everything else is fixed by the map)"}
 _HINTS = {"n_agents": "MACF always has 2 cars", "map_name": "only 'macf_opt' exists and it is built in"}
 
 
@@ -46,6 +47,7 @@ class MACFCore(ArrayCore):
     unmasked (spec 3.5)."""
 
     name = "macf"
+    param_docs = MACF_DOCS
     n_agents = 2
     n_actions = N_ACTIONS
     obs_dim = 4
