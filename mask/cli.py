@@ -427,7 +427,12 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         "--set", action="append", metavar="env.KEY=VALUE", help="an environment parameter (repeatable)"
     )
     p.add_argument("--render", default="none", choices=("none", "ansi", "gif"), help="render one episode")
-    p.add_argument("--out", type=Path, help="folder for the rendered episode (default: a temporary folder)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="folder for the rendered episode (default: kept as the evaluation run's artifact only; with "
+        "--no-log, $MASK_HOME/renders)",
+    )
     p.add_argument("--no-log", action="store_true", dest="no_log", help="do not log an evaluation run")
     p.set_defaults(func=cmd_eval)
 

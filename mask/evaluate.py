@@ -16,6 +16,7 @@ channel evaluated at erasure p = 0.7, 0.5, 0.3; a Hallway Group policy on other 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import tempfile
@@ -225,18 +226,37 @@ def evaluate(
     index = EVAL_INDEX_BASE + int(seed)
     result = trainer.evaluate(index=index, trace=render != "none")
     metrics = {k: float(v) for k, v in result.items() if isinstance(v, float)}
-    artifact = None
-    if render != "none":
-        from mask.train import episode_trace
+    with contextlib.ExitStack() as stack:
+        artifact, temporary = None, False
+        if render != "none":
+            from mask.train import episode_trace
 
-        trace = episode_trace(trainer, result["trace_steps"])
-        out_dir = Path(out_dir or tempfile.mkdtemp(prefix="mask-eval-"))
-        out_dir.mkdir(parents=True, exist_ok=True)
-        artifact = (render_gif if render == "gif" else render_ansi)(trace, out_dir)
-    run_id = None
-    if log:
-        run_id = _log(source, cfg, overrides, seed, metrics, artifact, experiment, tags)
+            trace = episode_trace(trainer, result["trace_steps"])
+            if out_dir is None and log:  # kept as the evaluation run's artifact only: no folder left behind
+                out_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="mask-eval-")))
+                temporary = True
+            elif out_dir is None:
+                out_dir = tracking.project_home() / "renders"
+            out_dir = Path(out_dir)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            artifact = (render_gif if render == "gif" else render_ansi)(trace, out_dir)
+        run_id = None
+        if log:
+            run_id = _log(source, cfg, overrides, seed, metrics, artifact, experiment, tags)
+            if temporary:
+                artifact = _stored_artifact(run_id, artifact.name)
     return {"metrics": metrics, "run_id": run_id, "artifact": artifact, "config": cfg}
+
+
+def _stored_artifact(run_id: str, name: str) -> Path | str:
+    """Where the evaluation run keeps its rendered episode: a local path when the artifact store is a folder,
+    else its URI."""
+    uri = tracking.get_run(run_id).info.artifact_uri.rstrip("/") + f"/render/{name}"
+    if uri.startswith("file:"):
+        from urllib.parse import unquote, urlparse
+
+        return Path(unquote(urlparse(uri).path))
+    return uri
 
 
 def _log(

@@ -237,7 +237,8 @@ def storage_url(study: StudySpec) -> str:
 
 
 def _redact(url: str) -> str:
-    return re.sub(r"//([^:/@]+):[^@]*@", r"//\1:***@", url)
+    """The storage as reports and tags name it: relative to MASK_HOME, a password masked."""
+    return tracking.shown_uri(url)
 
 
 def suggest(trial, params: dict[str, dict[str, Any]]) -> dict[str, Any]:

@@ -137,6 +137,16 @@ def sqlite_path(uri: str) -> Path | None:
     return Path(db).expanduser().resolve()
 
 
+def shown_uri(uri: str) -> str:
+    """``uri`` as written into reports and tags: a SQLite file under ``project_home()`` as
+    ``sqlite:///$MASK_HOME/<path>`` (the same text on every machine, no folder of the machine that wrote it), a
+    password in a server URL masked."""
+    db = sqlite_path(uri)
+    if db is not None and db.is_relative_to(project_home()):
+        return f"sqlite:///$MASK_HOME/{db.relative_to(project_home()).as_posix()}"
+    return re.sub(r"//([^:/@]+):[^@]*@", r"//\1:***@", uri)
+
+
 def artifact_root(uri: str | None = None) -> str | None:
     """Artifact location for new experiments: ``$MASK_ARTIFACT_ROOT`` if set; beside the database for
     SQLite; None (the server decides, e.g. ``mlflow-artifacts:/``) for an MLflow server; else

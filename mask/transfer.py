@@ -1,11 +1,21 @@
 """Results that travel in git: finished runs as small text files, and back into an MLflow store.
 
-``mask export [--profile P]`` writes every FINISHED run of the declared experiments (``fig2``, ``fig3``,
-``fig4``; ``mask.reports.catalog.EXPERIMENTS``) to ``reports/<profile>/runs/<experiment>-<run key>.json``,
-one file per run; ``<profile>`` is the run's ``mask.budget`` tag. ``mask import PATH...`` (files, or folders
-whose ``*.json`` files are read) loads such files into the current store (``mask.tracking.tracking_uri``).
-``make import`` imports every ``reports/*/runs``: on a new machine ``make import figures`` rebuilds every
-committed figure in seconds, without training.
+``mask export [--profile P]`` writes every FINISHED run of the declared experiments (the paper's, every file
+in ``studies/``) and of ``mask train`` (experiment ``adhoc``) to
+``$MASK_HOME/reports/<profile>/runs/<experiment>-<run key>.json``, one file per run; ``<profile>`` is the run's
+``mask.budget`` tag. Beside it goes the run's policy, ``<experiment>-<run key>.policy.pt.xz`` (``mask.policy``:
+the acting networks, float32, lzma; about 150 KB for MASK on Hallway Group), when the store has the run's
+weights: its ``model.pt``, the policy an import logged, or else its final checkpoint in
+``runs/checkpoints/<experiment>/<run key>/``. ``mask import PATH...`` (files, or folders whose ``*.json`` files
+are read) loads such files into the current store (``mask.tracking.tracking_uri``), each policy as the run's
+``policy.pt.xz`` artifact, from which ``mask eval`` and the robustness experiments act. ``make import``
+imports every ``reports/*/runs``: on a new machine ``make import figures`` rebuilds every committed figure in
+seconds, without training.
+
+Names that become paths are checked as ``mask train`` checks them (``tracking.check_name``): the experiment,
+the run key and the budget tag of an imported file (they become ``runs/checkpoints/<experiment>/<run key>/``,
+``runs/leases/<run key>.lock`` and ``reports/<budget>/``), the budget of every exported run, and every path
+export writes must stay inside its folder; export works out every path before it writes the first file.
 
 Import is idempotent by run key: a file whose run key already has a FINISHED run in its experiment is
 skipped, so importing twice adds nothing, and ``mask reproduce`` skips an imported run as it skips one it
@@ -31,11 +41,19 @@ File format ``mask.run.v1`` (UTF-8 JSON, keys sorted, one line per tag / param /
      "metrics": {                           # every metric's full history, sorted by (step, timestamp, value)
       "test/win_group_mean": {"step": [0, 10000, ...], "timestamp": [1718..., ...], "value": [0.0, 0.4, ...]},
       ...},
-     "artifacts": {"config.json": {...}, "traces/episode.json": {...}}   # the run's small JSON artifacts
+     "artifacts": {"config.json": {...}, "traces/episode.json": {...}},  # the run's small JSON artifacts
+     "weights": {"file": "fig2-3f2a....policy.pt.xz", "format": "mask.policy.v1", "bytes": 154576,
+                 "sha256": "..."}      # optional: the policy file beside this one, its size and SHA-256
     }
 
+A file with ``weights`` is imported only if the policy file beside it has that size and digest and reads as a
+policy; a file without (every run exported before policies travelled) is imported without weights, and
+``mask import`` / ``mask eval`` say so.
+
 Steps, timestamps and values are kept exactly (floats round-trip through ``repr``), so figures, tables and
-claims built from an imported store equal those of the original. Checkpoints and ``model.pt`` do not travel.
+claims built from an imported store equal those of the original. Checkpoints, optimiser and replay do not
+travel, nor the learning-only networks (mixer, targets, representation model): an imported run can be
+evaluated, rendered and stressed, not resumed.
 """
 
 from __future__ import annotations

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -84,6 +86,24 @@ def test_eval_renders_an_episode(home, tmp_path, render, suffix, capsys):
     assert [f.path for f in tracking.client().list_artifacts(ev[0].info.run_id, "render")] == [
         f"render/{out.name}"
     ]
+
+
+def test_eval_without_out_leaves_no_temporary_folder(home, tmp_path, monkeypatch, capsys):
+    """Without --out the rendered episode went to a temporary folder that stayed; now it is kept as the
+    evaluation run's artifact only (and, with --no-log, under MASK_HOME)."""
+    import tempfile
+
+    _, res = _train("mask", "hallway_group")
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    capsys.readouterr()
+    assert cli.main(["eval", res.run_id, "--episodes", "2", "--render", "ansi"]) == 0
+    shown = capsys.readouterr().out.split("rendered episode: ", 1)[1].split()[0]
+    assert list(scratch.iterdir()) == []  # nothing left behind
+    assert Path(shown).is_file() and Path(shown).is_relative_to(home / "runs")  # the artifact itself
+    assert cli.main(["eval", res.run_id, "--episodes", "2", "--render", "ansi", "--no-log"]) == 0
+    assert (home / "renders" / "episode.txt").is_file() and list(scratch.iterdir()) == []
 
 
 def test_eval_bad_input_is_one_line_and_exit_2(home, tmp_path, capsys):

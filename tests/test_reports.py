@@ -500,3 +500,30 @@ def test_a_users_experiment_gets_generic_figures_and_tables(tmp_path):
     with (out / "curves.csv").open() as fh:
         curves = list(csv.DictReader(fh))
     assert len(curves) == 2 * 3 * 2 * STEPS.size and {r["seed"] for r in curves} == {"1", "2", "3"}
+
+
+def test_runs_of_budget_custom_and_of_a_users_own_profile_get_their_folders(tmp_path):
+    """`mask figures` (no --profile) skipped runs of budget `custom` although its help says every profile;
+    a budget tag that is not a plain folder name is skipped, never a path."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    store = Store(uri, mlflow.MlflowClient(uri), str(tmp_path / "artifacts"))
+    for budget in ("custom", "mine", "../evil"):
+        for seed in (1, 2):
+            store.run(
+                "fig2",
+                "QMIX",
+                "qmix",
+                seed,
+                {schema.M_TEST_WIN_GROUP: 0.1 * np.ones(STEPS.size)},
+                budget=budget,
+            )
+    lines: list[str] = []
+    assert build_all(tmp_path / "out", tracking_uri=uri, echo=lines.append) == 0
+    shown = [line.split("\n")[0] for line in lines if line.startswith("Reports")]
+    assert shown == ["Reports for profile custom", "Reports for profile mine"]
+    assert (tmp_path / "out" / "custom" / "summary.csv").is_file() and (tmp_path / "out" / "mine").is_dir()
+    assert any("skipped runs of budget '../evil'" in line for line in lines)
+    assert not (tmp_path / "evil").exists() and sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "custom",
+        "mine",
+    ]

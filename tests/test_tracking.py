@@ -226,3 +226,18 @@ def test_ui_stops_its_server_on_sigterm(home):
     while time.time() < deadline and listening():
         time.sleep(0.5)
     assert not listening(), "the server (or one of its workers) survived SIGTERM"
+
+
+def test_stores_are_named_relative_to_mask_home_in_what_is_committed(home):
+    """Study reports printed the absolute storage path of the machine that made them (sqlite:////...)."""
+    from pathlib import Path
+
+    from mask import study, tracking
+
+    inside = f"sqlite:///{home / 'runs' / 'optuna' / 'optuna.db'}"
+    assert tracking.shown_uri(inside) == "sqlite:///$MASK_HOME/runs/optuna/optuna.db"
+    assert study._redact(inside) == "sqlite:///$MASK_HOME/runs/optuna/optuna.db"
+    assert tracking.shown_uri("postgresql://me:secret@db/x") == "postgresql://me:***@db/x"
+    reports = Path(__file__).resolve().parent.parent / "reports"
+    for path in reports.rglob("*.md"):
+        assert "sqlite:////" not in path.read_text(encoding="utf-8"), path

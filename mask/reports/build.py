@@ -14,6 +14,7 @@ from mask.reports import ablation, claims, fidelity, figures, tables
 from mask.reports.aggregate import ExperimentResult, Series, group
 from mask.reports.catalog import EXPERIMENTS, FIG2, FIG3, FIG4, MASK_K1, MASK_K4, QMIX
 from mask.reports.queries import (
+    budgets,
     count_runs,
     fetch_runs,
     fetch_trace,
@@ -22,6 +23,7 @@ from mask.reports.queries import (
     store_missing,
 )
 from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace
+from mask.tracking import BadNameError, check_name
 
 PROFILES = ("paper", "short", "quick")
 HOW_TO_MAKE_RUNS = (
@@ -63,8 +65,8 @@ def build_all(
     """Build all figures, tables and the claims check into ``out_dir/<profile>/``; returns the exit code.
 
     ``profile``: the budget tag to report on ("quick", "paper", or any other budget); ``None`` builds every
-    one of ``PROFILES`` that has runs, each in its own folder, so a quick look never overwrites the
-    paper-budget results. With no runs it says how to make them and returns 0.
+    profile that has runs (``PROFILES`` first, then every other budget tag, e.g. ``custom``), each in its own
+    folder, so a quick look never overwrites the paper-budget results. With no runs it says how to make them and returns 0.
     """
     uri = resolve_tracking_uri(tracking_uri)
     names = ", ".join(s.name for s in EXPERIMENTS)
@@ -86,12 +88,24 @@ def build_all(
     rob_specs = tuple(ExperimentSpec(r.name, r.env, tuple(r.metrics), ()) for r in robs)
     try:
         client = MlflowClient(uri)
-        counts = {
-            p: count_runs(client, EXPERIMENTS if not files else (), p)
-            + count_runs(client, user_specs, p)
-            + count_runs(client, rob_specs, p)
-            for p in ((profile,) if profile else PROFILES)
-        }
+        everything = (EXPERIMENTS if not files else ()) + user_specs + rob_specs
+        if profile:
+            wanted = (profile,)
+        else:  # the usual profiles first, then every other budget the runs carry (custom, a user's own)
+            found = budgets(client, everything)
+            wanted = PROFILES + tuple(sorted(found - set(PROFILES)))
+        counts = {}
+        for p in wanted:
+            try:
+                check_name(p, f"budget tag {schema.TAG_BUDGET}", "reports/")  # it becomes out_dir/<p>/
+            except BadNameError as err:
+                echo(f"  skipped runs of budget {p!r}: {err}")
+                continue
+            counts[p] = (
+                count_runs(client, EXPERIMENTS if not files else (), p)
+                + count_runs(client, user_specs, p)
+                + count_runs(client, rob_specs, p)
+            )
     except MlflowException as err:
         echo(f"Cannot read the MLflow store at {uri}: {err}")
         return 1

@@ -106,6 +106,20 @@ def _search(client: MlflowClient, experiment_id: str, filter_string: str):
             return runs
 
 
+def budgets(client: MlflowClient, experiments: tuple[ExperimentSpec, ...]) -> set[str]:
+    """Every budget tag of a current run of the declared experiments (metadata only)."""
+    out: set[str] = set()
+    for spec in experiments:
+        exp = client.get_experiment_by_name(spec.name)
+        if exp is not None:
+            out |= {
+                run.data.tags[schema.TAG_BUDGET]
+                for run in _search(client, exp.experiment_id, "")
+                if schema.TAG_BUDGET in run.data.tags and is_current(run.data.tags)
+            }
+    return out
+
+
 def count_runs(client: MlflowClient, experiments: tuple[ExperimentSpec, ...], profile: str) -> int:
     """Number of runs of ``profile`` in the declared experiments (metadata only, no histories)."""
     total = 0
