@@ -38,6 +38,10 @@ class EvalError(ValueError):
     """Bad input to ``mask eval``: the message is one line naming the problem."""
 
 
+class NoWeightsError(EvalError):
+    """A FINISHED run whose weights the store does not have (imported from a run file that carried none)."""
+
+
 @dataclass
 class Source:
     config: dict[str, Any]
@@ -117,7 +121,7 @@ def load_source(ref: str) -> Source:
             return _policy_source(local.read_bytes(), run, f"run {run.info.run_id}")
     if "model.pt" not in names:
         if run.info.status == "FINISHED":
-            raise EvalError(
+            raise NoWeightsError(
                 f"run {run.info.run_id} ({run.info.run_name}, FINISHED) has no weights: it was imported from "
                 "a run file exported without them (before policies travelled with their runs); train it again "
                 "(`mask reproduce`) or import a run file that carries its policy"

@@ -116,10 +116,11 @@ class Result:
     skipped: int = 0  # already evaluated
     waiting: list[Task] = field(default_factory=list)  # training run not finished
     errors: list[tuple[Task, str]] = field(default_factory=list)
+    no_weights: list[Task] = field(default_factory=list)  # training run imported without its weights
 
     @property
     def exit_code(self) -> int:
-        return 2 if self.errors else (1 if self.waiting else 0)
+        return 2 if self.errors else (1 if self.waiting or self.no_weights else 0)
 
 
 # ---- files --------------------------------------------------------------------------------------------
@@ -417,6 +418,9 @@ def run(path: str | os.PathLike, profile: str, echo: Callable[[str], None] = pri
                     experiment=rob.name,
                     tags=tags,
                 )
+            except evaluate.NoWeightsError:
+                result.no_weights.append(t)
+                continue
             except evaluate.EvalError as exc:
                 result.errors.append((t, str(exc)))
                 echo(f"{title} error: {t.label}: {exc}")
@@ -430,6 +434,13 @@ def run(path: str | os.PathLike, profile: str, echo: Callable[[str], None] = pri
             echo(f"{title} {i + 1}/{len(todo)} {t.label}: {shown} | {elapsed:.0f}s elapsed, ETA {eta:.0f}s")
     finally:
         torch.set_num_threads(threads)
+    if result.no_weights:
+        runs = sorted({f"{t.series} seed {t.seed}" for t in result.no_weights})
+        echo(
+            f"{title} incomplete: {len(result.no_weights)} evaluations need the weights of {len(runs)} training "
+            f"run(s) imported without them (exported before policies travelled): {'; '.join(runs)}; train them "
+            "(`mask reproduce` of the source) or import run files that carry their policies"
+        )
     if result.waiting:
         runs = sorted({f"{t.series} seed {t.seed} (run key {t.run_key})" for t in result.waiting})
         echo(
