@@ -259,7 +259,7 @@ def run_policy(client, run, experiment: str) -> bytes | None:
                 path = checkpoint.checkpoint_dir(experiment, key) / checkpoint.CHECKPOINT_NAME
             except tracking.BadNameError:
                 return None
-            if not path.is_file():
+            if not path.is_file() or checkpoint.verify(path) is False:  # none, or damaged on disk
                 return None
             state = checkpoint.load_checkpoint(path)
             if state.get("run_key") != key:
@@ -279,6 +279,11 @@ def _logged_config(client, run_id: str) -> dict | None:
         except Exception:  # noqa: BLE001 - no config artifact: no policy either
             return None
         return json.loads(Path(local).read_text())
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text[:200]}" if text else type(exc).__name__
 
 
 def policy_file_name(doc: dict[str, Any]) -> str:
@@ -336,7 +341,10 @@ def export_runs(
             doc["experiment"] = name
             data = None
             if weights and run.data.tags.get(schema.TAG_ROLE) != "eval":
-                data = run_policy(c, run, run.data.tags.get(schema.TAG_EXPERIMENT) or name)
+                try:
+                    data = run_policy(c, run, run.data.tags.get(schema.TAG_EXPERIMENT) or name)
+                except Exception as exc:  # noqa: BLE001 - unreadable weights: the run travels without them
+                    echo(f"  run {run.info.run_id} of {name} exported without weights: {_one_line(exc)}")
             if data is not None:
                 doc["weights"] = {
                     "file": policy_file_name(doc),
