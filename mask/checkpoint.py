@@ -33,11 +33,8 @@ CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
 PREVIOUS_NAME = "checkpoint.prev.pt"  # the checkpoint before the newest one, kept for a damaged newest
 SUMS_NAME = "checkpoint.sha256"  # "<sha256>  <file name>" per kept checkpoint
-RESUME_CHOICES = (
-    "latest",
-    "previous",
-    "none",
-)  # what a resume reads: the newest good file, the previous one, none
+# What a resume reads: the newest good file, the previous one, or nothing (a fresh start).
+RESUME_CHOICES = ("latest", "previous", "none")
 
 
 class CheckpointError(RuntimeError):

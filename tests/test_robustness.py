@@ -239,7 +239,9 @@ def test_exported_weights_make_an_imported_run_evaluable_and_robustness_rerunnab
     lines: list[str] = []
     blocked = robustness.run(rob, "tiny", echo=lines.append)  # one line for all of them, not one error each
     assert (len(blocked.no_weights), len(blocked.errors), blocked.exit_code) == (2, 0, 1)
-    assert sum("imported without them" in line for line in lines) == 1 and not any("error" in x for x in lines)
+    assert sum("imported without them" in line for line in lines) == 1 and not any(
+        "error" in x for x in lines
+    )
 
 
 def torch_float32():
