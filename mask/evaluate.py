@@ -87,6 +87,14 @@ def load_source(ref: str) -> Source:
     if path.suffix == ".pt" or path.exists():
         if not path.is_file():
             raise EvalError(f"no such model or checkpoint file: {path}")
+        from mask.checkpoint import CHECKPOINT_NAME, PREVIOUS_NAME, verify
+
+        if (
+            path.name in (CHECKPOINT_NAME, PREVIOUS_NAME) and verify(path) is False
+        ):  # a checkpoint whose folder records the digests it was written with
+            raise EvalError(
+                f"checkpoint {path} is corrupt: its SHA-256 is not the one recorded when it was written"
+            )
         state = _load_torch(path)
         cfg = state.get("config")
         run = None

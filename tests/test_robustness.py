@@ -242,6 +242,18 @@ def test_exported_weights_make_an_imported_run_evaluable_and_robustness_rerunnab
     assert sum("imported without them" in line for line in lines) == 1 and not any(
         "error" in x for x in lines
     )
+    # the same run file again, now with its policy: the run already present gets its weights
+    weights.write_bytes(data)
+    doc["weights"] = {
+        "file": weights.name,
+        "format": policy.POLICY_FORMAT,
+        "bytes": len(data),
+        "sha256": policy.sha256(data),
+    }
+    result.files[0].write_text(transfer.dumps(doc))
+    again = transfer.import_runs([out / "tiny" / "runs"])
+    assert (len(again.imported), len(again.present), again.weights_added) == (0, 1, 1)
+    assert robustness.run(rob, "tiny").done == 2
 
 
 def torch_float32():
