@@ -327,26 +327,37 @@ def _quick_check(db: Path, uri: str) -> None:
 
 def store_error(exc: BaseException) -> TrackingError | None:
     """A TrackingError (one line) for an exception that says the SQLite store is damaged, found in ``exc``'s
-    chain (a malformed page that quick_check could not see, met by a query), else None."""
+    chain (a malformed page that quick_check could not see, met by a query), else None. The line quotes the
+    database driver's own message, never the SQL statement around it."""
     import sqlite3
 
     import sqlalchemy.exc
     from mlflow.exceptions import MlflowException
 
+    words = ("malformed", "not a database", "disk image")
     seen: set[int] = set()
+    found: BaseException | None = None
     e: BaseException | None = exc
     while e is not None and id(e) not in seen:
         seen.add(id(e))
-        text = str(getattr(e, "orig", None) or e)
-        damaged = any(w in text for w in ("malformed", "not a database", "disk image"))
-        if damaged and isinstance(e, (sqlite3.DatabaseError, sqlalchemy.exc.DatabaseError, MlflowException)):
-            uri = tracking_uri()
-            return TrackingError(
-                f"{_store_label(uri)} is corrupt ({_one_line(e)}); move it aside (or restore a backup) to "
-                "start a new store"
-            )
+        orig = getattr(e, "orig", None)
+        if isinstance(orig, sqlite3.DatabaseError) and any(w in str(orig) for w in words):
+            found = orig
+        elif isinstance(e, sqlite3.DatabaseError) and any(w in str(e) for w in words):
+            found = e
+        elif (
+            found is None
+            and isinstance(e, (sqlalchemy.exc.DatabaseError, MlflowException))
+            and any(w in str(e) for w in words)
+        ):
+            found = sqlite3.DatabaseError(next(w for w in words if w in str(e)))
         e = e.__cause__ or e.__context__
-    return None
+    if found is None:
+        return None
+    return TrackingError(
+        f"{_store_label(tracking_uri())} is corrupt ({_one_line(found)}); move it aside (or restore a backup) "
+        "to start a new store"
+    )
 
 
 def check_store(uri: str | None = None) -> str:

@@ -270,3 +270,30 @@ def test_a_store_damaged_past_its_header_is_refused_before_anything_writes(tmp_p
     assert db.read_bytes() == before
     assert not (tmp_path / "out").exists() and not (tmp_path / "figs").exists()
     assert not (tmp_path / "runs" / "checkpoints").exists()
+
+
+def test_a_damaged_page_met_by_a_query_is_one_line_not_a_traceback(tmp_path, monkeypatch, capsys):
+    """Damage that quick_check cannot see (values inside sound pages) surfaced as a ~100-line traceback or an
+    SQL dump when a query met it: it is one line naming the store."""
+    import sqlite3
+
+    import sqlalchemy.exc
+    from mlflow.exceptions import MlflowException
+
+    from mask import cli, tracking, transfer
+
+    monkeypatch.setenv("MASK_HOME", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    tracking.ensure_store()
+    low = sqlite3.DatabaseError("database disk image is malformed")
+    wrapped = sqlalchemy.exc.DatabaseError("SELECT metrics.key, ... FROM metrics WHERE ...", {}, low)
+
+    def export_runs(*args, **kwargs):
+        raise MlflowException(f"(sqlite3.DatabaseError) {wrapped}") from wrapped
+
+    monkeypatch.setattr(transfer, "export_runs", export_runs)
+    capsys.readouterr()
+    assert cli.main(["export"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and "mlflow.db" in err[0] and "is corrupt" in err[0] and "SELECT" not in err[0], err
+    assert tracking.store_error(ValueError("unrelated")) is None
