@@ -10,7 +10,7 @@ import contextlib
 import signal
 import threading
 
-__all__ = ["Terminated", "deferred_signals", "raise_pending", "signal_handlers"]
+__all__ = ["Terminated", "deferred_signals", "raise_pending", "reinstall", "signal_handlers"]
 
 
 class Terminated(BaseException):
@@ -33,7 +33,7 @@ class Terminated(BaseException):
 
 # Inside ``deferred_signals`` (a training loop) a signal is only noted; ``raise_pending`` raises it at the loop's
 # next safe point, between two steps, so that the state then checkpointed is that of whole steps.
-_SIGNALS = {"deferring": False, "pending": None}
+_SIGNALS: dict = {"deferring": False, "pending": None, "installed": ()}
 
 
 def _on_signal(signum, frame) -> None:
@@ -51,12 +51,22 @@ def signal_handlers(signals: tuple[int, ...] = (signal.SIGTERM, signal.SIGINT)):
         yield
         return
     previous = {s: signal.signal(s, _on_signal) for s in signals}
+    outer = _SIGNALS["installed"]
+    _SIGNALS["installed"] = tuple(signals)
     try:
         yield
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-        _SIGNALS["pending"] = None
+        _SIGNALS["pending"], _SIGNALS["installed"] = None, outer
+
+
+def reinstall() -> None:
+    """Put the handlers of the enclosing ``signal_handlers`` back: ``ray.init`` installs its own for SIGTERM in
+    the driver (it aborts the process), so the sweep driver calls this once Ray is up."""
+    if threading.current_thread() is threading.main_thread():
+        for s in _SIGNALS["installed"]:
+            signal.signal(s, _on_signal)
 
 
 @contextlib.contextmanager

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import progress, schema, throughput, tracking
+from mask import progress, schema, signals, throughput, tracking
 from mask.experiments import (
     PAPER_EVALUATIONS,
     PAPER_EXPERIMENTS,
@@ -347,6 +347,8 @@ def run_specs(
     import ray
 
     started = connect(address, num_cpus)
+    signals.reinstall()  # Ray's own SIGTERM handler in the driver would abort the process
+    deferring = contextlib.ExitStack()
     try:
         cpus = int(ray.cluster_resources().get("CPU", 1))
         say(
@@ -380,7 +382,10 @@ def run_specs(
         last_line = 0.0
         done_count = len(outcomes)
         stopping: dict[str, str] = {}  # uid -> reason, asked by the controller
+        # a signal is raised between two polls, never inside Ray's own calls (which cannot pass it on)
+        deferring.enter_context(signals.deferred_signals())
         while inflight:
+            signals.raise_pending()
             ready, _ = ray.wait(list(inflight), num_returns=len(inflight), timeout=1.0)
             for ref in ready:
                 s, attempt, t_sub = inflight.pop(ref)
@@ -499,6 +504,7 @@ def run_specs(
         )
         raise
     finally:
+        deferring.close()
         if started:
             ray.shutdown()
     return SweepResult([outcomes[s.uid] for s in specs], time.time() - t0)

@@ -322,6 +322,51 @@ def test_a_worker_stopped_by_sigterm_checkpoints_and_marks_its_run_killed(home, 
     assert state["counters"]["t_env"] == at > 0
 
 
+def test_sigterm_on_the_sweep_driver_stops_its_runs_cleanly(home, tmp_path):
+    """The driver of a sweep (`mask reproduce`) stopped by SIGTERM left its runs RUNNING; now it asks each run
+    in flight to stop (checkpoint, KILLED with the reason), waits for them, and exits 143."""
+    import subprocess
+    import sys
+
+    from mask import checkpoint
+
+    budget = dict(TINY, t_max=40000, checkpoint_interval=20000, test_interval=20000)
+    f = write_experiment(
+        tmp_path / "drv.toml", "drv", [{"label": "A", "algo": "qmix"}], seeds=[1], budget=budget
+    )
+    (a,) = sweep.expand(sweep.load_experiment(f), "tiny")
+    code = "import sys; from mask import sweep; sys.exit(sweep.sweep([sys.argv[1]], 'tiny', num_cpus=1))"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, str(f)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ},
+    )
+    run, deadline = None, time.time() + 240
+    while time.time() < deadline:
+        time.sleep(1.0)
+        assert proc.poll() is None, proc.communicate()[0]
+        exp = (
+            tracking.client().get_experiment_by_name("drv")
+            if (home / "runs" / "mlflow.db").exists()
+            else None
+        )
+        run = tracking.find_run(exp.experiment_id, a.run_key) if exp else None
+        if run is not None and schema.M_EPSILON in run.data.metrics:
+            break
+    assert run is not None and schema.M_EPSILON in run.data.metrics, "the run never started training"
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=180)
+    assert proc.returncode == 143, out
+    assert "interrupted (SIGTERM)" in out and "Traceback" not in out, out
+    run = tracking.find_run(run.info.experiment_id, a.run_key)
+    assert run.info.status == "KILLED", out
+    assert "sweep interrupted (SIGTERM)" in run.data.tags[schema.TAG_FAILURE]
+    state = checkpoint.resume_state(checkpoint.checkpoint_dir("drv", a.run_key) / checkpoint.CHECKPOINT_NAME)
+    assert state["counters"]["t_env"] == int(run.data.tags[schema.TAG_STOPPED_AT]) > 0
+
+
 def test_a_run_declared_by_two_experiments_is_trained_once_and_copied(home, tmp_path, capsys):
     series = [{"label": "MASK (K=2)", "algo": "mask", "k": 2}]
     a = write_experiment(tmp_path / "a.toml", "exp_a", series, budget={**TINY, "seeds": [1]})
