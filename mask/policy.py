@@ -75,5 +75,20 @@ def read_policy(data: bytes, where: str) -> dict[str, Any]:
     return state
 
 
+def same_policy(a: bytes, b: bytes) -> bool:
+    """Whether two policy files hold the same config and the same tensors (their bytes may differ: another
+    version of torch or liblzma writes the same weights differently)."""
+    try:
+        x, y = read_policy(a, "a"), read_policy(b, "b")
+    except PolicyError:
+        return False
+    cx, cy = x["controller"], y["controller"]
+    return (
+        x["config"] == y["config"]
+        and cx.keys() == cy.keys()
+        and all(cx[k].dtype == cy[k].dtype and torch.equal(cx[k], cy[k]) for k in cx)
+    )
+
+
 def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()

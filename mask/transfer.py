@@ -345,6 +345,16 @@ def export_runs(
                     data = run_policy(c, run, run.data.tags.get(schema.TAG_EXPERIMENT) or name)
                 except Exception as exc:  # noqa: BLE001 - unreadable weights: the run travels without them
                     echo(f"  run {run.info.run_id} of {name} exported without weights: {_one_line(exc)}")
+            path = out / budget / RUNS_DIRNAME / file_name(doc)
+            if not _inside(out, path):
+                raise TransferError(
+                    f"nothing exported: run {run.info.run_id} would be written to {path}, outside {out}"
+                )
+            beside = path.with_name(policy_file_name(doc))
+            if data is not None and beside.is_file():
+                old = beside.read_bytes()
+                if old != data and policy.same_policy(old, data):  # the same weights, another torch / liblzma
+                    data = old
             if data is not None:
                 doc["weights"] = {
                     "file": policy_file_name(doc),
@@ -352,11 +362,6 @@ def export_runs(
                     "bytes": len(data),
                     "sha256": policy.sha256(data),
                 }
-            path = out / budget / RUNS_DIRNAME / file_name(doc)
-            if not _inside(out, path):
-                raise TransferError(
-                    f"nothing exported: run {run.info.run_id} would be written to {path}, outside {out}"
-                )
             planned.append((path, dumps(doc), data))
     for path, text, data in planned:
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -297,3 +297,35 @@ def test_export_goes_under_mask_home_and_includes_adhoc_runs(home, tmp_path, mon
     assert mask_cli.main(["export"]) == 0
     assert (home / "reports" / "custom" / "runs" / f"adhoc-{KEY}.json").is_file()
     assert list(elsewhere.iterdir()) == []
+
+
+def test_policy_files_round_trip_and_compare_by_content():
+    """A policy file is compared by its weights, not its bytes: another torch or liblzma may write the same
+    weights differently, and a re-export must not rewrite every committed policy for that."""
+    import io
+    import lzma
+
+    import torch
+
+    from mask import policy
+
+    state = {"agent.w": torch.arange(6, dtype=torch.float64).reshape(2, 3), "agent.n": torch.tensor([3])}
+    a = policy.policy_bytes(
+        {"algo": "mask"}, policy.controller_state({f"mac.{k}": v for k, v in state.items()})
+    )
+    back = policy.read_policy(a, "a")
+    assert (
+        back["controller"]["agent.w"].dtype == torch.float32
+        and back["controller"]["agent.n"].dtype == torch.int64
+    )
+    raw = lzma.decompress(a)
+    b = lzma.compress(raw, preset=1)
+    assert a != b and policy.same_policy(a, b)
+    changed = dict(back["controller"], **{"agent.w": back["controller"]["agent.w"] + 1})
+    assert not policy.same_policy(a, policy.policy_bytes({"algo": "mask"}, changed))
+    buf = io.BytesIO()
+    torch.save({"format": "other"}, buf)
+    with pytest.raises(policy.PolicyError, match=r"not a mask\.policy\.v1"):
+        policy.read_policy(lzma.compress(buf.getvalue()), "x")
+    with pytest.raises(policy.PolicyError, match="not a readable policy"):
+        policy.read_policy(b"garbage", "x")
