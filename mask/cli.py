@@ -16,15 +16,46 @@ EXIT_BAD_INPUT = 2
 EXIT_FAILED = 1
 
 
-def _train_help() -> str:
-    from mask import registry
+def _train_help(algo: str | None = None, env: str | None = None) -> str:
+    """The epilog of `mask train --help`: every config key with its default and meaning; with ``--algo`` (and
+    ``--env``) also the value that algorithm runs at where its declaration changes the default; every
+    environment's parameters with their defaults; the registered algorithms."""
+    from mask import config, envs, registry
     from mask.config import RunConfig, field_docs
 
     docs, defaults = field_docs(), RunConfig()
-    lines = ["every config key (set with --set key=value; env parameters with --set env.<name>=value):", ""]
+    chosen = None
+    if algo in registry.names():
+        try:
+            chosen = config.resolve({"algo": algo, **({"env": env} if env else {})})
+        except config.ConfigError:
+            chosen = None
+    head = "every config key (set with --set key=value; environment parameters with --set env.<name>=value)"
+    if chosen is not None:
+        head += (
+            f"; '{algo}' column: the value {algo} runs at"
+            + (f" on {env}" if env else "")
+            + ", where it differs"
+        )
+    lines = [head + ":", ""]
     for name, doc in docs.items():
-        lines.append(f"  {name:<24} default {getattr(defaults, name)!r:<14} {doc}")
-    lines += ["", "algorithms (their declarations override the defaults above):"]
+        generic = getattr(defaults, name)
+        mine = getattr(chosen, name) if chosen is not None else generic
+        if chosen is None:
+            lines.append(f"  {name:<24} default {generic!r:<14} {doc}".rstrip())
+            continue
+        column = f"{algo}: {mine!r}" if mine != generic and name not in ("algo", "env") else ""
+        lines.append(f"  {name:<24} default {generic!r:<14} {column:<24} {doc}".rstrip())
+    lines += ["", "environment parameters (--set env.<name>=value; `mask eval --set` takes them too):"]
+    for name in [env] if env in envs.names() else envs.names():
+        lines.append(f"  {name}:")
+        meaning = envs.param_docs(name)
+        for key, value in envs.spec(name).params.items():
+            lines.append(f"    env.{key:<20} default {value!r:<18} {meaning.get(key, '')}".rstrip())
+    lines += [
+        "",
+        "algorithms (their declarations override the defaults above; --algo NAME --help shows them):",
+    ]
     for name in registry.names():
         spec = registry.get(name)
         lines.append(
@@ -32,6 +63,16 @@ def _train_help() -> str:
             f"mixer={spec.mixer} risk={spec.risk}({spec.risk_param:g})"
         )
     return "\n".join(lines)
+
+
+def _flag_value(argv: list[str], flag: str) -> str | None:
+    """The value given to ``flag`` in ``argv`` (``--flag V`` or ``--flag=V``), before argparse has run."""
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(flag + "="):
+            return arg.split("=", 1)[1]
+    return None
 
 
 def _progress_printer(prefix: str = ""):
@@ -60,6 +101,7 @@ def _progress_printer(prefix: str = ""):
 def cmd_train(args: argparse.Namespace) -> int:
     from mask import config, schema, tracking
     from mask.checkpoint import CheckpointError
+    from mask.signals import Terminated, signal_handlers
     from mask.tracked_run import train
 
     overrides = config.parse_set(args.set or [])
@@ -87,12 +129,26 @@ def cmd_train(args: argparse.Namespace) -> int:
         flush=True,
     )
     try:
-        result = train(
-            cfg, experiment=experiment, progress=_progress_printer(), retry_failed=args.retry_failed
-        )
+        with signal_handlers():
+            result = train(
+                cfg,
+                experiment=experiment,
+                progress=_progress_printer(),
+                retry_failed=args.retry_failed,
+                from_checkpoint=args.from_checkpoint,
+            )
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except Terminated as exc:
+        run = tracking.find_run(tracking.get_or_create_experiment(experiment), key)
+        what = f"run {run.info.run_id} marked {run.info.status}" if run is not None else "no run recorded"
+        print(
+            f"stopped by {exc.name}: {what} ({run.data.tags.get(schema.TAG_FAILURE, '') if run else ''}); "
+            "the same command resumes it",
+            file=sys.stderr,
+        )
+        return exc.exit_code
     summary = " ".join(f"{k}={v:.4g}" for k, v in sorted(result.metrics.items()) if k.endswith("_mean"))
     print(f"{result.status}: run {result.run_id} ({result.reason or 'ok'}) {summary}")
     return 0 if result.status in ("FINISHED", "SKIPPED", "HELD") else EXIT_FAILED
@@ -181,11 +237,20 @@ def cmd_export(args: argparse.Namespace) -> int:
     if db is not None and not db.exists():
         print(f"No MLflow store at {uri}: nothing to export.")
         return 0
-    result = transfer.export_runs(args.out, profile=args.profile)
+    try:
+        result = transfer.export_runs(args.out, profile=args.profile)
+    except transfer.TransferError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     folders = sorted({str(f.parent) for f in result.files})
+    weights = (
+        f"; {result.weights} with their policy ({result.weight_bytes / 1024:.0f} KiB in all)"
+        if result.weights
+        else ""
+    )
     print(
         f"exported {len(result.files)} finished run(s) ({len(result.written)} written, "
-        f"{len(result.unchanged)} unchanged) to {', '.join(folders) or 'nowhere (no finished runs)'}"
+        f"{len(result.unchanged)} unchanged{weights}) to {', '.join(folders) or 'nowhere (no finished runs)'}"
     )
     return 0
 
@@ -203,7 +268,13 @@ def cmd_import(args: argparse.Namespace) -> int:
     print(
         f"imported {len(result.imported)} run(s); {len(result.present)} already present"
         + (f"; {len(result.conflicts)} not imported (see warnings)" if result.conflicts else "")
+        + (f"; weights added to {result.weights_added} present run(s)" if result.weights_added else "")
     )
+    if result.without_weights:
+        print(
+            f"note: {len(result.without_weights)} imported training run(s) carry no weights (exported before "
+            "policies travelled with their runs): `mask eval` and robustness evaluations need them trained"
+        )
     return 0
 
 
@@ -242,24 +313,33 @@ def _add_max_retries(p: argparse.ArgumentParser) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; ``argv`` (default: the command line) only chooses what `mask train --help` shows
+    (``--algo`` / ``--env``)."""
     from mask import __version__, envs, registry
+    from mask.checkpoint import RESUME_CHOICES
     from mask.config import BUDGETS
 
-    parser = argparse.ArgumentParser(prog="mask", description=__doc__.splitlines()[0])
+    argv = sys.argv[1:] if argv is None else argv
+    description = " ".join(__doc__.split("\n\n", 1)[0].split())  # the whole first paragraph
+    parser = argparse.ArgumentParser(prog="mask", description=description)
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__} (mask-repro)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser(
         "train",
         help="train one run",
-        epilog=_train_help(),
+        epilog=_train_help(_flag_value(argv, "--algo"), _flag_value(argv, "--env")),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--algo", help=f"registered algorithm ({', '.join(registry.names())})")
     p.add_argument("--env", help=f"environment ({', '.join(envs.names())})")
     p.add_argument("--k", type=int, help="channel access constraint K (0..N)")
-    p.add_argument("--seed", type=int)
+    p.add_argument(
+        "--seed",
+        type=int,
+        help="seeds the environment, the networks, exploration and the channel noise (default 1)",
+    )
     p.add_argument("--erasure", type=float, help="probability that a score reaches the arbiter (default 1)")
     g = p.add_mutually_exclusive_group()
     g.add_argument(
@@ -272,6 +352,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--experiment", help="MLflow experiment name (default 'adhoc'; letters, digits, _ - .)")
     p.add_argument("--retry-failed", "--force", action="store_true", dest="retry_failed", help=_RETRY_HELP)
     p.add_argument("--threads", type=int, help="torch threads (default 1)")
+    p.add_argument(
+        "--from-checkpoint",
+        choices=RESUME_CHOICES,
+        default="latest",
+        dest="from_checkpoint",
+        help="what an unfinished run resumes from: its newest checkpoint that passes its checksum (default), "
+        "the previous one, or none (a fresh start into the same MLflow run)",
+    )
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("reproduce", help="run every declared paper experiment through Ray")
@@ -328,7 +416,9 @@ def build_parser() -> argparse.ArgumentParser:
         "eval", help="evaluate a trained policy greedily (other channel or env settings), render an episode"
     )
     p.add_argument(
-        "run", metavar="RUN", help="an MLflow run id, a run key, or a model.pt / checkpoint.pt path"
+        "run",
+        metavar="RUN",
+        help="an MLflow run id, a run key, or a model.pt / checkpoint.pt / *.policy.pt.xz path",
     )
     p.add_argument("--episodes", type=int, help="greedy episodes (default: the paper's test protocol)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
@@ -337,13 +427,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--set", action="append", metavar="env.KEY=VALUE", help="an environment parameter (repeatable)"
     )
     p.add_argument("--render", default="none", choices=("none", "ansi", "gif"), help="render one episode")
-    p.add_argument("--out", type=Path, help="folder for the rendered episode (default: a temporary folder)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="folder for the rendered episode (default: kept as the evaluation run's artifact only; with "
+        "--no-log, $MASK_HOME/renders)",
+    )
     p.add_argument("--no-log", action="store_true", dest="no_log", help="do not log an evaluation run")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("export", help="write every finished run of fig2-4 to reports/<profile>/runs/*.json")
+    p = sub.add_parser(
+        "export",
+        help="write every finished run of the declared experiments and of `mask train` (adhoc) to "
+        "reports/<profile>/runs/*.json, each with its policy when the store has its weights",
+    )
     p.add_argument("--profile", help="only runs of this budget tag (default: every profile)")
-    p.add_argument("--out", default="reports", help="folder that gets <profile>/runs/ (default: reports)")
+    p.add_argument(
+        "--out",
+        help="folder that gets <profile>/runs/ (default: $MASK_HOME/reports, MASK_HOME = the working "
+        "directory unless set)",
+    )
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("import", help="load exported run files (or folders of them) into the MLflow store")
@@ -364,11 +467,22 @@ def main(argv: list[str] | None = None) -> int:
     from mask.config import ConfigError
     from mask.tracking import BadNameError, TrackingError
 
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv).parse_args(argv)
     try:
         return args.func(args)
     except (ConfigError, BadNameError, TrackingError) as exc:  # one line naming the problem, nothing changed
         print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:  # Ctrl-C outside a training loop: nothing half-done to report
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        from mask.tracking import store_error
+
+        damaged = store_error(exc)  # a damaged store met by a query: one line, not a traceback or SQL
+        if damaged is None:
+            raise
+        print(f"error: {damaged}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
 

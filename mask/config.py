@@ -16,6 +16,7 @@ minus the settings that cannot change the numbers (logging and checkpoint cadenc
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import difflib
 import hashlib
@@ -230,11 +231,11 @@ def field_docs() -> dict[str, str]:
     import tokenize
 
     docs: dict[str, str] = {}
-    line_field: dict[int, str] = {}
     source = inspect.getsource(RunConfig)
     tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
-    for i, tok in enumerate(tokens[:-1]):  # `name :` at the start of a logical line is a field
-        if (
+    current = None  # the field whose logical line is being read: its comment may sit on a continuation line
+    for i, tok in enumerate(tokens[:-1]):
+        if (  # `name :` at the start of a logical line is a field
             tok.type == tokenize.NAME
             and tok.string in _FIELDS
             and tokens[i + 1].string == ":"
@@ -244,10 +245,11 @@ def field_docs() -> dict[str, str]:
                 in (tokenize.INDENT, tokenize.NEWLINE, tokenize.DEDENT, tokenize.COMMENT, tokenize.NL)
             )
         ):
-            line_field[tok.start[0]] = tok.string
-    for tok in tokens:
-        if tok.type == tokenize.COMMENT and tok.start[0] in line_field:
-            docs[line_field[tok.start[0]]] = tok.string.lstrip("#").strip()
+            current = tok.string
+        elif tok.type == tokenize.COMMENT and current is not None and current not in docs:
+            docs[current] = tok.string.lstrip("#").strip()
+        elif tok.type == tokenize.NEWLINE:
+            current = None
     allowed = choices()
     return {
         name: docs.get(name, "") + (f": {' | '.join(allowed[name])}" if name in allowed else "")
@@ -285,14 +287,17 @@ def _coerce(key: str, value: Any, typ: type) -> Any:
     if typ is float:
         if isinstance(value, bool):
             raise ConfigError(f"config key '{key}' expects a number, got {value!r}")
+        number = None
         if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
-            try:
-                return float(value)
-            except ValueError:
-                pass
-        raise ConfigError(f"config key '{key}' expects a number, got {value!r}")
+            number = float(value)
+        elif isinstance(value, str):
+            with contextlib.suppress(ValueError):
+                number = float(value)
+        if number is None:
+            raise ConfigError(f"config key '{key}' expects a number, got {value!r}")
+        if not math.isfinite(number):  # inf and nan pass every comparison a range check makes, or none
+            raise ConfigError(f"config key '{key}' expects a finite number, got {value!r}")
+        return number
     if typ is str:
         if isinstance(value, str):
             return value
@@ -395,12 +400,29 @@ def _choice(cfg: RunConfig, key: str, options: tuple[str, ...]) -> None:
         raise ConfigError(f"config key '{key}' must be one of {', '.join(options)}, got {value!r}")
 
 
+def _all_finite(value: Any) -> bool:
+    """False if ``value`` is, or holds (lists, tables), a float that is infinite or NaN."""
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, (list, tuple)):
+        return all(_all_finite(v) for v in value)
+    if isinstance(value, dict):
+        return all(_all_finite(v) for v in value.values())
+    return True
+
+
 def validate(cfg: RunConfig) -> None:
     """Reject impossible settings, naming the key."""
     from mask import registry
 
     if cfg.algo not in registry.names():
         raise ConfigError(f"unknown algorithm '{cfg.algo}'; registered: {', '.join(registry.names())}")
+    for name, typ in _TYPES.items():  # a RunConfig built directly, not through resolve()
+        if typ is float and not _all_finite(getattr(cfg, name)):
+            raise ConfigError(f"config key '{name}' expects a finite number, got {getattr(cfg, name)!r}")
+    for name, value in cfg.env_params.items():
+        if not _all_finite(value):
+            raise ConfigError(f"environment parameter 'env.{name}' must be finite, got {value!r}")
     try:
         spec = envs.spec(cfg.env, **cfg.env_params)
     except (TypeError, ValueError) as exc:

@@ -16,6 +16,7 @@ channel evaluated at erasure p = 0.7, 0.5, 0.3; a Hallway Group policy on other 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import tempfile
@@ -27,6 +28,7 @@ import numpy as np
 import torch
 
 from mask import config, schema, tracking
+from mask.policy import POLICY_ARTIFACT, POLICY_SUFFIX
 
 EVAL_INDEX_BASE = 2 * 10**6  # evaluation indices of `mask eval` (the training grid uses 0.., the trace 10**6)
 RENDERS = ("none", "ansi", "gif")
@@ -36,12 +38,17 @@ class EvalError(ValueError):
     """Bad input to ``mask eval``: the message is one line naming the problem."""
 
 
+class NoWeightsError(EvalError):
+    """A FINISHED run whose weights the store does not have (imported from a run file that carried none)."""
+
+
 @dataclass
 class Source:
     config: dict[str, Any]
-    learner_state: dict[str, Any]
+    learner_state: dict[str, Any] | None  # every network of the learner (model.pt, a checkpoint) ...
     run: Any | None  # the MLflow training run, if known
     where: str
+    controller_state: dict[str, Any] | None = None  # ... or the acting networks only (a policy file)
 
 
 def _load_torch(path: Path) -> dict:
@@ -73,9 +80,21 @@ def _run_by_key(run_key: str):
 def load_source(ref: str) -> Source:
     """The config and weights of ``ref`` (run id, run key, or a model/checkpoint path)."""
     path = Path(ref)
+    if path.name.endswith(POLICY_SUFFIX) or path.name == POLICY_ARTIFACT:
+        if not path.is_file():
+            raise EvalError(f"no such policy file: {path}")
+        return _policy_source(path.read_bytes(), None, str(path))
     if path.suffix == ".pt" or path.exists():
         if not path.is_file():
             raise EvalError(f"no such model or checkpoint file: {path}")
+        from mask.checkpoint import CHECKPOINT_NAME, PREVIOUS_NAME, verify
+
+        if (
+            path.name in (CHECKPOINT_NAME, PREVIOUS_NAME) and verify(path) is False
+        ):  # a checkpoint whose folder records the digests it was written with
+            raise EvalError(
+                f"checkpoint {path} is corrupt: its SHA-256 is not the one recorded when it was written"
+            )
         state = _load_torch(path)
         cfg = state.get("config")
         run = None
@@ -104,7 +123,17 @@ def load_source(ref: str) -> Source:
             f"unknown run {ref!r}: not an MLflow run id, a run key or a model file in {tracking.tracking_uri()}"
         )
     names = {f.path for f in tracking.retry(c.list_artifacts, run.info.run_id)}
+    if "model.pt" not in names and POLICY_ARTIFACT in names:  # an imported run: its policy travelled with it
+        with tempfile.TemporaryDirectory() as tmp:
+            local = Path(tracking.retry(c.download_artifacts, run.info.run_id, POLICY_ARTIFACT, tmp))
+            return _policy_source(local.read_bytes(), run, f"run {run.info.run_id}")
     if "model.pt" not in names:
+        if run.info.status == "FINISHED":
+            raise NoWeightsError(
+                f"run {run.info.run_id} ({run.info.run_name}, FINISHED) has no weights: it was imported from "
+                "a run file exported without them (before policies travelled with their runs); train it again "
+                "(`mask reproduce`) or import a run file that carries its policy"
+            )
         raise EvalError(
             f"run {run.info.run_id} ({run.info.run_name}, {run.info.status}) has no model.pt: "
             "it has not finished training"
@@ -113,6 +142,16 @@ def load_source(ref: str) -> Source:
         local = Path(tracking.retry(c.download_artifacts, run.info.run_id, "model.pt", tmp))
         state = _load_torch(local)
     return Source(state.get("config") or _logged_config(run), state["learner"], run, f"run {run.info.run_id}")
+
+
+def _policy_source(data: bytes, run, where: str) -> Source:
+    from mask.policy import PolicyError, read_policy
+
+    try:
+        state = read_policy(data, where)
+    except PolicyError as exc:
+        raise EvalError(str(exc)) from None
+    return Source(state["config"], None, run, where, controller_state=state["controller"])
 
 
 def _logged_config(run) -> dict:
@@ -149,7 +188,10 @@ def build(source: Source, overrides: dict[str, Any]):
         raise EvalError(str(exc)) from None
     trainer = Trainer(cfg)
     try:
-        trainer.learner.load_state_dict(source.learner_state)
+        if source.learner_state is not None:
+            trainer.learner.load_state_dict(source.learner_state)
+        else:  # acting needs the controller only; the rest of the learner stays as built
+            trainer.learner.mac.load_state_dict(source.controller_state)
     except (RuntimeError, KeyError) as exc:
         first = str(exc).strip().splitlines()[0]
         raise EvalError(f"the model in {source.where} does not match its config: {first[:200]}") from None
@@ -196,18 +238,37 @@ def evaluate(
     index = EVAL_INDEX_BASE + int(seed)
     result = trainer.evaluate(index=index, trace=render != "none")
     metrics = {k: float(v) for k, v in result.items() if isinstance(v, float)}
-    artifact = None
-    if render != "none":
-        from mask.train import episode_trace
+    with contextlib.ExitStack() as stack:
+        artifact, temporary = None, False
+        if render != "none":
+            from mask.train import episode_trace
 
-        trace = episode_trace(trainer, result["trace_steps"])
-        out_dir = Path(out_dir or tempfile.mkdtemp(prefix="mask-eval-"))
-        out_dir.mkdir(parents=True, exist_ok=True)
-        artifact = (render_gif if render == "gif" else render_ansi)(trace, out_dir)
-    run_id = None
-    if log:
-        run_id = _log(source, cfg, overrides, seed, metrics, artifact, experiment, tags)
+            trace = episode_trace(trainer, result["trace_steps"])
+            if out_dir is None and log:  # kept as the evaluation run's artifact only: no folder left behind
+                out_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="mask-eval-")))
+                temporary = True
+            elif out_dir is None:
+                out_dir = tracking.project_home() / "renders"
+            out_dir = Path(out_dir)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            artifact = (render_gif if render == "gif" else render_ansi)(trace, out_dir)
+        run_id = None
+        if log:
+            run_id = _log(source, cfg, overrides, seed, metrics, artifact, experiment, tags)
+            if temporary:
+                artifact = _stored_artifact(run_id, artifact.name)
     return {"metrics": metrics, "run_id": run_id, "artifact": artifact, "config": cfg}
+
+
+def _stored_artifact(run_id: str, name: str) -> Path | str:
+    """Where the evaluation run keeps its rendered episode: a local path when the artifact store is a folder,
+    else its URI."""
+    uri = tracking.get_run(run_id).info.artifact_uri.rstrip("/") + f"/render/{name}"
+    if uri.startswith("file:"):
+        from urllib.parse import unquote, urlparse
+
+        return Path(unquote(urlparse(uri).path))
+    return uri
 
 
 def _log(

@@ -13,6 +13,13 @@ the ``config.json`` artifact, every metric with step = t_env, and at the end the
 
 Stopping: ``request_stop(experiment, key, reason)`` writes a file beside the run's checkpoint; the running
 trainer checkpoints and ends its MLflow run KILLED with the reason (status STOPPED, resumable).
+
+Signals (``signal_handlers``, installed by ``mask train`` and by every sweep worker): SIGTERM (what a cluster
+scheduler or Ray sends before it kills a process) and, in ``mask train``, SIGINT (Ctrl-C) raise ``Terminated``.
+While the training loop runs the signal is only noted and raised at the next safe point (between two steps, at
+the trainer's progress callback, at most a couple of seconds later), so the checkpoint then written is the
+state of a whole step and the run resumes exactly. Anywhere else it is raised at once. Either way the MLflow
+run ends KILLED with the signal and t_env as its reason, and the caller exits 128 + the signal number.
 """
 
 from __future__ import annotations
@@ -30,11 +37,12 @@ import numpy as np
 import torch
 
 from mask import envs, schema, tracking
-from mask.checkpoint import CHECKPOINT_NAME, CHECKPOINT_VERSION, atomic_save, checkpoint_dir, load_checkpoint
+from mask.checkpoint import CHECKPOINT_NAME, CHECKPOINT_VERSION, checkpoint_dir, resume_state, save_checkpoint
 from mask.config import RESULTS_VERSION, RunConfig, run_key
 from mask.learner import DivergenceError
 from mask.provenance import git_commit, package_versions
 from mask.registry import get as get_algorithm
+from mask.signals import Terminated, deferred_signals, raise_pending
 from mask.train import Callbacks, Progress, Trainer
 
 TRACE_EVAL_INDEX = 10**6  # evaluation index of the traced episode (its own seed, outside the test series)
@@ -73,6 +81,7 @@ def _stop_watch(path: Path, progress: Callable[[Progress], None] | None) -> Call
     started, last = time.time(), [0.0]
 
     def watch(p: Progress) -> None:
+        raise_pending()  # a signal noted since the last call: end the run here, between two steps
         if progress is not None:
             progress(p)
         now = time.time()
@@ -164,13 +173,16 @@ def train(
     progress: Callable[[Progress], None] | None = None,
     callbacks: Callbacks | None = None,
     retry_failed: bool = False,
+    from_checkpoint: str = "latest",
 ) -> RunResult:
     """Run (or resume, or skip) one training run and record it in MLflow. See the module doc.
 
     The run is trained under its lease (``tracking.lease``: an exclusive lock on ``runs/leases/<run key>.lock``):
     if another process holds it (another sweep is training the same run key), nothing is done and the result
     has status HELD. ``retry_failed``: a run that FAILED by diverging is trained again (resumed from its last
-    checkpoint into the same MLflow run, its failure tag removed) instead of being reported as failed."""
+    checkpoint into the same MLflow run, its failure tag removed) instead of being reported as failed.
+    ``from_checkpoint``: which checkpoint an unfinished run resumes from (``checkpoint.resume_state``: latest,
+    previous, none); a damaged one is a CheckpointError and nothing is changed."""
     key = run_key(cfg)
     ckpt_path = checkpoint_dir(experiment, key) / CHECKPOINT_NAME  # validates the experiment name first
     tracking.ensure_store()
@@ -185,7 +197,9 @@ def train(
                 {},
                 f"being trained by another process ({tracking.lease_holder(key) or 'unknown'})",
             )
-        return _train_leased(cfg, key, exp_id, ckpt_path, client, tags, progress, callbacks, retry_failed)
+        return _train_leased(
+            cfg, key, exp_id, ckpt_path, client, tags, progress, callbacks, retry_failed, from_checkpoint
+        )
 
 
 def _train_leased(
@@ -198,6 +212,7 @@ def _train_leased(
     progress,
     callbacks,
     retry_failed: bool,
+    from_checkpoint: str = "latest",
 ) -> RunResult:
     run = tracking.find_run(exp_id, key)
     if run is not None and run.info.status == "FINISHED":
@@ -212,8 +227,9 @@ def _train_leased(
     floor: dict[str, int] = {}  # per metric: the last step already in MLflow (resume: never log twice)
     if run is not None:
         run_id = run.info.run_id
-        if ckpt_path.exists():
-            trainer.load_state_dict(load_checkpoint(ckpt_path))
+        state = resume_state(ckpt_path, from_checkpoint)  # a damaged file: one line, nothing changed
+        if state is not None:
+            trainer.load_state_dict(state)
         for k in run.data.metrics:
             steps = tracking.metric_steps(run_id, k, c=client)
             if steps:
@@ -241,10 +257,12 @@ def _train_leased(
             tracking.log_metrics(run_id, clean, step, c=client)
 
     def checkpoint() -> None:
-        atomic_save(trainer.state_dict(), ckpt_path)
+        save_checkpoint(trainer.state_dict(), ckpt_path)
 
     try:
-        final = trainer.run(log, checkpoint, _stop_watch(ckpt_path.parent / STOP_NAME, progress))
+        with deferred_signals():
+            final = trainer.run(log, checkpoint, _stop_watch(ckpt_path.parent / STOP_NAME, progress))
+            raise_pending()
         checkpoint()
         _log_final_artifacts(trainer, run_id, client)
     except DivergenceError as exc:
@@ -257,6 +275,17 @@ def _train_leased(
         tracking.set_tags(run_id, {schema.TAG_STOPPED_AT: str(trainer.counters.t_env)}, c=client)
         tracking.set_terminated(run_id, "KILLED", reason, c=client)
         return RunResult(run_id, key, "STOPPED", {"t_env": float(trainer.counters.t_env)}, reason)
+    except Terminated as exc:
+        at = trainer.counters.t_env
+        with deferred_signals():  # a second signal must not cut the checkpoint or the status short
+            if exc.safe:
+                checkpoint()
+                tracking.set_tags(run_id, {schema.TAG_STOPPED_AT: str(at)}, c=client)
+            kept = "checkpoint written" if exc.safe else "last checkpoint kept"
+            tracking.set_terminated(
+                run_id, "KILLED", f"terminated by {exc.name} at t_env={at} ({kept})", c=client
+            )
+        raise
     except KeyboardInterrupt:
         tracking.set_terminated(run_id, "KILLED", "interrupted", c=client)
         raise

@@ -80,12 +80,13 @@ class BadNameError(ValueError):
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}")
 
 
-def check_name(name: object, what: str = "experiment name") -> str:
-    """``name`` if it is a usable experiment name, else BadNameError saying what is allowed."""
+def check_name(name: object, what: str = "experiment name", under: str = "runs/") -> str:
+    """``name`` if it is a usable experiment name (or run key, budget: any name that becomes a folder or a file
+    under ``under``), else BadNameError saying what is allowed."""
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name) or ".." in name:
         raise BadNameError(
             f"bad {what} {name!r}: use 1-100 letters, digits, '_', '-' or '.', starting with a letter or digit "
-            "(no path separators, no '..'): it becomes a folder under runs/"
+            f"(no path separators, no '..'): it becomes a folder under {under}"
         )
     return name
 
@@ -134,6 +135,16 @@ def sqlite_path(uri: str) -> Path | None:
     if not db or db == ":memory:":
         return None
     return Path(db).expanduser().resolve()
+
+
+def shown_uri(uri: str) -> str:
+    """``uri`` as written into reports and tags: a SQLite file under ``project_home()`` as
+    ``sqlite:///$MASK_HOME/<path>`` (the same text on every machine, no folder of the machine that wrote it), a
+    password in a server URL masked."""
+    db = sqlite_path(uri)
+    if db is not None and db.is_relative_to(project_home()):
+        return f"sqlite:///$MASK_HOME/{db.relative_to(project_home()).as_posix()}"
+    return re.sub(r"//([^:/@]+):[^@]*@", r"//\1:***@", uri)
 
 
 def artifact_root(uri: str | None = None) -> str | None:
@@ -276,6 +287,77 @@ def _check_sqlite_file(db: Path, uri: str) -> None:
             f"{_store_label(uri)}: {db} is an SQLite database but not an MLflow store (tables: "
             f"{', '.join(sorted(tables)[:5])}); point MASK_HOME or MLFLOW_TRACKING_URI elsewhere"
         )
+    _quick_check(db, uri)
+
+
+_checked: set[Path] = set()
+
+
+def _quick_check(db: Path, uri: str) -> None:
+    """``PRAGMA quick_check`` (every page's structure, not the indexes' contents: linear in the file's size)
+    over a read-only connection, once per process and database: a store damaged past its header is reported
+    before anything writes into it. A connection that respects the writers' locks, not ``immutable``, so that
+    a checkpoint of the write-ahead log in progress in another process is never read half-done; a store
+    busy beyond the timeout is not checked (the next process will)."""
+    import sqlite3
+
+    with _lock:
+        if db in _checked:
+            return
+    try:
+        con = sqlite3.connect(f"{db.as_uri()}?mode=ro", uri=True, timeout=10.0)
+        try:
+            rows = [r[0] for r in con.execute("PRAGMA quick_check(5)")]
+        finally:
+            con.close()
+    except sqlite3.DatabaseError as exc:
+        text = str(exc)
+        if "locked" in text or "busy" in text:
+            return
+        rows = [text]
+    if rows != ["ok"]:
+        raise TrackingError(
+            f"{_store_label(uri)}: {db} is corrupt (SQLite quick_check: {' '.join(' '.join(rows).split())[:200]}); "
+            "nothing was written to it: move it aside (or restore a backup) to start a new store, or try "
+            "`sqlite3 <file> .recover` on a copy"
+        )
+    with _lock:
+        _checked.add(db)
+
+
+def store_error(exc: BaseException) -> TrackingError | None:
+    """A TrackingError (one line) for an exception that says the SQLite store is damaged, found in ``exc``'s
+    chain (a malformed page that quick_check could not see, met by a query), else None. The line quotes the
+    database driver's own message, never the SQL statement around it."""
+    import sqlite3
+
+    import sqlalchemy.exc
+    from mlflow.exceptions import MlflowException
+
+    words = ("malformed", "not a database", "disk image")
+    seen: set[int] = set()
+    found: BaseException | None = None
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        orig = getattr(e, "orig", None)
+        if isinstance(orig, sqlite3.DatabaseError) and any(w in str(orig) for w in words):
+            found = orig
+        elif isinstance(e, sqlite3.DatabaseError) and any(w in str(e) for w in words):
+            found = e
+        elif (
+            found is None
+            and isinstance(e, (sqlalchemy.exc.DatabaseError, MlflowException))
+            and any(w in str(e) for w in words)
+        ):
+            found = sqlite3.DatabaseError(next(w for w in words if w in str(e)))
+        e = e.__cause__ or e.__context__
+    if found is None:
+        return None
+    return TrackingError(
+        f"{_store_label(tracking_uri())} is corrupt ({_one_line(found)}); move it aside (or restore a backup) "
+        "to start a new store"
+    )
 
 
 def check_store(uri: str | None = None) -> str:

@@ -31,6 +31,8 @@ def mask(*args: str, env_home) -> subprocess.CompletedProcess:
         (["train", "--set", "alpha=0.5"], "unknown config key 'alpha'"),
         (["train", "--set", "risk_param=1.5"], "CVaR alpha"),
         (["train", "--env", "macf", "--k", "3"], "0..2"),
+        (["train", "--set", "lr=inf"], "'lr' expects a finite number"),
+        (["train", "--erasure", "nan"], "'erasure_p' expects a finite number"),
     ],
 )
 def test_bad_train_input_exits_2_naming_the_problem(tmp_path, args, message):
@@ -57,6 +59,37 @@ def test_help_lists_every_config_key_with_its_default(tmp_path):
         assert f"default {getattr(RunConfig(), f.name)!r}" in line and docs[f.name][:20] in line, line
     for flag in ("--retry-failed", "--force", "--experiment"):
         assert flag in out.stdout
+
+
+def test_help_explains_every_key_flag_and_environment_parameter(tmp_path):
+    """`quantile_weight` and `tau_sample` (comments on a continuation line) showed no meaning, `--seed` had no
+    help, environment parameters were not listed, the description stopped at "browse runs, and", and the
+    default column showed the generic default where the chosen algorithm runs at another value."""
+    from mask import envs
+    from mask.config import field_docs
+
+    docs = field_docs()
+    assert docs["quantile_weight"].startswith("quantile Huber weighting")
+    assert docs["tau_sample"].startswith("IQN fractions drawn per replayed episode")
+    out = mask("train", "--help", env_home=tmp_path)
+    assert out.returncode == 0
+    text = " ".join(out.stdout.split())
+    assert "--seed SEED seeds the environment" in text
+    for env in envs.names():
+        for param in envs.spec(env).params:
+            line = next((ln for ln in out.stdout.splitlines() if ln.split()[:1] == [f"env.{param}"]), None)
+            assert line is not None and "default" in line, f"env.{param} of {env} missing"
+    assert "corridor length of each agent" in out.stdout
+    top = mask("--help", env_home=tmp_path)
+    assert "export / import finished runs as small text files that travel in git" in " ".join(
+        top.stdout.split()
+    )
+    mine = mask("train", "--algo", "mask", "--help", env_home=tmp_path)
+    td = next(ln for ln in mine.stdout.splitlines() if ln.split()[:1] == ["td_lambda"])
+    assert "default 0.0" in td and "mask: 0.6" in td
+    lr = next(ln for ln in mine.stdout.splitlines() if ln.split()[:1] == ["gamma"])
+    assert "mask:" not in lr  # only where the algorithm differs
+    assert not (tmp_path / "runs").exists()
 
 
 def test_version_and_retry_flags(tmp_path):
@@ -171,3 +204,96 @@ def test_bad_experiment_names(tmp_path, monkeypatch, capsys, name):
         checkpoint.checkpoint_dir(name, "0123456789abcdef")
     with pytest.raises(tracking.BadNameError):
         tracking.home_path("checkpoints", "..", "..", "x")
+
+
+def test_a_store_damaged_past_its_header_is_refused_before_anything_writes(tmp_path, monkeypatch, capsys):
+    """Random bytes over a few pages in the middle of mlflow.db: `mask train`, `eval` and `export` exited 0
+    and wrote into the malformed database, `export` printed a traceback. Now every command that opens the
+    store refuses it in one line naming the file, and the file stays byte for byte as it was."""
+    import json
+    import random
+    import sqlite3
+
+    from mlflow.entities import Metric
+
+    from mask import cli, schema, tracking
+
+    monkeypatch.setenv("MASK_HOME", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    c = tracking.client()
+    exp = tracking.get_or_create_experiment("fig2", c=c)
+    for i in range(12):  # enough rows that the middle of the file is tables and indexes, not free pages
+        rid = tracking.create_run(exp, f"r{i}", {schema.TAG_RUN_KEY: f"{i:016x}", schema.TAG_BUDGET: "short"})
+        c.log_batch(rid, metrics=[Metric(f"test/m{j % 40}", float(j), 0, j) for j in range(800)])
+        tracking.set_terminated(rid, "FINISHED")
+    db = tmp_path / "runs" / "mlflow.db"
+    con = sqlite3.connect(db)
+    con.execute("PRAGMA wal_checkpoint(TRUNCATE)")  # everything into the main file
+    con.close()
+    size, page = db.stat().st_size, 4096
+    data = bytearray(db.read_bytes())
+    first = (size // page) // 2
+    data[first * page : (first + 3) * page] = random.Random(0).randbytes(3 * page)
+    db.write_bytes(bytes(data))
+    before = db.read_bytes()
+    run_file = tmp_path / "in" / "fig2-fedcba9876543210.json"
+    run_file.parent.mkdir()
+    doc = {
+        "format": "mask.run.v1",
+        "experiment": "fig2",
+        "run_key": "fedcba9876543210",
+        "run_name": "x",
+        "status": "FINISHED",
+        "start_time": 1,
+        "end_time": 2,
+        "params": {},
+        "metrics": {},
+        "artifacts": {},
+        "tags": {schema.TAG_RUN_KEY: "fedcba9876543210"},
+    }
+    run_file.write_text(json.dumps(doc))
+    capsys.readouterr()
+    for args in (
+        ["train", "--set", "t_max=100"],
+        ["eval", "0000000000000001"],
+        ["export", "--out", str(tmp_path / "out")],
+        ["import", str(run_file)],
+        ["figures", "--out", str(tmp_path / "figs")],
+    ):
+        # a new process each time, as a user's commands are: the check runs once per process and store
+        monkeypatch.setattr(tracking, "_ensured", set())
+        monkeypatch.setattr(tracking, "_checked", set(), raising=False)
+        monkeypatch.setattr(tracking, "_clients", {})
+        assert cli.main(args) == 2, args
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(err) == 1 and str(db) in err[0] and "corrupt" in err[0], (args, err)
+    assert db.read_bytes() == before
+    assert not (tmp_path / "out").exists() and not (tmp_path / "figs").exists()
+    assert not (tmp_path / "runs" / "checkpoints").exists()
+
+
+def test_a_damaged_page_met_by_a_query_is_one_line_not_a_traceback(tmp_path, monkeypatch, capsys):
+    """Damage that quick_check cannot see (values inside sound pages) surfaced as a ~100-line traceback or an
+    SQL dump when a query met it: it is one line naming the store."""
+    import sqlite3
+
+    import sqlalchemy.exc
+    from mlflow.exceptions import MlflowException
+
+    from mask import cli, tracking, transfer
+
+    monkeypatch.setenv("MASK_HOME", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    tracking.ensure_store()
+    low = sqlite3.DatabaseError("database disk image is malformed")
+    wrapped = sqlalchemy.exc.DatabaseError("SELECT metrics.key, ... FROM metrics WHERE ...", {}, low)
+
+    def export_runs(*args, **kwargs):
+        raise MlflowException(f"(sqlite3.DatabaseError) {wrapped}") from wrapped
+
+    monkeypatch.setattr(transfer, "export_runs", export_runs)
+    capsys.readouterr()
+    assert cli.main(["export"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and "mlflow.db" in err[0] and "is corrupt" in err[0] and "SELECT" not in err[0], err
+    assert tracking.store_error(ValueError("unrelated")) is None

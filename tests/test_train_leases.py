@@ -44,10 +44,10 @@ def test_diverged_run_is_retried_only_on_request(home, tiny, monkeypatch):
         if trainer.counters.t_env >= 200:
             state["armed"] = True
 
-    def update(self, batch, inject_nan=False):
+    def update(self, batch, inject_nan=False, measure=None):
         if state["armed"]:
             raise DivergenceError("loss is nan (injected)")
-        return real_update(self, batch, inject_nan)
+        return real_update(self, batch, inject_nan, measure)
 
     monkeypatch.setattr(Learner, "update", update)
     first = train(cfg, experiment="retry", callbacks=Callbacks(on_evaluation=[arm]))
