@@ -67,6 +67,7 @@ class Column:
 
     role: str  # what the column stands for ("plateaued seed", ...)
     run_id: str | None = None
+    run_key: str = ""  # the run key (stable across stores: an imported run has a new MLflow run id)
     experiment: str = ""
     label: str = ""
     seed: str = ""
@@ -133,6 +134,7 @@ def load_column(client, role: str, run_id: str | None, why_none: str) -> Column:
     run = client.get_run(run_id)
     tags = run.data.tags
     col.run_id = run_id
+    col.run_key = tags.get(schema.TAG_RUN_KEY, run_id[:8])
     exp = client.get_experiment(run.info.experiment_id)
     col.experiment = exp.name if exp else tags.get(schema.TAG_EXPERIMENT, "?")
     col.label = tags.get(schema.TAG_SERIES, tags.get(schema.TAG_ALGO, "?"))
@@ -416,7 +418,7 @@ def markdown(columns: list[Column], profile: str) -> str:
             "scorer, the cosine between the two losses' gradients, and the weight of L_repr, over training."
         ),
         "",
-        "| column | run | experiment | series | seed | final group-win | first step >= 1.9 |",
+        "| column | run key | experiment | series | seed | final group-win | first step >= 1.9 |",
         "|---|---|---|---|---|---|---|",
     ]
     for col in columns:
@@ -429,7 +431,7 @@ def markdown(columns: list[Column], profile: str) -> str:
             hit = first_reach(*col.histories[W])
             reach = style.steps_label(hit) if hit is not None else "never"
         lines.append(
-            f"| {col.role} | `{col.run_id[:8]}` | {col.experiment} | {col.label} | {col.seed} | {final} | {reach} |"
+            f"| {col.role} | `{col.run_key}` | {col.experiment} | {col.label} | {col.seed} | {final} | {reach} |"
         )
     lines += ["", "Traced episode, per group:", ""]
     for col in columns:
