@@ -87,7 +87,7 @@ def profile_measurement(tr, updates: int) -> None:
     """CPU ms of a plain and of a measured update, alternating on the same batches (the learner's state moves on
     with every update, so both see the same mix), and the share the measurement adds at its interval."""
     learner, cfg = tr.learner, tr.cfg
-    if not learner.shared_params() or learner.repr is None:
+    if not learner.shared or learner.repr is None:
         print(f"{cfg.algo:<9} {cfg.env:<14} no encoder: nothing is measured")
         return
     batches = [tr.buffer.sample(cfg.batch_size) for _ in range(updates)]

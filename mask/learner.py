@@ -162,6 +162,7 @@ class Learner(nn.Module):
         self.params = [p for m in (self.mac, self.mixer, self.repr) if m is not None for p in m.parameters()]
         self.optimiser = lookup(OPTIMIZERS, "optimizer", cfg.optimizer)(self.params, cfg)
         self.timings = {"forward": 0.0, "backward": 0.0, "total": 0.0}
+        self.shared = self.shared_params()  # fixed for the learner's life: the measurement's parameter groups
         self._updates = 0  # measurement cadence when the caller does not give it (``update(measure=None)``)
         if cfg.repr_balance == "grad_ratio" and self.repr is not None:
             # moving averages of |g_RL| and |g_repr| on the shared modules and the number of measurements:
@@ -181,7 +182,7 @@ class Learner(nn.Module):
     def measure_grads(self, loss_rl: torch.Tensor, loss_repr: torch.Tensor) -> dict[str, torch.Tensor]:
         """Each loss's gradient on the shared modules (graph kept for the update's own backward): per module the
         norms |g_RL| and |g_repr| (unweighted) and their cosine, and the norms over the union ("all")."""
-        groups = self.shared_params()
+        groups = self.shared
         params = [p for ps in groups.values() for p in ps]
         grads = {}
         for name, loss in (("rl", loss_rl), ("repr", loss_repr)):
@@ -191,7 +192,7 @@ class Learner(nn.Module):
                 for p, g in zip(params, got, strict=True)
             ]
         out: dict[str, torch.Tensor] = {}
-        start, dot_all = 0, 0.0
+        start = 0
         sq = {"rl": 0.0, "repr": 0.0}
         for module, ps in groups.items():
             sl = slice(start, start + len(ps))
@@ -204,7 +205,6 @@ class Learner(nn.Module):
                 out[f"cos_{module}"] = g_rl.dot(g_repr) / (n_rl * n_repr)
             sq["rl"] += float(n_rl) ** 2
             sq["repr"] += float(n_repr) ** 2
-            dot_all += float(g_rl.dot(g_repr))
         out["rl_all"] = torch.tensor(math.sqrt(sq["rl"]), dtype=torch.float64)
         out["repr_all"] = torch.tensor(math.sqrt(sq["repr"]), dtype=torch.float64)
         return out
@@ -316,12 +316,12 @@ class Learner(nn.Module):
                     reward_mask=reward_mask,
                 )
             measured = None
-            if measure and self.shared_params():
+            if measure and self.shared:
                 measured = self.measure_grads(loss_rl, repr_losses["total"])
             weight = self.repr_weight(measured)
             loss = loss + weight * repr_losses["total"]
             if measured is not None:
-                for module in self.shared_params():
+                for module in self.shared:
                     n_rl, n_repr = measured[f"rl_{module}"], measured[f"repr_{module}"]
                     stats[f"grad_rl_{module}"] = n_rl
                     stats[f"grad_repr_{module}"] = n_repr

@@ -80,7 +80,6 @@ class Accumulators:
     wall: float = field(default_factory=time.perf_counter)
     losses: dict[str, float] = field(default_factory=dict)  # sums of the learner's losses over the updates
     loss_counts: dict[str, int] = field(default_factory=dict)  # updates that returned each value
-    n_updates: int = 0
     returns: list[float] = field(default_factory=list)  # returns of the episodes completed
     scheduled: float = 0.0  # (step, agent) pairs granted a channel while acting
     transmitted: float = 0.0  # (step, agent) pairs that transmitted
@@ -250,13 +249,10 @@ class Trainer:
                 if since - c.last_target >= cfg.target_update_interval:
                     self.learner.update_targets()
                     c.last_target = since
-                for (
-                    k,
-                    v,
-                ) in losses.items():  # the gradient measurements come every grad_share_interval-th update
+                # the gradient measurements come every grad_share_interval-th update: each value its own count
+                for k, v in losses.items():
                     self.acc.losses[k] = self.acc.losses.get(k, 0.0) + v
                     self.acc.loss_counts[k] = self.acc.loss_counts.get(k, 0) + 1
-                self.acc.n_updates += 1
                 self.acc.update_s += time.perf_counter() - t0
                 for cb in self.callbacks.on_update:
                     cb(self, losses)
