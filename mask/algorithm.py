@@ -7,8 +7,13 @@ MASIA's (encoder, optimiser, cadence) and RiskQ's (quantile counts, TD(lambda)) 
 - scheduling: learned scorer (2-layer MLP on o_i), central top-K arbiter, sigmoid straight-through estimator
   (bounded gradients that do not scale with the raw score; `ste=identity|gumbel` selectable);
 - encoder: MASIA's ObAttnAE over the gated observations b_i * o_i (ids kept, no key mask: the paper's
-  O_filt = {b_i o_i}); L_repr as MASIA trains it: L_AE + lambda_pred L_pred (projection/predictor against the
-  target encoder, k = 0..H) + the reward prediction term (lambda_rew = 1). `lambda_rew=0` drops only the reward
+  O_filt = {b_i o_i}) with the gate bit b_i appended to each slot (`silence=flag`: without it a silent agent
+  reads as one whose observation is zero, on Hallway Group an agent at the goal; `silence=zero` is the paper's
+  form); L_repr as MASIA trains it, weighted so that its gradient on the shared encoder and scorer is no larger
+  than L_RL's (`repr_balance=grad_ratio`, lambda_repr = 1 the cap; the quantile Huber loss's bounded gradient
+  was 1-3% of L_repr's at a fixed weight of 1; `repr_balance=fixed` is the paper's fixed lambda):
+  L_AE + lambda_pred L_pred (projection/predictor against the target encoder, k = 0..H) + the reward prediction
+  term (lambda_rew = 1). `lambda_rew=0` drops only the reward
   term; the paper's literal latent-space form is `repr_loss=paper` (algorithm `mask_paper`);
 - head: IQN, 32 online / 32 target quantile fractions per sample shared by all agents, 32-point CVaR quadrature;
 - mixer: monotonic distributional mixer with k_i(s) >= 0 independent of tau (the paper writes k_i(tau, s, omega);
@@ -16,11 +21,14 @@ MASIA's (encoder, optimiser, cadence) and RiskQ's (quantile counts, TD(lambda)) 
   `mixer_tau_conditioned=true` gives the paper's literal form);
 - risk: CVaR(alpha = 0.25) (the paper does not state alpha; Optuna study `studies/study_alpha.toml` searches it);
 - learner: risk-sensitive double-Q (argmax of CVaR on the online network), TD(lambda = 0.6) as RiskQ, quantile
-  Huber loss weighted by the predicted fraction, Adam 5e-4 (MASIA), target update every 200 updates.
+  Huber loss weighted by the predicted fraction, Adam 5e-4 (MASIA), target update every 200 updates;
+- MACF only: rewards standardised by running statistics (EPyMARL's `standardise_rewards`, as our QMIX and
+  MASIA) and L_repr's reward term trained on those rewards (`rew_pred_target=rl`): raw, MACF's returns of tens of
+  thousands per episode make the reward term most of L_repr and push the greedy policy to drive away.
 
 Every difference from the paper's own text is listed in ``deviations`` (what `mask algorithms` prints); the
 paper's literal equations are the registered variant ``mask_paper`` (one-step target, target-network argmax,
-latent-space L_pred without the k = 0 and reward terms), measured against the default in
+latent-space L_pred without the k = 0 and reward terms, a fixed lambda_repr, zero-filled silence), measured against the default in
 ``studies/ablation_mask_losses.toml``.
 """
 
@@ -47,8 +55,18 @@ SPEC = register(
             "target_update_unit": "updates",
             "obs_last_action": False,
             "ste": "sigmoid",
+            "repr_balance": "grad_ratio",
+            "silence": "flag",
         },
-        env_defaults={"macf": {"epsilon_anneal_steps": 100_000}},
+        env_defaults={
+            "macf": {
+                "epsilon_anneal_steps": 100_000,
+                # MACF's returns reach tens of thousands per episode: rewards standardised as EPyMARL does (our
+                # QMIX and MASIA do; RiskQ's code does not), and L_repr's reward term predicts those rewards
+                "standardise_rewards": True,
+                "rew_pred_target": "rl",
+            }
+        },
         source="Aydin & Ceran, MASK (this paper); parts from MASIA (chenf-ai/MASIA@0106fea) and RiskQ "
         "(xmu-rl-3dv/RiskQ@5d7bcc1)",
         deviations=(
@@ -82,6 +100,23 @@ SPEC = register(
                 "b_i = 1[c_i >= Rank_K(c)], which grants more than K on ties)"
             ),
             "CVaR alpha = 0.25 by default (not stated in the paper)",
+            (
+                "L_repr's weight is balanced against L_RL's gradient on the shared encoder and A-SIG scorer "
+                "(repr_balance = grad_ratio: w = min(lambda_repr, |g_RL| / |g_repr|), running norms, lambda_repr = 1 "
+                "its cap; the paper: a fixed lambda of unstated value). Evidence: the component ladder "
+                "(reports/short/ablation_mask_components.md); `repr_balance=fixed` or mask_paper"
+            ),
+            (
+                "a silent agent's encoder slot carries its gate bit b_i beside b_i o_i (silence = flag; the paper's "
+                "O_filt = {b_i o_i} zero-fills it, so silence reads as an agent whose observation is zero). "
+                "Evidence: the component ladder; `silence=zero` or mask_paper"
+            ),
+            (
+                "MACF: rewards standardised by their running statistics (EPyMARL's standardise_rewards, as our QMIX "
+                "and MASIA) and L_repr's reward term trained on those rewards (rew_pred_target = rl); the paper names "
+                "no reward scale. Evidence: the MACF ladder (reports/short/ablation_mask_components_macf.md); "
+                "`standardise_rewards=false rew_pred_target=raw`"
+            ),
         ),
     )
 )
@@ -99,7 +134,14 @@ PAPER_SPEC = register(
         risk=SPEC.risk,
         risk_param=SPEC.risk_param,
         uses_k=True,
-        defaults={**SPEC.defaults, "td_lambda": 0.0, "double_q": False, "repr_loss": "paper"},
+        defaults={
+            **SPEC.defaults,
+            "td_lambda": 0.0,
+            "double_q": False,
+            "repr_loss": "paper",
+            "repr_balance": "fixed",  # L_total = L_RL + lambda L_repr with one fixed lambda
+            "silence": "zero",  # O_filt = {b_i o_i}
+        },
         env_defaults=SPEC.env_defaults,
         source="Aydin & Ceran, MASK, Section III equations taken literally",
         deviations=(

@@ -38,7 +38,8 @@ def _params(learner) -> list[torch.Tensor]:
 
 @pytest.mark.parametrize("algo", ["masia", "mask"])
 def test_measuring_the_gradients_does_not_change_the_update(algo):
-    tr = _trainer(algo)
+    # at a fixed weight (in grad_ratio mode a measurement is what moves the weight, tested below)
+    tr = _trainer(algo, repr_balance="fixed")
     batch = tr.buffer.sample(6)
     a, b = tr.learner, copy.deepcopy(tr.learner)
     a.generator, b.generator = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
@@ -71,7 +72,7 @@ def test_measured_norms_and_cosine_are_those_of_each_loss_alone():
 
 
 def test_the_update_reports_each_share_on_the_shared_modules():
-    tr = _trainer("mask")
+    tr = _trainer("mask", repr_balance="fixed")
     out = tr.learner.update(tr.buffer.sample(6), measure=True)
     for module in ("encoder", "scorer"):
         share = out[f"grad_rl_share_{module}"]
@@ -167,8 +168,18 @@ def test_the_flag_passes_the_gate_a_gradient_for_a_zero_observation():
 
 
 def test_mask_config_choices_and_the_literal_zero_fill():
-    assert resolve({"algo": "mask"}).silence == "zero"  # the paper's zero-fill stays the literal form
-    assert resolve({"algo": "mask_paper"}).silence == "zero"
+    # issue 21's decision: MASK flags silence and balances its losses; the paper's forms stay the literal variant
+    for env in ("hallway_group", "macf"):
+        for algo in ("mask", "random_k"):
+            cfg = resolve({"algo": algo, "env": env})
+            assert (cfg.silence, cfg.repr_balance) == ("flag", "grad_ratio"), (algo, env)
+        lit = resolve({"algo": "mask_paper", "env": env})
+        assert (lit.silence, lit.repr_balance) == ("zero", "fixed"), env
+    # the value scale is MACF's only
+    assert resolve({"algo": "mask", "env": "macf"}).standardise_rewards is True
+    assert resolve({"algo": "mask", "env": "macf"}).rew_pred_target == "rl"
+    assert resolve({"algo": "mask"}).standardise_rewards is False
+    assert resolve({"algo": "mask"}).rew_pred_target == "raw"
     with pytest.raises(ConfigError, match="silence"):
         resolve({"algo": "mask", "silence": "mute"})
     with pytest.raises(ConfigError, match="repr_grad_ratio"):
@@ -179,15 +190,19 @@ def test_mask_config_choices_and_the_literal_zero_fill():
 
 
 def test_added_keys_at_their_neutral_value_keep_the_run_key():
-    for algo in ("qmix", "masia", "mask"):
-        cfg = resolve({"algo": algo})
+    # MASK as it was (results version 2) names the settings its defaults have since moved
+    v2_mask = {"algo": "mask", "silence": "zero", "repr_balance": "fixed"}
+    for overrides in ({"algo": "qmix"}, {"algo": "masia"}, {"algo": "riskq"}, v2_mask):
+        cfg = resolve(overrides)
         for key, neutral in config.ADDED_KEYS.items():
-            assert getattr(cfg, key) == neutral  # every algorithm runs at the neutral value today
+            assert getattr(cfg, key) == neutral  # these run at the neutral value
         legacy = {k: v for k, v in cfg.to_dict().items() if k not in config.ADDED_KEYS}
-        assert run_key(cfg) == _key_of(legacy), algo  # the payload of a config without the new keys
-    base = resolve({"algo": "mask"})
+        assert run_key(cfg) == _key_of(legacy), overrides  # the payload of a config without the new keys
+    base = resolve(v2_mask)
     for key, value in (("silence", "flag"), ("repr_balance", "grad_ratio"), ("rew_pred_target", "rl")):
-        assert run_key(resolve({"algo": "mask", key: value})) != run_key(base), key
+        assert run_key(resolve({**v2_mask, key: value})) != run_key(base), key
+    # the new defaults are a new experiment for MASK: its key is not the one of results version 2
+    assert run_key(resolve({"algo": "mask"})) != run_key(base)
 
 
 def _key_of(values: dict) -> str:
@@ -198,7 +213,7 @@ def _key_of(values: dict) -> str:
 
 
 def test_reward_prediction_target_follows_the_rl_rewards_when_asked():
-    base = _trainer("mask", "macf", standardise_rewards=True)
+    base = _trainer("mask", "macf", standardise_rewards=True, rew_pred_target="raw")
     batch = base.buffer.sample(6)
     raw, rl = copy.deepcopy(base.learner), copy.deepcopy(base.learner)
     rl.cfg = dataclasses.replace(rl.cfg, rew_pred_target="rl")

@@ -429,3 +429,38 @@ def test_the_diagnosis_is_written_without_gradient_metrics_or_a_fixed_run(tmp_pa
     assert (again / "diagnosis_plateau.md").read_bytes() == md.encode()
     (tmp_path / "empty").mkdir()
     assert diagnosis.write(Store(tmp_path / "empty").client, PROFILE, tmp_path / "none", VERSION) == []
+
+
+def test_runs_at_a_superseded_default_are_left_out_of_the_figures_and_named(tmp_path):
+    """A series whose defaults moved (issue 21: MASK's) keeps its old runs in the store under the same label;
+    only the run keys the experiment file declares now count, the others are named in the notes."""
+    from mask import experiments
+    from mask.reports import build
+    from mask.reports.catalog import FIG2
+    from mask.reports.queries import declared_keys, fetch_runs
+
+    W = schema.M_TEST_WIN_GROUP
+    store = Store(tmp_path)
+    keys = declared_keys(FIG2.name, PROFILE)
+    spec = next(
+        s
+        for s in experiments.expand(experiments.load_experiment("fig2_hallway_group.toml"), PROFILE)
+        if s.series == "MASK (K=4)" and s.seed == 1
+    )
+    assert spec.run_key in keys
+    new = store.run(FIG2.name, "MASK (K=4)", 1, {W: 2.0 * FLAT})
+    old = store.run(FIG2.name, "MASK (K=4)", 1, {W: FLAT})
+    by_hand = store.run(FIG2.name, "MASK (K=4)", 2, {W: FLAT})  # no run key: not made by mask train
+    store.client.set_tag(new, schema.TAG_RUN_KEY, spec.run_key)
+    store.client.set_tag(old, schema.TAG_RUN_KEY, "00000000deadbeef")
+    ignored: list = []
+    got = {r.run_id for r in fetch_runs(store.client, FIG2, PROFILE, ignored)}
+    assert got == {new, by_hand}
+    assert [r.run_id for r in ignored] == [old]
+    (note,) = build.version_notes({FIG2.name: ignored})
+    assert "1 run(s) whose run key the experiment file no longer declares" in note and "MASK (K=4)" in note
+    # the ladder's and the ablation's selections read the same rule
+    got = {r.info.run_id for r in ladder.profile_runs(store.client, FIG2.name, PROFILE, VERSION)}
+    assert got == {new, by_hand}
+    # an experiment no file declares keeps every current run
+    assert declared_keys("no_such_experiment", PROFILE) is None

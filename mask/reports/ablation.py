@@ -14,7 +14,7 @@ import numpy as np
 
 from mask import schema
 from mask.reports import style
-from mask.reports.queries import history
+from mask.reports.queries import declared_keys, history, key_declared
 
 EXPERIMENT = "ablation_mask_losses"
 METRIC = schema.M_TEST_WIN_GROUP
@@ -32,8 +32,11 @@ def fetch(
     filt = f"tags.`{schema.TAG_BUDGET}` = '{profile}' and attributes.status = 'FINISHED'"
     if results_version is not None:
         filt += f" and tags.`{schema.TAG_RESULTS_VERSION}` = '{results_version}'"
+    keys = declared_keys(EXPERIMENT, profile)
     out: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
     for run in client.search_runs([exp.experiment_id], filt, max_results=1000):
+        if not key_declared(run.data.tags, keys):
+            continue  # a run at another configuration of its series (e.g. MASK's old defaults)
         label = run.data.tags.get(schema.TAG_SERIES, run.data.tags.get(schema.TAG_ALGO, "?"))
         steps, values = history(client, run.info.run_id, METRIC)
         if steps.size:

@@ -194,15 +194,24 @@ def data_notes(results: dict[str, ExperimentResult]) -> list[str]:
 
 
 def version_notes(ignored: dict[str, list]) -> list[str]:
-    """One note per experiment that has runs of another results version (left out of every statistic)."""
+    """One note per experiment that has runs of another results version, and one per experiment that has runs
+    of the current version whose run key its file no longer declares (a series at an old default), each left
+    out of every statistic."""
     current = results_version()
     notes = []
     for name, runs in ignored.items():
-        if runs:
-            versions = sorted({r.tags.get(schema.TAG_RESULTS_VERSION, "none") for r in runs})
+        old = [r for r in runs if r.tags.get(schema.TAG_RESULTS_VERSION, "none") != current]
+        if old:
+            versions = sorted({r.tags.get(schema.TAG_RESULTS_VERSION, "none") for r in old})
             notes.append(
-                f"{name}: {len(runs)} run(s) of another results version ({', '.join(versions)}; "
+                f"{name}: {len(old)} run(s) of another results version ({', '.join(versions)}; "
                 f"current {current}) left out"
+            )
+        superseded = sorted({r.tags.get(schema.TAG_SERIES, "?") for r in runs if r not in old}, key=str)
+        if superseded:
+            notes.append(
+                f"{name}: {len(runs) - len(old)} run(s) whose run key the experiment file no longer declares "
+                f"(a setting of the series has changed since: {', '.join(superseded)}) left out"
             )
     return notes
 

@@ -21,7 +21,7 @@ from mask import schema
 from mask.reports import style
 from mask.reports.aggregate import INTERVAL_METHOD, Series, curve, estimate, test_interval
 from mask.reports.catalog import ExperimentSpec
-from mask.reports.queries import fetch_runs
+from mask.reports.queries import declare, fetch_runs
 
 DEFAULT_METRICS = {
     "hallway_group": (schema.M_TEST_WIN_GROUP, schema.M_TEST_RETURN),
@@ -86,6 +86,7 @@ def build(client, exp, profile: str, out_root: Path) -> list[Path]:
     """Every generic figure and table of ``exp`` (a ``sweep.Experiment``) for ``profile``; [] without runs."""
     metrics = metrics_of(exp)
     spec = ExperimentSpec(exp.name, exp.env, metrics, ())
+    declare(exp.path)  # its run keys count, also for a file outside studies/
     runs = fetch_runs(client, spec, profile)
     series = [s for s in group_by_label(runs) if s.runs]
     if not series:

@@ -35,7 +35,7 @@ from mask import experiments, schema
 from mask.reports import style
 from mask.reports.ablation import THRESHOLD, first_reach
 from mask.reports.aggregate import Series, curve, summarize, test_interval
-from mask.reports.queries import RunRecord, history
+from mask.reports.queries import RunRecord, declared_keys, history, key_declared
 
 LADDER_FILES = ("ablation_mask_components.toml", "ablation_mask_components_macf.toml")
 REFERENCE_PREFIX = (
@@ -148,8 +148,9 @@ def declared_rungs(exp: experiments.Experiment, profile: str) -> list[Rung]:
 def profile_runs(
     client, experiment: str, profile: str, results_version: str | None, finished_only: bool = False
 ) -> list:
-    """The MLflow runs of ``experiment`` tagged with budget ``profile`` and ``results_version`` (None: any), the
-    selection of ``ablation.fetch``; with ``finished_only`` the FINISHED ones only."""
+    """The MLflow runs of ``experiment`` tagged with budget ``profile`` and ``results_version`` (None: any) whose
+    run key the experiment's file declares (``queries.declared_keys``), the selection of ``ablation.fetch``;
+    with ``finished_only`` the FINISHED ones only."""
     mlflow_exp = client.get_experiment_by_name(experiment)
     if mlflow_exp is None:
         return []
@@ -158,10 +159,11 @@ def profile_runs(
         filt += " and attributes.status = 'FINISHED'"
     if results_version is not None:
         filt += f" and tags.`{schema.TAG_RESULTS_VERSION}` = '{results_version}'"
+    keys = declared_keys(experiment, profile)
     runs, token = [], None
     while True:
         page = client.search_runs([mlflow_exp.experiment_id], filt, max_results=1000, page_token=token)
-        runs.extend(page)
+        runs.extend(r for r in page if key_declared(r.data.tags, keys))
         token = page.token
         if not token:
             return runs

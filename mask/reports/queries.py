@@ -6,6 +6,14 @@ few metric keys a report needs, and the episode-trace artifact of a handful of r
 Results version: when the code defines ``mask.config.RESULTS_VERSION`` (bumped whenever a change alters what
 runs compute), only runs tagged ``schema.TAG_RESULTS_VERSION`` with that value are reported; runs of another
 version, or made before versions existed (no tag), are left out and named in the reports' data notes.
+
+Declared run keys: a run of a declared experiment counts only if its run key is one the experiment file gives
+under the run's profile (``declared_keys``). A new default of one algorithm changes that algorithm's run keys
+and no other's (``mask.config.ADDED_KEYS``), without a new results version: the runs made at the old default
+stay in the store, under their experiment and series label, but are no longer the experiment's numbers (issue
+21: MASK's Figure 2 runs at the old default beside the runs at the new one). They are left out and named
+with the runs of other results versions. An experiment no file declares (or a profile its file does not
+have) keeps every run of the current results version.
 """
 
 from __future__ import annotations
@@ -13,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from unittest import mock
@@ -84,6 +93,59 @@ def is_current(tags: dict[str, str]) -> bool:
     return version is None or tags.get(schema.TAG_RESULTS_VERSION) == version
 
 
+_DECLARED_FILES: dict[str, Path] = {}  # experiment name -> a file given to `mask figures` that declares it
+
+
+def declare(path: str | os.PathLike) -> None:
+    """Make the experiment file ``path`` (one outside ``studies/``, given to ``mask figures``) the one whose run
+    keys ``declared_keys`` reads for its experiment."""
+    from mask import experiments
+
+    _DECLARED_FILES[experiments.load_experiment(path).name] = Path(path)
+
+
+def _file_of(experiment: str) -> Path | None:
+    from mask import experiments
+
+    if experiment in _DECLARED_FILES:
+        return _DECLARED_FILES[experiment]
+    for path in sorted(experiments.studies_dir().glob("*.toml")):
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except (OSError, tomllib.TOMLDecodeError):
+            continue
+        if "series" in data and data.get("experiment") == experiment:  # not a study or robustness file
+            return path
+    return None
+
+
+def declared_keys(experiment: str, profile: str) -> frozenset[str] | None:
+    """The run keys the file declaring ``experiment`` gives under ``profile``; None when no file declares the
+    experiment or the file has no such profile (then every current run counts)."""
+    from mask import experiments
+
+    path = _file_of(experiment)
+    if path is None:
+        return None
+    exp = experiments.load_experiment(path)
+    if profile not in exp.profiles:
+        return None
+    return frozenset(s.run_key for s in experiments.expand(exp, profile))
+
+
+def key_declared(tags: dict[str, str], keys: frozenset[str] | None) -> bool:
+    """True unless the run has a run key and it is not among ``keys`` (None: every key). A run without the tag
+    was not made by ``mask train`` (a run logged by hand): nothing says it is superseded."""
+    key = tags.get(schema.TAG_RUN_KEY)
+    return keys is None or key is None or key in keys
+
+
+def is_declared(tags: dict[str, str], keys: frozenset[str] | None) -> bool:
+    """True for a run of the current results version whose run key is declared (``key_declared``)."""
+    return is_current(tags) and key_declared(tags, keys)
+
+
 def history(client: MlflowClient, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
     """Steps and values sorted by step; a step logged twice (a resumed run) keeps its latest value."""
     latest: dict[int, tuple[int, float]] = {}
@@ -134,15 +196,17 @@ def count_runs(client: MlflowClient, experiments: tuple[ExperimentSpec, ...], pr
 def fetch_runs(
     client: MlflowClient, spec: ExperimentSpec, profile: str, ignored: list[RunRecord] | None = None
 ) -> list[RunRecord]:
-    """All runs of ``spec`` with budget ``profile`` and the current results version, with the histories of
-    ``spec.metrics``; runs of another results version are appended to ``ignored`` (without histories)."""
+    """All runs of ``spec`` with budget ``profile``, the current results version and a declared run key
+    (``declared_keys``), with the histories of ``spec.metrics``; the others are appended to ``ignored``
+    (without histories)."""
     exp = client.get_experiment_by_name(spec.name)
     if exp is None:
         return []
+    keys = declared_keys(spec.name, profile)
     records = []
     for run in _search(client, exp.experiment_id, budget_filter(profile)):
         rec = RunRecord(run.info.run_id, run.info.run_name or "", run.info.status, dict(run.data.tags))
-        if not is_current(rec.tags):
+        if not is_declared(rec.tags, keys):
             if ignored is not None:
                 ignored.append(rec)
             continue

@@ -32,15 +32,21 @@ from mask.robustness import series_algos
 def evaluations(client, rob, profile: str) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
     """series -> axis value (JSON text) -> training seed -> {metric: value}, from the FINISHED evaluation runs
     of ``rob`` (a ``mask.robustness.Robustness``) at ``profile`` of the current results version."""
-    from mask.robustness import TAG_EVAL_KEY, TAG_VALUE
+    from mask.robustness import TAG_EVAL_KEY, TAG_VALUE, RobustnessError, plan
 
     exp = client.get_experiment_by_name(rob.name)
     if exp is None:
         return {}
+    try:  # the evaluations of the source runs the source file declares now (not of runs at old defaults)
+        declared = {t.eval_key for t in plan(rob, profile)}
+    except RobustnessError:  # a profile the source file does not have: every current evaluation
+        declared = None
     latest: dict[str, object] = {}
     for run in _search(client, exp.experiment_id, budget_filter(profile)):
         tags = run.data.tags
         if run.info.status != "FINISHED" or not is_current(tags) or TAG_VALUE not in tags:
+            continue
+        if declared is not None and tags.get(TAG_EVAL_KEY) not in declared:
             continue
         key = tags.get(TAG_EVAL_KEY, run.info.run_id)
         if key not in latest or run.info.start_time > latest[key].info.start_time:
