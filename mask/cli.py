@@ -180,6 +180,18 @@ def cmd_study(args: argparse.Namespace) -> int:
     )
 
 
+def cmd_study_export(args: argparse.Namespace) -> int:
+    from mask import study_transfer
+
+    return study_transfer.run_export(args.file, profile=args.profile, out_dir=args.out)
+
+
+def cmd_study_import(args: argparse.Namespace) -> int:
+    from mask import study_transfer
+
+    return study_transfer.run_import(args.file, profile=args.profile, source=args.source)
+
+
 def cmd_figures(args: argparse.Namespace) -> int:
     from mask import reports, tracking
 
@@ -391,6 +403,35 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     )
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
     p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser(
+        "study-export",
+        help="write a study's trials and their MLflow runs to reports/studies/<study>/ (study.json, runs/), "
+        "to continue it on another machine with study-import",
+    )
+    p.add_argument("file", help="the study file, e.g. studies/study_lambda_repr.toml")
+    p.add_argument("--profile", default="default", help="default or a declared [profiles.<name>]")
+    p.add_argument(
+        "--out",
+        help="folder that gets studies/<study>/ (default: $MASK_HOME/reports, MASK_HOME = the working "
+        "directory unless set)",
+    )
+    p.set_defaults(func=cmd_study_export)
+
+    p = sub.add_parser(
+        "study-import",
+        help="load an exported study into this machine's Optuna storage and MLflow store (idempotent); "
+        "`mask study FILE` then continues it without rerunning a finished trial",
+    )
+    p.add_argument("file", help="the study file the export was made from")
+    p.add_argument("--profile", default="default", help="default or a declared [profiles.<name>]")
+    p.add_argument(
+        "--from",
+        dest="source",
+        metavar="PATH",
+        help="the exported study.json or its folder (default: $MASK_HOME/reports/studies/<study>/)",
+    )
+    p.set_defaults(func=cmd_study_import)
 
     p = sub.add_parser("study-ui", help="optuna-dashboard over the study storage, on 127.0.0.1")
     p.add_argument("--host", default="127.0.0.1")

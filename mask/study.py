@@ -75,6 +75,7 @@ LATE_FRACTION = 0.25  # "late training": the last quarter of a run's evaluations
 HEARTBEAT_S = int(os.environ.get("MASK_OPTUNA_HEARTBEAT", "10"))  # Optuna RDB heartbeat of a running trial
 OBJECTIVES = ("mean_over_training", "final")
 PARAM_KEYS = {"type", "low", "high", "log", "step", "choices"}
+RETRY_OF = "retry_of"  # user attr of an enqueued copy of an interrupted trial: the interrupted trial's number
 
 
 class StudyError(ValueError):
@@ -411,7 +412,9 @@ def _recover_stale(ostudy) -> int:
 
 
 def _retried(ostudy) -> set[int]:
-    """Numbers of the trials that were failed as stale and enqueued again."""
+    """Numbers of the trials that were failed as stale and enqueued again: by Optuna's heartbeat, or by an
+    import of a trial that was running when its study was exported (user attr ``RETRY_OF`` on the copy,
+    ``mask.study_transfer``)."""
     from optuna.storages import RetryHeartbeatStaleTrialCallback
 
     out = set()
@@ -421,6 +424,8 @@ def _retried(ostudy) -> set[int]:
             n = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
             if n is not None:
                 out.add(n)
+            if isinstance(t.user_attrs.get(RETRY_OF), int):
+                out.add(t.user_attrs[RETRY_OF])
     return out
 
 

@@ -61,7 +61,7 @@ from __future__ import annotations
 import contextlib
 import json
 import re
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -85,6 +85,9 @@ _KEYS = {
     "artifacts",
 }
 _FINISHED = "FINISHED"
+FINISHED_ONLY = (
+    _FINISHED,
+)  # what `mask export` / `mask import` move; a study's runs may also be KILLED, FAILED
 _RUN_NAME_TAG = "mlflow.runName"
 MAX_KEY_LENGTH = 250  # MLflow's limit on tag, param and metric names
 
@@ -306,19 +309,28 @@ def export_runs(
     echo: Callable[[str], None] = print,
     weights: bool = True,
     experiments: Sequence[str] | None = None,
+    statuses: Sequence[str] = FINISHED_ONLY,
+    run_ids: Collection[str] | None = None,
+    flat: bool = False,
 ) -> ExportResult:
     """Write every FINISHED run of the exported experiments (of budget ``profile``, or all budgets) to
     ``out_dir/<budget>/runs/<experiment>-<run key>.json`` (``out_dir`` default ``$MASK_HOME/reports``), with
     the run's policy beside it when the store has its weights (``weights``). A file whose content would not
     change is left as is. Every path is worked out and checked before the first file is written: a budget tag
     that is not a plain folder name, or a path that would leave ``out_dir``, is a ``TransferError`` and
-    nothing is written. ``experiments``: these experiment names instead of ``exported_experiments()``."""
+    nothing is written. ``experiments``: these experiment names instead of ``exported_experiments()``.
+    For a study's runs (``mask.study_transfer``): ``statuses`` other than FINISHED (a pruned trial's runs are
+    KILLED), only the runs ``run_ids``, and ``flat``: ``out_dir/runs/`` whatever the budget."""
     from mask import policy
 
     out = Path(out_dir) if out_dir is not None else default_out_dir()
     c = tracking.client(uri)
     result = ExportResult([], [])
-    query = f"attributes.status = '{_FINISHED}'"
+    query = (
+        f"attributes.status = '{_FINISHED}'"
+        if tuple(statuses) == FINISHED_ONLY
+        else "attributes.status != 'RUNNING'"  # filtered by ``statuses`` below
+    )
     if profile:
         _check_path_name(profile, "profile", "reports/")
         query += f" and tags.`{schema.TAG_BUDGET}` = {tracking.quote(profile)}"
@@ -328,6 +340,8 @@ def export_runs(
         if exp is None or exp.lifecycle_stage != "active":
             continue
         for run in sorted(tracking.search_runs(exp.experiment_id, query, c=c), key=lambda r: r.info.run_id):
+            if run.info.status not in statuses or (run_ids is not None and run.info.run_id not in run_ids):
+                continue
             if not run.data.tags.get(schema.TAG_RUN_KEY):
                 echo(f"  skipped run {run.info.run_id} of {name}: no {schema.TAG_RUN_KEY} tag")
                 continue
@@ -345,7 +359,7 @@ def export_runs(
                     data = run_policy(c, run, run.data.tags.get(schema.TAG_EXPERIMENT) or name)
                 except Exception as exc:  # noqa: BLE001 - unreadable weights: the run travels without them
                     echo(f"  run {run.info.run_id} of {name} exported without weights: {_one_line(exc)}")
-            path = out / budget / RUNS_DIRNAME / file_name(doc)
+            path = (out if flat else out / budget) / RUNS_DIRNAME / file_name(doc)
             if not _inside(out, path):
                 raise TransferError(
                     f"nothing exported: run {run.info.run_id} would be written to {path}, outside {out}"
@@ -427,8 +441,9 @@ def _check_path_name(value: str, what: str, under: str = "runs/") -> str:
         raise TransferError(str(exc)) from None
 
 
-def validate(doc: Any) -> dict[str, Any]:
-    """A ``mask.run.v1`` document checked completely; raises ``TransferError`` naming the first problem."""
+def validate(doc: Any, statuses: Sequence[str] = FINISHED_ONLY) -> dict[str, Any]:
+    """A ``mask.run.v1`` document checked completely; raises ``TransferError`` naming the first problem.
+    ``statuses``: the run statuses accepted (FINISHED for `mask import`)."""
     if not isinstance(doc, dict):
         raise TransferError("not a run file (expected a JSON object)")
     if doc.get("format") != FORMAT:
@@ -446,16 +461,9 @@ def validate(doc: Any) -> dict[str, Any]:
     # budget tag (reports/<budget>/ of `mask export` and `mask figures`).
     _check_path_name(doc["experiment"], "experiment")
     _check_path_name(doc["run_key"], "run_key")
-    if not isinstance(doc["run_name"], str):
-        raise TransferError("'run_name' must be a string")
-    if doc["status"] != _FINISHED:
-        raise TransferError(f"only FINISHED runs are imported, this one is {doc['status']!r}")
-    for key in ("start_time", "end_time"):
-        if doc[key] is not None and not (_is_int(doc[key]) and doc[key] >= 0):
-            raise TransferError(f"'{key}' must be milliseconds since the epoch or null")
-    tags = _str_map(doc["tags"], "tag", tracking.MAX_TAG_VAL_LENGTH)
-    _str_map(doc["params"], "param", tracking.MAX_PARAM_VAL_LENGTH)
-    _metrics(doc["metrics"])
+    if doc["status"] not in statuses:
+        raise TransferError(f"only {'/'.join(statuses)} runs are imported, this one is {doc['status']!r}")
+    tags = validate_content(doc)
     if tags.get(schema.TAG_RUN_KEY) != doc["run_key"]:
         raise TransferError(
             f"tag {schema.TAG_RUN_KEY} ({tags.get(schema.TAG_RUN_KEY)!r}) differs from "
@@ -479,6 +487,20 @@ def validate(doc: Any) -> dict[str, Any]:
         if not isinstance(content, dict):
             raise TransferError(f"artifact {path!r} must be a JSON object")
     return doc
+
+
+def validate_content(doc: dict[str, Any]) -> dict[str, str]:
+    """The run name, times, tags, params and metrics of a run document (also of one without a run key, such as
+    a study's parent run); returns the tags."""
+    if not isinstance(doc.get("run_name"), str):
+        raise TransferError("'run_name' must be a string")
+    for key in ("start_time", "end_time"):
+        if doc.get(key) is not None and not (_is_int(doc[key]) and doc[key] >= 0):
+            raise TransferError(f"'{key}' must be milliseconds since the epoch or null")
+    tags = _str_map(doc.get("tags"), "tag", tracking.MAX_TAG_VAL_LENGTH)
+    _str_map(doc.get("params"), "param", tracking.MAX_PARAM_VAL_LENGTH)
+    _metrics(doc.get("metrics"))
+    return tags
 
 
 def _weights_entry(doc: dict[str, Any]) -> dict[str, Any]:
@@ -523,7 +545,7 @@ def read_weights(path: str | Path, doc: dict[str, Any]) -> bytes | None:
     return data
 
 
-def read(path: str | Path) -> dict[str, Any]:
+def read(path: str | Path, statuses: Sequence[str] = FINISHED_ONLY) -> dict[str, Any]:
     """Read and validate one run file; ``TransferError`` names the file and the problem."""
     path = Path(path)
     try:
@@ -535,7 +557,7 @@ def read(path: str | Path) -> dict[str, Any]:
     except json.JSONDecodeError as exc:
         raise TransferError(f"{path}: not valid JSON, truncated or damaged ({exc})") from None
     try:
-        return validate(doc)
+        return validate(doc, statuses)
     except TransferError as exc:
         raise TransferError(f"{path}: {exc}") from None
 
@@ -565,7 +587,9 @@ class ImportResult:
     weights_added: int = 0  # runs already present without weights that got the policy their file carries
 
 
-def load_all(paths: Sequence[str | Path]) -> list[tuple[Path, dict[str, Any], bytes | None]]:
+def load_all(
+    paths: Sequence[str | Path], statuses: Sequence[str] = FINISHED_ONLY
+) -> list[tuple[Path, dict[str, Any], bytes | None]]:
     """Every file (and the policy file it names) read and validated before anything is written; one error
     line naming every bad file. Returns (file, document, policy bytes or None) per distinct run."""
     files = expand_paths(paths)
@@ -573,7 +597,7 @@ def load_all(paths: Sequence[str | Path]) -> list[tuple[Path, dict[str, Any], by
     weights: dict[Path, bytes | None] = {}
     for f in files:
         try:
-            doc = read(f)
+            doc = read(f, statuses)
             weights[f] = read_weights(f, doc)
             docs.append((f, doc))
         except TransferError as exc:
@@ -631,9 +655,9 @@ def _log_policy(c, run_id: str, weights: bytes) -> None:
         tracking.retry(c.log_artifact, run_id, str(local))
 
 
-def _create(c, experiment_id: str, doc: dict[str, Any], weights: bytes | None = None) -> str:
-    """One run with everything in the document (and its policy, as the artifact ``POLICY_ARTIFACT``);
-    FINISHED last; deleted again if the store fails half-way."""
+def create_run(c, experiment_id: str, doc: dict[str, Any], weights: bytes | None = None) -> str:
+    """One run with everything in the document (and its policy, as the artifact ``POLICY_ARTIFACT``); its
+    status (FINISHED, or KILLED / FAILED for a study's runs) last; deleted again if the store fails half-way."""
     from mlflow.entities import Metric, Param, RunTag
 
     run_name = doc["run_name"] or doc["tags"].get(_RUN_NAME_TAG) or None
@@ -653,7 +677,7 @@ def _create(c, experiment_id: str, doc: dict[str, Any], weights: bytes | None = 
             tracking.retry(c.log_dict, run_id, content, path)
         if weights is not None:
             _log_policy(c, run_id, weights)
-        tracking.retry(c.set_terminated, run_id, _FINISHED, end_time=doc["end_time"])
+        tracking.retry(c.set_terminated, run_id, doc.get("status", _FINISHED), end_time=doc["end_time"])
     except BaseException:
         with contextlib.suppress(Exception):
             tracking.retry(c.delete_run, run_id)
@@ -669,10 +693,13 @@ def _existing(c, experiment_id: str) -> dict[str, Any]:
     return out
 
 
-def import_runs(paths: Sequence[str | Path], uri: str | None = None) -> ImportResult:
+def import_runs(
+    paths: Sequence[str | Path], uri: str | None = None, statuses: Sequence[str] = FINISHED_ONLY
+) -> ImportResult:
     """Load run files into the store (see the module docstring). Raises ``TransferError`` (nothing imported)
-    for a bad file."""
-    docs = load_all(paths)
+    for a bad file. ``statuses``: the run statuses accepted (a study's runs: also KILLED and FAILED); a run
+    already in the store with the file's status counts as present."""
+    docs = load_all(paths, statuses)
     result = ImportResult([], [], [])
     if not docs:
         return result
@@ -685,7 +712,7 @@ def import_runs(paths: Sequence[str | Path], uri: str | None = None) -> ImportRe
         existing = runs[doc["experiment"]].get(doc["run_key"])
         if existing is None:
             todo.append((f, doc, weights))
-        elif existing.info.status == _FINISHED:
+        elif existing.info.status == doc["status"]:
             result.present.append(f)
             if weights is not None and not _has_weights(c, existing.info.run_id):
                 _log_policy(c, existing.info.run_id, weights)
@@ -696,7 +723,7 @@ def import_runs(paths: Sequence[str | Path], uri: str | None = None) -> ImportRe
                 f"in experiment {doc['experiment']} (run {existing.info.run_id}); not imported"
             )
     for f, doc, weights in todo:
-        _create(c, exp_ids[doc["experiment"]], doc, weights)
+        create_run(c, exp_ids[doc["experiment"]], doc, weights)
         result.imported.append(f)
         if weights is None and doc["tags"].get(schema.TAG_ROLE) != "eval":
             result.without_weights.append(f)

@@ -50,6 +50,7 @@ RAY_MODULES = {
     "test_sweep_cluster.py",
     "test_sweep_concurrent.py",
     "test_study.py",
+    "test_study_transfer.py",
     "test_cli.py",
     "test_packaging.py",
 }
