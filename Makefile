@@ -14,7 +14,7 @@ STUDY  ?= lambda_repr
 STUDY_PROFILE ?= default
 # MLflow usage telemetry is off unless the user opts in (MASK_MLFLOW_TELEMETRY=1, see README).
 
-.PHONY: setup test lint reproduce figures export import study study-ui ui ui-check bench bench-env bench-train clean
+.PHONY: setup test lint reproduce figures export import study study-export study-import study-ui ui ui-check bench bench-env bench-train clean
 
 setup: $(VENV)/.setup-stamp
 
@@ -57,6 +57,14 @@ endif
 
 study: setup
 	$(PY) -m mask.cli study studies/study_$(STUDY).toml --profile $(STUDY_PROFILE)
+
+# A study that continues on another machine: its trials and runs to reports/studies/<study>/ (commit or copy
+# them), then on the other machine `make study-import study` continues it without rerunning a finished trial.
+study-export: setup
+	$(PY) -m mask.cli study-export studies/study_$(STUDY).toml --profile $(STUDY_PROFILE)
+
+study-import: setup
+	$(PY) -m mask.cli study-import studies/study_$(STUDY).toml --profile $(STUDY_PROFILE)
 
 # optuna-dashboard over the study storage, on 127.0.0.1 (like `make ui` for MLflow).
 study-ui: setup

@@ -29,7 +29,8 @@ far) is reported at each evaluation step, and the trial is pruned if the pruner 
 Storage: ``$MASK_OPTUNA_STORAGE``, else the file's ``storage``, else ``sqlite:///<runs_dir>/optuna/optuna.db``
 (an RDB URL such as PostgreSQL for a cluster). Running the same command again resumes the study
 (``load_if_exists``): finished trials count towards ``n_trials``; a trial left RUNNING by a killed driver is
-marked FAIL and its parameters are enqueued again, so its runs resume from their checkpoints.
+marked FAIL and its parameters are enqueued again, so its runs resume from their checkpoints. On another
+machine: ``mask study-export`` there, ``mask study-import`` here, then the same command (``mask.study_transfer``).
 
 At the end: best parameters, parameter importances, and Optuna's optimisation-history and importance plots
 under ``reports/`` (``study_<name>_history.png``, ``study_<name>_importances.png``, ``study_<name>.md``).
@@ -662,11 +663,17 @@ def optimize(
                 file=out,
                 flush=True,
             )
-            before = len(ostudy.trials)
+            # trials finished by this call: an enqueued trial (WAITING, e.g. one an import brought) is not new to
+            # the count of trials, but its run is
+            before = {t.number for t in ostudy.get_trials(deepcopy=False) if t.state.is_finished()}
             ostudy.optimize(
                 objective, n_trials=remaining, catch=(_TrialFailed,), callbacks=[after], gc_after_trial=False
             )
-            new = len(ostudy.trials) - before
+            new = sum(
+                1
+                for t in ostudy.get_trials(deepcopy=False)
+                if t.state.is_finished() and t.number not in before
+            )
         finally:
             if connected:
                 import ray

@@ -171,7 +171,7 @@ def export_study(spec: study.StudySpec, out_dir: str | Path | None = None) -> Ex
     ostudy = _existing_study(spec, storage)
     if ostudy is None:
         raise StudyTransferError(
-            f"no study '{spec.name}' in the Optuna storage {study._redact(storage)}: nothing to export "
+            f"no study '{spec.name}' in the Optuna storage {tracking.shown_uri(storage)}: nothing to export "
             f"(run `mask study {spec.path}` first)"
         )
     folder = study_dir(spec, out_dir)
@@ -490,13 +490,13 @@ def import_study(spec: study.StudySpec, source: str | Path | None = None) -> Imp
     if existing is not None:
         if existing.direction.name.lower() != spec.direction:
             raise StudyTransferError(
-                f"the Optuna storage {study._redact(storage)} has a study '{spec.name}' that is "
+                f"the Optuna storage {tracking.shown_uri(storage)} has a study '{spec.name}' that is "
                 f"{existing.direction.name.lower()}d, not {spec.direction}d: not imported"
             )
         for p, t in zip(planned, have):
             if not p.matches(t):
                 raise StudyTransferError(
-                    f"the Optuna storage {study._redact(storage)} already has a study '{spec.name}' with "
+                    f"the Optuna storage {tracking.shown_uri(storage)} already has a study '{spec.name}' with "
                     f"other trials (trial {t.number} is {t.state.name} with {t.params} there, "
                     f"{(p.frozen.state.name if p.frozen is not None else 'WAITING')} in {path}): not imported; "
                     "import into a fresh store (MASK_HOME, MASK_OPTUNA_STORAGE)"

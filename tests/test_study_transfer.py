@@ -312,7 +312,8 @@ def test_a_study_stopped_part_way_continues_in_an_empty_store_as_if_run_in_one_g
     assert _main("study-import", f) == 0
     assert study.run_study(f, num_cpus=2) == 0
     out = capsys.readouterr().out
-    assert "1 trial(s) done, 1 to run" in out and "(1 new this time)" in out
+    assert "1 trial(s) done, 1 to run" in out, out
+    assert "(1 new this time)" in out, out
     trials = _ostudy().trials
     assert [t.state.name for t in trials] == ["COMPLETE", "COMPLETE"]
     assert [t.params for t in trials] == params
@@ -324,6 +325,9 @@ def test_a_study_stopped_part_way_continues_in_an_empty_store_as_if_run_in_one_g
     for key, r in first.items():  # imported, not trained again: same start, no checkpoint of it in c
         assert r.info.start_time == b_runs[key].info.start_time
         assert not (c / "runs" / "checkpoints" / "study_tiny_move" / key).exists()
+    for r in children:  # ... while the continued trial's runs were trained here
+        if r.data.tags[schema.TAG_TRIAL] == "1":
+            assert (c / "runs" / "checkpoints" / "study_tiny_move" / r.data.tags[schema.TAG_RUN_KEY]).is_dir()
     parent = [r for r in _runs() if r.data.tags.get(schema.TAG_ROLE) == "study_parent"]
     assert len(parent) == 1 and all(
         r.data.tags["mlflow.parentRunId"] == parent[0].info.run_id for r in children
