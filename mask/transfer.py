@@ -85,9 +85,8 @@ _KEYS = {
     "artifacts",
 }
 _FINISHED = "FINISHED"
-FINISHED_ONLY = (
-    _FINISHED,
-)  # what `mask export` / `mask import` move; a study's runs may also be KILLED, FAILED
+# What `mask export` / `mask import` move; a study's runs (mask.study_transfer) may also be KILLED or FAILED.
+FINISHED_ONLY = (_FINISHED,)
 _RUN_NAME_TAG = "mlflow.runName"
 MAX_KEY_LENGTH = 250  # MLflow's limit on tag, param and metric names
 
