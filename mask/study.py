@@ -29,7 +29,8 @@ far) is reported at each evaluation step, and the trial is pruned if the pruner 
 Storage: ``$MASK_OPTUNA_STORAGE``, else the file's ``storage``, else ``sqlite:///<runs_dir>/optuna/optuna.db``
 (an RDB URL such as PostgreSQL for a cluster). Running the same command again resumes the study
 (``load_if_exists``): finished trials count towards ``n_trials``; a trial left RUNNING by a killed driver is
-marked FAIL and its parameters are enqueued again, so its runs resume from their checkpoints.
+marked FAIL and its parameters are enqueued again, so its runs resume from their checkpoints. On another
+machine: ``mask study-export`` there, ``mask study-import`` here, then the same command (``mask.study_transfer``).
 
 At the end: best parameters, parameter importances, and Optuna's optimisation-history and importance plots
 under ``reports/`` (``study_<name>_history.png``, ``study_<name>_importances.png``, ``study_<name>.md``).
@@ -75,6 +76,7 @@ LATE_FRACTION = 0.25  # "late training": the last quarter of a run's evaluations
 HEARTBEAT_S = int(os.environ.get("MASK_OPTUNA_HEARTBEAT", "10"))  # Optuna RDB heartbeat of a running trial
 OBJECTIVES = ("mean_over_training", "final")
 PARAM_KEYS = {"type", "low", "high", "log", "step", "choices"}
+RETRY_OF = "retry_of"  # user attr of an enqueued copy of an interrupted trial: the interrupted trial's number
 
 
 class StudyError(ValueError):
@@ -411,7 +413,9 @@ def _recover_stale(ostudy) -> int:
 
 
 def _retried(ostudy) -> set[int]:
-    """Numbers of the trials that were failed as stale and enqueued again."""
+    """Numbers of the trials that were failed as stale and enqueued again: by Optuna's heartbeat, or by an
+    import of a trial that was running when its study was exported (user attr ``RETRY_OF`` on the copy,
+    ``mask.study_transfer``)."""
     from optuna.storages import RetryHeartbeatStaleTrialCallback
 
     out = set()
@@ -421,6 +425,8 @@ def _retried(ostudy) -> set[int]:
             n = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
             if n is not None:
                 out.add(n)
+            if isinstance(t.user_attrs.get(RETRY_OF), int):
+                out.add(t.user_attrs[RETRY_OF])
     return out
 
 
@@ -657,11 +663,17 @@ def optimize(
                 file=out,
                 flush=True,
             )
-            before = len(ostudy.trials)
+            # trials finished by this call: an enqueued trial (WAITING, e.g. one an import brought) is not new to
+            # the count of trials, but its run is
+            before = {t.number for t in ostudy.get_trials(deepcopy=False) if t.state.is_finished()}
             ostudy.optimize(
                 objective, n_trials=remaining, catch=(_TrialFailed,), callbacks=[after], gc_after_trial=False
             )
-            new = len(ostudy.trials) - before
+            new = sum(
+                1
+                for t in ostudy.get_trials(deepcopy=False)
+                if t.state.is_finished() and t.number not in before
+            )
         finally:
             if connected:
                 import ray
