@@ -103,8 +103,10 @@ SPEC = register(
             (
                 "L_repr's weight is balanced against L_RL's gradient on the shared encoder and A-SIG scorer "
                 "(repr_balance = grad_ratio: w = min(lambda_repr, |g_RL| / |g_repr|), running norms, lambda_repr = 1 "
-                "its cap; the paper: a fixed lambda of unstated value). Evidence: the component ladder "
-                "(reports/short/ablation_mask_components.md); `repr_balance=fixed` or mask_paper"
+                "its cap; the paper: a fixed lambda of unstated value). Evidence, with the silence flag below "
+                "(reports/short/ablation_mask_components.md, Hallway Group K=4, 5 seeds): a group-win of 1.9 "
+                "reached on 4 seeds against 3 of MASK as it was, mean over training 1.20 against 1.04; each fix "
+                "alone not yet run; `repr_balance=fixed` or mask_paper"
             ),
             (
                 "a silent agent's encoder slot carries its gate bit b_i beside b_i o_i (silence = flag; the paper's "
@@ -114,7 +116,9 @@ SPEC = register(
             (
                 "MACF: rewards standardised by their running statistics (EPyMARL's standardise_rewards, as our QMIX "
                 "and MASIA) and L_repr's reward term trained on those rewards (rew_pred_target = rl); the paper names "
-                "no reward scale. Evidence: the MACF ladder (reports/short/ablation_mask_components_macf.md); "
+                "no reward scale. Evidence, with the two fixes above (reports/short/ablation_mask_components_macf.md, "
+                "K=1, 3 seeds): mean test return over training -1729 against -10508, 1.8 crashes per episode at "
+                "the end against 50.4; "
                 "`standardise_rewards=false rew_pred_target=raw`"
             ),
         ),
