@@ -333,14 +333,7 @@ def validate(doc: Any) -> dict[str, Any]:
 
 
 def read(path: Path) -> dict[str, Any]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise StudyTransferError(f"{path}: cannot read: {exc}") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise StudyTransferError(f"{path}: not valid JSON, truncated or damaged ({exc})") from None
+    doc = transfer.read_json(path, StudyTransferError)
     try:
         return validate(doc)
     except StudyTransferError as exc:

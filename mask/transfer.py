@@ -544,17 +544,22 @@ def read_weights(path: str | Path, doc: dict[str, Any]) -> bytes | None:
     return data
 
 
-def read(path: str | Path, statuses: Sequence[str] = FINISHED_ONLY) -> dict[str, Any]:
-    """Read and validate one run file; ``TransferError`` names the file and the problem."""
-    path = Path(path)
+def read_json(path: Path, error: type[Exception] = TransferError) -> Any:
+    """The JSON document in ``path``; ``error`` (one line naming the file) if it cannot be read or parsed."""
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise TransferError(f"{path}: cannot read: {exc}") from None
+        raise error(f"{path}: cannot read: {exc}") from None
     try:
-        doc = json.loads(text)
+        return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise TransferError(f"{path}: not valid JSON, truncated or damaged ({exc})") from None
+        raise error(f"{path}: not valid JSON, truncated or damaged ({exc})") from None
+
+
+def read(path: str | Path, statuses: Sequence[str] = FINISHED_ONLY) -> dict[str, Any]:
+    """Read and validate one run file; ``TransferError`` names the file and the problem."""
+    path = Path(path)
+    doc = read_json(path)
     try:
         return validate(doc, statuses)
     except TransferError as exc:
