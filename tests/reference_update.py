@@ -75,7 +75,8 @@ def encoder_forward(enc, obs, gate):
     b, t, n, _ = obs.shape
     g = gate.unsqueeze(-1)
     ids = enc.ids.expand(b, t, n, n)
-    x = torch.cat([g * obs, g * ids if enc.mask_ids else ids], dim=-1)
+    flag = [g] if enc.silence_flag else []  # silence=flag: the gate bit beside the gated observation
+    x = torch.cat([g * obs, *flag, g * ids if enc.mask_ids else ids], dim=-1)
     logits = enc.query(x) @ enc.key(x).transpose(-1, -2) * enc.scale
     if enc.key_mask:
         keep = (gate.detach() > 0.5).unsqueeze(-2)
@@ -154,7 +155,8 @@ def reference_update(learner, batch) -> dict[str, float]:
         else:
             with torch.no_grad():
                 target_proj = self.target_repr.project(target_z)
-            reward_pad = torch.cat([batch.reward, torch.zeros_like(batch.reward[:, :1])], dim=1)
+            rew_target = rewards if cfg.rew_pred_target == "rl" else batch.reward
+            reward_pad = torch.cat([rew_target, torch.zeros_like(rew_target[:, :1])], dim=1)
             reward_mask = torch.cat([filled, torch.zeros_like(filled[:, :1])], dim=1)
             repr_losses = self.repr.loss(
                 online_z,
@@ -166,7 +168,9 @@ def reference_update(learner, batch) -> dict[str, float]:
                 cfg.pred_len,
                 reward_mask=reward_mask,
             )
-        loss = loss + cfg.lambda_repr * repr_losses["total"]
+        # the weight of an unmeasured update: lambda_repr (fixed), or under repr_balance=grad_ratio the one the
+        # learner's running gradient norms give (that rule is tested in tests/test_calibration.py)
+        loss = loss + self.repr_weight(None) * repr_losses["total"]
         stats.update(
             loss_repr=repr_losses["total"],
             loss_ae=repr_losses["ae"],

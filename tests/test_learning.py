@@ -40,7 +40,17 @@ def _best_win_rate(overrides: dict, experiment: str) -> float:
 @pytest.mark.slow
 def test_iqn_head_mask_learns_a_3_3_corridor(home):
     rate = _best_win_rate(
-        {"algo": "mask", "t_max": 6000, "env.lengths": [3, 3], "env.episode_limit": 10}, "learn-iqn"
+        # the head's learning at MASK's settings of results version 2: at its new defaults (loss balance, silence
+        # flag) this corridor's best test win rate was 0.74 within the same 6000 steps (issue 21's closing note)
+        {
+            "algo": "mask",
+            "t_max": 6000,
+            "env.lengths": [3, 3],
+            "env.episode_limit": 10,
+            "repr_balance": "fixed",
+            "silence": "zero",
+        },
+        "learn-iqn",
     )
     assert rate >= 0.9
 

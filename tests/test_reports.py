@@ -17,12 +17,29 @@ from mlflow.entities import Metric
 from scipy import stats
 
 from mask import config, schema
+from mask import experiments as mask_experiments
+from mask.reports import queries
 from mask.reports.build import build_all
 from mask.reports.traces import TRACE_ARTIFACT, make_trace
 
 PROFILE = "paper"  # the verdicts are checked on the paper profile; "quick" is a pipeline check only
 OTHER_PROFILE = "quick"
 STEPS = np.arange(0, 200_001, 10_000)  # 21 evaluations; each seed's steps are jittered a little
+
+
+def _declared_key(experiment, label, seed, budget):
+    """The run key a declared experiment file gives this series and seed (the reports count only those), or
+    None for a run no file declares."""
+    from mask.reports import queries
+
+    path = queries._file_of(experiment)
+    if path is None:
+        return None
+    exp = mask_experiments.load_experiment(path)
+    if budget not in exp.profiles:
+        return None
+    keys = {(s.series, s.seed): s.run_key for s in mask_experiments.expand(exp, budget)}
+    return keys.get((label, int(seed)))
 
 
 @dataclass
@@ -60,7 +77,8 @@ class Store:
             schema.TAG_SERIES: label,
             schema.TAG_EXPERIMENT: experiment,
             schema.TAG_ROLE: "run",
-            schema.TAG_RUN_KEY: f"{algo}-k{k}-p{erasure}-s{seed}-{budget}-{status}".replace("/", "_"),
+            schema.TAG_RUN_KEY: _declared_key(experiment, label, seed, budget)
+            or f"{algo}-k{k}-p{erasure}-s{seed}-{budget}-{status}".replace("/", "_"),
             schema.TAG_RESULTS_VERSION: str(config.RESULTS_VERSION),
         }
         if status == "FAILED":
@@ -453,6 +471,13 @@ def test_a_users_experiment_gets_generic_figures_and_tables(tmp_path):
     t intervals (Markdown, LaTeX, CSV) and every per-step value as CSV, from `mask figures FILE`."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     store = Store(uri, mlflow.MlflowClient(uri), str(tmp_path / "artifacts"))
+    f = tmp_path / "my_experiment.toml"
+    f.write_text(
+        'experiment = "my_exp"\nenv = "hallway_group"\nseeds = [1, 2, 3]\n'
+        'metrics = ["test/win_group_mean", "test/return_mean"]\n'
+        '[profiles.paper]\nt_max = 200_000\n[[series]]\nlabel = "MASK lr 1e-3"\nalgo = "mask"\nk = 4\n'
+    )
+    queries.declare(f)  # its runs get the run keys it declares
     rng = np.random.default_rng(0)
     for label, algo, final in (("MASK lr 1e-3", "mask", 1.5), ("MASK lr 1e-4", "mask", 0.5)):
         for seed in (1, 2, 3):

@@ -447,7 +447,7 @@ def test_runs_at_a_superseded_default_are_left_out_of_the_figures_and_named(tmp_
         for s in experiments.expand(experiments.load_experiment("fig2_hallway_group.toml"), PROFILE)
         if s.series == "MASK (K=4)" and s.seed == 1
     )
-    assert spec.run_key in keys
+    assert spec.run_key in keys.keys and "MASK (K=4)" in keys.series
     new = store.run(FIG2.name, "MASK (K=4)", 1, {W: 2.0 * FLAT})
     old = store.run(FIG2.name, "MASK (K=4)", 1, {W: FLAT})
     by_hand = store.run(FIG2.name, "MASK (K=4)", 2, {W: FLAT})  # no run key: not made by mask train

@@ -72,7 +72,7 @@ def test_paper_experiments_expand():
                 schema.TAG_BUDGET: profile,
             }
             assert s.overrides["budget"] == (profile if profile != "short" else "custom")
-        assert len(specs) == (5 + 4 + 13 + 2) * 3
+        assert len(specs) == (5 + 4 + 13 + 2) * 3 + 2  # Figure 2's MASK (K=4) runs seeds 4 and 5 too
     # the series labels are the ones the reports expect
     for spec in catalog.EXPERIMENTS:
         assert by_exp["paper"][spec.name] == {s.label for s in spec.series}

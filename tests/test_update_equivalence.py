@@ -89,7 +89,8 @@ def test_update_matches_reference(algo, env, erasure_p):
             captured.extend(None if p.grad is None else p.grad.clone() for p in learner.params)
 
         learner.optimiser.step = capture
-        got = learner.update(batch)
+        # unmeasured: a measurement moves repr_balance=grad_ratio's weight (tests/test_calibration.py)
+        got = learner.update(batch, measure=False)
         learner.optimiser.step = step_fn
         step_fn()
         for key, value in want.items():

@@ -120,9 +120,17 @@ def _file_of(experiment: str) -> Path | None:
     return None
 
 
-def declared_keys(experiment: str, profile: str) -> frozenset[str] | None:
-    """The run keys the file declaring ``experiment`` gives under ``profile``; None when no file declares the
-    experiment or the file has no such profile (then every current run counts)."""
+@dataclass(frozen=True)
+class Declared:
+    """What an experiment file declares under a profile: its series labels and their run keys."""
+
+    series: frozenset[str]
+    keys: frozenset[str]
+
+
+def declared_keys(experiment: str, profile: str) -> Declared | None:
+    """The series and run keys the file declaring ``experiment`` gives under ``profile``; None when no file
+    declares the experiment or the file has no such profile (then every current run counts)."""
     from mask import experiments
 
     path = _file_of(experiment)
@@ -131,19 +139,23 @@ def declared_keys(experiment: str, profile: str) -> frozenset[str] | None:
     exp = experiments.load_experiment(path)
     if profile not in exp.profiles:
         return None
-    return frozenset(s.run_key for s in experiments.expand(exp, profile))
+    specs = experiments.expand(exp, profile)
+    return Declared(frozenset(s.series for s in specs), frozenset(s.run_key for s in specs))
 
 
-def key_declared(tags: dict[str, str], keys: frozenset[str] | None) -> bool:
-    """True unless the run has a run key and it is not among ``keys`` (None: every key). A run without the tag
-    was not made by ``mask train`` (a run logged by hand): nothing says it is superseded."""
+def key_declared(tags: dict[str, str], declared: Declared | None) -> bool:
+    """False for a run of a declared series whose run key the file no longer gives it (a series at an old
+    default); True otherwise. A run of a series the file does not declare stays (the reports draw it as an extra
+    series and say so), and so does a run without a run key (not made by ``mask train``)."""
     key = tags.get(schema.TAG_RUN_KEY)
-    return keys is None or key is None or key in keys
+    if declared is None or key is None or tags.get(schema.TAG_SERIES) not in declared.series:
+        return True
+    return key in declared.keys
 
 
-def is_declared(tags: dict[str, str], keys: frozenset[str] | None) -> bool:
-    """True for a run of the current results version whose run key is declared (``key_declared``)."""
-    return is_current(tags) and key_declared(tags, keys)
+def is_declared(tags: dict[str, str], declared: Declared | None) -> bool:
+    """True for a run of the current results version that ``key_declared`` keeps."""
+    return is_current(tags) and key_declared(tags, declared)
 
 
 def history(client: MlflowClient, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
