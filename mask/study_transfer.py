@@ -73,6 +73,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -559,20 +560,27 @@ def import_study(spec: study.StudySpec, source: str | Path | None = None) -> Imp
 # ---- the commands --------------------------------------------------------------------------------------
 
 
-def run_export(path: str, *, profile: str = study.DEFAULT_PROFILE, out_dir: str | None = None) -> int:
-    """``mask study-export FILE [--profile P] [--out DIR]``: exit 0, or 2 with one line naming the problem."""
+def _run(path: str, profile: str, action: Callable[[study.StudySpec], Any]):
+    """The study file's spec and ``action(spec)``'s result, or None after printing the one-line error."""
     import sys
 
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-
     try:
         spec = study.load_study(path, profile)
-        res = export_study(spec, out_dir)
+        return spec, action(spec)
     except (study.StudyError, StudyTransferError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return None
+
+
+def run_export(path: str, *, profile: str = study.DEFAULT_PROFILE, out_dir: str | None = None) -> int:
+    """``mask study-export FILE [--profile P] [--out DIR]``: exit 0, or 2 with one line naming the problem."""
+    done = _run(path, profile, lambda spec: export_study(spec, out_dir))
+    if done is None:
         return 2
+    spec, res = done
     states = ", ".join(f"{n} {s}" for s, n in sorted(res.states.items()))
     print(
         f"[study {spec.name}] exported {res.trials} trial(s) ({states or 'none'}) and {res.runs} run file(s) to {res.path}"
@@ -583,18 +591,10 @@ def run_export(path: str, *, profile: str = study.DEFAULT_PROFILE, out_dir: str 
 def run_import(path: str, *, profile: str = study.DEFAULT_PROFILE, source: str | None = None) -> int:
     """``mask study-import FILE [--profile P] [--from PATH]``: exit 0, or 2 with one line naming the problem
     (nothing written)."""
-    import sys
-
-    import optuna
-
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-
-    try:
-        spec = study.load_study(path, profile)
-        res = import_study(spec, source)
-    except (study.StudyError, StudyTransferError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    done = _run(path, profile, lambda spec: import_study(spec, source))
+    if done is None:
         return 2
+    spec, res = done
     print(
         f"[study {spec.name}] imported {res.path}: {res.added} trial(s) added"
         + (f" (incl. {res.retries} interrupted trial(s) enqueued again)" if res.retries else "")

@@ -207,10 +207,11 @@ def version_notes(ignored: dict[str, list]) -> list[str]:
                 f"{name}: {len(old)} run(s) of another results version ({', '.join(versions)}; "
                 f"current {current}) left out"
             )
-        superseded = sorted({r.tags.get(schema.TAG_SERIES, "?") for r in runs if r not in old}, key=str)
+        current_version = [r for r in runs if r.tags.get(schema.TAG_RESULTS_VERSION, "none") == current]
+        superseded = sorted({r.tags.get(schema.TAG_SERIES, "?") for r in current_version})
         if superseded:
             notes.append(
-                f"{name}: {len(runs) - len(old)} run(s) whose run key the experiment file no longer declares "
+                f"{name}: {len(current_version)} run(s) whose run key the experiment file no longer declares "
                 f"(a setting of the series has changed since: {', '.join(superseded)}) left out"
             )
     return notes
