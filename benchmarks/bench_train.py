@@ -73,7 +73,7 @@ def paper_trainer(algo: str, env: str, warmup: int):
     from mask import config
     from mask.train import Trainer
 
-    overrides = {"algo": algo, "env": env, "seed": 1, "budget": "paper"}
+    overrides = {"algo": algo, "env": env, "seed": 1, "profile": "paper"}
     if algo in ("mask", "random_k"):
         overrides["k"] = 4 if env == "hallway_group" else 1
     cfg = config.resolve(overrides)

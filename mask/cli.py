@@ -99,7 +99,7 @@ def _progress_printer(prefix: str = ""):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from mask import config, schema, tracking
+    from mask import config, profiles, schema, tracking
     from mask.checkpoint import CheckpointError
     from mask.signals import Terminated, signal_handlers
     from mask.tracked_run import train
@@ -116,16 +116,21 @@ def cmd_train(args: argparse.Namespace) -> int:
     ):
         if value is not None:
             overrides[key] = value
-    if args.budget:
-        overrides["budget"] = args.budget
+    if args.profile:
+        overrides["profile"] = args.profile
     experiment = tracking.check_name(
         schema.DEFAULT_EXPERIMENT if args.experiment is None else args.experiment
     )
     cfg = config.resolve(overrides)
+    if args.profile and profiles.get(args.profile).for_env(cfg.env) is None:
+        raise config.ConfigError(
+            f"profile '{args.profile}' declares no budget for {cfg.env} (studies/profiles.toml: "
+            f"{', '.join(sorted(profiles.get(args.profile).per_env))} only)"
+        )
     key = config.run_key(cfg)
     print(
         f"run {key}: {cfg.algo} on {cfg.env} (K={cfg.k_effective}, seed {cfg.seed}, t_max {cfg.t_max}, "
-        f"budget {cfg.budget}) -> MLflow experiment '{experiment}'",
+        f"profile {cfg.profile}) -> MLflow experiment '{experiment}'",
         flush=True,
     )
     try:
@@ -328,9 +333,8 @@ def _add_max_retries(p: argparse.ArgumentParser) -> None:
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The parser; ``argv`` (default: the command line) only chooses what `mask train --help` shows
     (``--algo`` / ``--env``)."""
-    from mask import __version__, envs, registry
+    from mask import __version__, envs, profiles, registry
     from mask.checkpoint import RESUME_CHOICES
-    from mask.config import BUDGETS
 
     argv = sys.argv[1:] if argv is None else argv
     description = " ".join(__doc__.split("\n\n", 1)[0].split())  # the whole first paragraph
@@ -355,9 +359,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p.add_argument("--erasure", type=float, help="probability that a score reaches the arbiter (default 1)")
     g = p.add_mutually_exclusive_group()
     g.add_argument(
-        "--budget",
-        choices=[b for b in BUDGETS if b != "custom"],
-        help="quick = a short run, paper = the full t_max",
+        "--profile",
+        choices=profiles.names(),
+        help="a profile of studies/profiles.toml (quick = a pipeline check, paper = the paper's protocol)",
     )
     g.add_argument("--t-max", type=int, dest="t_max", help="environment steps of training")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config key (repeatable)")

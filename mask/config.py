@@ -6,7 +6,7 @@ overriding the one before:
 1. the field defaults below (the shared EPyMARL/pymarl values of ``../shared/specs/algorithms.md``);
 2. the environment's defaults (test episodes of the paper protocol, paper budget);
 3. the algorithm's declaration (``mask.registry``): which part fills each slot and its own hyperparameters;
-4. the budget profile (``quick`` / ``paper``);
+4. the profile (``studies/profiles.toml``, ``mask.profiles``: ``quick``, ``short``, ``paper``, ...);
 5. the user's overrides (``--set key=value``, CLI flags, experiment files).
 
 Every key is checked: an unknown key (with the closest known one suggested), a value of the wrong type or an
@@ -25,14 +25,13 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, get_type_hints
 
-from mask import envs
+from mask import envs, profiles
 
 
 class ConfigError(ValueError):
     """A configuration that cannot run: the message names the key and the problem."""
 
 
-BUDGETS = ("custom", "quick", "paper")
 # The allowed values of the keys that name a part are the keys of that slot's registry, beside the parts
 # (`choices()`): CHANNELS (mask/parts/channel.py), HEADS (heads.py), MIXERS (mixers.py), RISKS (risk.py),
 # REPR_LOSSES (encoder.py), OPTIMIZERS (mask/learner.py). Which parts go together is declared by the parts too
@@ -42,8 +41,6 @@ BUDGETS = ("custom", "quick", "paper")
 # (every 10k steps, 100 episodes on Hallway Group, 10 on MACF).
 PAPER_T_MAX = {"hallway_group": 2_050_000, "hallway": 2_050_000, "macf": 2_010_000}
 DEFAULT_TEST_EPISODES = {"hallway_group": 100, "hallway": 100, "macf": 10}
-# The quick profile of a single run: small enough to finish in a minute or two on one core.
-QUICK_T_MAX = {"hallway_group": 60_000, "hallway": 30_000, "macf": 60_000}
 
 # Keys that do not change a run's numbers: excluded from the run key so that they can be changed on resume.
 NON_RESULT_KEYS = frozenset({"log_interval", "checkpoint_interval"})
@@ -82,7 +79,7 @@ class RunConfig:
     env: str = "hallway_group"  # environment (mask.envs, or one registered with mask.envs.register)
     env_params: dict = field(default_factory=dict)  # environment parameters (set with env.<name>=value)
     seed: int = 1  # seeds the environment, the networks, exploration and the channel noise
-    budget: str = "custom"  # a single run's budget (paper = the spec's full t_max, quick = a short run)
+    profile: str = profiles.NO_PROFILE  # the profile of studies/profiles.toml the run is resolved under
     # -- budget and protocol -------------------------------------------------------------------------
     t_max: int = 2_050_000  # environment steps of training
     test_interval: int = 10_000  # environment steps between greedy evaluations
@@ -205,7 +202,6 @@ def choices() -> dict[str, tuple[str, ...]]:
     return {
         "algo": registry.names(),
         "env": envs.names(),
-        "budget": BUDGETS,
         "channel": tuple(CHANNELS),
         "ste": STE_KINDS,
         "head": tuple(HEADS),
@@ -364,7 +360,7 @@ def resolve(overrides: dict[str, Any] | None = None) -> RunConfig:
         if not key.startswith("env.") and key not in _FIELDS:
             raise _unknown_key(key)
     values: dict[str, Any] = {f.name: getattr(RunConfig(), f.name) for f in fields(RunConfig)}
-    _apply(values, {k: v for k, v in overrides.items() if k in ("algo", "env", "budget")}, "overrides")
+    _apply(values, {k: v for k, v in overrides.items() if k in ("algo", "env", "profile")}, "overrides")
 
     env_name = values["env"]
     if env_name not in envs.names():
@@ -381,11 +377,10 @@ def resolve(overrides: dict[str, Any] | None = None) -> RunConfig:
     _apply(values, spec.defaults, f"algorithm '{spec.name}' defaults")
     env_defaults = spec.env_defaults.get(env_name, {})
     _apply(values, env_defaults, f"algorithm '{spec.name}' defaults for {env_name}")
-    budget = values["budget"]
-    if budget not in BUDGETS:
-        raise ConfigError(f"config key 'budget' must be one of {', '.join(BUDGETS)}, got {budget!r}")
-    if budget == "quick":
-        values["t_max"] = QUICK_T_MAX.get(env_name, 50_000)
+    profile = profiles.get(values["profile"])  # None: no profile, or one only an experiment file declares
+    table = profile.config_for_env(env_name) if profile is not None else None
+    if table is not None:
+        _apply(values, table, f"profile '{profile.name}'")
     _apply(values, overrides, "overrides")
     if values["test_episodes"] == 0:
         values["test_episodes"] = DEFAULT_TEST_EPISODES.get(env_name, 10)
@@ -518,12 +513,15 @@ def _check_parts(cfg: RunConfig) -> None:
 def run_key(cfg: RunConfig) -> str:
     """A stable hash of everything that can change the run's numbers. A key added to `RunConfig` after results
     version 2 enters the hash only when it differs from its `ADDED_KEYS` value (what the code computed before the
-    key existed), so that adding an option keeps the keys of every run that does not use it."""
+    key existed), so that adding an option keeps the keys of every run that does not use it. The profile enters
+    it as the entry ``budget``: its name if the profile is ``in_run_key``, else ``profiles.NO_PROFILE``
+    (``profiles.run_key_name``)."""
     payload = {
         k: v
         for k, v in cfg.to_dict().items()
-        if k not in NON_RESULT_KEYS and not (k in ADDED_KEYS and v == ADDED_KEYS[k])
+        if k not in NON_RESULT_KEYS and k != "profile" and not (k in ADDED_KEYS and v == ADDED_KEYS[k])
     }
+    payload["budget"] = profiles.run_key_name(cfg.profile)
     payload["results_version"] = RESULTS_VERSION
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]

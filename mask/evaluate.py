@@ -300,7 +300,7 @@ def _log(
         tags[schema.TAG_EVAL_OF] = train_run.info.run_id
         if exp_id == train_run.info.experiment_id:
             tags["mlflow.parentRunId"] = train_run.info.run_id
-        for k in (schema.TAG_SERIES, schema.TAG_EXPERIMENT, schema.TAG_BUDGET, schema.TAG_K):
+        for k in (schema.TAG_SERIES, schema.TAG_EXPERIMENT, schema.TAG_PROFILE, schema.TAG_K):
             if k in train_run.data.tags:
                 tags[k] = train_run.data.tags[k]
     tags.update(extra_tags or {})

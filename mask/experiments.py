@@ -13,25 +13,25 @@ An experiment file declares a grid (see ``studies/fig2_hallway_group.toml``)::
     algo = "mask"
     k = [0, 1, 2]
 
-Budgets are profiles, declared once for every experiment file in ``studies/profiles.toml`` (``load_profiles``):
+Budgets are profiles, declared once for every experiment file in ``studies/profiles.toml`` (``mask.profiles``):
 ``mask reproduce --profile short`` runs each file under the ``short`` table of that file. A file may add its own
 ``[profiles.<name>]`` (a profile of its own, or keys that override the shared profile of that name for this file).
 
 Expansion: file x profile -> one ``RunSpec`` (series label, resolved config, run key, tags) per series and
-seed. Layers (later wins): file ``env``, ``[common]``, profile, series. ``budget`` is the profile name when it
-is a known budget (``quick``, ``paper``), else ``custom``; the tag ``mask.budget`` is the profile name.
+seed. Layers (later wins): file ``env``, ``[common]``, profile, series; the config key ``profile`` and the tag
+``schema.TAG_PROFILE`` are the profile's name.
 """
 
 from __future__ import annotations
 
 import os
-import tomllib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import schema, tracking
+from mask import config, profiles, schema, tomlfile, tracking
+from mask.tomlfile import flatten
 
 PAPER_EXPERIMENTS = (
     "fig2_hallway_group.toml",
@@ -41,12 +41,10 @@ PAPER_EXPERIMENTS = (
 )
 # Evaluations of trained runs (``kind = "robustness"``, mask/robustness.py): made after the training files.
 PAPER_EVALUATIONS = ("robustness_erasure.toml",)
-PROFILES_FILE = "profiles.toml"
 TOP_KEYS = {"experiment", "description", "env", "seeds", "common", "profiles", "series", "metrics"}
-SERIES_META = {"label", "seeds"}
 
 
-class ExperimentError(ValueError):
+class ExperimentError(tomlfile.FileError):
     """A bad experiment file or request: the message names the file and the offending entry."""
 
 
@@ -89,59 +87,13 @@ class Experiment:
 # ---- files --------------------------------------------------------------------------------------------
 
 
-def source_root() -> Path | None:
-    """The repository checkout this package runs from (``pyproject.toml`` beside ``mask/``), or None for an
-    installed package."""
-    root = Path(__file__).resolve().parents[1]
-    return root if (root / "pyproject.toml").is_file() and (root / "studies").is_dir() else None
-
-
-def studies_dir() -> Path:
-    """The declared experiments: the repository's ``studies/`` folder in a source checkout, the package data
-    ``mask/studies/`` in an installed wheel (pyproject: package-dir ``mask.studies = "studies"``)."""
-    root = source_root()
-    return root / "studies" if root is not None else Path(__file__).resolve().parent / "studies"
-
-
-def find_file(name: str | os.PathLike) -> Path:
-    """A path as given (relative to the working directory), else a name inside ``studies_dir()``; a path
-    ``studies/<file>`` names the packaged file when there is no such file here (an installed package)."""
-    p = Path(name).expanduser()
-    candidates = [p, studies_dir() / p, studies_dir() / (str(p) + ".toml")]
-    if len(p.parts) > 1 and p.parts[0] == "studies":
-        rest = Path(*p.parts[1:])
-        candidates += [studies_dir() / rest, studies_dir() / (str(rest) + ".toml")]
-    for c in candidates:
-        if c.is_file():
-            return c.resolve()
-    known = ", ".join(sorted(f.name for f in studies_dir().glob("*.toml")))
-    raise ExperimentError(
-        f"no such experiment file: {str(name)!r} (looked in . and {studies_dir()}; known: {known})"
-    )
-
-
-def read_toml(path: Path) -> dict[str, Any]:
-    try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ExperimentError(f"{path}: not valid TOML: {exc}") from None
-
-
 def int_list(value: Any, where: str) -> list[int]:
-    vals = value if isinstance(value, list) else [value]
-    if not vals or not all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
-        raise ExperimentError(
-            f"{where}: 'seeds' must be an integer or a non-empty list of integers, got {value!r}"
-        )
-    if len(set(vals)) != len(vals):
-        raise ExperimentError(f"{where}: 'seeds' has duplicates: {value!r}")
-    return list(vals)
+    return tomlfile.seeds(value, where, ExperimentError)
 
 
 def load_experiment(path: str | os.PathLike) -> Experiment:
-    path = find_file(path)
-    data = read_toml(path)
+    path = tomlfile.find_file(path, ExperimentError)
+    data = tomlfile.read(path, ExperimentError)
     unknown = set(data) - TOP_KEYS
     if unknown:
         raise ExperimentError(
@@ -159,16 +111,16 @@ def load_experiment(path: str | os.PathLike) -> Experiment:
     series = data["series"]
     if not isinstance(series, list) or not series or not all(isinstance(s, dict) for s in series):
         raise ExperimentError(f"{path}: 'series' must be a non-empty array of tables ([[series]])")
-    profiles = data.get("profiles", {})
-    if not isinstance(profiles, dict) or not all(isinstance(v, dict) for v in profiles.values()):
+    own_profiles = data.get("profiles", {})
+    if not isinstance(own_profiles, dict) or not all(isinstance(v, dict) for v in own_profiles.values()):
         raise ExperimentError(f"{path}: 'profiles' must be tables ([profiles.<name>])")
     common = data.get("common", {})
     if not isinstance(common, dict):
         raise ExperimentError(f"{path}: 'common' must be a table")
     env = str(data["env"])
-    shared = {name: prof.for_env(env) for name, prof in load_profiles().items()}
+    shared = {name: prof.for_env(env) for name, prof in profiles.load().items()}
     merged = {name: prof for name, prof in shared.items() if prof is not None}
-    for name, own in profiles.items():  # the file's own keys over the shared profile of that name
+    for name, own in own_profiles.items():  # the file's own keys over the shared profile of that name
         merged[name] = {**merged.get(name, {}), **flatten(own)}
     return Experiment(
         name=data["experiment"].strip(),
@@ -183,41 +135,6 @@ def load_experiment(path: str | os.PathLike) -> Experiment:
     )
 
 
-@dataclass(frozen=True)
-class Profile:
-    """A shared budget profile (``studies/profiles.toml``): config overrides for every environment (``common``)
-    and per environment (``per_env``, over ``common``)."""
-
-    name: str
-    common: dict[str, Any]
-    per_env: dict[str, dict[str, Any]]
-
-    def for_env(self, env: str) -> dict[str, Any] | None:
-        """The overrides for ``env``; None when the profile declares environments and ``env`` is not one of them
-        (a file never silently runs another environment's budget)."""
-        if env in self.per_env:
-            return {**self.common, **self.per_env[env]}
-        return None if self.per_env else dict(self.common)
-
-
-def load_profiles(path: str | os.PathLike | None = None) -> dict[str, Profile]:
-    """The shared budget profiles, ``studies/profiles.toml``: a table per profile of config overrides, with a
-    sub-table per environment (named after it) for the overrides of that environment only."""
-    from mask import envs
-
-    path = Path(path) if path is not None else studies_dir() / PROFILES_FILE
-    data = read_toml(path) if path.is_file() else {}
-    names = set(envs.names())
-    out: dict[str, Profile] = {}
-    for name, table in data.items():
-        if not isinstance(table, dict):
-            raise ExperimentError(f"{path}: '{name}' must be a table ([{name}]), got {table!r}")
-        per_env = {k: flatten(v) for k, v in table.items() if k in names and isinstance(v, dict)}
-        common = flatten({k: v for k, v in table.items() if k not in per_env})
-        out[name] = Profile(name, common, per_env)
-    return out
-
-
 def metric_list(value: Any, path: Path) -> list[str]:
     """The optional ``metrics = [...]`` an experiment's generic figures draw (test metrics of its runs)."""
     if not isinstance(value, list) or not all(
@@ -225,19 +142,6 @@ def metric_list(value: Any, path: Path) -> list[str]:
     ):
         raise ExperimentError(f"{path}: 'metrics' must be a list of test metrics ({schema.TEST_PREFIX}...)")
     return list(value)
-
-
-def flatten(table: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """TOML dotted keys (``env.n_groups = 3``) parse as nested tables: flatten them back to ``env.n_groups``
-    (a table under ``env_params`` stays a table)."""
-    out: dict[str, Any] = {}
-    for k, v in table.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict) and key != "env_params":
-            out.update(flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
 
 
 def series_variants(entry: dict[str, Any], where: str) -> list[dict[str, Any]]:
@@ -274,15 +178,12 @@ def series_variants(entry: dict[str, Any], where: str) -> list[dict[str, Any]]:
 
 def expand(exp: Experiment, profile: str) -> list[RunSpec]:
     """All runs of ``exp`` under ``profile``: one per series and seed, each config resolved and validated."""
-    from mask import config
-
     if profile not in exp.profiles:
         raise ExperimentError(
             f"{exp.path}: no profile '{profile}' (declared: {', '.join(sorted(exp.profiles)) or 'none'})"
         )
     prof = dict(exp.profiles[profile])
     seeds = int_list(prof.pop("seeds"), f"{exp.path} [profiles.{profile}]") if "seeds" in prof else exp.seeds
-    budget = profile if profile in config.BUDGETS else "custom"
     specs: list[RunSpec] = []
     seen_labels: dict[str, str] = {}
     seen_keys: dict[str, str] = {}
@@ -297,7 +198,7 @@ def expand(exp: Experiment, profile: str) -> list[RunSpec]:
             seen_labels[label] = where
             series_seeds = int_list(entry.pop("seeds"), f"{where} '{label}'") if "seeds" in entry else seeds
             for seed in series_seeds:
-                overrides = {"env": exp.env, "budget": budget, **exp.common, **prof, **entry, "seed": seed}
+                overrides = {"env": exp.env, "profile": profile, **exp.common, **prof, **entry, "seed": seed}
                 try:
                     cfg = config.resolve(overrides)
                 except config.ConfigError as exc:
@@ -313,7 +214,7 @@ def expand(exp: Experiment, profile: str) -> list[RunSpec]:
                 tags = {
                     schema.TAG_EXPERIMENT: exp.name,
                     schema.TAG_SERIES: label,
-                    schema.TAG_BUDGET: profile,
+                    schema.TAG_PROFILE: profile,
                 }
                 specs.append(
                     RunSpec(
@@ -340,8 +241,8 @@ def expand_files(files: Iterable[str | os.PathLike], profile: str) -> list[RunSp
 def list_experiments() -> list[tuple[str, str, list[str]]]:
     """(file, experiment name, profiles) of every experiment file in ``studies/``."""
     out = []
-    for f in sorted(studies_dir().glob("*.toml")):
-        data = read_toml(f)
+    for f in sorted(tomlfile.studies_dir().glob("*.toml")):
+        data = tomlfile.read(f, ExperimentError)
         if "series" in data:
             out.append((f.name, str(data.get("experiment", "?")), sorted(data.get("profiles", {}))))
     return out

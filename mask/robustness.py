@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import experiments, schema, tracking
+from mask import experiments, schema, tomlfile, tracking
 
 KIND = "robustness"
 TOP_KEYS = {
@@ -128,7 +128,7 @@ class Result:
 
 def file_kind(path: str | os.PathLike) -> str:
     """``kind`` of a declared experiment file: "training" (the default) or "robustness"."""
-    data = experiments.read_toml(experiments.find_file(path))
+    data = tomlfile.read(tomlfile.find_file(path, RobustnessError), RobustnessError)
     return str(data.get("kind", "training"))
 
 
@@ -138,12 +138,12 @@ def is_robustness(path: str | os.PathLike) -> bool:
 
 def declared() -> list[Path]:
     """Every robustness file in ``studies/``."""
-    return [p for p in sorted(experiments.studies_dir().glob("*.toml")) if is_robustness(p)]
+    return [p for p in sorted(tomlfile.studies_dir().glob("*.toml")) if is_robustness(p)]
 
 
 def load(path: str | os.PathLike) -> Robustness:
-    path = experiments.find_file(path)
-    data = experiments.read_toml(path)
+    path = tomlfile.find_file(path, RobustnessError)
+    data = tomlfile.read(path, RobustnessError)
     where = str(path)
     if data.get("kind") != KIND:
         raise RobustnessError(
@@ -163,7 +163,11 @@ def load(path: str | os.PathLike) -> Robustness:
         raise RobustnessError(f"{where}: {exc}") from None
     try:
         beside = path.parent / str(data["source"])  # a source beside the file, else a declared experiment
-        source_path = beside.resolve() if beside.is_file() else experiments.find_file(str(data["source"]))
+        source_path = (
+            beside.resolve()
+            if beside.is_file()
+            else tomlfile.find_file(str(data["source"]), experiments.ExperimentError)
+        )
         if is_robustness(source_path):
             raise RobustnessError(
                 f"{where}: 'source' must be a training experiment file, {source_path} is a robustness file"
@@ -194,7 +198,7 @@ def load(path: str | os.PathLike) -> Robustness:
         raise RobustnessError(
             f"{where}: 'axis' must be a table ([axis] with one key: erasure_p or env.<param>)"
         )
-    axis_flat = experiments.flatten(axis_table)
+    axis_flat = tomlfile.flatten(axis_table)
     if len(axis_flat) != 1:
         raise RobustnessError(
             f"{where}: [axis] must have exactly one key (erasure_p or env.<param>), got "
@@ -341,7 +345,7 @@ def _finished_sources(rob: Robustness, profile: str) -> dict[str, Any]:
     if exp is None:
         return {}
     runs = tracking.search_runs(
-        [exp.experiment_id], f"tags.`{schema.TAG_BUDGET}` = '{profile}' and attributes.status = 'FINISHED'"
+        [exp.experiment_id], f"tags.`{schema.TAG_PROFILE}` = '{profile}' and attributes.status = 'FINISHED'"
     )
     out = {}
     for run in runs:
@@ -397,7 +401,7 @@ def run(path: str | os.PathLike, profile: str, echo: Callable[[str], None] = pri
                 schema.TAG_EXPERIMENT: rob.name,
                 schema.TAG_SERIES: t.series,
                 schema.TAG_SEED: str(t.seed),
-                schema.TAG_BUDGET: profile,
+                schema.TAG_PROFILE: profile,
                 TAG_AXIS: rob.axis,
                 TAG_VALUE: json.dumps(t.value),
                 TAG_EVAL_KEY: t.eval_key,

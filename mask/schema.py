@@ -14,8 +14,7 @@ TAG_K = "mask.k"  # channel access constraint K (int as string; "n/a" for channe
 TAG_N_AGENTS = "mask.n_agents"
 TAG_SEED = "mask.seed"
 TAG_ERASURE = "mask.erasure_p"  # probability that a score reaches the arbiter (1 = perfect channel)
-TAG_BUDGET = "mask.budget"  # "quick" | "paper" | "custom"
-TAG_PROFILE = TAG_BUDGET  # the declared experiments' profile is the budget name
+TAG_PROFILE = "mask.budget"  # the run's profile (mask.profiles: "paper", "short", "quick", ..., or "custom")
 TAG_RUN_KEY = "mask.run_key"  # hash of the resolved config: identifies a run across restarts
 TAG_RESULTS_VERSION = "mask.results_version"  # mask.config.RESULTS_VERSION of the code that made the run
 TAG_EXPERIMENT = "mask.experiment"  # declared experiment name (e.g. "fig2"), "" for ad-hoc runs

@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import experiments, progress, schema, sweep, tracking
+from mask import progress, schema, sweep, tomlfile, tracking
 
 TOP_KEYS = {
     "study",
@@ -79,7 +79,7 @@ PARAM_KEYS = {"type", "low", "high", "log", "step", "choices"}
 RETRY_OF = "retry_of"  # user attr of an enqueued copy of an interrupted trial: the interrupted trial's number
 
 
-class StudyError(ValueError):
+class StudyError(tomlfile.FileError):
     """A bad study file: the message names the file and the offending entry."""
 
 
@@ -114,11 +114,8 @@ def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> Study
     never mixes with the real study."""
     from mask import config
 
-    try:
-        p = experiments.find_file(path)
-        d = experiments.read_toml(p)
-    except experiments.ExperimentError as exc:
-        raise StudyError(str(exc).replace("experiment file", "study file")) from None
+    p = tomlfile.find_file(path, StudyError, "study file")
+    d = tomlfile.read(p, StudyError)
     unknown = set(d) - TOP_KEYS
     if unknown:
         raise StudyError(f"{p}: unknown key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}")
@@ -149,10 +146,7 @@ def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> Study
             "fixed": {**d.get("fixed", {}), **prof.get("fixed", {})},
         }
         name, experiment = f"{name}-{profile}", f"{experiment}_{profile}"
-    try:
-        seeds = experiments.int_list(d["seeds"], str(p))
-    except experiments.ExperimentError as exc:
-        raise StudyError(str(exc)) from None
+    seeds = tomlfile.seeds(d["seeds"], str(p), StudyError)
     direction = d.get("direction", "maximize")
     if direction not in ("maximize", "minimize"):
         raise StudyError(f"{p}: 'direction' must be maximize or minimize, got {direction!r}")
@@ -182,7 +176,7 @@ def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> Study
             raise StudyError(f"{where}: needs low < high (or choices)")
         elif spec.get("log") and spec["low"] <= 0:
             raise StudyError(f"{where}: a log-scale range needs low > 0")
-    fixed = experiments.flatten(d.get("fixed", {}))
+    fixed = tomlfile.flatten(d.get("fixed", {}))
     pruner = d.get("pruner")
     late = d.get("late_metrics", [])
     if not isinstance(late, list) or not all(
@@ -579,7 +573,7 @@ def optimize(
                 schema.TAG_TRIAL: str(trial.number),
                 schema.TAG_ROLE: "trial",
                 "mlflow.parentRunId": parent,
-                schema.TAG_BUDGET: cfg.budget,
+                schema.TAG_PROFILE: cfg.profile,
             }
             specs.append(
                 sweep.RunSpec(

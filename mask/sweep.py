@@ -37,13 +37,11 @@ from mask.experiments import (
     RunSpec,
     expand,
     expand_files,
-    find_file,
     list_experiments,
     load_experiment,
-    source_root,
-    studies_dir,
 )
 from mask.signals import Terminated, signal_handlers
+from mask.tomlfile import find_file, source_root, studies_dir
 
 STOP_GRACE_S = 30.0  # interrupted sweep: how long the runs in flight get to checkpoint and end KILLED
 DEFAULT_MAX_RETRIES = 3  # retries of a run whose worker died: `mask reproduce`, `mask study` and the API

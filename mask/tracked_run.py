@@ -111,7 +111,7 @@ def run_tags(cfg: RunConfig, key: str) -> dict[str, str]:
         schema.TAG_N_AGENTS: str(cfg.n_agents),
         schema.TAG_SEED: str(cfg.seed),
         schema.TAG_ERASURE: repr(float(cfg.erasure_p)),
-        schema.TAG_BUDGET: cfg.budget,
+        schema.TAG_PROFILE: cfg.profile,
         schema.TAG_RUN_KEY: key,
         schema.TAG_GIT_COMMIT: git_commit(),
         schema.TAG_ROLE: "run",

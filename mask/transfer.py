@@ -332,7 +332,7 @@ def export_runs(
     )
     if profile:
         _check_path_name(profile, "profile", "reports/")
-        query += f" and tags.`{schema.TAG_BUDGET}` = {tracking.quote(profile)}"
+        query += f" and tags.`{schema.TAG_PROFILE}` = {tracking.quote(profile)}"
     planned: list[tuple[Path, str, bytes | None]] = []
     for name in experiments if experiments is not None else exported_experiments():
         exp = tracking.retry(c.get_experiment_by_name, name)
@@ -344,9 +344,11 @@ def export_runs(
             if not run.data.tags.get(schema.TAG_RUN_KEY):
                 echo(f"  skipped run {run.info.run_id} of {name}: no {schema.TAG_RUN_KEY} tag")
                 continue
-            budget = run.data.tags.get(schema.TAG_BUDGET, "untagged")
+            profile_tag = run.data.tags.get(schema.TAG_PROFILE, "untagged")
             try:
-                _check_path_name(budget, f"tag {schema.TAG_BUDGET} of run {run.info.run_id}", "reports/")
+                _check_path_name(
+                    profile_tag, f"tag {schema.TAG_PROFILE} of run {run.info.run_id}", "reports/"
+                )
                 _check_path_name(run.data.tags[schema.TAG_RUN_KEY], f"run key of run {run.info.run_id}")
             except TransferError as exc:
                 raise TransferError(f"nothing exported: {exc}") from None
@@ -358,7 +360,7 @@ def export_runs(
                     data = run_policy(c, run, run.data.tags.get(schema.TAG_EXPERIMENT) or name)
                 except Exception as exc:  # noqa: BLE001 - unreadable weights: the run travels without them
                     echo(f"  run {run.info.run_id} of {name} exported without weights: {_one_line(exc)}")
-            path = (out if flat else out / budget) / RUNS_DIRNAME / file_name(doc)
+            path = (out if flat else out / profile_tag) / RUNS_DIRNAME / file_name(doc)
             if not _inside(out, path):
                 raise TransferError(
                     f"nothing exported: run {run.info.run_id} would be written to {path}, outside {out}"
@@ -468,8 +470,8 @@ def validate(doc: Any, statuses: Sequence[str] = FINISHED_ONLY) -> dict[str, Any
             f"tag {schema.TAG_RUN_KEY} ({tags.get(schema.TAG_RUN_KEY)!r}) differs from "
             f"run_key {doc['run_key']!r}"
         )
-    if schema.TAG_BUDGET in tags:
-        _check_path_name(tags[schema.TAG_BUDGET], f"tag {schema.TAG_BUDGET}", "reports/")
+    if schema.TAG_PROFILE in tags:
+        _check_path_name(tags[schema.TAG_PROFILE], f"tag {schema.TAG_PROFILE}", "reports/")
     if tags.get(schema.TAG_EXPERIMENT, doc["experiment"]) != doc["experiment"]:
         raise TransferError(
             f"tag {schema.TAG_EXPERIMENT} ({tags[schema.TAG_EXPERIMENT]!r}) differs from "

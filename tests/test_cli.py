@@ -223,7 +223,9 @@ def test_a_store_damaged_past_its_header_is_refused_before_anything_writes(tmp_p
     c = tracking.client()
     exp = tracking.get_or_create_experiment("fig2", c=c)
     for i in range(12):  # enough rows that the middle of the file is tables and indexes, not free pages
-        rid = tracking.create_run(exp, f"r{i}", {schema.TAG_RUN_KEY: f"{i:016x}", schema.TAG_BUDGET: "short"})
+        rid = tracking.create_run(
+            exp, f"r{i}", {schema.TAG_RUN_KEY: f"{i:016x}", schema.TAG_PROFILE: "short"}
+        )
         c.log_batch(rid, metrics=[Metric(f"test/m{j % 40}", float(j), 0, j) for j in range(800)])
         tracking.set_terminated(rid, "FINISHED")
     db = tmp_path / "runs" / "mlflow.db"

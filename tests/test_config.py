@@ -24,8 +24,8 @@ def test_paper_protocol_defaults():
     assert resolve({"env": "hallway_group"}).test_episodes == 100
     assert resolve({"env": "macf"}).test_episodes == 10
     assert resolve({"env": "hallway_group"}).t_max == 2_050_000
-    assert resolve({"env": "macf", "budget": "paper"}).t_max == 2_010_000
-    assert resolve({"env": "macf", "budget": "quick"}).t_max < 100_000
+    assert resolve({"env": "macf", "profile": "paper"}).t_max == 2_010_000
+    assert resolve({"env": "macf", "profile": "quick"}).t_max < 100_000
 
 
 @pytest.mark.parametrize(

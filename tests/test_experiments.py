@@ -7,7 +7,7 @@ import inspect
 
 import pytest
 
-from mask import experiments, study, sweep
+from mask import experiments, profiles, study, sweep, tomlfile
 from mask.reports import catalog
 
 
@@ -17,10 +17,10 @@ def _write(path, body: str):
 
 
 def test_every_experiment_file_gets_the_shared_profiles_and_declares_none_itself():
-    shared = experiments.load_profiles()
+    shared = profiles.load()
     assert {"paper", "short", "quick", "smoke"} <= set(shared)
-    for f in experiments.studies_dir().glob("*.toml"):
-        data = experiments.read_toml(f)
+    for f in tomlfile.studies_dir().glob("*.toml"):
+        data = tomlfile.read(f)
         if "series" not in data:
             continue
         assert "profiles" not in data, f"{f.name}: budgets belong in studies/profiles.toml"
@@ -32,15 +32,15 @@ def test_every_experiment_file_gets_the_shared_profiles_and_declares_none_itself
 def test_paper_profile_is_the_run_configs_defaults():
     from mask import config
 
-    assert experiments.load_profiles()["paper"].for_env("macf") == {}
+    assert profiles.load()["paper"].for_env("macf") == {}
     spec = next(s for s in experiments.expand(experiments.load_experiment("fig3_macf.toml"), "paper"))
     assert spec.t_max == config.PAPER_T_MAX["macf"]
 
 
 def test_a_profile_that_declares_environments_does_not_exist_for_others(tmp_path):
-    profiles = experiments.load_profiles()
-    assert profiles["short"].for_env("hallway") is None
-    assert profiles["short"].for_env("macf")["t_max"] == 500_000
+    shared = profiles.load()
+    assert shared["short"].for_env("hallway") is None
+    assert shared["short"].for_env("macf")["t_max"] == 500_000
     f = _write(
         tmp_path / "h.toml",
         'experiment = "h"\nenv = "hallway"\nseeds = [1]\n[[series]]\nlabel = "QMIX"\nalgo = "qmix"\n',
@@ -66,14 +66,14 @@ def test_a_file_may_override_a_shared_profile_or_add_its_own(tmp_path):
 
 def test_a_new_shared_profile_is_one_table(tmp_path, monkeypatch):
     _write(
-        tmp_path / experiments.PROFILES_FILE,
+        tmp_path / profiles.FILE,
         "[tiny]\nt_max = 300\n[long]\nseeds = [4]\n[long.macf]\nt_max = 900\n",
     )
-    monkeypatch.setattr(experiments, "studies_dir", lambda: tmp_path)
-    profiles = experiments.load_profiles()
-    assert profiles["tiny"].for_env("hallway_group") == {"t_max": 300} == profiles["tiny"].for_env("macf")
-    assert profiles["long"].for_env("macf") == {"seeds": [4], "t_max": 900}
-    assert profiles["long"].for_env("hallway_group") is None
+    monkeypatch.setattr(tomlfile, "studies_dir", lambda: tmp_path)
+    shared = profiles.load()
+    assert shared["tiny"].for_env("hallway_group") == {"t_max": 300} == shared["tiny"].for_env("macf")
+    assert shared["long"].for_env("macf") == {"seeds": [4], "t_max": 900}
+    assert shared["long"].for_env("hallway_group") is None
 
 
 def test_sweep_and_study_read_files_through_the_shared_module():

@@ -73,7 +73,7 @@ class Store:
             schema.TAG_K: str(k),
             schema.TAG_ERASURE: erasure,
             schema.TAG_SEED: str(seed),
-            schema.TAG_BUDGET: budget,
+            schema.TAG_PROFILE: budget,
             schema.TAG_SERIES: label,
             schema.TAG_EXPERIMENT: experiment,
             schema.TAG_ROLE: "run",

@@ -55,7 +55,7 @@ class Store:
             schema.TAG_K: str(k),
             schema.TAG_ERASURE: "1.0",
             schema.TAG_SEED: str(seed),
-            schema.TAG_BUDGET: PROFILE,
+            schema.TAG_PROFILE: PROFILE,
             schema.TAG_SERIES: label,
             schema.TAG_EXPERIMENT: experiment,
             schema.TAG_RESULTS_VERSION: VERSION,

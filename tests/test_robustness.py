@@ -88,7 +88,7 @@ def test_robustness_evaluates_every_finished_run_once_and_resumes(files, tmp_pat
     train_exp = tracking.client().get_experiment_by_name("src_exp").experiment_id
     for (seed, p), r in by.items():
         tags = r.data.tags
-        assert tags[schema.TAG_SERIES] == "MASK (K=2)" and tags[schema.TAG_BUDGET] == "tiny"
+        assert tags[schema.TAG_SERIES] == "MASK (K=2)" and tags[schema.TAG_PROFILE] == "tiny"
         assert tags[schema.TAG_ROLE] == "eval" and float(tags[schema.TAG_ERASURE]) == p
         parent = tracking.client().get_run(tags[schema.TAG_EVAL_OF])
         assert parent.info.experiment_id == train_exp and parent.data.tags[schema.TAG_SEED] == seed

@@ -84,7 +84,7 @@ def _synthetic(f: Path) -> dict[int, list[str]]:
                     schema.TAG_TRIAL: str(n),
                     schema.TAG_SEED: str(seed),
                     schema.TAG_ROLE: "trial",
-                    schema.TAG_BUDGET: "custom",
+                    schema.TAG_PROFILE: "custom",
                     "mlflow.parentRunId": parent,
                 },
             )

@@ -69,9 +69,9 @@ def test_paper_experiments_expand():
             assert s.tags == {
                 schema.TAG_EXPERIMENT: s.experiment,
                 schema.TAG_SERIES: s.series,
-                schema.TAG_BUDGET: profile,
+                schema.TAG_PROFILE: profile,
             }
-            assert s.overrides["budget"] == (profile if profile != "short" else "custom")
+            assert s.overrides["profile"] == profile
         assert len(specs) == (5 + 4 + 13 + 2) * 3 + 2  # Figure 2's MASK (K=4) runs seeds 4 and 5 too
     # the series labels are the ones the reports expect
     for spec in catalog.EXPERIMENTS:
@@ -116,7 +116,7 @@ def test_k_list_expands_and_profile_seeds(tmp_path):
         ("R (K=3)", 7),
     ]
     assert [s.overrides["k"] for s in specs] == [0, 2, 1, 3]
-    assert {s.overrides["budget"] for s in specs} == {"custom"} and specs[0].tags[schema.TAG_BUDGET] == "tiny"
+    assert {s.overrides["profile"] for s in specs} == {"tiny"} and specs[0].tags[schema.TAG_PROFILE] == "tiny"
 
 
 @pytest.mark.parametrize(
@@ -216,7 +216,7 @@ def test_sweep_2x2_then_nothing(home, tmp_path, capsys):
     }
     for r in runs:
         assert r.info.status == "FINISHED"
-        assert r.data.tags[schema.TAG_EXPERIMENT] == "two" and r.data.tags[schema.TAG_BUDGET] == "tiny"
+        assert r.data.tags[schema.TAG_EXPERIMENT] == "two" and r.data.tags[schema.TAG_PROFILE] == "tiny"
         steps = [m.step for m in tracking.metric_history(r.info.run_id, schema.M_TEST_RETURN)]
         assert steps == [0, 200, 400]
 

@@ -113,7 +113,7 @@ def test_an_imported_run_is_skipped_by_training(tmp_path, monkeypatch):
     exp = client.create_experiment("fig2", artifact_location=str(tmp_path / "a"))
     run = client.create_run(
         exp,
-        tags={schema.TAG_RUN_KEY: key, schema.TAG_EXPERIMENT: "fig2", schema.TAG_BUDGET: "paper"},
+        tags={schema.TAG_RUN_KEY: key, schema.TAG_EXPERIMENT: "fig2", schema.TAG_PROFILE: "paper"},
         run_name="qmix-s3",
     )
     client.log_metric(run.info.run_id, schema.M_TEST_WIN_GROUP, 1.5, step=400)
@@ -187,7 +187,7 @@ def test_a_real_trained_run_round_trips_exactly(home, tiny, tmp_path):
     from mask import tracking, train
 
     cfg = config.resolve(
-        {"algo": "mask", "env": "hallway_group", "k": 4, "seed": 1, "budget": "quick", **tiny}
+        {"algo": "mask", "env": "hallway_group", "k": 4, "seed": 1, "profile": "quick", **tiny}
     )
     assert train.train(cfg, experiment="fig2").status == "FINISHED"
     first = transfer.export_runs(tmp_path / "a", uri=tracking.tracking_uri())
@@ -216,14 +216,14 @@ def _doc(**changes) -> dict:
         "status": "FINISHED",
         "start_time": 1,
         "end_time": 2,
-        "tags": {schema.TAG_RUN_KEY: KEY, schema.TAG_BUDGET: "short"},
+        "tags": {schema.TAG_RUN_KEY: KEY, schema.TAG_PROFILE: "short"},
         "params": {},
         "metrics": {},
         "artifacts": {},
     }
     for key, value in changes.items():
         if key == "budget":
-            doc["tags"][schema.TAG_BUDGET] = value
+            doc["tags"][schema.TAG_PROFILE] = value
         elif key == "run_key":
             doc["run_key"] = doc["tags"][schema.TAG_RUN_KEY] = value
         else:
@@ -268,9 +268,9 @@ def test_export_refuses_a_path_outside_its_folder(home, tmp_path, capsys):
 
     c = tracking.client()
     exp = tracking.get_or_create_experiment("fig2", c=c)
-    ok = tracking.create_run(exp, "ok", {schema.TAG_RUN_KEY: "fedcba9876543210", schema.TAG_BUDGET: "short"})
+    ok = tracking.create_run(exp, "ok", {schema.TAG_RUN_KEY: "fedcba9876543210", schema.TAG_PROFILE: "short"})
     tracking.set_terminated(ok, "FINISHED")
-    evil = tracking.create_run(exp, "evil", {schema.TAG_RUN_KEY: KEY, schema.TAG_BUDGET: "../../evil"})
+    evil = tracking.create_run(exp, "evil", {schema.TAG_RUN_KEY: KEY, schema.TAG_PROFILE: "../../evil"})
     tracking.set_terminated(evil, "FINISHED")
     capsys.readouterr()  # (MLflow's own lines while the store was made)
     out = tmp_path / "deep" / "out"
@@ -289,7 +289,7 @@ def test_export_goes_under_mask_home_and_includes_adhoc_runs(home, tmp_path, mon
     from mask import tracking
 
     exp = tracking.get_or_create_experiment(schema.DEFAULT_EXPERIMENT)
-    rid = tracking.create_run(exp, "r", {schema.TAG_RUN_KEY: KEY, schema.TAG_BUDGET: "custom"})
+    rid = tracking.create_run(exp, "r", {schema.TAG_RUN_KEY: KEY, schema.TAG_PROFILE: "custom"})
     tracking.set_terminated(rid, "FINISHED")
     elsewhere = tmp_path / "cwd"
     elsewhere.mkdir()

@@ -29,7 +29,7 @@ def fetch(
     exp = client.get_experiment_by_name(EXPERIMENT)
     if exp is None:
         return {}
-    filt = f"tags.`{schema.TAG_BUDGET}` = '{profile}' and attributes.status = 'FINISHED'"
+    filt = f"tags.`{schema.TAG_PROFILE}` = '{profile}' and attributes.status = 'FINISHED'"
     if results_version is not None:
         filt += f" and tags.`{schema.TAG_RESULTS_VERSION}` = '{results_version}'"
     keys = declared_keys(EXPERIMENT, profile)

@@ -8,7 +8,7 @@ from pathlib import Path
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
-from mask import schema
+from mask import profiles, schema
 from mask.config import RESULTS_VERSION
 from mask.reports import ablation, claims, diagnosis, fidelity, figures, ladder, tables
 from mask.reports.aggregate import ExperimentResult, Series, group
@@ -24,10 +24,10 @@ from mask.reports.catalog import (
     RANDOM_BY_K,
 )
 from mask.reports.queries import (
-    budgets,
     count_runs,
     fetch_runs,
     fetch_trace,
+    profiles_found,
     resolve_tracking_uri,
     results_version,
     store_missing,
@@ -35,7 +35,6 @@ from mask.reports.queries import (
 from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace, useful_grant_share
 from mask.tracking import BadNameError, check_name
 
-PROFILES = ("paper", "short", "quick")
 HOW_TO_MAKE_RUNS = (
     "Make them with `make reproduce PROFILE=quick` (short budget, minutes) or "
     "`make reproduce` (the paper's budget), then run `make figures` again."
@@ -74,8 +73,9 @@ def build_all(
 ) -> int:
     """Build all figures, tables and the claims check into ``out_dir/<profile>/``; returns the exit code.
 
-    ``profile``: the budget tag to report on ("quick", "paper", or any other budget); ``None`` builds every
-    profile that has runs (``PROFILES`` first, then every other budget tag, e.g. ``custom``), each in its own
+    ``profile``: the profile tag to report on ("quick", "paper", or any other); ``None`` builds every
+    profile that has runs (the declared ones first, in the order of ``studies/profiles.toml``, then every other
+    profile tag, e.g. ``custom``), each in its own
     folder, so a quick look never overwrites the paper-budget results. With no runs it says how to make them and returns 0.
     """
     uri = resolve_tracking_uri(tracking_uri)
@@ -101,13 +101,14 @@ def build_all(
         everything = (EXPERIMENTS if not files else ()) + user_specs + rob_specs
         if profile:
             wanted = (profile,)
-        else:  # the usual profiles first, then every other budget the runs carry (custom, a user's own)
-            found = budgets(client, everything)
-            wanted = PROFILES + tuple(sorted(found - set(PROFILES)))
+        else:  # the declared profiles first, then every other profile the runs carry (custom, a user's own)
+            found = profiles_found(client, everything)
+            declared = profiles.names()
+            wanted = declared + tuple(sorted(found - set(declared)))
         counts = {}
         for p in wanted:
             try:
-                check_name(p, f"budget tag {schema.TAG_BUDGET}", "reports/")  # it becomes out_dir/<p>/
+                check_name(p, f"profile tag {schema.TAG_PROFILE}", "reports/")  # it becomes out_dir/<p>/
             except BadNameError as err:
                 echo(f"  skipped runs of budget {p!r}: {err}")
                 continue

@@ -17,9 +17,10 @@ optimum (``HALF_OPTIMUM`` = 1.0 of 2.0 group wins), on MACF a test return above 
 (``mask.reports.reference.MACF_RANDOM_RETURN``, measured with uniform random actions on a fixed seed set).
 If it is not met the claim is *inconclusive*, whatever its interval says.
 
-Profiles. The ``quick`` profile (``PIPELINE_CHECK_PROFILES``) only checks that the pipeline runs: every one
-of its claims has the verdict *pipeline check*, never reproduced or not. Other short profiles get verdicts
-with the note that they hold at that budget only.
+Profiles. What a verdict means under a profile is declared with the profile (``studies/profiles.toml``,
+``claims``): under a ``pipeline_check`` profile (``quick``) every claim has the verdict *pipeline check*, never
+reproduced or not; under an ``at_budget`` one (``short``, a user's own) a verdict holds at that budget only;
+under ``reproduction`` (``paper``) it says whether the paper's result is reproduced.
 
 Operational definitions for the claims the paper states in words:
 - group-win values are *final* values (mean of the last 10% of a seed's evaluations), except Figure 4's,
@@ -42,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mask import schema
+from mask import profiles, schema
 from mask.reports.aggregate import INTERVAL_METHOD, ExperimentResult, estimate
 from mask.reports.catalog import (
     FIG2,
@@ -67,7 +68,6 @@ STABLE_RETURN_STD = 100.0
 HALF_OPTIMUM = HALLWAY_GROUP_OPTIMUM_WIN_GROUP / 2
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 PIPELINE_CHECK = "pipeline check"
-PIPELINE_CHECK_PROFILES = ("quick",)
 _CI = "the 95% CI"
 
 
@@ -440,11 +440,11 @@ def evaluate(claim: Claim, results: dict[str, ExperimentResult]) -> ClaimResult:
 
 
 def evaluate_all(results: dict[str, ExperimentResult], profile: str | None = None) -> list[ClaimResult]:
-    """Every claim; for a pipeline-check profile (``quick``) every verdict is ``PIPELINE_CHECK``."""
+    """Every claim; under a pipeline-check profile (``quick``) every verdict is ``PIPELINE_CHECK``."""
     if profile is None:
         profile = next((r.profile for r in results.values()), None)
     outcomes = [evaluate(c, results) for c in CLAIMS]
-    if profile in PIPELINE_CHECK_PROFILES:
+    if profile is not None and profiles.claims(profile) == "pipeline_check":
         outcomes = [dataclasses.replace(r, verdict=PIPELINE_CHECK) for r in outcomes]
     return outcomes
 
@@ -467,8 +467,9 @@ def _value_text(r: ClaimResult) -> str:
 
 
 def markdown(outcomes: list[ClaimResult], profile: str, notes: list[str]) -> str:
-    pipeline = profile in PIPELINE_CHECK_PROFILES
-    label = "" if profile == "paper" or pipeline else f" ({profile} profile)"
+    meaning = profiles.claims(profile)
+    pipeline = meaning == "pipeline_check"
+    label = "" if meaning != "at_budget" else f" ({profile} profile)"
     lines = [f"# Claims check: profile {profile}", ""]
     if pipeline:
         lines += [
@@ -479,7 +480,7 @@ def markdown(outcomes: list[ClaimResult], profile: str, notes: list[str]) -> str
             ),
             "",
         ]
-    elif profile != "paper":
+    elif meaning == "at_budget":
         lines += [
             (
                 f"**These are {profile}-profile results, a shorter budget than the paper's: a verdict says "

@@ -137,7 +137,7 @@ def fetch_ours(client, ref: Reference, profile: str, results_version: str | None
     """Every finished run of the baseline on the environment for ``profile``, in any experiment."""
     filt = (
         f"tags.`{schema.TAG_ALGO}` = '{ref.algo}' and tags.`{schema.TAG_ENV}` = '{ref.env}' and "
-        f"tags.`{schema.TAG_BUDGET}` = '{profile}' and attributes.status = 'FINISHED'"
+        f"tags.`{schema.TAG_PROFILE}` = '{profile}' and attributes.status = 'FINISHED'"
     )
     if results_version is not None:
         filt += f" and tags.`{schema.TAG_RESULTS_VERSION}` = '{results_version}'"

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from mlflow.entities import RunStatus
 
-from mask import experiments, schema
+from mask import experiments, schema, tomlfile
 from mask.reports import style
 from mask.reports.ablation import THRESHOLD, first_reach
 from mask.reports.aggregate import Series, curve, summarize, test_interval
@@ -154,7 +154,7 @@ def profile_runs(
     mlflow_exp = client.get_experiment_by_name(experiment)
     if mlflow_exp is None:
         return []
-    filt = f"tags.`{schema.TAG_BUDGET}` = '{profile}'"
+    filt = f"tags.`{schema.TAG_PROFILE}` = '{profile}'"
     if finished_only:
         filt += " and attributes.status = 'FINISHED'"
     if results_version is not None:
@@ -290,9 +290,7 @@ def _rule_text(env: str) -> list[str]:
 def _file_label(exp: experiments.Experiment) -> str:
     """``studies/<file>`` for a declared file, else the path as it is."""
     return (
-        f"studies/{exp.path.name}"
-        if exp.path.parent == experiments.studies_dir().resolve()
-        else str(exp.path)
+        f"studies/{exp.path.name}" if exp.path.parent == tomlfile.studies_dir().resolve() else str(exp.path)
     )
 
 
@@ -508,7 +506,7 @@ def write(
     """The report and figure of every ladder file with finished runs of ``profile``; returns the files."""
     written: list[Path] = []
     for file in files:
-        exp = experiments.load_experiment(experiments.find_file(file))
+        exp = experiments.load_experiment(file)
         rungs, extra = fetch(client, exp, profile, results_version)
         if not any(r.n for r in rungs):
             continue

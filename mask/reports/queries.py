@@ -1,6 +1,6 @@
 """MLflow queries: the only module of ``mask.reports`` that talks to the tracking store.
 
-One ``search_runs`` per declared experiment (filtered by budget tag), then ``get_metric_history`` for the
+One ``search_runs`` per declared experiment (filtered by profile tag), then ``get_metric_history`` for the
 few metric keys a report needs, and the episode-trace artifact of a handful of runs.
 
 Results version: when the code defines ``mask.config.RESULTS_VERSION`` (bumped whenever a change alters what
@@ -31,7 +31,7 @@ from mlflow import MlflowClient
 from mlflow.entities import RunStatus, ViewType
 from mlflow.environment_variables import MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR
 
-from mask import schema, tracking
+from mask import schema, tomlfile, tracking
 from mask.reports.catalog import ExperimentSpec
 from mask.reports.traces import TRACE_ARTIFACT
 
@@ -75,8 +75,8 @@ class RunRecord:
         return text + (f": {reason})" if reason else ")")
 
 
-def budget_filter(profile: str) -> str:
-    return f"tags.`{schema.TAG_BUDGET}` = '{profile}'"
+def profile_filter(profile: str) -> str:
+    return f"tags.`{schema.TAG_PROFILE}` = '{profile}'"
 
 
 def results_version() -> str | None:
@@ -105,11 +105,10 @@ def declare(path: str | os.PathLike) -> None:
 
 
 def _file_of(experiment: str) -> Path | None:
-    from mask import experiments
 
     if experiment in _DECLARED_FILES:
         return _DECLARED_FILES[experiment]
-    for path in sorted(experiments.studies_dir().glob("*.toml")):
+    for path in sorted(tomlfile.studies_dir().glob("*.toml")):
         try:
             with open(path, "rb") as fh:
                 data = tomllib.load(fh)
@@ -180,16 +179,16 @@ def _search(client: MlflowClient, experiment_id: str, filter_string: str):
             return runs
 
 
-def budgets(client: MlflowClient, experiments: tuple[ExperimentSpec, ...]) -> set[str]:
-    """Every budget tag of a current run of the declared experiments (metadata only)."""
+def profiles_found(client: MlflowClient, experiments: tuple[ExperimentSpec, ...]) -> set[str]:
+    """Every profile tag of a current run of the declared experiments (metadata only)."""
     out: set[str] = set()
     for spec in experiments:
         exp = client.get_experiment_by_name(spec.name)
         if exp is not None:
             out |= {
-                run.data.tags[schema.TAG_BUDGET]
+                run.data.tags[schema.TAG_PROFILE]
                 for run in _search(client, exp.experiment_id, "")
-                if schema.TAG_BUDGET in run.data.tags and is_current(run.data.tags)
+                if schema.TAG_PROFILE in run.data.tags and is_current(run.data.tags)
             }
     return out
 
@@ -200,7 +199,7 @@ def count_runs(client: MlflowClient, experiments: tuple[ExperimentSpec, ...], pr
     for spec in experiments:
         exp = client.get_experiment_by_name(spec.name)
         if exp is not None:
-            runs = _search(client, exp.experiment_id, budget_filter(profile))
+            runs = _search(client, exp.experiment_id, profile_filter(profile))
             total += sum(1 for run in runs if is_current(run.data.tags))
     return total
 
@@ -216,7 +215,7 @@ def fetch_runs(
         return []
     keys = declared_keys(spec.name, profile)
     records = []
-    for run in _search(client, exp.experiment_id, budget_filter(profile)):
+    for run in _search(client, exp.experiment_id, profile_filter(profile)):
         rec = RunRecord(run.info.run_id, run.info.run_name or "", run.info.status, dict(run.data.tags))
         if not is_declared(rec.tags, keys):
             if ignored is not None:

@@ -25,7 +25,7 @@ from mask import schema
 from mask.reports import style
 from mask.reports.aggregate import INTERVAL_METHOD, estimate
 from mask.reports.generic import fmt_estimate
-from mask.reports.queries import _search, budget_filter, is_current
+from mask.reports.queries import _search, is_current, profile_filter
 from mask.robustness import series_algos
 
 
@@ -42,7 +42,7 @@ def evaluations(client, rob, profile: str) -> dict[str, dict[str, dict[str, dict
     except RobustnessError:  # a profile the source file does not have: every current evaluation
         declared = None
     latest: dict[str, object] = {}
-    for run in _search(client, exp.experiment_id, budget_filter(profile)):
+    for run in _search(client, exp.experiment_id, profile_filter(profile)):
         tags = run.data.tags
         if run.info.status != "FINISHED" or not is_current(tags) or TAG_VALUE not in tags:
             continue
