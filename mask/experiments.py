@@ -33,15 +33,18 @@ from typing import Any
 from mask import config, profiles, schema, tomlfile, tracking
 from mask.tomlfile import flatten
 
-PAPER_EXPERIMENTS = (
-    "fig2_hallway_group.toml",
-    "ablation_mask_losses.toml",
-    "fig4_k_ablation.toml",
-    "fig3_macf.toml",
-)
-# Evaluations of trained runs (``kind = "robustness"``, mask/robustness.py): made after the training files.
-PAPER_EVALUATIONS = ("robustness_erasure.toml",)
-TOP_KEYS = {"experiment", "description", "env", "seeds", "common", "profiles", "series", "metrics"}
+TOP_KEYS = {
+    "experiment",
+    "description",
+    "env",
+    "seeds",
+    "common",
+    "profiles",
+    "series",
+    "metrics",
+    "reproduce",
+    "figure",
+}
 
 
 class ExperimentError(tomlfile.FileError):
@@ -81,7 +84,9 @@ class Experiment:
     profiles: dict[str, dict[str, Any]]
     series: list[dict[str, Any]]
     description: str = ""
-    metrics: list[str] = field(default_factory=list)  # what the generic figures draw (default: env's tests)
+    metrics: list[str] = field(default_factory=list)  # what its figures draw (default: the env's headline)
+    reproduce: int | None = None  # its place in the paper's manifest (``manifest``), None: not in it
+    figure: str | None = None  # the paper figure it draws (``mask.reports.catalog``), None: none
 
 
 # ---- files --------------------------------------------------------------------------------------------
@@ -132,7 +137,59 @@ def load_experiment(path: str | os.PathLike) -> Experiment:
         series=series,
         description=str(data.get("description", "")),
         metrics=metric_list(data.get("metrics", []), path),
+        reproduce=reproduce_place(data, path, ExperimentError),
+        figure=figure_name(data, path),
     )
+
+
+def reproduce_place(data: dict[str, Any], path: Path, error: type[tomlfile.FileError]) -> int | None:
+    """The file's ``reproduce = <n>``: its place in the paper's manifest (a positive integer), or None."""
+    place = data.get("reproduce")
+    if place is not None and (isinstance(place, bool) or not isinstance(place, int) or place < 1):
+        raise error(
+            f"{path}: 'reproduce' must be a positive integer (its place in `mask reproduce`), got {place!r}"
+        )
+    return place
+
+
+def figure_name(data: dict[str, Any], path: Path) -> str | None:
+    """The file's ``figure = "<name>"``: the paper figure it draws, or None."""
+    name = data.get("figure")
+    if name is not None and (not isinstance(name, str) or not name.strip()):
+        raise ExperimentError(f"{path}: 'figure' must be a non-empty string, got {name!r}")
+    return None if name is None else name.strip()
+
+
+@dataclass(frozen=True)
+class ManifestEntry:
+    """A file of the paper's manifest: an experiment (``kind`` "training") or robustness file with
+    ``reproduce = <place>``, and the figure it draws (``figure``, training files only)."""
+
+    path: Path
+    kind: str
+    place: int
+    figure: str | None
+
+
+def manifest() -> tuple[ManifestEntry, ...]:
+    """The paper's manifest, read from ``studies/``: every file that declares ``reproduce``, the training files
+    first, each kind in the order of its places. ``mask reproduce`` runs them in this order (a run key declared
+    by several files is trained by the first); the reports draw the training files that declare a figure."""
+    entries = []
+    figures: dict[str, Path] = {}
+    for path in sorted(tomlfile.studies_dir().glob("*.toml")):
+        data = tomlfile.read(path, ExperimentError)
+        place = reproduce_place(data, path, ExperimentError)
+        if place is None:
+            continue
+        kind = str(data.get("kind", "training"))
+        figure = figure_name(data, path) if kind == "training" else None
+        if figure is not None and figure in figures:
+            raise ExperimentError(f"{path}: figure {figure!r} is also declared by {figures[figure]}")
+        if figure is not None:
+            figures[figure] = path
+        entries.append(ManifestEntry(path, kind, place, figure))
+    return tuple(sorted(entries, key=lambda e: (e.kind != "training", e.place, e.path.name)))
 
 
 def metric_list(value: Any, path: Path) -> list[str]:

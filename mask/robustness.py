@@ -62,6 +62,7 @@ TOP_KEYS = {
     "eval_seed",
     "axis",
     "profiles",
+    "reproduce",
 }
 PROFILE_KEYS = {"episodes"}
 TAG_AXIS = "mask.robustness.axis"
@@ -227,6 +228,7 @@ def load(path: str | os.PathLike) -> Robustness:
         from mask.reports.generic import DEFAULT_METRICS
 
         metrics = list(DEFAULT_METRICS.get(source.env, (schema.M_TEST_RETURN,)))
+    experiments.reproduce_place(data, path, RobustnessError)
     eval_seed = data.get("eval_seed", 0)
     if isinstance(eval_seed, bool) or not isinstance(eval_seed, int) or eval_seed < 0:
         raise RobustnessError(f"{where}: 'eval_seed' must be a non-negative integer, got {eval_seed!r}")

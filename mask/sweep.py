@@ -30,8 +30,6 @@ from typing import Any
 
 from mask import progress, schema, signals, throughput, tracking
 from mask.experiments import (
-    PAPER_EVALUATIONS,
-    PAPER_EXPERIMENTS,
     Experiment,
     ExperimentError,
     RunSpec,
@@ -39,6 +37,7 @@ from mask.experiments import (
     expand_files,
     list_experiments,
     load_experiment,
+    manifest,
 )
 from mask.signals import Terminated, signal_handlers
 from mask.tomlfile import find_file, source_root, studies_dir
@@ -598,9 +597,9 @@ def reproduce(
     num_cpus: int | None = None,
     retry_failed: bool = False,
 ) -> int:
-    """``mask reproduce``: every paper experiment (``PAPER_EXPERIMENTS``, then the evaluations of their trained
-    runs, ``PAPER_EVALUATIONS``) under ``profile`` (quick | short | paper)."""
-    files = list(files) if files else [studies_dir() / f for f in (*PAPER_EXPERIMENTS, *PAPER_EVALUATIONS)]
+    """``mask reproduce``: the paper's manifest (``experiments.manifest``: the experiment files, then the
+    evaluations of their trained runs) under ``profile`` (quick | short | paper | ...)."""
+    files = list(files) if files else [e.path for e in manifest()]
     return sweep(
         files,
         profile,
@@ -613,8 +612,6 @@ def reproduce(
 
 
 __all__ = [
-    "PAPER_EVALUATIONS",
-    "PAPER_EXPERIMENTS",
     "Experiment",
     "ExperimentError",
     "Outcome",

@@ -101,10 +101,11 @@ class TransferError(ValueError):
 def declared_experiments() -> tuple[str, ...]:
     """The paper's experiments and every other experiment file declared in ``studies/`` (e.g. the ablation, the
     robustness evaluations)."""
-    from mask import robustness, sweep
-    from mask.reports.catalog import EXPERIMENTS
+    from mask import experiments, robustness
+    from mask.reports import catalog
 
-    names = [spec.name for spec in EXPERIMENTS] + [name for _, name, _ in sweep.list_experiments()]
+    names = [spec.name for spec in catalog.paper().experiments]
+    names += [name for _, name, _ in experiments.list_experiments()]
     names += [robustness.load(p).name for p in robustness.declared()]
     return tuple(dict.fromkeys(names))
 

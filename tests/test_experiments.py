@@ -85,8 +85,10 @@ def test_sweep_and_study_read_files_through_the_shared_module():
 def test_catalog_holds_no_series_list_and_follows_the_files():
     src = inspect.getsource(catalog)
     assert 'SeriesSpec("' not in src and "label=" not in src
-    for fig, spec in zip(catalog.FIGURES, catalog.EXPERIMENTS):
-        labels = [s.series for s in experiments.expand(experiments.load_experiment(fig.file), "paper")]
+    figures = {e.figure: e.path for e in experiments.manifest() if e.figure}
+    assert list(catalog.paper().figures) == sorted(figures) == ["fig2", "fig3", "fig4"]
+    for name, spec in catalog.paper().figures.items():
+        labels = [s.series for s in experiments.expand(experiments.load_experiment(figures[name]), "paper")]
         assert [s.label for s in spec.series] == list(dict.fromkeys(labels))
 
 

@@ -436,9 +436,10 @@ def test_runs_at_a_superseded_default_are_left_out_of_the_figures_and_named(tmp_
     only the run keys the experiment file declares now count, the others are named in the notes."""
     from mask import experiments
     from mask.reports import build
-    from mask.reports.catalog import FIG2
+    from mask.reports.catalog import paper
     from mask.reports.queries import declared_keys, fetch_runs
 
+    FIG2 = paper().fig2
     W = schema.M_TEST_WIN_GROUP
     store = Store(tmp_path)
     keys = declared_keys(FIG2.name, PROFILE)

@@ -195,9 +195,10 @@ def _results(level_by_series: dict, experiment, n_seeds=3, profile="paper", nois
 
 def test_a_plateau_of_untrained_curves_is_inconclusive():
     from mask.reports import claims
-    from mask.reports.catalog import FIG4, MASIA, MASK_BY_K, RANDOM_BY_K
+    from mask.reports.catalog import paper
 
-    plateau = next(c for c in claims.CLAIMS if c.id == "k_plateau_2")
+    FIG4, MASIA, MASK_BY_K, RANDOM_BY_K = paper().fig4, paper().masia, paper().mask_by_k, paper().random_by_k
+    plateau = next(c for c in claims.all_claims() if c.id == "k_plateau_2")
     flat = {**{MASK_BY_K[k]: 0.03 for k in range(6)}, **{RANDOM_BY_K[k]: 0.03 for k in range(6)}, MASIA: 0.03}
     untrained = claims.evaluate(plateau, _results(flat, FIG4))
     assert plateau.criterion.verdict(untrained.lo, untrained.hi) == REPRODUCED  # would pass on noise...
@@ -210,10 +211,11 @@ def test_a_plateau_of_untrained_curves_is_inconclusive():
 
 def test_macf_stability_needs_a_return_above_random_play():
     from mask.reports import claims
-    from mask.reports.catalog import FIG3, MASK_K1
+    from mask.reports.catalog import paper
     from mask.reports.reference import MACF_RANDOM_RETURN
 
-    stable = next(c for c in claims.CLAIMS if c.id == "macf_mask_stable")
+    FIG3, MASK_K1 = paper().fig3, paper().mask_k1
+    stable = next(c for c in claims.all_claims() if c.id == "macf_mask_stable")
     below = claims.evaluate(stable, _results({MASK_K1: MACF_RANDOM_RETURN - 500}, FIG3))
     assert below.verdict == INCONCLUSIVE and "random-play level" in below.reason
     above = claims.evaluate(stable, _results({MASK_K1: -60.0}, FIG3))
@@ -236,17 +238,18 @@ def test_every_learning_claim_declares_its_precondition():
         "macf_mask_fewer_crashes_qmix",
         "macf_mask_fewer_crashes_masia",
     }
-    assert {c.id for c in claims.CLAIMS if c.precondition is not None} == needing
+    assert {c.id for c in claims.all_claims() if c.precondition is not None} == needing
 
 
 def test_the_quick_profile_is_only_a_pipeline_check():
     from mask.reports import claims
-    from mask.reports.catalog import FIG3, MASK_K1
+    from mask.reports.catalog import paper
 
+    FIG3, MASK_K1 = paper().fig3, paper().mask_k1
     outcomes = claims.evaluate_all(_results({MASK_K1: -60.0}, FIG3, profile="quick"))
     assert {r.verdict for r in outcomes} == {claims.PIPELINE_CHECK}
     md = claims.markdown(outcomes, "quick", [])
-    assert md.count("**pipeline check**") == len(claims.CLAIMS) and "reproduced**" not in md
+    assert md.count("**pipeline check**") == len(claims.all_claims()) and "reproduced**" not in md
 
 
 def test_random_play_levels_are_what_the_environment_gives():

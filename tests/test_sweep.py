@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from mask import schema, sweep, tracking
+from mask import experiments, schema, sweep, tracking
 from mask.reports import catalog
 
 # A budget the real trainer finishes in seconds: tiny replay and batch so that updates start at once.
@@ -58,7 +58,7 @@ def home(tmp_path, monkeypatch):
 
 
 def test_paper_experiments_expand():
-    files = [sweep.studies_dir() / f for f in sweep.PAPER_EXPERIMENTS]
+    files = [e.path for e in experiments.manifest() if e.kind == "training"]
     by_exp = {}
     for profile in ("quick", "short", "paper"):
         specs = sweep.expand_files(files, profile)
@@ -74,7 +74,7 @@ def test_paper_experiments_expand():
             assert s.overrides["profile"] == profile
         assert len(specs) == (5 + 4 + 13 + 2) * 3 + 2  # Figure 2's MASK (K=4) runs seeds 4 and 5 too
     # the series labels are the ones the reports expect
-    for spec in catalog.EXPERIMENTS:
+    for spec in catalog.paper().experiments:
         assert by_exp["paper"][spec.name] == {s.label for s in spec.series}
         assert by_exp["quick"][spec.name] == {s.label for s in spec.series}
     paper = {(s.experiment, s.t_max) for s in sweep.expand_files(files, "paper")}

@@ -17,7 +17,9 @@ from mask.config import resolve
 from mask.train import Trainer
 
 # the environments of the paper's experiments
-PAPER_ENVS = tuple(sorted({experiments.load_experiment(f).env for f in experiments.PAPER_EXPERIMENTS}))
+PAPER_ENVS = tuple(
+    sorted({experiments.load_experiment(e.path).env for e in experiments.manifest() if e.kind == "training"})
+)
 TOL = 1e-5
 
 

@@ -33,7 +33,7 @@ from collections.abc import Callable
 from typing import Any
 
 from mask.envs.adapter import PettingZooBatched, from_pettingzoo
-from mask.envs.core import ArrayCore, BatchedEnv, EnvSpec, StepResult
+from mask.envs.core import ArrayCore, BatchedEnv, EnvSpec, Facts, StepResult
 from mask.envs.face import ParallelFace
 from mask.envs.hallway import HallwayCore, HallwayGroupCore
 from mask.envs.macf import MACFCore
@@ -44,16 +44,17 @@ _CORES: dict[str, type[ArrayCore]] = {
     "macf": MACFCore,
 }
 ENV_NAMES: tuple[str, ...] = tuple(_CORES)  # the built-in environments
-_USER: dict[str, tuple[Callable[..., Any], dict[str, Any]]] = {}  # registered third-party environments
+_USER: dict[str, tuple[Callable[..., Any], dict[str, Any], Facts]] = {}  # registered third-party environments
 _PLUGINS_LOADED: set[str] = set()
 
 
-def register(name: str, factory: Callable[..., Any], **adapter_kwargs) -> None:
-    """Make ``factory(**params)`` (a PettingZoo ``ParallelEnv``) trainable as environment ``name``;
-    ``adapter_kwargs`` go to :class:`PettingZooBatched` (e.g. ``episode_limit``, ``reward_reduce``)."""
+def register(name: str, factory: Callable[..., Any], facts: Facts | None = None, **adapter_kwargs) -> None:
+    """Make ``factory(**params)`` (a PettingZoo ``ParallelEnv``) trainable as environment ``name``, with what the
+    harness knows about it (``facts``: its paper protocol, headline metrics, reference levels); ``adapter_kwargs``
+    go to :class:`PettingZooBatched` (e.g. ``episode_limit``, ``reward_reduce``)."""
     if name in _CORES:
         raise ValueError(f"{name!r} is a built-in environment and cannot be registered again")
-    _USER[name] = (factory, dict(adapter_kwargs))
+    _USER[name] = (factory, dict(adapter_kwargs), facts or Facts())
 
 
 def _load_plugins() -> None:
@@ -79,7 +80,7 @@ def make_batched(name: str, num_envs: int = 1, **params) -> BatchedEnv:
     """The batched core of ``name`` with ``num_envs`` copies (the adapter for a registered environment)."""
     _load_plugins()
     if name in _USER:
-        factory, kwargs = _USER[name]
+        factory, kwargs, _ = _USER[name]
         return from_pettingzoo(lambda: factory(**params), num_envs, name=name, **kwargs)
     return _core_class(name)(num_envs, **params)
 
@@ -97,6 +98,14 @@ def env_fn(name: str, **params) -> Callable[[], ParallelFace]:
     """A zero-argument constructor of the face (for ``parallel_seed_test`` or :class:`PettingZooBatched`)."""
     _core_class(name).spec_for(**params)  # validate now, not at first call
     return lambda: make(name, **params)
+
+
+def facts(name: str) -> Facts:
+    """What the harness knows about environment ``name`` besides its dynamics (``Facts``)."""
+    _load_plugins()
+    if name in _USER:
+        return _USER[name][2]
+    return _core_class(name).facts
 
 
 def param_docs(name: str) -> dict[str, str]:
@@ -130,10 +139,12 @@ __all__ = [
     "ENV_NAMES",
     "BatchedEnv",
     "EnvSpec",
+    "Facts",
     "ParallelFace",
     "PettingZooBatched",
     "StepResult",
     "env_fn",
+    "facts",
     "from_pettingzoo",
     "make",
     "make_batched",

@@ -33,6 +33,14 @@ class EnvSpec:
     params: dict[str, Any]
 
 
+@dataclass(frozen=True)
+class Facts:
+    """What the harness knows about an environment besides its dynamics, declared with it (a core's ``facts``,
+    or ``mask.envs.register(..., facts=...)``) and read through ``mask.envs.facts(name)``."""
+
+    label: str = ""  # how figures and tables name it ("Hallway Group"); empty: its registered name
+
+
 @dataclass(slots=True)
 class StepResult:
     """One batched step. ``obs``/``state`` are the *next* observations (fresh reset ones for finished copies);
@@ -62,6 +70,7 @@ class BatchedEnv(abc.ABC):
     state_dim: int
     episode_limit: int
     metric_names: tuple[str, ...]
+    facts: Facts = Facts()
 
     @abc.abstractmethod
     def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:

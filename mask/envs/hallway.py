@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from mask.envs import params as P
-from mask.envs.core import ArrayCore, EnvSpec
+from mask.envs.core import ArrayCore, EnvSpec, Facts
 
 # Action index -> position change (spec 1.2): 0 stay, 1 toward the goal, 2 away from the goal.
 _MOVE = np.array([0, -1, 1], dtype=np.int64)
@@ -100,6 +100,7 @@ class HallwayGroupCore(ArrayCore):
 
     name = "hallway_group"
     param_docs = HALLWAY_GROUP_DOCS
+    facts = Facts(label="Hallway Group")
     n_actions = 3
     metric_names = ("return", "length", "win_group", "battle_won")
     STATE_FIELDS = ("pos", "agent_active", "group_active", "wins", "fails", "t", "ret")
@@ -263,6 +264,7 @@ class HallwayCore(HallwayGroupCore):
 
     name = "hallway"
     param_docs = HALLWAY_DOCS
+    facts = Facts(label="Hallway")
     metric_names = ("return", "length", "battle_won")
     _validate = staticmethod(hallway_params)
 

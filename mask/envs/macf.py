@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from mask.envs import params as P
-from mask.envs.core import ArrayCore, EnvSpec
+from mask.envs.core import ArrayCore, EnvSpec, Facts
 
 N_ACTIONS = 21
 ACCELERATIONS = np.array([(2 / 21) * k + (-1) for k in range(N_ACTIONS)])  # spec 3.2 / 3.3a
@@ -48,6 +48,7 @@ class MACFCore(ArrayCore):
 
     name = "macf"
     param_docs = MACF_DOCS
+    facts = Facts(label="MACF")
     n_agents = 2
     n_actions = N_ACTIONS
     obs_dim = 4

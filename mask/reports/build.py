@@ -10,19 +10,8 @@ from mlflow.exceptions import MlflowException
 
 from mask import profiles, schema
 from mask.config import RESULTS_VERSION
-from mask.reports import ablation, claims, diagnosis, fidelity, figures, ladder, tables
+from mask.reports import ablation, catalog, claims, diagnosis, fidelity, figures, ladder, tables
 from mask.reports.aggregate import ExperimentResult, Series, group
-from mask.reports.catalog import (
-    EXPERIMENTS,
-    FIG2,
-    FIG3,
-    FIG4,
-    MASK_BY_K,
-    MASK_K1,
-    MASK_K4,
-    QMIX,
-    RANDOM_BY_K,
-)
 from mask.reports.queries import (
     count_runs,
     fetch_runs,
@@ -46,7 +35,7 @@ def user_experiments(files=None) -> list:
     experiment file in ``studies/`` that is not one of the paper's three."""
     from mask import robustness, sweep
 
-    paper = {s.name for s in EXPERIMENTS}
+    paper = {s.name for s in catalog.paper().experiments}
     paths = (
         [f for f in files if not robustness.is_robustness(f)]
         if files
@@ -79,7 +68,8 @@ def build_all(
     folder, so a quick look never overwrites the paper-budget results. With no runs it says how to make them and returns 0.
     """
     uri = resolve_tracking_uri(tracking_uri)
-    names = ", ".join(s.name for s in EXPERIMENTS)
+    paper = catalog.paper().experiments
+    names = ", ".join(s.name for s in paper)
     if store_missing(uri):
         echo(f"No MLflow store at {uri}: no runs of the declared experiments ({names}). {HOW_TO_MAKE_RUNS}")
         return 0
@@ -98,7 +88,7 @@ def build_all(
     rob_specs = tuple(ExperimentSpec(r.name, r.env, tuple(r.metrics), ()) for r in robs)
     try:
         client = MlflowClient(uri)
-        everything = (EXPERIMENTS if not files else ()) + user_specs + rob_specs
+        everything = (paper if not files else ()) + user_specs + rob_specs
         if profile:
             wanted = (profile,)
         else:  # the declared profiles first, then every other profile the runs carry (custom, a user's own)
@@ -113,7 +103,7 @@ def build_all(
                 echo(f"  skipped runs of budget {p!r}: {err}")
                 continue
             counts[p] = (
-                count_runs(client, EXPERIMENTS if not files else (), p)
+                count_runs(client, paper if not files else (), p)
                 + count_runs(client, user_specs, p)
                 + count_runs(client, rob_specs, p)
             )
@@ -143,20 +133,22 @@ def build_all(
 
 def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[[str], None]) -> list[Path]:
     """Every figure, table and the claims check of one profile, into ``out``; returns the files written."""
-    ignored: dict[str, list] = {spec.name: [] for spec in EXPERIMENTS}
+    p = catalog.paper()
+    ignored: dict[str, list] = {spec.name: [] for spec in p.experiments}
     results = {
         spec.name: group(spec, profile, fetch_runs(client, spec, profile, ignored[spec.name]))
-        for spec in EXPERIMENTS
+        for spec in p.experiments
     }
     out.mkdir(parents=True, exist_ok=True)
     notes = data_notes(results) + version_notes(ignored)
-    raster_trace, raster_note = _trace(client, results[FIG2.name].get(MASK_K4), notes)
-    macf = [_trace(client, results[FIG3.name].get(s), notes) for s in (MASK_K1, QMIX)]
+    fig2, fig3, fig4 = results[p.fig2.name], results[p.fig3.name], results[p.fig4.name]
+    raster_trace, raster_note = _trace(client, fig2.get(p.mask_k4), notes)
+    macf = [_trace(client, fig3.get(s), notes) for s in (p.mask_k1, p.qmix)]
     written = [
-        *figures.fig2(results[FIG2.name], out),
-        *figures.fig3(results[FIG3.name], out),
-        *figures.fig4(results[FIG4.name], out, _schedule_shares(client, results[FIG4.name], notes)),
-        *figures.erasure(results[FIG2.name], out),
+        *figures.fig2(fig2, out),
+        *figures.fig3(fig3, out),
+        *figures.fig4(fig4, out, _schedule_shares(client, fig4, notes)),
+        *figures.erasure(fig2, out),
         *figures.schedule_raster(raster_trace, raster_note, profile, out),
         *figures.macf_trajectories(macf, profile, out),
         *tables.write(results, out),
@@ -224,7 +216,8 @@ def _schedule_shares(
     """Figure 4's schedule panel: per algorithm and K, each finished run's ``useful_grant_share`` of its traced
     final episode (seed order)."""
     out: dict[str, dict[int, list[tuple[float, float]]]] = {}
-    for algo, by_k in (("mask", MASK_BY_K), ("random_k", RANDOM_BY_K)):
+    p = catalog.paper()
+    for algo, by_k in (("mask", p.mask_by_k), ("random_k", p.random_by_k)):
         for k, spec in by_k.items():
             for run in result.get(spec).runs:
                 data = fetch_trace(client, run.run_id)

@@ -5,17 +5,20 @@ A series is identified by its tags (algorithm, K, erasure probability), never by
 label a figure shows comes from the runs' ``TAG_SERIES`` tag. The ``label`` (the file's series label) is used
 only to name a series that has no runs, so that it can be reported and drawn as absent.
 
-From a file's ``[[series]]`` (``series_of``): the algorithm; K (``k_effective`` of the resolved config) when the
-algorithm uses it, else any; the erasure probability (``erasure_p``) only where two series of the file share
-algorithm and K, else any. The named series below (``MASK_K4`` ...) are look-ups in those series for the
-figures, tables and claims that single one out.
+The paper's figures are the experiment files that declare ``figure = "<name>"`` (``paper()``, read on first use;
+nothing is resolved at import). From a file's ``[[series]]`` (``series_of``): the algorithm; K (``k_effective``
+of the resolved config) when the algorithm uses it, else any; the erasure probability (``erasure_p``) only where
+two series of the file share algorithm and K, else any. The named series of ``Paper`` (``mask_k4`` ...) are
+look-ups in those series for the figures, tables and claims that single one out.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from pathlib import Path
 
-from mask import schema
+from mask import config, envs, experiments, registry
 
 
 @dataclass(frozen=True)
@@ -65,30 +68,8 @@ class ExperimentSpec:
         return found[0]
 
 
-@dataclass(frozen=True)
-class Figure:
-    """A paper figure: the experiment file it draws and its layout (environment label, metrics)."""
-
-    file: str
-    env_label: str
-    metrics: tuple[str, ...]
-
-
-FIGURES = (
-    Figure(
-        "fig2_hallway_group.toml",
-        "Hallway Group",
-        (schema.M_TEST_WIN_GROUP, schema.M_TEST_COMM_RATE, schema.M_TEST_SCHEDULED_RATE),
-    ),
-    Figure("fig3_macf.toml", "MACF", (schema.M_TEST_RETURN, schema.M_TEST_CRASHES)),
-    Figure("fig4_k_ablation.toml", "Hallway Group", (schema.M_TEST_WIN_GROUP,)),
-)
-
-
-def series_of(file: str) -> tuple[str, tuple[SeriesSpec, ...]]:
+def series_of(file: str | Path) -> tuple[str, tuple[SeriesSpec, ...]]:
     """(experiment name, the expected series) of an experiment file, in the file's order."""
-    from mask import config, experiments, registry
-
     exp = experiments.load_experiment(file)
     rows = []
     for i, raw in enumerate(exp.series):
@@ -104,20 +85,83 @@ def series_of(file: str) -> tuple[str, tuple[SeriesSpec, ...]]:
     )
 
 
-def experiment_spec(figure: Figure) -> ExperimentSpec:
-    name, series = series_of(figure.file)
-    return ExperimentSpec(name, figure.env_label, figure.metrics, series)
+def figure_spec(path: Path) -> ExperimentSpec:
+    """The paper figure an experiment file declares (``figure = "fig2"``): its series, the environment's
+    label and the file's ``metrics``."""
+    exp = experiments.load_experiment(path)
+    name, series = series_of(path)
+    return ExperimentSpec(name, envs.facts(exp.env).label or exp.env, tuple(exp.metrics), series)
 
 
-FIG2, FIG3, FIG4 = EXPERIMENTS = tuple(experiment_spec(f) for f in FIGURES)
+@dataclass(frozen=True)
+class Paper:
+    """The paper's figures (every experiment file with a ``figure``, in the order of their names) and the
+    series the figures, tables and claims single out (look-ups in the files' series)."""
 
-# The series the figures, tables and claims single out (look-ups in the files' series).
-QMIX = FIG2.find("qmix")
-RISKQ = FIG2.find("riskq")
-MASIA = FIG2.find("masia")
-MASK_K4 = FIG2.find("mask", k=4, erasure=1.0)
-MASK_K4_ERASURE = FIG2.find("mask", k=4, erasure=0.7)
-MASK_K1 = FIG3.find("mask", k=1)
-MASK_BY_K = {s.k: s for s in FIG4.series if s.algo == "mask"}
-RANDOM_BY_K = {s.k: s for s in FIG4.series if s.algo == "random_k"}
-K_VALUES = tuple(MASK_BY_K)
+    figures: dict[str, ExperimentSpec]  # figure name (the file's ``figure``) -> its experiment
+
+    @property
+    def experiments(self) -> tuple[ExperimentSpec, ...]:
+        return tuple(self.figures.values())
+
+    def figure(self, name: str) -> ExperimentSpec:
+        if name not in self.figures:
+            raise KeyError(
+                f"no experiment file declares figure = {name!r} (declared: {', '.join(self.figures)})"
+            )
+        return self.figures[name]
+
+    @property
+    def fig2(self) -> ExperimentSpec:
+        return self.figure("fig2")
+
+    @property
+    def fig3(self) -> ExperimentSpec:
+        return self.figure("fig3")
+
+    @property
+    def fig4(self) -> ExperimentSpec:
+        return self.figure("fig4")
+
+    @property
+    def qmix(self) -> SeriesSpec:
+        return self.fig2.find("qmix")
+
+    @property
+    def riskq(self) -> SeriesSpec:
+        return self.fig2.find("riskq")
+
+    @property
+    def masia(self) -> SeriesSpec:
+        return self.fig2.find("masia")
+
+    @property
+    def mask_k4(self) -> SeriesSpec:
+        return self.fig2.find("mask", k=4, erasure=1.0)
+
+    @property
+    def mask_k4_erasure(self) -> SeriesSpec:
+        return self.fig2.find("mask", k=4, erasure=0.7)
+
+    @property
+    def mask_k1(self) -> SeriesSpec:
+        return self.fig3.find("mask", k=1)
+
+    @property
+    def mask_by_k(self) -> dict[int, SeriesSpec]:
+        return {s.k: s for s in self.fig4.series if s.algo == "mask"}
+
+    @property
+    def random_by_k(self) -> dict[int, SeriesSpec]:
+        return {s.k: s for s in self.fig4.series if s.algo == "random_k"}
+
+    @property
+    def k_values(self) -> tuple[int, ...]:
+        return tuple(self.mask_by_k)
+
+
+@functools.cache
+def paper() -> Paper:
+    """The paper's figures, read from ``studies/`` on first use (never at import)."""
+    found = {e.figure: figure_spec(e.path) for e in experiments.manifest() if e.figure is not None}
+    return Paper(dict(sorted(found.items())))

@@ -36,6 +36,7 @@ Operational definitions for the claims the paper states in words:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from dataclasses import dataclass
@@ -44,22 +45,9 @@ from pathlib import Path
 import numpy as np
 
 from mask import profiles, schema
+from mask.reports import catalog
 from mask.reports.aggregate import INTERVAL_METHOD, ExperimentResult, estimate
-from mask.reports.catalog import (
-    FIG2,
-    FIG3,
-    FIG4,
-    MASIA,
-    MASK_BY_K,
-    MASK_K1,
-    MASK_K4,
-    MASK_K4_ERASURE,
-    QMIX,
-    RANDOM_BY_K,
-    RISKQ,
-    ExperimentSpec,
-    SeriesSpec,
-)
+from mask.reports.catalog import ExperimentSpec, SeriesSpec
 from mask.reports.reference import HALLWAY_GROUP_OPTIMUM_WIN_GROUP, MACF_RANDOM_RETURN
 from mask.reports.tables import decimals, number
 
@@ -182,187 +170,188 @@ class Claim:
     precondition: Learned | None = None
 
 
-def _win(spec: SeriesSpec, summary: str = "final", coef: float = 1.0, experiment=FIG2) -> Term:
-    return Term(experiment, spec, schema.M_TEST_WIN_GROUP, summary, coef)
+@functools.cache
+def all_claims() -> tuple[Claim, ...]:
+    """Every claim, over the series of the paper's figures (``catalog.paper()``, read on first use)."""
+    p = catalog.paper()
 
+    def _win(spec: SeriesSpec, summary: str = "final", coef: float = 1.0, experiment=None) -> Term:
+        return Term(experiment or p.fig2, spec, schema.M_TEST_WIN_GROUP, summary, coef)
 
-def _k(k: int, coef: float = 1.0, by_k=MASK_BY_K) -> Term:
-    return _win(by_k[k], "average", coef, FIG4)
+    def _k(k: int, coef: float = 1.0, by_k=None) -> Term:
+        return _win((by_k or p.mask_by_k)[k], "average", coef, p.fig4)
 
+    def _ret(spec: SeriesSpec, summary: str, coef: float = 1.0) -> Term:
+        return Term(p.fig3, spec, schema.M_TEST_RETURN, summary, coef)
 
-def _ret(spec: SeriesSpec, summary: str, coef: float = 1.0) -> Term:
-    return Term(FIG3, spec, schema.M_TEST_RETURN, summary, coef)
+    def _crashes(spec: SeriesSpec, coef: float = 1.0) -> Term:
+        return Term(p.fig3, spec, schema.M_TEST_CRASHES, "late_mean", coef)
 
-
-def _crashes(spec: SeriesSpec, coef: float = 1.0) -> Term:
-    return Term(FIG3, spec, schema.M_TEST_CRASHES, "late_mean", coef)
-
-
-CLAIMS = (
-    Claim(
-        "hg_mask_optimal",
-        "MASK (K=4) reaches the optimal group-win rate on Hallway Group",
-        "2.0",
-        "final group-win, MASK (K=4)",
-        (_win(MASK_K4),),
-        AtLeast(1.9),
-    ),
-    Claim(
-        "hg_masia_optimal",
-        "MASIA (full communication) also reaches the optimal group-win rate",
-        "2.0",
-        "final group-win, MASIA",
-        (_win(MASIA),),
-        AtLeast(1.9),
-    ),
-    Claim(
-        "hg_mask_matches_masia",
-        "MASK (K=4) matches MASIA",
-        "equal (2.0 and 2.0)",
-        "final group-win, MASK (K=4) - MASIA",
-        (_win(MASK_K4), _win(MASIA, coef=-1.0)),
-        Within(-0.1, 0.1),
-        HG_LEARNED,
-    ),
-    Claim(
-        "hg_qmix_range",
-        "QMIX stays between 0.2 and 0.6 group wins",
-        "0.2-0.6",
-        "final group-win, QMIX",
-        (_win(QMIX),),
-        Within(0.2, 0.6),
-    ),
-    Claim(
-        "hg_riskq_range",
-        "RiskQ stays between 0.2 and 0.6 group wins",
-        "0.2-0.6",
-        "final group-win, RiskQ",
-        (_win(RISKQ),),
-        Within(0.2, 0.6),
-    ),
-    Claim(
-        "erasure_win",
-        "Under erasure (p=0.7) MASK (K=4) keeps its group-win rate",
-        "≈1.9",
-        "final group-win, MASK (K=4, p=0.7)",
-        (_win(MASK_K4_ERASURE),),
-        Within(1.8, 2.0),
-    ),
-    Claim(
-        "erasure_comm",
-        "Under erasure (p=0.7) MASK's post-erasure communication rate",
-        "≈0.6",
-        "final test/comm_rate, MASK (K=4, p=0.7)",
-        (Term(FIG2, MASK_K4_ERASURE, schema.M_TEST_COMM_RATE, "final"),),
-        Within(0.55, 0.65),
-    ),
-    Claim(
-        "k_improves",
-        "Group-win improves as K increases (K=5 above K=0)",
-        "increasing in K",
-        "group-win averaged over training, MASK K=5 - K=0",
-        (_k(5), _k(0, -1.0)),
-        Above(0.0),
-    ),
-    Claim(
-        "k_largest_gain_0_2",
-        "The largest gain is between K=0 and K=2",
-        "gain(0->2) > gain(2->5)",
-        "(K=2 - K=0) - (K=5 - K=2), MASK, averaged over training",
-        (_k(2, 2.0), _k(0, -1.0), _k(5, -1.0)),
-        Above(0.0),
-    ),
-    Claim(
-        "k_plateau_2",
-        "MASK plateaus at K=2",
-        "no gain beyond K=2",
-        "mean of K=3,4,5 - K=2, MASK, averaged over training",
-        (_k(3, 1 / 3), _k(4, 1 / 3), _k(5, 1 / 3), _k(2, -1.0)),
-        Within(-0.2, 0.2),
-        HG_LEARNED,
-    ),
-    Claim(
-        "k2_near_masia",
-        "At K=2 MASK is comparable to full-communication MASIA",
-        "comparable",
-        "MASK K=2 - MASIA, averaged over training (Figure 4 runs)",
-        (_k(2), _win(MASIA, "average", -1.0, FIG4)),
-        Within(-0.2, 0.2),
-        HG_LEARNED,
-    ),
-    Claim(
-        "asig_beats_random",
-        "A-SIG beats Random-K at equal K",
-        "gap > 0",
-        "mean over K=1..4 of MASK(K) - Random-K(K), averaged over training",
-        tuple(t for k in (1, 2, 3, 4) for t in (_k(k, 0.25), _k(k, -0.25, RANDOM_BY_K))),
-        Above(0.0),
-        HG_LEARNED,
-    ),
-    Claim(
-        "macf_mask_above_qmix",
-        "On MACF, MASK has higher returns than QMIX",
-        "higher",
-        "test return averaged over training, MASK (K=1) - QMIX",
-        (_ret(MASK_K1, "average"), _ret(QMIX, "average", -1.0)),
-        Above(0.0),
-        MACF_LEARNED,
-    ),
-    Claim(
-        "macf_mask_above_masia",
-        "On MACF, MASK has higher returns than MASIA",
-        "higher",
-        "test return averaged over training, MASK (K=1) - MASIA",
-        (_ret(MASK_K1, "average"), _ret(MASIA, "average", -1.0)),
-        Above(0.0),
-        MACF_LEARNED,
-    ),
-    Claim(
-        "macf_mask_stable",
-        "On MACF, MASK is stable",
-        "stable",
-        "late-training std of the test-return curve, MASK (K=1)",
-        (_ret(MASK_K1, "late_std"),),
-        AtMost(STABLE_RETURN_STD),
-        MACF_LEARNED,
-    ),
-    Claim(
-        "macf_qmix_unstable",
-        "On MACF, QMIX is unstable",
-        "unstable",
-        "late-training std of the test-return curve, QMIX",
-        (_ret(QMIX, "late_std"),),
-        Above(STABLE_RETURN_STD),
-        MACF_LEARNED,
-    ),
-    Claim(
-        "macf_masia_unstable",
-        "On MACF, MASIA is unstable",
-        "unstable",
-        "late-training std of the test-return curve, MASIA",
-        (_ret(MASIA, "late_std"),),
-        Above(STABLE_RETURN_STD),
-        MACF_LEARNED,
-    ),
-    Claim(
-        "macf_mask_fewer_crashes_qmix",
-        "MASK (K=1) mitigates risk: fewer crashes than QMIX",
-        "fewer",
-        "late-training crashes / episode, QMIX - MASK (K=1)",
-        (_crashes(QMIX), _crashes(MASK_K1, -1.0)),
-        Above(0.0),
-        MACF_LEARNED,
-    ),
-    Claim(
-        "macf_mask_fewer_crashes_masia",
-        "MASK (K=1) mitigates risk: fewer crashes than MASIA",
-        "fewer",
-        "late-training crashes / episode, MASIA - MASK (K=1)",
-        (_crashes(MASIA), _crashes(MASK_K1, -1.0)),
-        Above(0.0),
-        MACF_LEARNED,
-    ),
-)
+    return (
+        Claim(
+            "hg_mask_optimal",
+            "MASK (K=4) reaches the optimal group-win rate on Hallway Group",
+            "2.0",
+            "final group-win, MASK (K=4)",
+            (_win(p.mask_k4),),
+            AtLeast(1.9),
+        ),
+        Claim(
+            "hg_masia_optimal",
+            "MASIA (full communication) also reaches the optimal group-win rate",
+            "2.0",
+            "final group-win, MASIA",
+            (_win(p.masia),),
+            AtLeast(1.9),
+        ),
+        Claim(
+            "hg_mask_matches_masia",
+            "MASK (K=4) matches MASIA",
+            "equal (2.0 and 2.0)",
+            "final group-win, MASK (K=4) - MASIA",
+            (_win(p.mask_k4), _win(p.masia, coef=-1.0)),
+            Within(-0.1, 0.1),
+            HG_LEARNED,
+        ),
+        Claim(
+            "hg_qmix_range",
+            "QMIX stays between 0.2 and 0.6 group wins",
+            "0.2-0.6",
+            "final group-win, QMIX",
+            (_win(p.qmix),),
+            Within(0.2, 0.6),
+        ),
+        Claim(
+            "hg_riskq_range",
+            "RiskQ stays between 0.2 and 0.6 group wins",
+            "0.2-0.6",
+            "final group-win, RiskQ",
+            (_win(p.riskq),),
+            Within(0.2, 0.6),
+        ),
+        Claim(
+            "erasure_win",
+            "Under erasure (p=0.7) MASK (K=4) keeps its group-win rate",
+            "≈1.9",
+            "final group-win, MASK (K=4, p=0.7)",
+            (_win(p.mask_k4_erasure),),
+            Within(1.8, 2.0),
+        ),
+        Claim(
+            "erasure_comm",
+            "Under erasure (p=0.7) MASK's post-erasure communication rate",
+            "≈0.6",
+            "final test/comm_rate, MASK (K=4, p=0.7)",
+            (Term(p.fig2, p.mask_k4_erasure, schema.M_TEST_COMM_RATE, "final"),),
+            Within(0.55, 0.65),
+        ),
+        Claim(
+            "k_improves",
+            "Group-win improves as K increases (K=5 above K=0)",
+            "increasing in K",
+            "group-win averaged over training, MASK K=5 - K=0",
+            (_k(5), _k(0, -1.0)),
+            Above(0.0),
+        ),
+        Claim(
+            "k_largest_gain_0_2",
+            "The largest gain is between K=0 and K=2",
+            "gain(0->2) > gain(2->5)",
+            "(K=2 - K=0) - (K=5 - K=2), MASK, averaged over training",
+            (_k(2, 2.0), _k(0, -1.0), _k(5, -1.0)),
+            Above(0.0),
+        ),
+        Claim(
+            "k_plateau_2",
+            "MASK plateaus at K=2",
+            "no gain beyond K=2",
+            "mean of K=3,4,5 - K=2, MASK, averaged over training",
+            (_k(3, 1 / 3), _k(4, 1 / 3), _k(5, 1 / 3), _k(2, -1.0)),
+            Within(-0.2, 0.2),
+            HG_LEARNED,
+        ),
+        Claim(
+            "k2_near_masia",
+            "At K=2 MASK is comparable to full-communication MASIA",
+            "comparable",
+            "MASK K=2 - MASIA, averaged over training (Figure 4 runs)",
+            (_k(2), _win(p.masia, "average", -1.0, p.fig4)),
+            Within(-0.2, 0.2),
+            HG_LEARNED,
+        ),
+        Claim(
+            "asig_beats_random",
+            "A-SIG beats Random-K at equal K",
+            "gap > 0",
+            "mean over K=1..4 of MASK(K) - Random-K(K), averaged over training",
+            tuple(t for k in (1, 2, 3, 4) for t in (_k(k, 0.25), _k(k, -0.25, p.random_by_k))),
+            Above(0.0),
+            HG_LEARNED,
+        ),
+        Claim(
+            "macf_mask_above_qmix",
+            "On MACF, MASK has higher returns than QMIX",
+            "higher",
+            "test return averaged over training, MASK (K=1) - QMIX",
+            (_ret(p.mask_k1, "average"), _ret(p.qmix, "average", -1.0)),
+            Above(0.0),
+            MACF_LEARNED,
+        ),
+        Claim(
+            "macf_mask_above_masia",
+            "On MACF, MASK has higher returns than MASIA",
+            "higher",
+            "test return averaged over training, MASK (K=1) - MASIA",
+            (_ret(p.mask_k1, "average"), _ret(p.masia, "average", -1.0)),
+            Above(0.0),
+            MACF_LEARNED,
+        ),
+        Claim(
+            "macf_mask_stable",
+            "On MACF, MASK is stable",
+            "stable",
+            "late-training std of the test-return curve, MASK (K=1)",
+            (_ret(p.mask_k1, "late_std"),),
+            AtMost(STABLE_RETURN_STD),
+            MACF_LEARNED,
+        ),
+        Claim(
+            "macf_qmix_unstable",
+            "On MACF, QMIX is unstable",
+            "unstable",
+            "late-training std of the test-return curve, QMIX",
+            (_ret(p.qmix, "late_std"),),
+            Above(STABLE_RETURN_STD),
+            MACF_LEARNED,
+        ),
+        Claim(
+            "macf_masia_unstable",
+            "On MACF, MASIA is unstable",
+            "unstable",
+            "late-training std of the test-return curve, MASIA",
+            (_ret(p.masia, "late_std"),),
+            Above(STABLE_RETURN_STD),
+            MACF_LEARNED,
+        ),
+        Claim(
+            "macf_mask_fewer_crashes_qmix",
+            "MASK (K=1) mitigates risk: fewer crashes than QMIX",
+            "fewer",
+            "late-training crashes / episode, QMIX - MASK (K=1)",
+            (_crashes(p.qmix), _crashes(p.mask_k1, -1.0)),
+            Above(0.0),
+            MACF_LEARNED,
+        ),
+        Claim(
+            "macf_mask_fewer_crashes_masia",
+            "MASK (K=1) mitigates risk: fewer crashes than MASIA",
+            "fewer",
+            "late-training crashes / episode, MASIA - MASK (K=1)",
+            (_crashes(p.masia), _crashes(p.mask_k1, -1.0)),
+            Above(0.0),
+            MACF_LEARNED,
+        ),
+    )
 
 
 # ---- evaluation --------------------------------------------------------------------------------------
@@ -443,7 +432,7 @@ def evaluate_all(results: dict[str, ExperimentResult], profile: str | None = Non
     """Every claim; under a pipeline-check profile (``quick``) every verdict is ``PIPELINE_CHECK``."""
     if profile is None:
         profile = next((r.profile for r in results.values()), None)
-    outcomes = [evaluate(c, results) for c in CLAIMS]
+    outcomes = [evaluate(c, results) for c in all_claims()]
     if profile is not None and profiles.claims(profile) == "pipeline_check":
         outcomes = [dataclasses.replace(r, verdict=PIPELINE_CHECK) for r in outcomes]
     return outcomes

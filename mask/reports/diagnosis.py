@@ -36,10 +36,9 @@ import numpy as np
 from matplotlib.ticker import MaxNLocator
 
 from mask import experiments, schema
-from mask.reports import style
+from mask.reports import catalog, style
 from mask.reports.ablation import THRESHOLD, first_reach
 from mask.reports.aggregate import series_key, summarize
-from mask.reports.catalog import FIG2, MASK_K4
 from mask.reports.ladder import LADDER_FILES, profile_runs
 from mask.reports.queries import fetch_trace, history
 from mask.reports.traces import TRACE_ARTIFACT
@@ -105,10 +104,11 @@ def _seed_key(run) -> tuple[int, str]:
 
 def plateaued_run(client, profile: str, results_version: str | None) -> str | None:
     """The Figure 2 MASK (K=4) run with the lowest final test group-win (ties: the lowest seed)."""
+    p = catalog.paper()
     scored = [
         (final, _seed_key(run), run.info.run_id)
-        for run in profile_runs(client, FIG2.name, profile, results_version, finished_only=True)
-        if MASK_K4.matches(series_key(run.data.tags)) and (final := _final_win(client, run)) is not None
+        for run in profile_runs(client, p.fig2.name, profile, results_version, finished_only=True)
+        if p.mask_k4.matches(series_key(run.data.tags)) and (final := _final_win(client, run)) is not None
     ]
     return min(scored)[2] if scored else None
 
@@ -481,7 +481,7 @@ def write(
             client,
             "plateaued seed" if given[0] is None else "run 1",
             plateaued,
-            f"no finished {FIG2.name} {MASK_K4.label} run\n(profile {profile})",
+            f"no finished {catalog.paper().fig2.name} {catalog.paper().mask_k4.label} run\n(profile {profile})",
         ),
         load_column(
             client,

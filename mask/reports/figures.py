@@ -7,9 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from mask import schema
-from mask.reports import style
+from mask.reports import catalog, style
 from mask.reports.aggregate import ExperimentResult, Series, curve
-from mask.reports.catalog import K_VALUES, MASIA, MASK_BY_K, MASK_K4, MASK_K4_ERASURE, RANDOM_BY_K
 from mask.reports.traces import Trace
 
 WIN_LABEL = "test group-win rate (groups won per episode, 0-2)"
@@ -126,11 +125,13 @@ def fig4(
     episode (``traces.useful_grant_share``): the share of granted slots that went to an agent of a group still
     open and away from the goal, beside the share of all agent-steps that were (a uniformly random grant's
     expectation). ``schedule``: algo -> K -> one (granted share, all share) per seed."""
+    p = catalog.paper()
+    k_values = p.k_values
     fig, (ax, ax_s) = style.new_figure(9.6, 3.9, ncols=2, width_ratios=(1.35, 1))
     handles, notes = [], []
-    for offset, algo, by_k in ((-0.08, "mask", MASK_BY_K), (0.08, "random_k", RANDOM_BY_K)):
-        values = {k: result.get(by_k[k]).per_seed(schema.M_TEST_WIN_GROUP, "average") for k in K_VALUES}
-        present = [k for k in K_VALUES if values[k].size]
+    for offset, algo, by_k in ((-0.08, "mask", p.mask_by_k), (0.08, "random_k", p.random_by_k)):
+        values = {k: result.get(by_k[k]).per_seed(schema.M_TEST_WIN_GROUP, "average") for k in k_values}
+        present = [k for k in k_values if values[k].size]
         if present:
             handles.append(
                 ax.errorbar(
@@ -147,8 +148,8 @@ def fig4(
             _seed_dots(ax, values, offset, style.color(algo))
         else:
             handles.append(style.absent_handle(ALGO_NAMES[algo], algo))
-        if len(present) < len(K_VALUES):
-            absent = ", ".join(str(k) for k in K_VALUES if k not in present)
+        if len(present) < len(k_values):
+            absent = ", ".join(str(k) for k in k_values if k not in present)
             notes.append(f"{ALGO_NAMES[algo]}: no runs at K = {absent}")
     if notes:
         ax.text(
@@ -161,7 +162,7 @@ def fig4(
             fontsize=7,
             color="0.35",
         )
-    masia = result.get(MASIA).per_seed(schema.M_TEST_WIN_GROUP, "average")
+    masia = result.get(p.masia).per_seed(schema.M_TEST_WIN_GROUP, "average")
     if masia.size:
         mean, std = masia.mean(), _std(masia)
         handles.append(
@@ -179,7 +180,7 @@ def fig4(
     handles.append(
         ax.scatter([], [], s=12, facecolors="none", edgecolors="0.4", linewidths=0.8, label="one seed")
     )
-    ax.set_xticks(K_VALUES)
+    ax.set_xticks(k_values)
     ax.set_xlabel("K (agents allowed to transmit per step, of N = 5)")
     ax.set_ylabel("group-win rate averaged over training (0-2)")
     ax.set_ylim(0, OPTIMAL_WIN + 0.1)
@@ -212,10 +213,11 @@ def _seed_dots(ax, values: dict[int, np.ndarray], offset: float, colour: str) ->
 
 
 def _schedule_panel(ax, schedule: dict[str, dict[int, list[tuple[float, float]]]]) -> None:
+    k_values = catalog.paper().k_values
     drawn = False
     for offset, algo in ((-0.08, "mask"), (0.08, "random_k")):
         by_k = schedule.get(algo, {})
-        ks = [k for k in K_VALUES if by_k.get(k)]
+        ks = [k for k in k_values if by_k.get(k)]
         if not ks:
             continue
         drawn = True
@@ -247,8 +249,8 @@ def _schedule_panel(ax, schedule: dict[str, dict[int, list[tuple[float, float]]]
             va="center",
             transform=ax.transAxes,
         )
-    ax.set_xticks(K_VALUES)
-    ax.set_xlim(K_VALUES[0] - 0.5, K_VALUES[-1] + 0.5)
+    ax.set_xticks(k_values)
+    ax.set_xlim(k_values[0] - 0.5, k_values[-1] + 0.5)
     ax.set_ylim(0, 1.05)
     ax.set_xlabel("K")
     ax.set_ylabel("share useful (group open, agent away from the goal)")
@@ -260,17 +262,18 @@ def _schedule_panel(ax, schedule: dict[str, dict[int, list[tuple[float, float]]]
 @style.styled
 def erasure(result: ExperimentResult, out_dir: Path) -> list[Path]:
     """MASK (K=4) with and without erasure: final group-win and post-erasure communication rate."""
+    p = catalog.paper()
     panels = (
-        (schema.M_TEST_WIN_GROUP, "final group-win rate (0-2)", {MASK_K4: 2.0, MASK_K4_ERASURE: 1.9}),
+        (schema.M_TEST_WIN_GROUP, "final group-win rate (0-2)", {p.mask_k4: 2.0, p.mask_k4_erasure: 1.9}),
         (
             schema.M_TEST_COMM_RATE,
             "post-erasure communication rate\n(fraction of agent-steps)",
-            {MASK_K4_ERASURE: 0.6},
+            {p.mask_k4_erasure: 0.6},
         ),
     )
     fig, axes = style.new_figure(6.4, 3.4, ncols=2)
     for ax, (metric, ylabel, paper) in zip(axes, panels):
-        for x, spec in enumerate((MASK_K4, MASK_K4_ERASURE)):
+        for x, spec in enumerate((p.mask_k4, p.mask_k4_erasure)):
             series = result.get(spec)
             values = series.per_seed(metric, "final")
             if values.size:
@@ -291,7 +294,7 @@ def erasure(result: ExperimentResult, out_dir: Path) -> list[Path]:
                 ax.plot([x - 0.4, x + 0.4], [paper[spec]] * 2, color="black", linestyle=":", linewidth=1.2)
         ax.set_xticks(
             [0, 1],
-            [f"{result.get(s).label}\n(n={result.get(s).n_seeds})" for s in (MASK_K4, MASK_K4_ERASURE)],
+            [f"{result.get(s).label}\n(n={result.get(s).n_seeds})" for s in (p.mask_k4, p.mask_k4_erasure)],
         )
         ax.set_ylabel(ylabel)
         ax.set_xlim(-0.6, 1.6)
