@@ -4,7 +4,7 @@ One flat dataclass, `RunConfig`, holds every setting of a run. Its values are re
 overriding the one before:
 
 1. the field defaults below (the shared EPyMARL/pymarl values of ``../shared/specs/algorithms.md``);
-2. the environment's defaults (test episodes of the paper protocol, paper budget);
+2. the environment's paper protocol (its ``mask.envs.Facts``: training steps, test episodes);
 3. the algorithm's declaration (``mask.registry``): which part fills each slot and its own hyperparameters;
 4. the profile (``studies/profiles.toml``, ``mask.profiles``: ``quick``, ``short``, ``paper``, ...);
 5. the user's overrides (``--set key=value``, CLI flags, experiment files).
@@ -37,10 +37,6 @@ class ConfigError(ValueError):
 # REPR_LOSSES (encoder.py), OPTIMIZERS (mask/learner.py). Which parts go together is declared by the parts too
 # (a mixer's `accepts_heads`, a head's `distributional`, a channel's `needs_encoder`): `validate` reads it.
 
-# Paper budgets (spec: hallway_group.yaml t_max 2.05M, macf.yaml 2.01M) and test protocol of the MASK paper
-# (every 10k steps, 100 episodes on Hallway Group, 10 on MACF).
-PAPER_T_MAX = {"hallway_group": 2_050_000, "hallway": 2_050_000, "macf": 2_010_000}
-DEFAULT_TEST_EPISODES = {"hallway_group": 100, "hallway": 100, "macf": 10}
 
 # Keys that do not change a run's numbers: excluded from the run key so that they can be changed on resume.
 NON_RESULT_KEYS = frozenset({"log_interval", "checkpoint_interval"})
@@ -81,9 +77,9 @@ class RunConfig:
     seed: int = 1  # seeds the environment, the networks, exploration and the channel noise
     profile: str = profiles.NO_PROFILE  # the profile of studies/profiles.toml the run is resolved under
     # -- budget and protocol -------------------------------------------------------------------------
-    t_max: int = 2_050_000  # environment steps of training
+    t_max: int = 2_050_000  # environment steps of training (default: the environment's paper budget)
     test_interval: int = 10_000  # environment steps between greedy evaluations
-    test_episodes: int = 0  # evaluation episodes (0 = paper protocol: 100 Hallway Group, 10 MACF)
+    test_episodes: int = 0  # evaluation episodes (0 = the environment's paper protocol)
     log_interval: int = 10_000  # environment steps between training-metric logs
     checkpoint_interval: int = 50_000  # environment steps between checkpoints (and one at the end)
     # -- collection ----------------------------------------------------------------------------------
@@ -368,7 +364,8 @@ def resolve(overrides: dict[str, Any] | None = None) -> RunConfig:
             f"unknown environment '{env_name}'; known: {', '.join(envs.names())} "
             f"(register your own with mask.envs.register)"
         )
-    values["t_max"] = PAPER_T_MAX.get(env_name, values["t_max"])
+    facts = envs.facts(env_name)
+    values["t_max"] = facts.paper_t_max or values["t_max"]
     try:
         spec = registry.get(values["algo"])
     except KeyError as exc:
@@ -383,7 +380,7 @@ def resolve(overrides: dict[str, Any] | None = None) -> RunConfig:
         _apply(values, table, f"profile '{profile.name}'")
     _apply(values, overrides, "overrides")
     if values["test_episodes"] == 0:
-        values["test_episodes"] = DEFAULT_TEST_EPISODES.get(env_name, 10)
+        values["test_episodes"] = facts.test_episodes
     cfg = RunConfig(**values)
     validate(cfg)
     return cfg

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import experiments, schema, tomlfile, tracking
+from mask import envs, experiments, schema, tomlfile, tracking
 
 KIND = "robustness"
 TOP_KEYS = {
@@ -225,9 +225,7 @@ def load(path: str | os.PathLike) -> Robustness:
     except experiments.ExperimentError as exc:
         raise RobustnessError(str(exc)) from None
     if not metrics:
-        from mask.reports.generic import DEFAULT_METRICS
-
-        metrics = list(DEFAULT_METRICS.get(source.env, (schema.M_TEST_RETURN,)))
+        metrics = list(envs.facts(source.env).headline_tests())
     experiments.reproduce_place(data, path, RobustnessError)
     eval_seed = data.get("eval_seed", 0)
     if isinstance(eval_seed, bool) or not isinstance(eval_seed, int) or eval_seed < 0:

@@ -33,9 +33,28 @@ TAG_TRIAL = "mask.trial"  # Optuna trial number (child runs)
 TAG_ROLE = "mask.role"  # "run" | "study_parent" | "trial"
 
 # ---- metrics -----------------------------------------------------------------------------------------
-# Greedy evaluation every test_interval environment steps (paper: 10k; 100 episodes on Hallway Group,
-# 10 on MACF). "<name>_mean" and "<name>_std" over the evaluation episodes.
+# Greedy evaluation every test_interval environment steps over test_episodes episodes (the paper's protocol:
+# the environment's Facts): "<name>_mean" and "<name>_std" over the evaluation episodes.
 TEST_PREFIX = "test/"
+
+
+def test_mean(name: str) -> str:
+    """The test metric of an environment's per-episode metric (``win_group`` -> ``test/win_group_mean``)."""
+    return f"{TEST_PREFIX}{name}_mean"
+
+
+def test_std(name: str) -> str:
+    """The standard deviation over the test episodes of an environment's per-episode metric."""
+    return f"{TEST_PREFIX}{name}_std"
+
+
+def episode_metric(metric: str) -> str | None:
+    """The environment's per-episode metric of a test mean (``test/win_group_mean`` -> ``win_group``), or None."""
+    if metric.startswith(TEST_PREFIX) and metric.endswith("_mean"):
+        return metric[len(TEST_PREFIX) : -len("_mean")]
+    return None
+
+
 M_TEST_WIN_GROUP = "test/win_group_mean"  # groups that succeeded, 0..G (Hallway Group)
 M_TEST_WIN_GROUP_STD = "test/win_group_std"
 M_TEST_BATTLE_WON = "test/battle_won_mean"  # fraction of episodes won outright

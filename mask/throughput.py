@@ -8,11 +8,12 @@ greedy tests, one run per core. Three sources, the first that knows the (algorit
    (wall time of the interval, evaluations included); a run's rate is total steps / total time over its intervals
    (``run_rate``: downtime between sessions excluded), and the estimate takes the median over the
    ``RECENT_RUNS`` runs that finished last. It is what this machine, at the concurrency its sweeps ran with,
-   actually did; the latest runs, because a store outlives the machine and the load it was made under (the
-   first short runs here ran beside three helper processes at 74 steps/s, the next ones alone at 125);
+   actually did; the latest runs, because a store outlives the machine and the load it was made under (the same
+   runs can differ by a factor of almost two between a loaded and an idle machine);
 2. for an algorithm the store has not measured, the measured rate of its proxy (``PROXY_COST``: Random-K costs
    what MASK costs);
-3. the table ``STEPS_PER_S`` below, for pairs the store has not seen.
+3. the rate the environment declares (``mask.envs.Facts.steps_per_s``), for pairs the store has not seen
+   (``DEFAULT_STEPS_PER_S`` where it declares none).
 
 The estimate is runs x remaining budget / these rates, scheduled first-come first-served on the available CPUs
 (Ray's order).
@@ -24,38 +25,9 @@ import heapq
 from collections.abc import Sequence
 from typing import Any
 
+from mask import envs
 from mask.progress import fmt_duration
 
-# (algorithm, environment) -> env steps/s per run with training, one run per core: the fallback for pairs a
-# store has not measured.
-# Hallway Group: the bench-derived figures of 2026-12-14 (from `bench_train.py --vs-rev ff80b6d`: QMIX 460, RiskQ
-# 345, MASIA 260, MASK 215) were 2.9x what the short sweep then achieved: MASK (K=4) on Hallway Group ran at 74
-# steps/s per run over its two finished 300k runs (2 runs on 2 cores, `observed_rates`), a run's episodes
-# shorten as it learns (one update per episode) and the greedy tests count. The table is those figures x 74/215,
-# so that an estimate on a new machine is not optimistic by a factor of three.
-# MACF: that scale does not carry over (MACF episodes run up to 200 steps, so an update comes less often; the
-# table's MASK figure, 98, was 3.7x too low for the alpha study). These are rates measured per run with two runs
-# on the 2 cores (`run_rate` over their logs), 2026-12-15: MASK (K=1) 362 (the 10 runs of the alpha study, 200k
-# steps each), MASIA 399, QMIX 478, RiskQ 282 (short-profile Figure 3 runs, 500k steps each).
-# The store's own measurements replace the table as runs finish.
-_SCALE = 74.0 / 215.0
-STEPS_PER_S: dict[tuple[str, str], float] = {
-    **{
-        k: round(v * _SCALE, 1)
-        for k, v in {
-            ("qmix", "hallway_group"): 460.0,
-            ("riskq", "hallway_group"): 345.0,
-            ("masia", "hallway_group"): 260.0,
-            ("mask", "hallway_group"): 215.0,
-            ("random_k", "hallway_group"): 215.0,
-        }.items()
-    },
-    ("qmix", "macf"): 478.0,
-    ("riskq", "macf"): 282.0,
-    ("masia", "macf"): 399.0,
-    ("mask", "macf"): 362.0,
-    ("random_k", "macf"): 362.0,
-}
 SAME_COST = {"mask_paper": "mask"}  # variants that cost what their base costs (measured as their base)
 # Algorithms whose cost is close to another's: until the store has measured them, the other's measured rate is a
 # better guess than the table (Random-K is MASK's declaration with the scorer replaced by a uniform draw; its own
@@ -88,7 +60,17 @@ def steps_per_s(algo: str, env: str, observed: dict[tuple[str, str], float] | No
     key = rate_key(algo, env, observed)
     if observed and key in observed:
         return observed[key]
-    return STEPS_PER_S.get(key, DEFAULT_STEPS_PER_S)
+    return fallback_steps_per_s(*key)
+
+
+def fallback_steps_per_s(algo: str, env: str) -> float:
+    """The rate the environment declares for ``algo`` (``mask.envs.Facts.steps_per_s``), else
+    ``DEFAULT_STEPS_PER_S``."""
+    try:
+        declared = envs.facts(env).steps_per_s
+    except ValueError:  # an environment this process does not know (a tag of another store)
+        return DEFAULT_STEPS_PER_S
+    return float(declared.get(algo, DEFAULT_STEPS_PER_S))
 
 
 MIN_INTERVAL_STEPS = 1_000  # a log a few steps after a (re)start measures the setup, not training

@@ -300,8 +300,8 @@ class Trainer:
             mac.train()
         out: dict[str, Any] = {}
         for name, values in results.items():
-            out[f"{schema.TEST_PREFIX}{name}_mean"] = float(values.mean())
-            out[f"{schema.TEST_PREFIX}{name}_std"] = float(values.std())
+            out[schema.test_mean(name)] = float(values.mean())
+            out[schema.test_std(name)] = float(values.std())
         out[schema.M_TEST_SCHEDULED_RATE] = scheduled / max(agent_steps, 1.0)
         out[schema.M_TEST_COMM_RATE] = transmitted / max(agent_steps, 1.0)
         if trace:

@@ -30,11 +30,11 @@ def test_every_experiment_file_gets_the_shared_profiles_and_declares_none_itself
 
 
 def test_paper_profile_is_the_run_configs_defaults():
-    from mask import config
+    from mask import envs
 
     assert profiles.load()["paper"].for_env("macf") == {}
     spec = next(s for s in experiments.expand(experiments.load_experiment("fig3_macf.toml"), "paper"))
-    assert spec.t_max == config.PAPER_T_MAX["macf"]
+    assert spec.t_max == envs.facts("macf").paper_t_max
 
 
 def test_a_profile_that_declares_environments_does_not_exist_for_others(tmp_path):

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from mask import schema
+from mask import envs, schema
 from mask.reports.aggregate import Series, curve, estimate
 from mask.reports.catalog import SeriesSpec
 from mask.reports.claims import INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED, Above, AtLeast, AtMost, Within
@@ -212,7 +212,8 @@ def test_a_plateau_of_untrained_curves_is_inconclusive():
 def test_macf_stability_needs_a_return_above_random_play():
     from mask.reports import claims
     from mask.reports.catalog import paper
-    from mask.reports.reference import MACF_RANDOM_RETURN
+
+    MACF_RANDOM_RETURN = envs.facts("macf").random_play["return"]
 
     FIG3, MASK_K1 = paper().fig3, paper().mask_k1
     stable = next(c for c in claims.all_claims() if c.id == "macf_mask_stable")
@@ -256,10 +257,11 @@ def test_random_play_levels_are_what_the_environment_gives():
     from mask.reports import reference
 
     macf = reference.random_play("macf")
-    assert macf["return"][0] == pytest.approx(reference.MACF_RANDOM_RETURN, abs=0.01)
+    assert macf["return"][0] == pytest.approx(envs.facts("macf").random_play["return"], abs=0.01)
     hg = reference.random_play("hallway_group")
-    assert hg["win_group"][0] == pytest.approx(reference.HALLWAY_GROUP_RANDOM_WIN_GROUP, abs=1e-9)
-    assert reference.HALLWAY_GROUP_RANDOM_WIN_GROUP < reference.HALLWAY_GROUP_OPTIMUM_WIN_GROUP / 2
+    hallway_group = envs.facts("hallway_group")
+    assert hg["win_group"][0] == pytest.approx(hallway_group.random_play["win_group"], abs=1e-9)
+    assert hallway_group.random_play["win_group"] < hallway_group.optimum["win_group"] / 2
 
 
 def test_useful_grant_share_counts_grants_to_open_groups_away_from_the_goal():

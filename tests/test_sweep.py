@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from mask import experiments, schema, sweep, tracking
+from mask import config, experiments, schema, sweep, tracking
 from mask.reports import catalog
 
 # A budget the real trainer finishes in seconds: tiny replay and batch so that updates start at once.
@@ -85,7 +85,7 @@ def test_paper_experiments_expand():
         ("ablation_mask_losses", 2_050_000),
     }
     short = {
-        (s.experiment, s.t_max, s.overrides["test_interval"], s.overrides["test_episodes"])
+        (s.experiment, s.t_max, s.overrides["test_interval"], config.resolve(s.overrides).test_episodes)
         for s in sweep.expand_files(files, "short")
     }
     assert short == {

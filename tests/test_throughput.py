@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from mask import schema, throughput, tracking
+from mask import envs, schema, throughput, tracking
 from mask.config import RESULTS_VERSION
 
 
@@ -54,9 +54,7 @@ def test_observed_rates_take_the_median_of_finished_current_runs(home):
     )  # same cost
     # Random-K has no runs of its own yet: MASK's measured rate stands in; its own runs then replace it
     assert throughput.steps_per_s("random_k", "hallway_group", observed) == pytest.approx(120.0)
-    assert (
-        throughput.steps_per_s("random_k", "macf", observed) == throughput.STEPS_PER_S[("random_k", "macf")]
-    )
+    assert throughput.steps_per_s("random_k", "macf", observed) == envs.facts("macf").steps_per_s["random_k"]
     line = throughput.estimate_line("t", [({"algo": "random_k", "env": "hallway_group"}, 10, 10)], 1)
     assert "this store's finished runs for mask/hallway_group" in line and "for the rest" not in line
     _run(exp, "random_k", [90.0] * 6)

@@ -10,12 +10,13 @@ how to advance all copies one step, and how to read observations and the state o
 from __future__ import annotations
 
 import abc
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from mask import schema
 from mask.envs import rng
 
 
@@ -36,9 +37,25 @@ class EnvSpec:
 @dataclass(frozen=True)
 class Facts:
     """What the harness knows about an environment besides its dynamics, declared with it (a core's ``facts``,
-    or ``mask.envs.register(..., facts=...)``) and read through ``mask.envs.facts(name)``."""
+    or ``mask.envs.register(..., facts=...)``) and read through ``mask.envs.facts(name)``. Metrics are named as
+    the environment's per-episode metrics (``metric_names``: "return", "win_group"); the test metric of one is
+    ``mask.schema.test_mean(name)``."""
 
     label: str = ""  # how figures and tables name it ("Hallway Group"); empty: its registered name
+    paper_t_max: int | None = None  # env steps of training in the paper's protocol (None: RunConfig's t_max)
+    test_episodes: int = 10  # greedy episodes per evaluation in the paper's protocol
+    headline_metrics: tuple[str, ...] = ("return",)  # what its reports draw when a file names none
+    # mean of each metric under uniform random play (mask.reports.reference.random_play recomputes them): the
+    # untrained level the claims and the study reports compare against
+    random_play: Mapping[str, float] = field(default_factory=dict)
+    optimum: Mapping[str, float] = field(default_factory=dict)  # the best value of a metric, where known
+    # algorithm -> env steps/s per run with training, one run per core: the wall-time estimate's fallback until
+    # a store has measured its own (mask/throughput.py)
+    steps_per_s: Mapping[str, float] = field(default_factory=dict)
+
+    def headline_tests(self) -> tuple[str, ...]:
+        """The test metrics of ``headline_metrics`` (``test/<name>_mean``)."""
+        return tuple(schema.test_mean(m) for m in self.headline_metrics)
 
 
 @dataclass(slots=True)

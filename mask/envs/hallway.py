@@ -100,7 +100,18 @@ class HallwayGroupCore(ArrayCore):
 
     name = "hallway_group"
     param_docs = HALLWAY_GROUP_DOCS
-    facts = Facts(label="Hallway Group")
+    # The paper's protocol is MASIA's (spec 2.6). Throughput: benchmark rates per run (QMIX 460, RiskQ 345, MASIA
+    # 260, MASK 215 env steps/s) scaled by 74/215, the rate MASK (K=4) achieved per run over whole short-profile
+    # runs on two cores (a run's episodes shorten as it learns, one update per episode, and the greedy tests count).
+    facts = Facts(
+        label="Hallway Group",
+        paper_t_max=2_050_000,
+        test_episodes=100,
+        headline_metrics=("win_group", "return"),
+        random_play={"win_group": 0.029},  # mask/reports/reference.py
+        optimum={"win_group": 2.0},  # both groups win (spec 2.5)
+        steps_per_s={"qmix": 158.3, "riskq": 118.7, "masia": 89.5, "mask": 74.0, "random_k": 74.0},
+    )
     n_actions = 3
     metric_names = ("return", "length", "win_group", "battle_won")
     STATE_FIELDS = ("pos", "agent_active", "group_active", "wins", "fails", "t", "ret")
@@ -264,7 +275,9 @@ class HallwayCore(HallwayGroupCore):
 
     name = "hallway"
     param_docs = HALLWAY_DOCS
-    facts = Facts(label="Hallway")
+    facts = Facts(
+        label="Hallway", paper_t_max=2_050_000, test_episodes=100, headline_metrics=("return", "battle_won")
+    )
     metric_names = ("return", "length", "battle_won")
     _validate = staticmethod(hallway_params)
 

@@ -48,7 +48,16 @@ class MACFCore(ArrayCore):
 
     name = "macf"
     param_docs = MACF_DOCS
-    facts = Facts(label="MACF")
+    # The paper's protocol: RiskQ's budget (spec 3.7) with 10 test episodes. Throughput: rates measured per run
+    # with two runs on two cores, over whole runs (MASK (K=1) 200k steps, the others 500k).
+    facts = Facts(
+        label="MACF",
+        paper_t_max=2_010_000,
+        test_episodes=10,
+        headline_metrics=("return", "crashes"),
+        random_play={"return": -2572.89},  # mask/reports/reference.py
+        steps_per_s={"qmix": 478.0, "riskq": 282.0, "masia": 399.0, "mask": 362.0, "random_k": 362.0},
+    )
     n_agents = 2
     n_actions = N_ACTIONS
     obs_dim = 4

@@ -14,7 +14,8 @@ seeing MACF runs that had not learned at 500k steps: it can only turn a verdict 
 claim declares a ``Learned`` precondition, fixed here with its criterion: the best of the series it compares
 (mean over seeds of the *final* value) must have left the untrained level, on Hallway Group at least half the
 optimum (``HALF_OPTIMUM`` = 1.0 of 2.0 group wins), on MACF a test return above the random-play level
-(``mask.reports.reference.MACF_RANDOM_RETURN``, measured with uniform random actions on a fixed seed set).
+(``mask.envs.Facts.random_play`` of MACF, measured with uniform random actions on a fixed seed set:
+``mask.reports.reference``).
 If it is not met the claim is *inconclusive*, whatever its interval says.
 
 Profiles. What a verdict means under a profile is declared with the profile (``studies/profiles.toml``,
@@ -44,16 +45,17 @@ from pathlib import Path
 
 import numpy as np
 
-from mask import profiles, schema
+from mask import envs, profiles, schema
 from mask.reports import catalog
 from mask.reports.aggregate import INTERVAL_METHOD, ExperimentResult, estimate
 from mask.reports.catalog import ExperimentSpec, SeriesSpec
-from mask.reports.reference import HALLWAY_GROUP_OPTIMUM_WIN_GROUP, MACF_RANDOM_RETURN
 from mask.reports.tables import decimals, number
 
 MIN_SEEDS = 2
 STABLE_RETURN_STD = 100.0
-HALF_OPTIMUM = HALLWAY_GROUP_OPTIMUM_WIN_GROUP / 2
+HALLWAY_GROUP_OPTIMUM = envs.facts("hallway_group").optimum["win_group"]
+HALF_OPTIMUM = HALLWAY_GROUP_OPTIMUM / 2
+MACF_RANDOM_RETURN = envs.facts("macf").random_play["return"]
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 PIPELINE_CHECK = "pipeline check"
 _CI = "the 95% CI"
@@ -140,7 +142,7 @@ class Learned:
 HG_LEARNED = Learned(
     schema.M_TEST_WIN_GROUP,
     HALF_OPTIMUM,
-    f"half the optimum of {HALLWAY_GROUP_OPTIMUM_WIN_GROUP:g} group wins",
+    f"half the optimum of {HALLWAY_GROUP_OPTIMUM:g} group wins",
 )
 MACF_LEARNED = Learned(
     schema.M_TEST_RETURN, MACF_RANDOM_RETURN, "the random-play level, mask/reports/reference.py", strict=True

@@ -3,7 +3,7 @@
 The paper's three experiments keep their own layouts (``figures.py``); every other experiment file gets, per
 profile with runs, under ``reports/<profile>/<experiment>/``:
 
-- one curve figure per metric the file declares (``metrics = [...]``; default: the environment's test metrics),
+- one curve figure per metric the file declares (``metrics = [...]``; default: the environment's headline metrics),
   one line per series (the runs' ``mask.series`` label), mean over seeds and a band of +- one std;
 - ``summary.md`` / ``summary.tex`` / ``summary.csv``: per series and metric the number of seeds and, over seeds,
   the mean and the 95% Student's t interval of the final value and of the average over training
@@ -17,22 +17,18 @@ import csv
 import math
 from pathlib import Path
 
-from mask import schema
+from mask import envs, schema
 from mask.reports import style
 from mask.reports.aggregate import INTERVAL_METHOD, Series, curve, estimate, test_interval
 from mask.reports.catalog import ExperimentSpec
 from mask.reports.queries import declare, fetch_runs
 
-DEFAULT_METRICS = {
-    "hallway_group": (schema.M_TEST_WIN_GROUP, schema.M_TEST_RETURN),
-    "hallway": (schema.M_TEST_RETURN, schema.M_TEST_BATTLE_WON),
-    "macf": (schema.M_TEST_RETURN, schema.M_TEST_CRASHES),
-}
 SUMMARY_KINDS = ("final", "average")
 
 
 def metrics_of(exp) -> tuple[str, ...]:
-    return tuple(exp.metrics) or DEFAULT_METRICS.get(exp.env, (schema.M_TEST_RETURN,))
+    """The metrics the file names, else its environment's headline metrics (``mask.envs.Facts``)."""
+    return tuple(exp.metrics) or envs.facts(exp.env).headline_tests()
 
 
 def group_by_label(runs) -> list[Series]:

@@ -1,13 +1,14 @@
-"""Reference levels the claims check needs: the optimum and the untrained (random-play) level of each task.
+"""How the reference levels the claims check needs are measured: the untrained (random-play) level of a task.
 
 A claim that presupposes learning (a plateau, "comparable", "beats", "stable") can pass on noise when no
 series has learned anything: untrained curves are flat and equal. ``mask.reports.claims`` therefore makes
-such claims inconclusive unless the compared series have left the untrained level; the levels are here.
+such claims inconclusive unless the compared series have left the untrained level.
 
 Random play: every agent picks an action uniformly among its available ones, independently at every step,
 on ``RANDOM_PLAY_EPISODES`` episodes of the environment's default parameters reset with seeds
 ``0 .. RANDOM_PLAY_EPISODES - 1``, actions drawn from ``numpy.random.default_rng(RANDOM_PLAY_ACTION_SEED)``.
-``random_play(env)`` recomputes it (a fraction of a second); the constants below are its output, checked by
+``random_play(env)`` recomputes it (a fraction of a second); each environment declares its levels with it
+(``mask.envs.Facts``: ``random_play``, ``optimum``), checked against ``random_play`` by
 ``tests/test_reports_units.py``:
 
 =================  ====================  ===========================  =======================
@@ -29,10 +30,6 @@ import numpy as np
 
 RANDOM_PLAY_EPISODES = 1000
 RANDOM_PLAY_ACTION_SEED = 12345
-
-HALLWAY_GROUP_OPTIMUM_WIN_GROUP = 2.0  # 2 groups on the paper's Hallway Group; the test metric counts wins
-HALLWAY_GROUP_RANDOM_WIN_GROUP = 0.029
-MACF_RANDOM_RETURN = -2572.89
 
 
 def random_play(

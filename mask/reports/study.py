@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from mask import envs, schema
 from mask.reports import style
 
 
@@ -89,7 +90,6 @@ def learning(study, trials: list[Any]) -> Learning:
     the untrained level* when its objective and its late value both exceed it (for a minimised metric: both
     below it)."""
     from mask import study as study_mod
-    from mask.reports import reference
 
     per_trial: dict[int, tuple[float, float]] = {}
     firsts: list[float] = []
@@ -106,10 +106,7 @@ def learning(study, trials: list[Any]) -> Learning:
     sign = 1.0 if study.direction == "maximize" else -1.0
     done = [t for t in trials if t.state.name == "COMPLETE" and t.number in per_trial]
     above = [t for t in done if sign * (t.value - level) > 0 and sign * (per_trial[t.number][1] - level) > 0]
-    rand = {
-        ("hallway_group", "test/win_group_mean"): reference.HALLWAY_GROUP_RANDOM_WIN_GROUP,
-        ("macf", "test/return_mean"): reference.MACF_RANDOM_RETURN,
-    }.get((study.env, study.metric))
+    rand = envs.facts(study.env).random_play.get(schema.episode_metric(study.metric) or "")
     lines = [
         (
             f"Learning: the untrained level of `{study.metric}` (every run's first evaluation, at step 0 "
