@@ -37,6 +37,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from common import counter, paper_trainer, recurrence_clock  # benchmarks/ is sys.path[0] as a script
+
 ROOT = Path(__file__).resolve().parent.parent
 
 ALGOS = ("qmix", "riskq", "masia", "mask", "random_k")
@@ -49,42 +51,6 @@ REFERENCE = {
 }
 
 
-def _counter(tr, name: str) -> int:
-    """A trainer counter; revisions before the ``Counters`` dataclass kept them in a dict (``--vs-rev``)."""
-    c = tr.counters
-    return c[name] if isinstance(c, dict) else getattr(c, name)
-
-
-def _recurrence_clock():
-    """``profile_update._RecurrenceClock`` (the GRU recurrences' share of the update), or None for a revision
-    without ``mask.parts.gru`` (``--vs-rev``: the revision's ``mask`` is the one imported)."""
-    try:
-        from profile_update import _RecurrenceClock  # benchmarks/ is sys.path[0] when run as a script
-    except ImportError:
-        return None
-    return _RecurrenceClock()
-
-
-def paper_trainer(algo: str, env: str, warmup: int):
-    """A trainer of the paper configuration of (algo, env) (MASK and Random-K at K = 4 on Hallway Group, 1 on
-    MACF; seed 1) whose replay holds ``warmup`` episodes (updates start at batch_size episodes)."""
-    import torch
-
-    from mask import config
-    from mask.train import Trainer
-
-    overrides = {"algo": algo, "env": env, "seed": 1, "profile": "paper"}
-    if algo in ("mask", "random_k"):
-        overrides["k"] = 4 if env == "hallway_group" else 1
-    cfg = config.resolve(overrides)
-    torch.set_num_threads(cfg.torch_threads)
-    tr = Trainer(cfg)
-    while _counter(tr, "episodes") < warmup:
-        tr.collect_step()
-        tr.maybe_update()
-    return tr
-
-
 def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
     tr = paper_trainer(algo, env, warmup)
     learner, buffer = tr.learner, tr.buffer
@@ -94,14 +60,14 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
 
     def timed_sample(n):
         nonlocal sample_s
-        t0 = time.perf_counter()
+        t0 = time.perfcounter()
         out = original_sample(n)
-        sample_s += time.perf_counter() - t0
+        sample_s += time.perfcounter() - t0
         return out
 
     buffer.sample = timed_sample
-    t_env0, upd0, ep0 = _counter(tr, "t_env"), _counter(tr, "updates"), _counter(tr, "episodes")
-    t0, cpu0 = time.perf_counter(), time.process_time()
+    t_env0, upd0, ep0 = counter(tr, "t_env"), counter(tr, "updates"), counter(tr, "episodes")
+    t0, cpu0 = time.perfcounter(), time.process_time()
     update_cpu = 0.0
     original_update = learner.update
 
@@ -113,28 +79,28 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
         return out
 
     learner.update = cpu_update
-    rnn = _recurrence_clock()
+    rnn = recurrence_clock()
     with rnn if rnn is not None else contextlib.nullcontext():
-        while _counter(tr, "episodes") - ep0 < episodes:
+        while counter(tr, "episodes") - ep0 < episodes:
             tr.collect_step()
             tr.maybe_update()
-    wall = time.perf_counter() - t0
+    wall = time.perfcounter() - t0
     tm = learner.timings
     update_s = tm["total"] + sample_s
-    n_up = max(_counter(tr, "updates") - upd0, 1)
+    n_up = max(counter(tr, "updates") - upd0, 1)
     full_buffer = sum(a.nbytes for a in buffer.data.values())
     return {
         "algo": algo,
         "env": env,
-        "env_steps_per_s": (_counter(tr, "t_env") - t_env0) / wall,
-        "updates_per_s": (_counter(tr, "updates") - upd0) / wall,
+        "env_steps_per_s": (counter(tr, "t_env") - t_env0) / wall,
+        "updates_per_s": (counter(tr, "updates") - upd0) / wall,
         "update_ms": 1000 * update_s / n_up,
         "forward_ms": 1000 * tm["forward"] / n_up,
         "backward_ms": 1000 * tm["backward"] / n_up,
         "outside_ms": 1000 * (update_s - tm["forward"] - tm["backward"]) / n_up,
         "rnn_ms": 1000 * rnn.seconds / n_up if rnn is not None else None,
         "update_cpu_ms": 1000 * update_cpu / n_up,
-        "env_steps_per_cpu_s": (_counter(tr, "t_env") - t_env0) / (time.process_time() - cpu0),
+        "env_steps_per_cpu_s": (counter(tr, "t_env") - t_env0) / (time.process_time() - cpu0),
         "outside_share": (update_s - tm["forward"] - tm["backward"]) / max(update_s, 1e-9),
         "update_share_of_wall": update_s / wall,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

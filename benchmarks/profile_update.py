@@ -21,42 +21,9 @@ import argparse
 import time
 
 import torch
-from bench_train import paper_trainer  # benchmarks/ is sys.path[0] when run as a script
+from common import RecurrenceClock, paper_trainer  # benchmarks/ is sys.path[0] when run as a script
 
 from mask.parts import gru
-
-
-class _RecurrenceClock:
-    """Accumulates the wall time of ``mask.parts.gru``'s recurrences outside inference mode (the update)."""
-
-    def __init__(self) -> None:
-        self.seconds = 0.0
-        self._forward, self._backward = gru.gru_packed, gru._GRUFunction.backward
-
-    def __enter__(self) -> _RecurrenceClock:
-        forward, backward = self._forward, self._backward
-
-        def timed_forward(*args, **kwargs):
-            if torch.is_inference_mode_enabled():
-                return forward(*args, **kwargs)
-            t0 = time.perf_counter()
-            out = forward(*args, **kwargs)
-            self.seconds += time.perf_counter() - t0
-            return out
-
-        def timed_backward(ctx, grad_out):
-            t0 = time.perf_counter()
-            out = backward(ctx, grad_out)
-            self.seconds += time.perf_counter() - t0
-            return out
-
-        gru.gru_packed = timed_forward  # run_gru looks it up in the module at call time
-        gru._GRUFunction.backward = staticmethod(timed_backward)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        gru.gru_packed = self._forward
-        gru._GRUFunction.backward = staticmethod(self._backward)
 
 
 def profile_update(tr, updates: int, gflops: float) -> None:
@@ -71,7 +38,7 @@ def profile_update(tr, updates: int, gflops: float) -> None:
     with counter:
         learner.update(batches[0])
     flops = counter.get_total_flops()
-    with _RecurrenceClock() as clock:
+    with RecurrenceClock() as clock:
         t0, c0 = time.perf_counter(), time.process_time()
         for b in batches[5:]:
             learner.update(b)

@@ -198,10 +198,11 @@ def cmd_study_import(args: argparse.Namespace) -> int:
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
-    from mask import reports, tracking
+    from mask import tracking
+    from mask.reports.build import build_all
 
     tracking.check_store()  # a bad URI or a corrupt database: one line, exit 2, nothing touched
-    return reports.build_all(
+    return build_all(
         out_dir=args.out or str(tracking.project_home() / "reports"),
         profile=args.profile,
         files=args.files or None,

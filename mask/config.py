@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, get_type_hints
 
-from mask import envs, profiles
+from mask import envs, profiles, registry
 
 
 class ConfigError(ValueError):
@@ -34,7 +34,7 @@ class ConfigError(ValueError):
 
 # The allowed values of the keys that name a part are the keys of that slot's registry, beside the parts
 # (`choices()`): CHANNELS (mask/parts/channel.py), HEADS (heads.py), MIXERS (mixers.py), RISKS (risk.py),
-# REPR_LOSSES (encoder.py), OPTIMIZERS (mask/learner.py). Which parts go together is declared by the parts too
+# REPR_LOSSES (encoder.py), OPTIMIZERS (optim.py). Which parts go together is declared by the parts too
 # (a mixer's `accepts_heads`, a head's `distributional`, a channel's `needs_encoder`): `validate` reads it.
 
 
@@ -92,7 +92,7 @@ class RunConfig:
     epsilon_end: float = 0.05  # exploration rate after epsilon_anneal_steps
     epsilon_anneal_steps: int = 50_000  # linear decay over this many environment steps
     # -- optimisation --------------------------------------------------------------------------------
-    optimizer: str = "adam"  # optimiser (mask.learner.OPTIMIZERS)
+    optimizer: str = "adam"  # optimiser (mask.parts.optim.OPTIMIZERS)
     lr: float = 5e-4  # learning rate
     rmsprop_alpha: float = 0.99  # RMSprop smoothing constant (optimizer=rmsprop only)
     optim_eps: float = 1e-5  # RMSprop eps (pymarl); Adam always uses torch's default 1e-8 (EPyMARL, MASIA)
@@ -186,13 +186,12 @@ _TYPES = get_type_hints(RunConfig)
 def choices() -> dict[str, tuple[str, ...]]:
     """The allowed values of every enumerated key. A key that names a part takes the names of its slot's
     registry, beside the parts (imported here, not at module import: they import torch)."""
-    from mask import registry
-    from mask.learner import OPTIMIZERS
     from mask.parts.channel import CHANNELS, STE_KINDS, STE_SCALES
     from mask.parts.encoder import REPR_LOSSES
     from mask.parts.heads import HEADS
     from mask.parts.losses import QUANTILE_WEIGHTS
     from mask.parts.mixers import MIXERS
+    from mask.parts.optim import OPTIMIZERS
     from mask.parts.risk import RISKS
 
     return {
@@ -349,8 +348,6 @@ def _apply(values: dict[str, Any], overrides: dict[str, Any], source: str) -> No
 
 def resolve(overrides: dict[str, Any] | None = None) -> RunConfig:
     """Resolve the layered config (see module doc) and validate it. Raises ConfigError."""
-    from mask import registry
-
     overrides = dict(overrides or {})
     for key in overrides:  # fail on a typo before anything else
         if not key.startswith("env.") and key not in _FIELDS:
@@ -405,8 +402,6 @@ def _all_finite(value: Any) -> bool:
 
 def validate(cfg: RunConfig) -> None:
     """Reject impossible settings, naming the key."""
-    from mask import registry
-
     if cfg.algo not in registry.names():
         raise ConfigError(f"unknown algorithm '{cfg.algo}'; registered: {', '.join(registry.names())}")
     for name, typ in _TYPES.items():  # a RunConfig built directly, not through resolve()

@@ -241,7 +241,7 @@ def evaluate(
     with contextlib.ExitStack() as stack:
         artifact, temporary = None, False
         if render != "none":
-            from mask.train import episode_trace
+            from mask.tracked_run import episode_trace
 
             trace = episode_trace(trainer, result["trace_steps"])
             if out_dir is None and log:  # kept as the evaluation run's artifact only: no folder left behind

@@ -44,6 +44,7 @@ from mask.parts.channel import rate
 from mask.parts.encoder import REPR_LOSSES, ReprModel
 from mask.parts.losses import masked_mse, quantile_huber_loss
 from mask.parts.mixers import make_mixer
+from mask.parts.optim import OPTIMIZERS
 from mask.parts.risk import make_risk
 
 
@@ -109,20 +110,7 @@ class RunningMeanStd(nn.Module):
         return ((x - self.mean) / self.var.clamp_min(1e-8).sqrt()).to(x.dtype)
 
 
-def _adam(params, cfg: RunConfig) -> torch.optim.Optimizer:
-    return torch.optim.Adam(params, lr=cfg.lr, fused=True)
-
-
-def _rmsprop(params, cfg: RunConfig) -> torch.optim.Optimizer:
-    return torch.optim.RMSprop(params, lr=cfg.lr, alpha=cfg.rmsprop_alpha, eps=cfg.optim_eps, foreach=True)
-
-
-# The optimiser setting: config value -> constructor. One fused kernel (Adam) / multi-tensor ops (RMSprop)
-# instead of ~10 ops per parameter tensor: the same update rule (foreach is bitwise equal to the per-tensor
-# loop, fused Adam equal to ~1 ulp).
-OPTIMIZERS = {"adam": _adam, "rmsprop": _rmsprop}
-
-__all__ = ["OPTIMIZERS", "DivergenceError", "Learner", "RunningMeanStd", "lambda_returns", "make_mixer"]
+__all__ = ["DivergenceError", "Learner", "RunningMeanStd", "lambda_returns"]
 
 
 class Learner(nn.Module):

@@ -15,9 +15,8 @@ import torch
 from torch import nn
 
 from mask.config import RunConfig
-from mask.parts import lookup
 from mask.parts.agent import AgentNet
-from mask.parts.channel import CHANNELS, ChannelOut, channel_from_config
+from mask.parts.channel import ChannelOut, channel_from_config
 from mask.parts.encoder import AttentionEncoder
 from mask.parts.gru import Packing
 from mask.parts.heads import make_head
@@ -40,19 +39,11 @@ class ControllerOut:
     hidden: Hidden
 
 
-def channel_k(cfg: RunConfig, n_agents: int) -> int:
-    """K for the channel: the constraint for scheduled channels, 0 for nobody, N for everybody (the channel
-    class's ``access``)."""
-    return lookup(CHANNELS, "channel", cfg.channel).access(cfg.k_effective, n_agents)
-
-
 __all__ = [
     "Controller",
     "ControllerOut",
     "Hidden",
-    "channel_k",
     "epsilon_greedy",
-    "make_head",
     "masked_argmax",
 ]
 

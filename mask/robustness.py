@@ -49,7 +49,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import envs, experiments, schema, tomlfile, tracking
+from mask import config, envs, experiments, schema, tomlfile, tracking
+from mask.reports.queries import is_current
 
 KIND = "robustness"
 TOP_KEYS = {
@@ -278,8 +279,6 @@ def source_labels(source: experiments.Experiment) -> list[str]:
 
 
 def eval_key(run_key: str, axis: str, value: Any, episodes: int | None, eval_seed: int) -> str:
-    from mask import config
-
     payload = {
         "run_key": run_key,
         "axis": axis,
@@ -294,8 +293,6 @@ def eval_key(run_key: str, axis: str, value: Any, episodes: int | None, eval_see
 
 def plan(rob: Robustness, profile: str) -> list[Task]:
     """Every evaluation of ``rob`` at ``profile``; each evaluation config is resolved (and so validated) now."""
-    from mask import config
-
     if profile not in rob.source.profiles:
         raise RobustnessError(
             f"{rob.path}: no profile '{profile}' (the source {rob.source.path.name} runs under: "
@@ -338,8 +335,6 @@ def plan(rob: Robustness, profile: str) -> list[Task]:
 
 def _finished_sources(rob: Robustness, profile: str) -> dict[str, Any]:
     """run key -> the FINISHED training run of the source experiment at ``profile`` (current version)."""
-    from mask.reports.queries import is_current
-
     c = tracking.client()
     exp = tracking.retry(c.get_experiment_by_name, rob.source.name)
     if exp is None:

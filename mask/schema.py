@@ -56,33 +56,21 @@ def episode_metric(metric: str) -> str | None:
 
 
 M_TEST_WIN_GROUP = "test/win_group_mean"  # groups that succeeded, 0..G (Hallway Group)
-M_TEST_WIN_GROUP_STD = "test/win_group_std"
 M_TEST_BATTLE_WON = "test/battle_won_mean"  # fraction of episodes won outright
 M_TEST_RETURN = "test/return_mean"
-M_TEST_RETURN_STD = "test/return_std"
 M_TEST_CRASHES = "test/crashes_mean"  # MACF crashes per episode
-M_TEST_CRASHES_STD = "test/crashes_std"
-M_TEST_REACHED = "test/reached_mean"  # MACF cars that reached the goal, 0..2
-M_TEST_OVERSPEED = "test/overspeed_mean"
-M_TEST_LENGTH = "test/length_mean"
 M_TEST_SCHEDULED_RATE = "test/scheduled_rate"  # fraction of agent-steps granted by the arbiter
 M_TEST_COMM_RATE = "test/comm_rate"  # fraction of agent-steps that actually transmitted (post-erasure)
 
 # Training-side metrics (logged every log_interval environment steps). Every value the learner's update returns
-# is logged as train_metric(<its name>), the interval's mean over the updates (the M_LOSS... names below, and
-# "train/scheduled_rate", the arbiter's grant rate over the replayed steps).
+# is logged as train_metric(<its name>), the interval's mean over the updates ("train/loss_rl", "train/loss_repr",
+# "train/grad_norm", ..., and "train/scheduled_rate", the arbiter's grant rate over the replayed steps); wall-clock
+# timings are "perf/..." (not a function of the config and seed).
 TRAIN_PREFIX = "train/"
-PERF_PREFIX = "perf/"  # wall-clock timings: not a function of the config and seed
 M_TRAIN_RETURN = "train/return_mean"
 M_SCHEDULED_RATE = "comm/scheduled_rate"
 M_COMM_RATE = "comm/comm_rate"
 M_LOSS = "train/loss"
-M_LOSS_RL = "train/loss_rl"
-M_LOSS_REPR = "train/loss_repr"
-M_LOSS_AE = "train/loss_ae"
-M_LOSS_PRED = "train/loss_pred"
-M_LOSS_REW = "train/loss_rew"
-M_GRAD_NORM = "train/grad_norm"
 M_EPSILON = "train/epsilon"
 M_ENV_STEPS_PER_S = "perf/env_steps_per_s"
 M_UPDATES_PER_S = "perf/updates_per_s"

@@ -39,7 +39,6 @@ under ``reports/`` (``study_<name>_history.png``, ``study_<name>_importances.png
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import sys
@@ -48,7 +47,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import progress, schema, sweep, tomlfile, tracking
+from mask import config, experiments, progress, schema, sweep, throughput, tomlfile, tracking
+from mask.reports import aggregate, queries
 
 TOP_KEYS = {
     "study",
@@ -72,7 +72,6 @@ TOP_KEYS = {
 }
 PROFILE_KEYS = {"n_trials", "seeds", "fixed", "pruner"}
 DEFAULT_PROFILE = "default"
-LATE_FRACTION = 0.25  # "late training": the last quarter of a run's evaluations
 HEARTBEAT_S = int(os.environ.get("MASK_OPTUNA_HEARTBEAT", "10"))  # Optuna RDB heartbeat of a running trial
 OBJECTIVES = ("mean_over_training", "final")
 PARAM_KEYS = {"type", "low", "high", "log", "step", "choices"}
@@ -112,8 +111,6 @@ def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> Study
     ``[profiles.<name>]`` that overrides ``n_trials``, ``seeds``, ``pruner`` and ``[fixed]`` keys; a profile other
     than the default is its own Optuna study (``<study>-<profile>``) and MLflow experiment, so a pipeline check
     never mixes with the real study."""
-    from mask import config
-
     p = tomlfile.find_file(path, StudyError, "study file")
     d = tomlfile.read(p, StudyError)
     unknown = set(d) - TOP_KEYS
@@ -256,34 +253,6 @@ def suggest(trial, params: dict[str, dict[str, Any]]) -> dict[str, Any]:
 
 
 # ---- objective --------------------------------------------------------------------------------------------
-
-
-def seed_curves(run_ids: list[str], metric: str) -> list[dict[int, float]]:
-    """Per run: {t_env: value} of ``metric`` (the last value at each step)."""
-    curves = []
-    for rid in run_ids:
-        curves.append({int(m.step): float(m.value) for m in tracking.metric_history(rid, metric)})
-    return curves
-
-
-def mean_curve(curves: list[dict[int, float]]) -> list[tuple[int, float]]:
-    """The mean over seeds at every evaluation step that all seeds have."""
-    if not curves:
-        return []
-    steps = sorted(set.intersection(*(set(c) for c in curves)))
-    return [(s, sum(c[s] for c in curves) / len(curves)) for s in steps]
-
-
-def objective_value(curves: list[dict[int, float]], objective: str) -> float:
-    """Per seed the statistic of its curve (mean over its evaluations, or the final one), then the mean over
-    seeds (with equal evaluation grids this is the mean of the seed-mean curve: Figure 4's statistic)."""
-    stats = []
-    for c in curves:
-        if not c:
-            return math.nan
-        vals = [c[s] for s in sorted(c)]
-        stats.append(sum(vals) / len(vals) if objective == "mean_over_training" else vals[-1])
-    return sum(stats) / len(stats) if stats else math.nan
 
 
 # ---- MLflow parent run ------------------------------------------------------------------------------------
@@ -440,8 +409,6 @@ def _counted(ostudy) -> int:
 
 def estimate_line(study: StudySpec, remaining: int, cpus: int) -> str:
     """The wall-time bound of the trials left (no pruning), from the measured throughput."""
-    from mask import config, throughput
-
     cfg = config.resolve(
         trial_overrides(
             study,
@@ -504,24 +471,13 @@ class TrialMonitor:
 def intermediate_values(curves: list[dict[int, float]], objective: str) -> list[tuple[int, float]]:
     """The objective so far at every evaluation step all seeds have: the running mean of the seed-mean curve
     (``mean_over_training``) or its current value (``final``)."""
-    mc = mean_curve(curves)
+    mc = aggregate.mean_curve(curves)
     out = []
     for i, (step, value) in enumerate(mc):
         out.append(
             (step, sum(v for _, v in mc[: i + 1]) / (i + 1) if objective == "mean_over_training" else value)
         )
     return out
-
-
-def late_value(curves: list[dict[int, float]]) -> float:
-    """Mean over seeds of each seed's mean over its last ``LATE_FRACTION`` of evaluations."""
-    vals = []
-    for c in curves:
-        steps = sorted(c)
-        if steps:
-            tail = steps[-max(1, math.ceil(LATE_FRACTION * len(steps))) :]
-            vals.append(sum(c[s] for s in tail) / len(tail))
-    return sum(vals) / len(vals) if vals else math.nan
 
 
 def optimize(
@@ -535,8 +491,6 @@ def optimize(
 ) -> StudyOutcome:
     import optuna
     from optuna.trial import TrialState
-
-    from mask import config
 
     out = out or sys.stdout
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -576,7 +530,7 @@ def optimize(
                 schema.TAG_PROFILE: cfg.profile,
             }
             specs.append(
-                sweep.RunSpec(
+                experiments.RunSpec(
                     study.experiment,
                     str(study.path),
                     "study",
@@ -626,16 +580,18 @@ def optimize(
                 flush=True,
             )
             raise optuna.TrialPruned(reason)
-        curves = seed_curves(run_ids, study.metric)
+        curves = queries.seed_curves(run_ids, study.metric)
         if any(not c for c in curves):
             raise _TrialFailed(f"a run has no '{study.metric}' history (wrong metric for {study.env}?)")
         for step, value in intermediate_values(curves, study.objective):  # steps the monitor did not see
             if step not in monitor.reported:
                 trial.report(value, step)
-        trial.set_user_attr("seed_objectives", [objective_value([c], study.objective) for c in curves])
+        trial.set_user_attr(
+            "seed_objectives", [aggregate.objective_value([c], study.objective) for c in curves]
+        )
         for m in study.late_metrics:
-            trial.set_user_attr(f"late:{m}", late_value(seed_curves(run_ids, m)))
-        value = objective_value(curves, study.objective)
+            trial.set_user_attr(f"late:{m}", aggregate.late_value(queries.seed_curves(run_ids, m)))
+        value = aggregate.objective_value(curves, study.objective)
         tracking.log_metrics(parent, {"study/objective": value}, step=trial.number)
         return value
 

@@ -1,7 +1,7 @@
 """Declared experiments (TOML files in ``studies/``) -> run configs -> Ray tasks, one CPU each.
 
-Reading, validating and expanding the experiment files (``studies/*.toml``, budgets in
-``studies/profiles.toml``) is ``mask.experiments``; its names are importable from here as well.
+Reading, validating and expanding the experiment files (``studies/*.toml``, profiles in
+``studies/profiles.toml``) is ``mask.experiments``.
 
 Running (``run_specs``): the MLflow store and experiments are created first; runs whose run key already has a
 FINISHED run in their experiment are skipped without starting anything; the others fan out as Ray tasks
@@ -29,18 +29,9 @@ from pathlib import Path
 from typing import Any
 
 from mask import progress, schema, signals, throughput, tracking
-from mask.experiments import (
-    Experiment,
-    ExperimentError,
-    RunSpec,
-    expand,
-    expand_files,
-    list_experiments,
-    load_experiment,
-    manifest,
-)
+from mask.experiments import ExperimentError, RunSpec, expand_files, manifest
 from mask.signals import Terminated, signal_handlers
-from mask.tomlfile import find_file, source_root, studies_dir
+from mask.tomlfile import source_root
 
 STOP_GRACE_S = 30.0  # interrupted sweep: how long the runs in flight get to checkpoint and end KILLED
 DEFAULT_MAX_RETRIES = 3  # retries of a run whose worker died: `mask reproduce`, `mask study` and the API
@@ -609,27 +600,3 @@ def reproduce(
         title=f"reproduce {profile}",
         retry_failed=retry_failed,
     )
-
-
-__all__ = [
-    "Experiment",
-    "ExperimentError",
-    "Outcome",
-    "RunSpec",
-    "SweepResult",
-    "connect",
-    "execute",
-    "expand",
-    "expand_files",
-    "find_file",
-    "job_runtime_env",
-    "list_experiments",
-    "load_experiment",
-    "print_summary",
-    "reproduce",
-    "run_specs",
-    "source_root",
-    "studies_dir",
-    "sweep",
-    "task_runtime_env",
-]

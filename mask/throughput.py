@@ -25,7 +25,8 @@ import heapq
 from collections.abc import Sequence
 from typing import Any
 
-from mask import envs
+from mask import envs, schema, tracking
+from mask.config import RESULTS_VERSION
 from mask.progress import fmt_duration
 
 SAME_COST = {"mask_paper": "mask"}  # variants that cost what their base costs (measured as their base)
@@ -96,9 +97,6 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
     """(algorithm, environment) -> median env steps/s of this store's ``RECENT_RUNS`` last finished training runs
     (see module doc); {} when the store cannot be read."""
     import statistics
-
-    from mask import schema, tracking
-    from mask.config import RESULTS_VERSION
 
     try:
         c = client or tracking.client()

@@ -9,7 +9,7 @@ trains, and a second process asking for the same run key gets status HELD at onc
 A run's MLflow record: tags (``run_tags``: algorithm, environment, K, seed, run key, results version, git commit,
 package versions), parameters (``flat_params``: the resolved config, environment parameters as ``env.<name>``),
 the ``config.json`` artifact, every metric with step = t_env, and at the end the trained networks
-(``model.pt``) and one traced greedy episode (``episode_trace``, the ``mask.reports.traces`` format).
+(``model.pt``) and one traced greedy episode (``episode_trace``, the ``mask.traces`` format).
 
 Stopping: ``request_stop(experiment, key, reason)`` writes a file beside the run's checkpoint; the running
 trainer checkpoints and ends its MLflow run KILLED with the reason (status STOPPED, resumable).
@@ -43,6 +43,7 @@ from mask.learner import DivergenceError
 from mask.provenance import git_commit, package_versions
 from mask.registry import get as get_algorithm
 from mask.signals import Terminated, deferred_signals, raise_pending
+from mask.traces import TRACE_ARTIFACT, make_trace
 from mask.train import Callbacks, Progress, Trainer
 
 TRACE_EVAL_INDEX = 10**6  # evaluation index of the traced episode (its own seed, outside the test series)
@@ -140,9 +141,8 @@ def flat_params(cfg: RunConfig) -> dict[str, str]:
 
 
 def episode_trace(trainer: Trainer, steps: list[dict]) -> dict:
-    """The ``mask.reports.traces`` dict of one evaluated episode (``evaluate(..., trace=True)["trace_steps"]``);
+    """The ``mask.traces`` dict of one evaluated episode (``evaluate(..., trace=True)["trace_steps"]``);
     the environment adds its own fields (``BatchedEnv.trace_fields``: MACF's positions, speeds, step length)."""
-    from mask.reports.traces import make_trace
 
     cfg = trainer.cfg
     state = np.array([s["state"] for s in steps])
@@ -297,8 +297,7 @@ def _train_leased(
 
 
 def _log_final_artifacts(trainer: Trainer, run_id: str, client) -> None:
-    """The trained networks (no buffer) and one traced greedy episode (`mask.reports.traces` format)."""
-    from mask.reports.traces import TRACE_ARTIFACT
+    """The trained networks (no buffer) and one traced greedy episode (`mask.traces` format)."""
 
     cfg = trainer.cfg
     with tempfile.TemporaryDirectory() as tmp:

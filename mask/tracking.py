@@ -561,9 +561,6 @@ def quote(value: str) -> str:
     return "'" + str(value).replace("\\", "\\\\").replace("'", "\\'") + "'"
 
 
-_q = quote  # the former private name
-
-
 def search_runs(experiment_ids: str | Iterable[str], filter_string: str = "", c=None, max_results=None):
     """All active runs matching ``filter_string`` (paged), newest first."""
     c = _c(c)

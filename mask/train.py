@@ -13,7 +13,7 @@ evaluation a fresh generator seeded from (seed, evaluation index). All are check
 
 Around the loop, in their own modules: the MLflow run of a training run (``train()``: skip, resume, lease,
 stop requests, final artifacts) in ``mask.tracked_run``; checkpoint files in ``mask.checkpoint``; git commit and
-package versions in ``mask.provenance``. Their names are importable from here as before (``mask.train.train``).
+package versions in ``mask.provenance``.
 """
 
 from __future__ import annotations
@@ -433,39 +433,3 @@ class Trainer:
         for cb in self.callbacks.on_evaluation:
             cb(self, metrics)
         return metrics
-
-
-# Names that moved out of this module (issue 14), importable from here as before.
-_MOVED = {
-    "mask.tracked_run": (
-        "train",
-        "RunResult",
-        "RunStopped",
-        "STOP_NAME",
-        "STOP_POLL_S",
-        "request_stop",
-        "run_tags",
-        "run_name",
-        "flat_params",
-        "episode_trace",
-        "TRACE_EVAL_INDEX",
-    ),
-    "mask.checkpoint": (
-        "CHECKPOINT_NAME",
-        "CHECKPOINT_VERSION",
-        "CheckpointError",
-        "checkpoint_dir",
-        "load_checkpoint",
-        "atomic_save",
-    ),
-    "mask.provenance": ("git_commit", "package_versions"),
-}
-
-
-def __getattr__(name: str) -> Any:
-    import importlib
-
-    for module, names in _MOVED.items():
-        if name in names:
-            return getattr(importlib.import_module(module), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from mask import cli, registry, schema, tracking
+from mask.checkpoint import CHECKPOINT_NAME, checkpoint_dir
 from mask.config import resolve
-from mask.train import CHECKPOINT_NAME, checkpoint_dir, train
+from mask.tracked_run import train
 
 TINY = {
     "batch_size": 2,

@@ -7,7 +7,7 @@ import inspect
 
 import pytest
 
-from mask import experiments, profiles, study, sweep, tomlfile
+from mask import experiments, profiles, study, tomlfile
 from mask.reports import catalog
 
 
@@ -77,7 +77,6 @@ def test_a_new_shared_profile_is_one_table(tmp_path, monkeypatch):
 
 
 def test_sweep_and_study_read_files_through_the_shared_module():
-    assert sweep.load_experiment is experiments.load_experiment and sweep.expand is experiments.expand
     src = inspect.getsource(study)
     assert "sweep._" not in src and "tracking._" not in src and "tomllib" not in src
 

@@ -1,5 +1,5 @@
-"""The modules that left mask/train.py (issue 14): checkpoint files, provenance, the MLflow run lifecycle, the
-trainer's counters, and the environment's own trace fields; the former import names still work."""
+"""The modules beside mask/train.py: checkpoint files, provenance, the MLflow run lifecycle, the trainer's
+counters, and the environment's own trace fields."""
 
 from __future__ import annotations
 
@@ -57,14 +57,6 @@ def test_run_record_names_and_tags():
     assert tracked_run.run_name(resolve({"algo": "qmix", "env": "macf"})) == "qmix-macf-s1"
 
 
-def test_former_train_module_names_still_import():
-    for module, names in train._MOVED.items():
-        for name in names:
-            assert getattr(train, name) is getattr(__import__(module, fromlist=[name]), name), name
-    with pytest.raises(AttributeError):
-        train.no_such_name  # noqa: B018
-
-
 def test_counters_are_a_dataclass_checkpointed_as_a_dict(tiny):
     tr = train.Trainer(resolve({"algo": "qmix", "env": "hallway", **tiny}))
     for _ in range(40):
@@ -97,7 +89,7 @@ def test_each_environment_supplies_its_own_trace_fields(name):
 
 
 def test_episode_trace_is_the_traces_format(tiny):
-    from mask.reports.traces import TRACE_FORMAT
+    from mask.traces import TRACE_FORMAT
 
     tr = train.Trainer(resolve({"algo": "mask", "env": "macf", "k": 1, **tiny}))
     steps = tr.evaluate(index=0, trace=True)["trace_steps"]

@@ -3,7 +3,17 @@
 import pytest
 import torch
 
-from mask.parts.channel import ASIGChannel, communication_rate, make_channel, scheduled_rate, top_k_mask
+from mask.parts import lookup
+from mask.parts.channel import (
+    CHANNELS,
+    ASIGChannel,
+    BroadcastChannel,
+    RandomKChannel,
+    SilentChannel,
+    communication_rate,
+    scheduled_rate,
+    top_k_mask,
+)
 from mask.parts.encoder import AttentionEncoder
 
 torch.set_num_threads(1)
@@ -11,7 +21,7 @@ torch.set_num_threads(1)
 
 def channel_with(scores: list[float], k: int, **kw) -> tuple[ASIGChannel, torch.Tensor]:
     """An A-SIG channel whose scorer is the identity on 1-d observations: relu(x) - relu(-x) = x."""
-    ch = make_channel("asig", len(scores), 1, k, scorer_hidden=2, **kw)
+    ch = ASIGChannel(len(scores), 1, k, scorer_hidden=2, **kw)
     with torch.no_grad():
         ch.scorer[0].weight.copy_(torch.tensor([[1.0], [-1.0]])), ch.scorer[0].bias.zero_()
         ch.scorer[2].weight.copy_(torch.tensor([[1.0, -1.0]])), ch.scorer[2].bias.zero_()
@@ -46,42 +56,48 @@ def test_erased_zero_score_outranks_negative_and_erased_selected_agent_is_silent
 
 def test_broadcast_and_random_k_respect_erasure() -> None:
     noise = torch.tensor([[0.95, 0.2], [0.1, 0.9], [0.2, 0.8], [0.99, 0.7]])
-    out = make_channel("all", 4, 3, 4, erasure_p=0.9)(torch.zeros(4, 3), noise)
+    out = BroadcastChannel(4, 4, erasure_p=0.9)(torch.zeros(4, 3), noise)
     assert out.scheduled.all() and out.transmit.tolist() == [False, True, True, False] and out.scores is None
-    out = make_channel("random", 4, 3, 2, erasure_p=0.9)(torch.zeros(4, 3), noise)
+    out = RandomKChannel(4, 2, erasure_p=0.9)(torch.zeros(4, 3), noise)
     assert out.scheduled.tolist() == [False, True, True, False]  # the two largest keys
-    out = make_channel("random", 4, 3, 3, erasure_p=0.9)(torch.zeros(4, 3), noise)
+    out = RandomKChannel(4, 3, erasure_p=0.9)(torch.zeros(4, 3), noise)
     assert out.scheduled.tolist() == [False, True, True, True] and out.transmit.tolist() == [
         False,
         True,
         True,
         False,
     ]
-    out = make_channel("none", 4, 3, 0)(torch.zeros(4, 3), noise)
+    out = SilentChannel(4, 0)(torch.zeros(4, 3), noise)
     assert not out.transmit.any() and out.gate.sum() == 0
 
 
 def test_random_k_is_uniform_over_agents() -> None:
     noise = torch.rand(20000, 5, 2, generator=torch.Generator().manual_seed(0))
-    out = make_channel("random", 5, 3, 2)(torch.zeros(20000, 5, 3), noise)
+    out = RandomKChannel(5, 2)(torch.zeros(20000, 5, 3), noise)
     assert (out.scheduled.sum(-1) == 2).all()
     assert torch.allclose(out.scheduled.float().mean(0), torch.full((5,), 0.4), atol=0.015)
+
+
+def _channel(kind: str, n: int, d: int, k: int, **kw):
+    """The registered channel ``kind`` with K = ``k`` as given (A-SIG also takes the observation size)."""
+    cls = lookup(CHANNELS, "channel", kind)
+    return cls(n, d, k, **kw) if cls is ASIGChannel else cls(n, k, **kw)
 
 
 @pytest.mark.parametrize("kind", ["none", "all", "asig", "random"])
 def test_k_out_of_range_is_an_error(kind: str) -> None:
     for k in (-1, 5):
         with pytest.raises(ValueError, match="channel access K"):
-            make_channel(kind, 4, 3, k)
+            _channel(kind, 4, 3, k)
     with pytest.raises(ValueError, match="unknown channel"):
-        make_channel("topk", 4, 3, 1)
+        _channel("topk", 4, 3, 1)
     with pytest.raises(ValueError, match="erasure_p"):
-        make_channel(kind, 4, 3, 1, erasure_p=1.5)
+        _channel(kind, 4, 3, 1, erasure_p=1.5)
 
 
 @pytest.mark.parametrize("k", [0, 4])
 def test_k_zero_silence_and_k_n_broadcast(k: int) -> None:
-    ch = make_channel("asig", 4, 3, k)
+    ch = ASIGChannel(4, 3, k)
     out = ch(torch.randn(7, 4, 3))
     assert out.transmit.sum().item() == 7 * k and torch.equal(out.gate, out.transmit.float())
 
@@ -90,7 +106,7 @@ def test_k_zero_silence_and_k_n_broadcast(k: int) -> None:
 def test_straight_through_gradient_reaches_scorer_and_forward_is_hard(ste: str) -> None:
     torch.manual_seed(0)
     n, d = 5, 6
-    ch = make_channel("asig", n, d, 2, erasure_p=0.8, ste=ste, temperature=0.5).train()
+    ch = ASIGChannel(n, d, 2, erasure_p=0.8, ste=ste, temperature=0.5).train()
     enc = AttentionEncoder(n, d)
     obs = torch.randn(8, 3, n, d)
     noise = torch.rand(8, 3, n, 2, generator=torch.Generator().manual_seed(1))
@@ -126,6 +142,6 @@ def test_sigmoid_surrogate_is_centred_between_kth_and_next() -> None:
 
 def test_rates() -> None:
     noise = torch.tensor([[[0.95, 0.0], [0.1, 0.0]], [[0.1, 0.0], [0.1, 0.0]]])
-    out = make_channel("all", 2, 1, 2, erasure_p=0.9)(torch.zeros(2, 2, 1), noise)
+    out = BroadcastChannel(2, 2, erasure_p=0.9)(torch.zeros(2, 2, 1), noise)
     assert scheduled_rate(out).item() == 1.0 and communication_rate(out).item() == 0.75
     assert communication_rate(out, torch.tensor([True, False])).item() == 0.5

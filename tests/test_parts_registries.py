@@ -8,9 +8,9 @@ import dataclasses
 import pytest
 import torch
 
-from mask import config, envs, learner, mac
+from mask import config, envs, learner
 from mask.config import ConfigError, resolve
-from mask.parts import channel, encoder, heads, mixers, risk
+from mask.parts import channel, encoder, heads, mixers, optim, risk
 
 N, OBS, STATE, ACTIONS = 3, 4, 6, 5
 
@@ -33,7 +33,6 @@ def test_every_registered_mixer_builds_and_declares_its_heads(name):
 def test_every_registered_head_builds(name):
     head = heads.make_head(_cfg(head=name), ACTIONS)
     assert isinstance(head, heads.HEADS[name]) and isinstance(heads.HEADS[name].distributional, bool)
-    assert mac.make_head is heads.make_head  # the former import path
 
 
 @pytest.mark.parametrize("name", list(channel.CHANNELS))
@@ -41,7 +40,6 @@ def test_every_registered_channel_builds_with_the_k_it_schedules(name):
     cls = channel.CHANNELS[name]
     ch = channel.channel_from_config(_cfg(channel=name, k=2), N, OBS)
     assert isinstance(ch, cls) and ch.k == cls.access(2, N)
-    assert mac.channel_k(_cfg(channel=name, k=2), N) == cls.access(2, N)
 
 
 def test_unknown_part_names_are_errors_not_fallbacks():
@@ -66,7 +64,7 @@ def test_config_choices_are_the_registries():
     assert allowed["mixer"] == tuple(mixers.MIXERS) and allowed["head"] == tuple(heads.HEADS)
     assert allowed["channel"] == tuple(channel.CHANNELS) and allowed["risk"] == tuple(risk.RISKS)
     assert allowed["repr_loss"] == tuple(encoder.REPR_LOSSES) and allowed["optimizer"] == tuple(
-        learner.OPTIMIZERS
+        optim.OPTIMIZERS
     )
     docs = config.field_docs()
     for key in ("mixer", "head", "channel", "risk", "repr_loss", "optimizer", "algo", "env"):

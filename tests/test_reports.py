@@ -20,7 +20,7 @@ from mask import config, schema
 from mask import experiments as mask_experiments
 from mask.reports import queries
 from mask.reports.build import build_all
-from mask.reports.traces import TRACE_ARTIFACT, make_trace
+from mask.traces import TRACE_ARTIFACT, make_trace
 
 PROFILE = "paper"  # the verdicts are checked on the paper profile; "quick" is a pipeline check only
 OTHER_PROFILE = "quick"

@@ -16,7 +16,7 @@ from mlflow.entities import Metric
 from mask import config, schema
 from mask.reports import diagnosis, ladder
 from mask.reports.build import build_all
-from mask.reports.traces import TRACE_ARTIFACT, make_trace
+from mask.traces import TRACE_ARTIFACT, make_trace
 
 PROFILE = "paper"
 VERSION = str(config.RESULTS_VERSION)

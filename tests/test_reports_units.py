@@ -12,7 +12,7 @@ from mask.reports.aggregate import Series, curve, estimate
 from mask.reports.catalog import SeriesSpec
 from mask.reports.claims import INCONCLUSIVE, NOT_REPRODUCED, REPRODUCED, Above, AtLeast, AtMost, Within
 from mask.reports.queries import RunRecord
-from mask.reports.traces import TRACE_FORMAT, make_trace, parse_trace
+from mask.traces import TRACE_FORMAT, make_trace, parse_trace
 
 
 def test_trace_round_trips_through_json():
@@ -265,7 +265,7 @@ def test_random_play_levels_are_what_the_environment_gives():
 
 
 def test_useful_grant_share_counts_grants_to_open_groups_away_from_the_goal():
-    from mask.reports.traces import make_trace, parse_trace, useful_grant_share
+    from mask.traces import make_trace, parse_trace, useful_grant_share
 
     # 2 steps, 3 agents, obs [distance, group open]: step 0 all useful; step 1 agent 0 at the goal, agent 2 closed
     obs = [[[2, 1], [3, 1], [1, 1]], [[0, 1], [2, 1], [4, 0]]]

@@ -7,10 +7,10 @@ import json
 
 import pytest
 
-from mask import cli, robustness, schema, sweep, tracking, transfer
+from mask import cli, experiments, robustness, schema, tracking, transfer
 from mask.config import resolve
 from mask.reports.build import build_all
-from mask.train import train
+from mask.tracked_run import train
 
 TINY = (
     "t_max = 200\nbatch_size = 2\nbuffer_size = 20\ntest_interval = 10_000\ntest_episodes = 2\n"
@@ -56,7 +56,7 @@ def files(home, tmp_path):
 
 
 def _train(src, seeds):
-    for spec in sweep.expand(sweep.load_experiment(src), "tiny"):
+    for spec in experiments.expand(experiments.load_experiment(src), "tiny"):
         if spec.series == "MASK (K=2)" and spec.seed in seeds:
             train(resolve(spec.overrides), experiment=spec.experiment, tags=dict(spec.tags))
 
@@ -161,7 +161,7 @@ def test_declared_robustness_file_plans_against_the_paper_source():
     assert rob.source.name == "fig2" and rob.axis == "erasure_p" and 0.0 in rob.values and 1.0 in rob.values
     for profile in ("quick", "short", "paper"):
         tasks = robustness.plan(rob, profile)
-        keys = {s.run_key for s in sweep.expand(rob.source, profile) if s.series in rob.from_series}
+        keys = {s.run_key for s in experiments.expand(rob.source, profile) if s.series in rob.from_series}
         assert {t.run_key for t in tasks} == keys and len(tasks) == len(keys) * len(rob.values)
 
 

@@ -142,6 +142,7 @@ def test_the_report_says_which_trials_moved_above_the_untrained_level(monkeypatc
     moved above it only when its objective and its late value both exceed it."""
     from types import SimpleNamespace as NS
 
+    from mask.reports import queries
     from mask.reports import study as report
 
     curves = {  # run id -> {t_env: test group-win}
@@ -150,7 +151,7 @@ def test_the_report_says_which_trials_moved_above_the_untrained_level(monkeypatc
         "b1": {0: 0.2, 10: 0.0, 20: 0.0, 30: 0.0},
         "b2": {0: 0.2, 10: 0.1, 20: 0.0, 30: 0.1},
     }
-    monkeypatch.setattr(study, "seed_curves", lambda ids, metric: [curves[i] for i in ids])
+    monkeypatch.setattr(queries, "seed_curves", lambda ids, metric: [curves[i] for i in ids])
     spec = NS(metric=schema.M_TEST_WIN_GROUP, env="hallway_group", direction="maximize")
     trials = [
         NS(number=0, state=NS(name="COMPLETE"), value=0.9, user_attrs={"run_ids": ["a1", "a2"]}),
@@ -182,9 +183,11 @@ def test_no_best_value_is_named_for_trials_that_never_left_the_untrained_level()
 
 def test_objective_statistics():
     curves = [{0: 0.0, 10: 1.0, 20: 2.0}, {0: 1.0, 10: 1.0, 20: 4.0}]
-    assert study.mean_curve(curves) == [(0, 0.5), (10, 1.0), (20, 3.0)]
-    assert study.objective_value(curves, "mean_over_training") == pytest.approx((1.0 + 2.0) / 2)
-    assert study.objective_value(curves, "final") == pytest.approx(3.0)
+    from mask.reports import aggregate
+
+    assert aggregate.mean_curve(curves) == [(0, 0.5), (10, 1.0), (20, 3.0)]
+    assert aggregate.objective_value(curves, "mean_over_training") == pytest.approx((1.0 + 2.0) / 2)
+    assert aggregate.objective_value(curves, "final") == pytest.approx(3.0)
     assert Path(study.__file__).name == "study.py"
 
 

@@ -61,7 +61,7 @@ def test_paper_experiments_expand():
     files = [e.path for e in experiments.manifest() if e.kind == "training"]
     by_exp = {}
     for profile in ("quick", "short", "paper"):
-        specs = sweep.expand_files(files, profile)
+        specs = experiments.expand_files(files, profile)
         assert len({s.uid for s in specs}) == len(specs)
         by_exp[profile] = {}
         for s in specs:
@@ -77,7 +77,7 @@ def test_paper_experiments_expand():
     for spec in catalog.paper().experiments:
         assert by_exp["paper"][spec.name] == {s.label for s in spec.series}
         assert by_exp["quick"][spec.name] == {s.label for s in spec.series}
-    paper = {(s.experiment, s.t_max) for s in sweep.expand_files(files, "paper")}
+    paper = {(s.experiment, s.t_max) for s in experiments.expand_files(files, "paper")}
     assert paper == {
         ("fig2", 2_050_000),
         ("fig3", 2_010_000),
@@ -86,7 +86,7 @@ def test_paper_experiments_expand():
     }
     short = {
         (s.experiment, s.t_max, s.overrides["test_interval"], config.resolve(s.overrides).test_episodes)
-        for s in sweep.expand_files(files, "short")
+        for s in experiments.expand_files(files, "short")
     }
     assert short == {
         ("fig2", 300_000, 10_000, 100),
@@ -94,8 +94,8 @@ def test_paper_experiments_expand():
         ("fig3", 500_000, 10_000, 10),
         ("ablation_mask_losses", 300_000, 10_000, 100),
     }
-    quick = sweep.expand_files(files, "quick")
-    assert sum(s.t_max for s in quick) < sum(s.t_max for s in sweep.expand_files(files, "paper")) / 100
+    quick = experiments.expand_files(files, "quick")
+    assert sum(s.t_max for s in quick) < sum(s.t_max for s in experiments.expand_files(files, "paper")) / 100
 
 
 def test_k_list_expands_and_profile_seeds(tmp_path):
@@ -108,7 +108,7 @@ def test_k_list_expands_and_profile_seeds(tmp_path):
         ],
         budget={**TINY, "seeds": [7]},
     )
-    specs = sweep.expand(sweep.load_experiment(f), "tiny")
+    specs = experiments.expand(experiments.load_experiment(f), "tiny")
     assert [(s.series, s.seed) for s in specs] == [
         ("MASK (K=0) lr", 7),
         ("MASK (K=2) lr", 7),
@@ -131,8 +131,8 @@ def test_k_list_expands_and_profile_seeds(tmp_path):
 )
 def test_bad_series_named(tmp_path, series, needle):
     f = write_experiment(tmp_path / "bad.toml", "bad", [series])
-    with pytest.raises(sweep.ExperimentError) as ei:
-        sweep.expand(sweep.load_experiment(f), "tiny")
+    with pytest.raises(experiments.ExperimentError) as ei:
+        experiments.expand(experiments.load_experiment(f), "tiny")
     assert str(f) in str(ei.value) and needle in str(ei.value)
 
 
@@ -245,7 +245,7 @@ def test_sweep_survives_killed_worker_and_divergence(home, tmp_path):
         seeds=[1],
         budget=budget,
     )
-    specs = sweep.expand(sweep.load_experiment(f), "tiny")
+    specs = experiments.expand(experiments.load_experiment(f), "tiny")
     a, b = specs
     ckpt = checkpoint.checkpoint_dir("faults", a.run_key) / checkpoint.CHECKPOINT_NAME
     killed: list[dict] = []
@@ -296,7 +296,7 @@ def test_a_worker_stopped_by_sigterm_checkpoints_and_marks_its_run_killed(home, 
     f = write_experiment(
         tmp_path / "term.toml", "term", [{"label": "A", "algo": "qmix"}], seeds=[1], budget=budget
     )
-    (a,) = sweep.expand(sweep.load_experiment(f), "tiny")
+    (a,) = experiments.expand(experiments.load_experiment(f), "tiny")
     sent: list[dict] = []
 
     def monitor(running):
@@ -334,7 +334,7 @@ def test_sigterm_on_the_sweep_driver_stops_its_runs_cleanly(home, tmp_path):
     f = write_experiment(
         tmp_path / "drv.toml", "drv", [{"label": "A", "algo": "qmix"}], seeds=[1], budget=budget
     )
-    (a,) = sweep.expand(sweep.load_experiment(f), "tiny")
+    (a,) = experiments.expand(experiments.load_experiment(f), "tiny")
     code = "import sys; from mask import sweep; sys.exit(sweep.sweep([sys.argv[1]], 'tiny', num_cpus=1))"
     proc = subprocess.Popen(
         [sys.executable, "-c", code, str(f)],

@@ -32,13 +32,13 @@ SWEEPER = textwrap.dedent(
     import io, json, pathlib, sys, time
     go, idx, files = pathlib.Path(sys.argv[1]), sys.argv[2], sys.argv[3:]
     import ray
-    from mask import sweep
+    from mask import experiments, sweep
     sweep.connect(None, num_cpus=2)
     (go.parent / f"ready{idx}").touch()
     while not go.exists():
         time.sleep(0.01)
     out = io.StringIO()
-    res = sweep.run_specs(sweep.expand_files(files, "tiny"), title=f"sweep{idx}", out=out, interval_s=60)
+    res = sweep.run_specs(experiments.expand_files(files, "tiny"), title=f"sweep{idx}", out=out, interval_s=60)
     sweep.print_summary(res, f"sweep{idx}", out=out)
     ray.shutdown()
     print(out.getvalue(), file=sys.stderr)

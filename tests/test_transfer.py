@@ -104,7 +104,7 @@ def test_importing_twice_adds_nothing(exported):
 
 def test_an_imported_run_is_skipped_by_training(tmp_path, monkeypatch):
     """`mask reproduce` / `train` skip a run whose run key is FINISHED in its experiment: true after import."""
-    from mask import train
+    from mask import tracked_run
 
     cfg = config.resolve({"algo": "qmix", "env": "hallway_group", "seed": 3, "t_max": 400})
     key = config.run_key(cfg)
@@ -123,7 +123,7 @@ def test_an_imported_run_is_skipped_by_training(tmp_path, monkeypatch):
     assert len(transfer.import_runs([tmp_path / "out" / "paper" / "runs"], uri=dst).imported) == 1
     monkeypatch.setenv("MLFLOW_TRACKING_URI", dst)
     monkeypatch.setenv("MASK_HOME", str(tmp_path))
-    result = train.train(cfg, experiment="fig2")
+    result = tracked_run.train(cfg, experiment="fig2")
     assert result.status == "SKIPPED" and result.metrics == {schema.M_TEST_WIN_GROUP: 1.5}
 
 
@@ -184,12 +184,12 @@ def test_a_missing_path_is_a_clear_error(tmp_path):
 def test_a_real_trained_run_round_trips_exactly(home, tiny, tmp_path):
     """A run as the trainer logs it (params, ~30 metrics, config.json and the episode trace) survives
     export -> import -> export byte for byte, and stays compact."""
-    from mask import tracking, train
+    from mask import tracked_run, tracking
 
     cfg = config.resolve(
         {"algo": "mask", "env": "hallway_group", "k": 4, "seed": 1, "profile": "quick", **tiny}
     )
-    assert train.train(cfg, experiment="fig2").status == "FINISHED"
+    assert tracked_run.train(cfg, experiment="fig2").status == "FINISHED"
     first = transfer.export_runs(tmp_path / "a", uri=tracking.tracking_uri())
     assert len(first.files) == 1 and first.files[0].parent == tmp_path / "a" / "quick" / "runs"
     doc = json.loads(first.files[0].read_text())

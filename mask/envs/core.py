@@ -110,7 +110,7 @@ class BatchedEnv(abc.ABC):
         """Restore a dict produced by :meth:`get_state` on an environment with the same parameters."""
 
     def trace_fields(self, states: np.ndarray) -> dict[str, Any]:
-        """What this environment adds to an episode trace (``mask.reports.traces``: ``positions``,
+        """What this environment adds to an episode trace (``mask.traces``: ``positions``,
         ``velocities``, ``dt``, ``env_params``), from the episode's states ``[T, d_s]``: nothing by default."""
         return {}
 

@@ -262,24 +262,6 @@ CHANNELS: dict[str, type[Channel]] = {
     "asig": ASIGChannel,
     "random": RandomKChannel,
 }
-KINDS = tuple(CHANNELS)
-
-
-def make_channel(
-    kind: str,
-    n_agents: int,
-    obs_dim: int,
-    k: int,
-    erasure_p: float = 1.0,
-    ste: str = "sigmoid",
-    temperature: float = 1.0,
-    scorer_hidden: int = 64,
-) -> Channel:
-    """Build a channel; ``ste``, ``temperature`` and ``scorer_hidden`` only apply to "asig"."""
-    cls = lookup(CHANNELS, "channel kind", kind)
-    if cls is ASIGChannel:
-        return ASIGChannel(n_agents, obs_dim, k, erasure_p, ste, temperature, scorer_hidden)
-    return cls(n_agents, k, erasure_p)
 
 
 def channel_from_config(cfg: RunConfig, n_agents: int, obs_dim: int) -> Channel:

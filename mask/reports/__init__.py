@@ -1,23 +1,8 @@
 """`make figures`: MLflow queries -> figures (PNG, PDF), tables (Markdown, LaTeX) and the claims check.
 
-Modules: ``catalog`` (expected experiments and series), ``queries`` (MLflow), ``aggregate`` (grouping,
-curves, statistics), ``style`` + ``figures`` (plots), ``tables``, ``claims``, ``traces`` (the episode-trace
-artifact format, shared with the trainer), ``ladder`` (the component ladders' verdicts), ``diagnosis`` (the
-Hallway Group plateau diagnosis), ``build`` (the entry point).
+Modules: ``catalog`` (the paper's figures and the series each expects), ``queries`` (MLflow), ``aggregate``
+(grouping, curves, statistics), ``style`` + ``figures`` (plots), ``tables``, ``claims``, ``generic`` (any other
+experiment file), ``robustness``, ``fidelity``, ``ablation``, ``ladder`` (the component ladders' verdicts),
+``diagnosis`` (the Hallway Group plateau diagnosis), ``study`` (an Optuna study's report), ``build`` (the entry
+point, ``build_all``). The episode-trace format they read is ``mask.traces``.
 """
-
-from __future__ import annotations
-
-from pathlib import Path
-
-
-def build_all(
-    out_dir: str | Path = "reports", profile: str | None = None, tracking_uri: str | None = None, files=None
-) -> int:
-    """Build every report into ``out_dir``; returns the exit code (see ``mask.reports.build.build_all``).
-
-    Imported lazily so that ``mask.reports.traces`` (used by the trainer) does not pull in matplotlib.
-    """
-    from mask.reports.build import build_all as build
-
-    return build(out_dir, profile, tracking_uri, files=files)

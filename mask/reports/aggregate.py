@@ -251,3 +251,39 @@ def estimate(
     df = se2 * se2 / sum(vj * vj / (nj - 1) for vj, nj in zip(v, n) if vj > 0)
     half = float(stats.t.ppf(0.5 + confidence / 2, df)) * math.sqrt(se2)
     return Estimate(value, std, value - half, value + half, n, float(df))
+
+
+# ---- a study's curves: per seed {t_env: value} (mask.study, mask.reports.study) ---------------------------
+
+TRIAL_LATE_FRACTION = 0.25  # a study's "late training": the last quarter of a run's evaluations
+
+
+def mean_curve(curves: list[dict[int, float]]) -> list[tuple[int, float]]:
+    """The mean over seeds at every evaluation step that all seeds have."""
+    if not curves:
+        return []
+    steps = sorted(set.intersection(*(set(c) for c in curves)))
+    return [(s, sum(c[s] for c in curves) / len(curves)) for s in steps]
+
+
+def objective_value(curves: list[dict[int, float]], objective: str) -> float:
+    """Per seed the statistic of its curve (mean over its evaluations, or the final one), then the mean over
+    seeds (with equal evaluation grids this is the mean of the seed-mean curve: Figure 4's statistic)."""
+    stats = []
+    for c in curves:
+        if not c:
+            return math.nan
+        vals = [c[s] for s in sorted(c)]
+        stats.append(sum(vals) / len(vals) if objective == "mean_over_training" else vals[-1])
+    return sum(stats) / len(stats) if stats else math.nan
+
+
+def late_value(curves: list[dict[int, float]]) -> float:
+    """Mean over seeds of each seed's mean over its last ``TRIAL_LATE_FRACTION`` of evaluations."""
+    vals = []
+    for c in curves:
+        steps = sorted(c)
+        if steps:
+            tail = steps[-max(1, math.ceil(TRIAL_LATE_FRACTION * len(steps))) :]
+            vals.append(sum(c[s] for s in tail) / len(tail))
+    return sum(vals) / len(vals) if vals else math.nan

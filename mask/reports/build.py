@@ -8,10 +8,12 @@ from pathlib import Path
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
-from mask import profiles, schema
+from mask import experiments, profiles, robustness, schema, tomlfile
 from mask.config import RESULTS_VERSION
-from mask.reports import ablation, catalog, claims, diagnosis, fidelity, figures, ladder, tables
+from mask.reports import ablation, catalog, claims, diagnosis, fidelity, figures, generic, ladder, tables
+from mask.reports import robustness as robustness_report
 from mask.reports.aggregate import ExperimentResult, Series, group
+from mask.reports.catalog import ExperimentSpec
 from mask.reports.queries import (
     count_runs,
     fetch_runs,
@@ -21,7 +23,7 @@ from mask.reports.queries import (
     results_version,
     store_missing,
 )
-from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace, useful_grant_share
+from mask.traces import TRACE_ARTIFACT, Trace, parse_trace, useful_grant_share
 from mask.tracking import BadNameError, check_name
 
 HOW_TO_MAKE_RUNS = (
@@ -33,22 +35,20 @@ HOW_TO_MAKE_RUNS = (
 def user_experiments(files=None) -> list:
     """The declared experiments that get the generic figures (``generic.py``): ``files`` if given, else every
     experiment file in ``studies/`` that is not one of the paper's three."""
-    from mask import robustness, sweep
-
     paper = {s.name for s in catalog.paper().experiments}
     paths = (
         [f for f in files if not robustness.is_robustness(f)]
         if files
-        else [sweep.studies_dir() / f for f, name, _ in sweep.list_experiments() if name not in paper]
+        else [
+            tomlfile.studies_dir() / f for f, name, _ in experiments.list_experiments() if name not in paper
+        ]
     )
-    return [sweep.load_experiment(p) for p in paths]
+    return [experiments.load_experiment(p) for p in paths]
 
 
 def robustness_experiments(files=None) -> list:
     """The declared robustness experiments (``mask/robustness.py``): those among ``files`` if given, else every
     robustness file in ``studies/``."""
-    from mask import robustness
-
     paths = [f for f in files if robustness.is_robustness(f)] if files else robustness.declared()
     return [robustness.load(p) for p in paths]
 
@@ -73,15 +73,10 @@ def build_all(
     if store_missing(uri):
         echo(f"No MLflow store at {uri}: no runs of the declared experiments ({names}). {HOW_TO_MAKE_RUNS}")
         return 0
-    from mask import sweep
-    from mask.reports import generic
-    from mask.reports import robustness as robustness_report
-    from mask.reports.catalog import ExperimentSpec
-
     try:
         users = user_experiments(files)
         robs = robustness_experiments(files)
-    except sweep.ExperimentError as err:
+    except experiments.ExperimentError as err:
         echo(f"error: {err}")
         return 2
     user_specs = tuple(ExperimentSpec(e.name, e.env, generic.metrics_of(e), ()) for e in users)

@@ -41,7 +41,7 @@ from mask.reports.ablation import THRESHOLD, first_reach
 from mask.reports.aggregate import series_key, summarize
 from mask.reports.ladder import LADDER_FILES, profile_runs
 from mask.reports.queries import fetch_trace, history
-from mask.reports.traces import TRACE_ARTIFACT
+from mask.traces import TRACE_ARTIFACT
 
 NAME = "diagnosis_plateau"
 FIX_PREFIX = "MASK +"

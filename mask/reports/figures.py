@@ -9,7 +9,7 @@ import numpy as np
 from mask import schema
 from mask.reports import catalog, style
 from mask.reports.aggregate import ExperimentResult, Series, curve
-from mask.reports.traces import Trace
+from mask.traces import Trace
 
 WIN_LABEL = "test group-win rate (groups won per episode, 0-2)"
 OPTIMAL_WIN = 2.0

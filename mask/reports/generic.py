@@ -79,7 +79,7 @@ def _figure(exp, series: list[Series], metric: str, interval: float, profile: st
 
 
 def build(client, exp, profile: str, out_root: Path) -> list[Path]:
-    """Every generic figure and table of ``exp`` (a ``sweep.Experiment``) for ``profile``; [] without runs."""
+    """Every generic figure and table of ``exp`` (a ``mask.experiments.Experiment``) for ``profile``; [] without runs."""
     metrics = metrics_of(exp)
     spec = ExperimentSpec(exp.name, exp.env, metrics, ())
     declare(exp.path)  # its run keys count, also for a file outside studies/

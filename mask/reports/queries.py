@@ -31,9 +31,9 @@ from mlflow import MlflowClient
 from mlflow.entities import RunStatus, ViewType
 from mlflow.environment_variables import MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR
 
-from mask import schema, tomlfile, tracking
+from mask import experiments, schema, tomlfile, tracking
 from mask.reports.catalog import ExperimentSpec
-from mask.reports.traces import TRACE_ARTIFACT
+from mask.traces import TRACE_ARTIFACT
 
 
 def resolve_tracking_uri(tracking_uri: str | None = None) -> str:
@@ -79,6 +79,11 @@ def profile_filter(profile: str) -> str:
     return f"tags.`{schema.TAG_PROFILE}` = '{profile}'"
 
 
+def seed_curves(run_ids: list[str], metric: str) -> list[dict[int, float]]:
+    """Per run: {t_env: value} of ``metric`` (the last value at each step)."""
+    return [{int(m.step): float(m.value) for m in tracking.metric_history(rid, metric)} for rid in run_ids]
+
+
 def results_version() -> str | None:
     """``mask.config.RESULTS_VERSION`` as a tag value, or None when the code does not define one."""
     from mask import config
@@ -99,8 +104,6 @@ _DECLARED_FILES: dict[str, Path] = {}  # experiment name -> a file given to `mas
 def declare(path: str | os.PathLike) -> None:
     """Make the experiment file ``path`` (one outside ``studies/``, given to ``mask figures``) the one whose run
     keys ``declared_keys`` reads for its experiment."""
-    from mask import experiments
-
     _DECLARED_FILES[experiments.load_experiment(path).name] = Path(path)
 
 
@@ -130,8 +133,6 @@ class Declared:
 def declared_keys(experiment: str, profile: str) -> Declared | None:
     """The series and run keys the file declaring ``experiment`` gives under ``profile``; None when no file
     declares the experiment or the file has no such profile (then every current run counts)."""
-    from mask import experiments
-
     path = _file_of(experiment)
     if path is None:
         return None

@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from mask import envs, schema
-from mask.reports import style
+from mask import config, envs, schema
+from mask.reports import aggregate, queries, style
 
 
 def separation(trials: list[Any], direction: str) -> tuple[bool, str]:
@@ -56,14 +56,12 @@ def separation(trials: list[Any], direction: str) -> tuple[bool, str]:
 
 def first_and_late(trial, metric: str) -> tuple[list[float], float] | None:
     """A trial's first evaluation of ``metric`` per seed (step 0, before any update) and its late value (mean
-    over seeds of the last ``LATE_FRACTION`` of evaluations); None when its runs logged no ``metric``."""
-    from mask import study as study_mod
-
+    over seeds of the last ``aggregate.TRIAL_LATE_FRACTION`` of evaluations); None when its runs logged no ``metric``."""
     run_ids = [r for r in trial.user_attrs.get("run_ids", []) if r]
-    curves = [c for c in study_mod.seed_curves(run_ids, metric) if c] if run_ids else []
+    curves = [c for c in queries.seed_curves(run_ids, metric) if c] if run_ids else []
     if not curves:
         return None
-    return [c[min(c)] for c in curves], study_mod.late_value(curves)
+    return [c[min(c)] for c in curves], aggregate.late_value(curves)
 
 
 def num(v: float) -> str:
@@ -89,8 +87,6 @@ def learning(study, trials: list[Any]) -> Learning:
     play (``mask/reports/reference.py``) is shown beside it where it is known. A completed trial *moved above
     the untrained level* when its objective and its late value both exceed it (for a minimised metric: both
     below it)."""
-    from mask import study as study_mod
-
     per_trial: dict[int, tuple[float, float]] = {}
     firsts: list[float] = []
     for t in trials:
@@ -113,7 +109,7 @@ def learning(study, trials: list[Any]) -> Learning:
             f"before any update, mean over {len(firsts)} runs) is {level:.4g}"
             + (f"; uniform random play scores {rand:.4g}" if rand is not None else "")
             + f". {len(above)} of {len(done)} completed trials moved above it (objective and late value, the "
-            f"mean over the last {int(100 * study_mod.LATE_FRACTION)}% of evaluations, both beyond it)."
+            f"mean over the last {int(100 * aggregate.TRIAL_LATE_FRACTION)}% of evaluations, both beyond it)."
         ),
         "",
     ]
@@ -178,8 +174,6 @@ def _late_plot(
     study, trials: list[Any], out_dir: Path, level: float | None, firsts: dict[str, dict[int, list[float]]]
 ) -> list[Path]:
     """``firsts``: per late metric, per trial, its seeds' step-0 values (``late_firsts``)."""
-    from mask import study as study_mod
-
     done = [t for t in trials if t.state.name == "COMPLETE"]
     fig, axes = style.new_figure(
         4.2 * len(study.late_metrics), 3.4, ncols=len(study.late_metrics), squeeze=False
@@ -193,7 +187,7 @@ def _late_plot(
         for t, xi, yi in zip(done, x, y):
             ax.annotate(str(t.number), (xi, yi), fontsize=6, xytext=(3, 3), textcoords="offset points")
         ax.set_xlabel(
-            f"{metric}, last {int(100 * study_mod.LATE_FRACTION)}% of evaluations (mean over seeds)"
+            f"{metric}, last {int(100 * aggregate.TRIAL_LATE_FRACTION)}% of evaluations (mean over seeds)"
         )
         ax.set_ylabel(f"objective\n({study.objective} of {study.metric})", fontsize=7)
         at0 = [v for t in done for v in firsts[metric].get(t.number, [])]
@@ -227,8 +221,6 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
     import matplotlib.pyplot as plt
     import optuna
     from optuna.visualization import matplotlib as ovm
-
-    from mask import config
 
     out_dir.mkdir(parents=True, exist_ok=True)
     trials = list(ostudy.get_trials(deepcopy=False))

@@ -50,7 +50,7 @@ def free_port() -> int:
 def make_runs(home: Path) -> None:
     """Two tiny MASK runs in their own store (a child process, so this one keeps no MLflow state)."""
     code = (
-        "from mask.config import resolve\nfrom mask.train import train\n"
+        "from mask.config import resolve\nfrom mask.tracked_run import train\n"
         "for seed in (1, 2):\n"
         "    cfg = resolve({'algo': 'mask', 'env': 'hallway_group', 'k': 4, 'seed': seed, 't_max': 400,\n"
         "                   'batch_size': 2, 'buffer_size': 20, 'test_interval': 100, 'test_episodes': 2,\n"
