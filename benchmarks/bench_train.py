@@ -10,11 +10,11 @@ gradient step on 32 episodes per finished episode, the algorithm's own hyperpara
 - the part of the update spent in the GRU recurrences (``rnn ms``: sequential over time, the lever's bound);
 - peak resident memory of the process, and the bytes the replay buffer needs once full (5000 episodes).
 
-Reference (../shared/reference-curves/README.md): the original codes run at about 125-134 env steps/s with
+Reference (mask/reports/reference_curves/README.md): the original codes run at about 125-134 env steps/s with
 training on this kind of machine (MASIA on Hallway Group, RiskQ on MACF).
 
     python benchmarks/bench_train.py [--episodes 60] [--algos mask,masia] [--envs hallway_group,macf]
-                                     [--vs-rev ff80b6d] [--repeats 3]
+                                     [--vs-rev REV] [--repeats 3]
 
 ``--vs-rev REV`` exports revision REV of this repository (``git archive``) to a temporary folder and measures it
 with this same harness (a subprocess with PYTHONPATH pointing at the export), alternating with this checkout
@@ -251,7 +251,7 @@ def main() -> int:
         "clipping, optimiser step; cpu = process CPU time per update). rnn ms: of the update, the GRU recurrences (online and "
         "target forward with their input projections, and the backward; sequential over time, so fusing the rest "
         "cannot touch them); '-' for a revision without mask.parts.gru. vs orig: against the original code's "
-        "throughput with training on this kind of machine (../shared/reference-curves/README.md); '-' where no "
+        "throughput with training on this kind of machine (mask/reports/reference_curves/README.md); '-' where no "
         "reference was measured."
     )
     return 0

@@ -3,7 +3,7 @@
 One flat dataclass, `RunConfig`, holds every setting of a run. Its values are resolved in layers, each
 overriding the one before:
 
-1. the field defaults below (the shared EPyMARL/pymarl values of ``../shared/specs/algorithms.md``);
+1. the field defaults below (the shared EPyMARL/pymarl values, ``docs/ALGORITHMS.md`` section 1.5);
 2. the environment's paper protocol (its ``mask.envs.Facts``: training steps, test episodes);
 3. the algorithm's declaration (``mask.registry``): which part fills each slot and its own hyperparameters;
 4. the profile (``studies/profiles.toml``, ``mask.profiles``: ``quick``, ``short``, ``paper``, ...);

@@ -1,6 +1,6 @@
 """The multi-agent controller: channel -> encoder -> agent network -> head, composed from a RunConfig.
 
-Data flow of a step (all tensors batched over B and N; ``../shared/DESIGN.md``): observations o [B,N,d_o] ->
+Data flow of a step (all tensors batched over B and N; ``docs/ARCHITECTURE.md``): observations o [B,N,d_o] ->
 channel (scores c, mask b, gate) -> encoder over the gated observations b*o -> z -> agent
 concat(f_o(o_i), g_i * z, id_i) -> GRU -> head. In training the same modules run over whole replayed
 sequences [B, T+1, ...] at once: every recurrent input is known in advance, so nn.GRU runs the sequence in one

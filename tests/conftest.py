@@ -43,8 +43,8 @@ def tiny():
 # `make test` runs the suite on every core (pytest-xdist, --dist loadgroup). The modules below start a local Ray
 # (or a `ray start --head` cluster, or a sweep from a built wheel): they run one after the other on one worker,
 # so that two Ray clusters never compete for the same two cores while their runs are timed or killed. (Two
-# groups, one per worker, were tried on 2026-12-14: no faster on 2 cores, and the cluster test's servers then
-# started too slowly.) This group is the suite's critical path: about 850 of the 945 s measured from a fresh clone.
+# groups, one per worker, were tried: no faster on 2 cores, and the cluster test's servers then started too
+# slowly.) This group is the suite's critical path: about 850 of the 945 s measured from a fresh clone.
 RAY_MODULES = {
     "test_sweep.py",
     "test_sweep_cluster.py",

@@ -1,6 +1,6 @@
 """Behaviour pinned across refactors: a fixed config and seed give the run key and the metric history recorded
-in ``tests/fixtures/behaviour_pin.json`` (recorded by ``tests/fixtures/record_behaviour.py`` before the issue-14
-refactor), and every declared experiment keeps the run keys of its series (they name runs already trained)."""
+in ``tests/fixtures/behaviour_pin.json`` (recorded by ``tests/fixtures/record_behaviour.py`` before the first
+refactor of the harness), and every declared experiment keeps the run keys of its series (they name runs already trained)."""
 
 from __future__ import annotations
 

@@ -168,7 +168,8 @@ def test_the_flag_passes_the_gate_a_gradient_for_a_zero_observation():
 
 
 def test_mask_config_choices_and_the_literal_zero_fill():
-    # issue 21's decision: MASK flags silence and balances its losses; the paper's forms stay the literal variant
+    # the component ladder's decision: MASK flags silence and balances its losses; the paper's forms stay the
+    # literal variant
     for env in ("hallway_group", "macf"):
         for algo in ("mask", "random_k"):
             cfg = resolve({"algo": algo, "env": env})

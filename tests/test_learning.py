@@ -41,7 +41,7 @@ def _best_win_rate(overrides: dict, experiment: str) -> float:
 def test_iqn_head_mask_learns_a_3_3_corridor(home):
     rate = _best_win_rate(
         # the head's learning at MASK's settings of results version 2: at its new defaults (loss balance, silence
-        # flag) this corridor's best test win rate was 0.74 within the same 6000 steps (issue 21's closing note)
+        # flag) this corridor's best test win rate was 0.74 within the same 6000 steps
         {
             "algo": "mask",
             "t_max": 6000,

@@ -432,7 +432,7 @@ def test_the_diagnosis_is_written_without_gradient_metrics_or_a_fixed_run(tmp_pa
 
 
 def test_runs_at_a_superseded_default_are_left_out_of_the_figures_and_named(tmp_path):
-    """A series whose defaults moved (issue 21: MASK's) keeps its old runs in the store under the same label;
+    """A series whose defaults moved (MASK's) keeps its old runs in the store under the same label;
     only the run keys the experiment file declares now count, the others are named in the notes."""
     from mask import experiments
     from mask.reports import build

@@ -1,6 +1,6 @@
 """Hallway (NDQ/MASIA ``join1``) and Hallway Group (MASIA ``hallway_group``, class ``JoinNEnv``).
 
-Rules follow ../shared/specs/environments.md sections 1 and 2 (cited below as "spec 2.2" etc.).
+Rules follow docs/ENVIRONMENTS.md sections 1 and 2 (cited below as "spec 2.2" etc.).
 Both envs share one core: the two-agent Hallway is Hallway Group with a single group and a position-only
 observation (spec 1.3 equals spec 2.2 with G = 1: the only group wins or fails, either of which ends the
 episode, and no simultaneous arrival is possible).
@@ -18,7 +18,7 @@ Quirks reproduced "as shipped" (spec 2.2 step 5, 2.5, 4.1-4.2):
 but the penalised groups' members go back to their pre-step positions, the groups reopen, the wins are not
 counted (``win_group`` is recorded after the correction), and the groups may try again.
 
-Deliberate departures from the original, all from the issue: randomness comes from each copy's own
+Deliberate departures from the original: randomness comes from each copy's own
 counter-based stream (spec 4.4: the original reseeds NumPy's global RNG and ignores the seed); a time-out
 is a truncation, not a termination (spec 4.5), unless the limit step is itself a terminal step.
 """

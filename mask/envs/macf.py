@@ -1,6 +1,6 @@
 """MACF: Multi-Agent Car Following (RiskQ ``macf``, class ``MultiAgentCar``, map ``macf_opt``).
 
-Rules follow ../shared/specs/environments.md section 3 ("spec 3.3" etc.). Two cars on a line start at
+Rules follow docs/ENVIRONMENTS.md section 3 ("spec 3.3" etc.). Two cars on a line start at
 rest at 0 and must both stop inside ``|x - 2.5| < 0.01``. Quirks reproduced as shipped:
 
 * the 21 accelerations ``(2/21)*k + (-1)`` have no zero and top out at 19/21 (spec 3.2);
@@ -12,7 +12,7 @@ rest at 0 and must both stop inside ``|x - 2.5| < 0.01``. Quirks reproduced as s
 * every float64 operation is done in the original's order (spec 3.3a): positions lie on a lattice and a
   different order flips the 0.3 proximity bonus on exact ties.
 
-Departures (from the issue): the crash draws come from each copy's counter-based stream (two draws per
+Departures: the crash draws come from each copy's counter-based stream (two draws per
 step, one per car, whether or not the car is overspeeding) instead of Python's ``random``; hitting the
 limit is a truncation unless both cars reach on that step (spec 4.5).
 """

@@ -1,6 +1,6 @@
 """The recurrent per-agent network (shared parameters across agents): inputs -> fc1 + ReLU -> GRU -> h.
 
-Spec: ../shared/specs/algorithms.md §1.1 (QMIX ``rnn_agent.py``, oxwhirl/pymarl) and §3.3 (MASIA
+Spec: docs/ALGORITHMS.md §1.1 (QMIX ``rnn_agent.py``, oxwhirl/pymarl) and §3.3 (MASIA
 ``masia_agent.py``, chenf-ai/MASIA); paper §"Risk-Sensitive Policy Head". Two input forms:
 
 * with an encoder (``repr_dim`` = Dz given): concat(f_o(o_i), g_i * z, onehot(i)), f_o = Linear(d_o, 32) with no

@@ -1,6 +1,6 @@
 """The communication channel: who transmits its observation this step, the erasure model and the accounting.
 
-Spec: ../shared/specs/algorithms.md §5 (straight-through estimators) and §6 (A-SIG: scorer, central arbiter,
+Spec: docs/ALGORITHMS.md §5 (straight-through estimators) and §6 (A-SIG: scorer, central arbiter,
 top-K); paper §"Arbiter-Assisted Semantic Information Gating". New code: no public repository implements A-SIG.
 
 Kinds (the slot's registry ``CHANNELS``, name -> class, at the end of the module): "none" (nobody transmits;

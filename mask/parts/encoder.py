@@ -1,7 +1,7 @@
 """MASIA's attention aggregator over gated observations (``AttentionEncoder``) and its representation losses
 (``ReprModel``).
 
-Spec: ../shared/specs/algorithms.md §3.2 (``ObAttnAEEnc``, chenf-ai/MASIA ``ob_attn_ae.py``) and §3.4
+Spec: docs/ALGORITHMS.md §3.2 (``ObAttnAEEnc``, chenf-ai/MASIA ``ob_attn_ae.py``) and §3.4
 (``repr_train`` in ``masia_learner.py``, ``latent_models/mlp.py``); paper §"Self-Supervised Selective State
 Aggregation". Shapes: B batch, T time, N agents, d_o obs dim, Dz = N * repr_dim.
 

@@ -1,6 +1,6 @@
 """Per-agent output heads: GRU hidden h [..., N, H] (+ quantile fractions) -> quantiles [..., N, A, Nq].
 
-Spec: ../shared/specs/algorithms.md §1.1 (QMIX fc2, oxwhirl/pymarl ``rnn_agent.py``), §2.1 (RiskQ
+Spec: docs/ALGORITHMS.md §1.1 (QMIX fc2, oxwhirl/pymarl ``rnn_agent.py``), §2.1 (RiskQ
 ``riskq_agent_qrdqn.py`` "qrdqn_rnn" and ``iqn_rnn_agent.py``, xmu-rl-3dv/RiskQ) and §4 (IQN, google/dopamine).
 All three heads share one interface so the learner never branches on the head type:
 

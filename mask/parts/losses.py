@@ -1,7 +1,7 @@
 """Losses: the quantile Huber loss and the masked MSE (the TD(lambda) targets the learner trains on are
 ``mask.learner.lambda_returns``; pymarl2's recursion they are tested against is ``tests/reference_targets.py``).
 
-Spec: ../shared/specs/algorithms.md §1.3-1.4 (pymarl ``q_learner.py``, hijkzzz/pymarl2
+Spec: docs/ALGORITHMS.md §1.3-1.4 (pymarl ``q_learner.py``, hijkzzz/pymarl2
 ``utils/rl_utils.py`` ``build_td_lambda_targets``), §2.5 (RiskQ ``riskq_learner.py``) and §4 (IQN quantile Huber
 loss, google/dopamine). All targets broadcast over an optional trailing quantile axis.
 """

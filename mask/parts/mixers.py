@@ -1,6 +1,6 @@
 """Monotonic mixers: per-agent values/quantiles q [B, T, N, Nq] + state [B, T, d_s] (+ taus) -> [B, T, Nq].
 
-Spec: ../shared/specs/algorithms.md §1.2 (QMIX, oxwhirl/pymarl ``qmix.py``), §2.4 (RiskQ ``riskq_mixer.py``,
+Spec: docs/ALGORITHMS.md §1.2 (QMIX, oxwhirl/pymarl ``qmix.py``), §2.4 (RiskQ ``riskq_mixer.py``,
 xmu-rl-3dv/RiskQ, type "weighted"), §2.3 and §6 (why MASK's weights are tau-independent by default).
 Every mixer applies the same mixing to each quantile column k (a scalar Q is the case Nq = 1); all have
 dQ_tot / dq_i >= 0.

@@ -1,6 +1,6 @@
 """Distortion risk measures in two equivalent forms: weights on quantile fractions and inverse-distortion quadrature.
 
-Spec: ../shared/specs/algorithms.md §2.2 (RiskQ ``utils/risk.py``, xmu-rl-3dv/RiskQ) and §4 (IQN distortions,
+Spec: docs/ALGORITHMS.md §2.2 (RiskQ ``utils/risk.py``, xmu-rl-3dv/RiskQ) and §4 (IQN distortions,
 Dabney et al. 2018). A distortion risk measure is rho(Z) = int_0^1 F_Z^{-1}(tau) dg(tau) with g: [0,1] -> [0,1]
 increasing. Two ways to evaluate it from quantiles:
 

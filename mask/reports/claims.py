@@ -9,8 +9,8 @@ boundary, when a series it needs has no runs or when one has fewer than ``MIN_SE
 Learning preconditions. A claim that presupposes learning (a plateau, "comparable", "matches", "beats", the
 MACF stability claims) would pass on untrained, flat and equal curves; a comparison of returns or crashes
 between MACF policies that never left the untrained level says nothing about the methods either (a car that
-never moves never crashes), so the MACF return and crash comparisons declare it too (added 2026-12-15, after
-seeing MACF runs that had not learned at 500k steps: it can only turn a verdict into *inconclusive*). Such a
+never moves never crashes), so the MACF return and crash comparisons declare it too (a precondition can only turn a verdict into
+*inconclusive*). Such a
 claim declares a ``Learned`` precondition, fixed here with its criterion: the best of the series it compares
 (mean over seeds of the *final* value) must have left the untrained level, on Hallway Group at least half the
 optimum (``HALF_OPTIMUM`` = 1.0 of 2.0 group wins), on MACF a test return above the random-play level

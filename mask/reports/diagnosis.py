@@ -3,7 +3,7 @@
 Default runs (picked from the store by tags, both FINISHED, of the profile and results version):
 
 - the Figure 2 MASK (K=4) run of the seed whose final test group-win is lowest (a plateaued seed), among the
-  runs the Figure 2 file declares now (MASK's current defaults: since issue 21's decision, balance + flag);
+  runs the Figure 2 file declares now (MASK's current defaults: loss balance + silence flag);
 - the component-ladder run (``studies/ablation_mask_components.toml``) with the highest final test group-win
   among the series whose label starts with ``FIX_PREFIX`` (MASK with a fix).
 

@@ -1,8 +1,8 @@
 """Our baselines beside the original codes' learning curves: one figure per baseline and a table saying where
 ours falls outside the original seeds' spread.
 
-The reference curves (``reference_curves/``, copied from ``../shared/reference-curves/``, with its README) are
-the original public codes run unmodified on this kind of machine: QMIX and MASIA on Hallway Group
+The reference curves (``reference_curves/``, with a README saying how each was made) are the original public
+codes run unmodified on this kind of machine: QMIX and MASIA on Hallway Group
 (chenf-ai/MASIA@0106fea; QMIX with three seeds), QMIX and RiskQ on MACF (xmu-rl-3dv/RiskQ@5d7bcc1; one seed).
 
 The comparison, stated before any data: both sides are smoothed with a centred moving average over

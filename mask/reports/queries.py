@@ -10,8 +10,8 @@ version, or made before versions existed (no tag), are left out and named in the
 Declared run keys: a run of a declared experiment counts only if its run key is one the experiment file gives
 under the run's profile (``declared_keys``). A new default of one algorithm changes that algorithm's run keys
 and no other's (``mask.config.ADDED_KEYS``), without a new results version: the runs made at the old default
-stay in the store, under their experiment and series label, but are no longer the experiment's numbers (issue
-21: MASK's Figure 2 runs at the old default beside the runs at the new one). They are left out and named
+stay in the store, under their experiment and series label, but are no longer the experiment's numbers (for
+instance MASK's Figure 2 runs at an old default beside the runs at the new one). They are left out and named
 with the runs of other results versions. An experiment no file declares (or a profile its file does not
 have) keeps every run of the current results version.
 """
