@@ -30,25 +30,33 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import config, profiles, schema, tomlfile, tracking
+from mask import config, profiles, schema, tomlfile
 from mask.tomlfile import flatten
-
-TOP_KEYS = {
-    "experiment",
-    "description",
-    "env",
-    "seeds",
-    "common",
-    "profiles",
-    "series",
-    "metrics",
-    "reproduce",
-    "figure",
-}
 
 
 class ExperimentError(tomlfile.FileError):
     """A bad experiment file or request: the message names the file and the offending entry."""
+
+
+SCHEMA = tomlfile.Schema(
+    "experiment file",
+    frozenset(
+        {
+            "experiment",
+            "description",
+            "env",
+            "seeds",
+            "common",
+            "profiles",
+            "series",
+            "metrics",
+            "reproduce",
+            "figure",
+        }
+    ),
+    ("experiment", "env", "seeds", "series"),
+    ExperimentError,
+)
 
 
 @dataclass
@@ -93,42 +101,24 @@ class Experiment:
 
 
 def int_list(value: Any, where: str) -> list[int]:
-    return tomlfile.seeds(value, where, ExperimentError)
+    return SCHEMA.seeds(value, where)
 
 
 def load_experiment(path: str | os.PathLike) -> Experiment:
-    path = tomlfile.find_file(path, ExperimentError)
-    data = tomlfile.read(path, ExperimentError)
-    unknown = set(data) - TOP_KEYS
-    if unknown:
-        raise ExperimentError(
-            f"{path}: unknown top-level key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}"
-        )
-    for key in ("experiment", "env", "seeds", "series"):
-        if key not in data:
-            raise ExperimentError(f"{path}: missing required key '{key}'")
-    if not isinstance(data["experiment"], str) or not data["experiment"].strip():
-        raise ExperimentError(f"{path}: 'experiment' must be a non-empty string")
-    try:
-        tracking.check_name(data["experiment"].strip(), "'experiment' name")
-    except tracking.BadNameError as exc:
-        raise ExperimentError(f"{path}: {exc}") from None
+    path, data = SCHEMA.load(path)
+    name = SCHEMA.name(data, "experiment", path)
     series = data["series"]
     if not isinstance(series, list) or not series or not all(isinstance(s, dict) for s in series):
         raise ExperimentError(f"{path}: 'series' must be a non-empty array of tables ([[series]])")
-    own_profiles = data.get("profiles", {})
-    if not isinstance(own_profiles, dict) or not all(isinstance(v, dict) for v in own_profiles.values()):
-        raise ExperimentError(f"{path}: 'profiles' must be tables ([profiles.<name>])")
-    common = data.get("common", {})
-    if not isinstance(common, dict):
-        raise ExperimentError(f"{path}: 'common' must be a table")
+    own_profiles = SCHEMA.profiles(data, path)
+    common = SCHEMA.table(data, "common", path)
     env = str(data["env"])
     shared = {name: prof.for_env(env) for name, prof in profiles.load().items()}
     merged = {name: prof for name, prof in shared.items() if prof is not None}
     for name, own in own_profiles.items():  # the file's own keys over the shared profile of that name
         merged[name] = {**merged.get(name, {}), **flatten(own)}
     return Experiment(
-        name=data["experiment"].strip(),
+        name=name,
         path=path,
         env=env,
         seeds=int_list(data["seeds"], str(path)),
@@ -136,20 +126,10 @@ def load_experiment(path: str | os.PathLike) -> Experiment:
         profiles=merged,
         series=series,
         description=str(data.get("description", "")),
-        metrics=metric_list(data.get("metrics", []), path),
-        reproduce=reproduce_place(data, path, ExperimentError),
+        metrics=SCHEMA.test_metrics(data.get("metrics", []), "metrics", path),
+        reproduce=SCHEMA.reproduce(data, path),
         figure=figure_name(data, path),
     )
-
-
-def reproduce_place(data: dict[str, Any], path: Path, error: type[tomlfile.FileError]) -> int | None:
-    """The file's ``reproduce = <n>``: its place in the paper's manifest (a positive integer), or None."""
-    place = data.get("reproduce")
-    if place is not None and (isinstance(place, bool) or not isinstance(place, int) or place < 1):
-        raise error(
-            f"{path}: 'reproduce' must be a positive integer (its place in `mask reproduce`), got {place!r}"
-        )
-    return place
 
 
 def figure_name(data: dict[str, Any], path: Path) -> str | None:
@@ -179,7 +159,7 @@ def manifest() -> tuple[ManifestEntry, ...]:
     figures: dict[str, Path] = {}
     for path in sorted(tomlfile.studies_dir().glob("*.toml")):
         data = tomlfile.read(path, ExperimentError)
-        place = reproduce_place(data, path, ExperimentError)
+        place = SCHEMA.reproduce(data, path)
         if place is None:
             continue
         kind = str(data.get("kind", "training"))
@@ -190,15 +170,6 @@ def manifest() -> tuple[ManifestEntry, ...]:
             figures[figure] = path
         entries.append(ManifestEntry(path, kind, place, figure))
     return tuple(sorted(entries, key=lambda e: (e.kind != "training", e.place, e.path.name)))
-
-
-def metric_list(value: Any, path: Path) -> list[str]:
-    """The optional ``metrics = [...]`` an experiment's generic figures draw (test metrics of its runs)."""
-    if not isinstance(value, list) or not all(
-        isinstance(m, str) and m.startswith(schema.TEST_PREFIX) for m in value
-    ):
-        raise ExperimentError(f"{path}: 'metrics' must be a list of test metrics ({schema.TEST_PREFIX}...)")
-    return list(value)
 
 
 def series_variants(entry: dict[str, Any], where: str) -> list[dict[str, Any]]:

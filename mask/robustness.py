@@ -53,19 +53,6 @@ from mask import config, envs, experiments, schema, tomlfile, tracking
 from mask.reports.queries import is_current
 
 KIND = "robustness"
-TOP_KEYS = {
-    "kind",
-    "experiment",
-    "description",
-    "source",
-    "from_series",
-    "metrics",
-    "eval_seed",
-    "axis",
-    "profiles",
-    "reproduce",
-}
-PROFILE_KEYS = {"episodes"}
 TAG_AXIS = "mask.robustness.axis"
 TAG_VALUE = "mask.robustness.value"
 TAG_EVAL_KEY = "mask.eval_key"
@@ -75,6 +62,28 @@ TAG_SOURCE_RUN_KEY = "mask.robustness.source_run_key"  # run key of the evaluate
 
 class RobustnessError(experiments.ExperimentError):
     """A bad robustness file or request: the message names the file and the offending entry."""
+
+
+SCHEMA = tomlfile.Schema(
+    "robustness file",
+    frozenset(
+        {
+            "kind",
+            "experiment",
+            "description",
+            "source",
+            "from_series",
+            "metrics",
+            "eval_seed",
+            "axis",
+            "profiles",
+            "reproduce",
+        }
+    ),
+    ("experiment", "source", "axis"),
+    RobustnessError,
+    profile_keys=frozenset({"episodes"}),
+)
 
 
 @dataclass
@@ -130,7 +139,7 @@ class Result:
 
 def file_kind(path: str | os.PathLike) -> str:
     """``kind`` of a declared experiment file: "training" (the default) or "robustness"."""
-    data = tomlfile.read(tomlfile.find_file(path, RobustnessError), RobustnessError)
+    _, data = SCHEMA.read(path)
     return str(data.get("kind", "training"))
 
 
@@ -144,25 +153,14 @@ def declared() -> list[Path]:
 
 
 def load(path: str | os.PathLike) -> Robustness:
-    path = tomlfile.find_file(path, RobustnessError)
-    data = tomlfile.read(path, RobustnessError)
+    path, data = SCHEMA.read(path)
     where = str(path)
     if data.get("kind") != KIND:
         raise RobustnessError(
             f"{where}: not a robustness file (kind = {data.get('kind')!r}, expected {KIND!r})"
         )
-    unknown = set(data) - TOP_KEYS
-    if unknown:
-        raise RobustnessError(
-            f"{where}: unknown top-level key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}"
-        )
-    for key in ("experiment", "source", "axis"):
-        if key not in data:
-            raise RobustnessError(f"{where}: missing required key '{key}'")
-    try:
-        name = tracking.check_name(str(data["experiment"]).strip(), "'experiment' name")
-    except tracking.BadNameError as exc:
-        raise RobustnessError(f"{where}: {exc}") from None
+    SCHEMA.check(data, path)
+    name = SCHEMA.name(data, "experiment", path)
     try:
         beside = path.parent / str(data["source"])  # a source beside the file, else a declared experiment
         source_path = (
@@ -220,31 +218,15 @@ def load(path: str | os.PathLike) -> Robustness:
         if bad:
             raise RobustnessError(f"{where}: [axis] erasure_p values are probabilities in [0, 1], got {bad}")
         values = [float(v) for v in values]
-    metrics = data.get("metrics", [])
-    try:
-        metrics = experiments.metric_list(metrics, path)
-    except experiments.ExperimentError as exc:
-        raise RobustnessError(str(exc)) from None
+    metrics = SCHEMA.test_metrics(data.get("metrics", []), "metrics", path)
     if not metrics:
         metrics = list(envs.facts(source.env).headline_tests())
-    experiments.reproduce_place(data, path, RobustnessError)
-    eval_seed = data.get("eval_seed", 0)
-    if isinstance(eval_seed, bool) or not isinstance(eval_seed, int) or eval_seed < 0:
-        raise RobustnessError(f"{where}: 'eval_seed' must be a non-negative integer, got {eval_seed!r}")
-    profiles = data.get("profiles", {})
-    if not isinstance(profiles, dict) or not all(isinstance(v, dict) for v in profiles.values()):
-        raise RobustnessError(f"{where}: 'profiles' must be tables ([profiles.<name>])")
+    SCHEMA.reproduce(data, path)
+    eval_seed = SCHEMA.integer(data.get("eval_seed", 0), f"{where}: 'eval_seed'", 0, "a non-negative integer")
+    profiles = SCHEMA.profiles(data, path)
     for pname, prof in profiles.items():
-        bad = set(prof) - PROFILE_KEYS
-        if bad:
-            raise RobustnessError(
-                f"{where}: [profiles.{pname}] unknown key(s) {sorted(bad)}; allowed: {sorted(PROFILE_KEYS)}"
-            )
-        eps = prof.get("episodes")
-        if eps is not None and (isinstance(eps, bool) or not isinstance(eps, int) or eps < 1):
-            raise RobustnessError(
-                f"{where}: [profiles.{pname}] episodes must be a positive integer, got {eps!r}"
-            )
+        if prof.get("episodes") is not None:
+            SCHEMA.integer(prof["episodes"], f"{where}: [profiles.{pname}] episodes", 1, "a positive integer")
         if pname not in source.profiles:
             raise RobustnessError(
                 f"{where}: [profiles.{pname}] has no counterpart in the source {source.path.name} "

@@ -1,33 +1,12 @@
 """Optuna studies over Ray: each trial's seeds run as Ray tasks (through ``mask.sweep``), MLflow keeps the
 study as one parent run with one child run per trial and seed.
 
-A study file (``studies/study_lambda_repr.toml``)::
-
-    study = "lambda_repr"                  # Optuna study name (and MLflow experiment "study_lambda_repr")
-    env = "hallway_group"
-    algo = "mask"
-    seeds = [1, 2]                         # every trial runs all of them, in parallel
-    n_trials = 12
-    metric = "test/win_group_mean"         # read from the runs' MLflow metric history
-    direction = "maximize"
-    objective = "mean_over_training"       # or "final": the statistic of each seed's curve, then mean over seeds
-    sampler_seed = 7                       # TPESampler(seed=...)
-    n_startup_trials = 4                   # random trials before TPE
-    [pruner]                               # MedianPruner on the intermediate values (optional)
-    n_startup_trials = 3
-    n_warmup_steps = 0
-    [fixed]                                # config overrides of every trial (budget, K, risk, ...)
-    k = 4
-    [params.lambda_repr]                   # the search space: float/int (low, high, log, step) or categorical
-    low = 1e-3
-    high = 10.0
-    log = true
+The study file (its format, reading and checks, the trial configs and the storage) is ``mask.study_file``.
 
 Intermediate values: once a trial's seeds are done, the seed-mean curve's running mean (the objective so
 far) is reported at each evaluation step, and the trial is pruned if the pruner says so.
 
-Storage: ``$MASK_OPTUNA_STORAGE``, else the file's ``storage``, else ``sqlite:///<runs_dir>/optuna/optuna.db``
-(an RDB URL such as PostgreSQL for a cluster). Running the same command again resumes the study
+Storage: ``study_file.storage_url``. Running the same command again resumes the study
 (``load_if_exists``): finished trials count towards ``n_trials``; a trial left RUNNING by a killed driver is
 marked FAIL and its parameters are enqueued again, so its runs resume from their checkpoints. On another
 machine: ``mask study-export`` there, ``mask study-import`` here, then the same command (``mask.study_transfer``).
@@ -40,193 +19,17 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import config, experiments, progress, schema, sweep, throughput, tomlfile, tracking
+from mask import config, experiments, progress, schema, study_file, sweep, throughput, tracking
 from mask.reports import aggregate, queries
 
-TOP_KEYS = {
-    "study",
-    "description",
-    "experiment",
-    "env",
-    "algo",
-    "seeds",
-    "n_trials",
-    "metric",
-    "direction",
-    "objective",
-    "sampler_seed",
-    "n_startup_trials",
-    "pruner",
-    "fixed",
-    "params",
-    "storage",
-    "profiles",
-    "late_metrics",
-}
-PROFILE_KEYS = {"n_trials", "seeds", "fixed", "pruner"}
-DEFAULT_PROFILE = "default"
 HEARTBEAT_S = int(os.environ.get("MASK_OPTUNA_HEARTBEAT", "10"))  # Optuna RDB heartbeat of a running trial
-OBJECTIVES = ("mean_over_training", "final")
-PARAM_KEYS = {"type", "low", "high", "log", "step", "choices"}
 RETRY_OF = "retry_of"  # user attr of an enqueued copy of an interrupted trial: the interrupted trial's number
-
-
-class StudyError(tomlfile.FileError):
-    """A bad study file: the message names the file and the offending entry."""
-
-
-@dataclass
-class StudySpec:
-    name: str
-    path: Path
-    experiment: str
-    env: str
-    algo: str
-    seeds: list[int]
-    n_trials: int
-    metric: str
-    direction: str
-    objective: str
-    sampler_seed: int
-    n_startup_trials: int
-    pruner: dict[str, Any] | None
-    fixed: dict[str, Any]
-    params: dict[str, dict[str, Any]]
-    storage: str | None = None
-    description: str = ""
-    profile: str = DEFAULT_PROFILE
-    late_metrics: list[str] = field(default_factory=list)  # recorded per trial over late training
-    profiles: tuple[str, ...] = ()
-
-
-def load_study(path: str | os.PathLike, profile: str = DEFAULT_PROFILE) -> StudySpec:
-    """Load and validate a study file. ``profile``: ``default`` (the file's top-level settings) or a declared
-    ``[profiles.<name>]`` that overrides ``n_trials``, ``seeds``, ``pruner`` and ``[fixed]`` keys; a profile other
-    than the default is its own Optuna study (``<study>-<profile>``) and MLflow experiment, so a pipeline check
-    never mixes with the real study."""
-    p = tomlfile.find_file(path, StudyError, "study file")
-    d = tomlfile.read(p, StudyError)
-    unknown = set(d) - TOP_KEYS
-    if unknown:
-        raise StudyError(f"{p}: unknown key(s) {sorted(unknown)}; allowed: {sorted(TOP_KEYS)}")
-    for key in ("study", "env", "algo", "seeds", "params", "metric"):
-        if key not in d:
-            raise StudyError(f"{p}: missing required key '{key}'")
-    name = str(d["study"]).strip()
-    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
-        raise StudyError(f"{p}: 'study' must be a simple name (letters, digits, _ . -), got {name!r}")
-    profiles = d.get("profiles", {})
-    if not isinstance(profiles, dict) or not all(isinstance(v, dict) for v in profiles.values()):
-        raise StudyError(f"{p}: 'profiles' must be tables ([profiles.<name>])")
-    experiment = str(d.get("experiment", f"study_{name}"))
-    if profile != DEFAULT_PROFILE:
-        if profile not in profiles:
-            raise StudyError(
-                f"{p}: no profile '{profile}' (declared: {', '.join([DEFAULT_PROFILE, *profiles])})"
-            )
-        prof = profiles[profile]
-        bad = set(prof) - PROFILE_KEYS
-        if bad:
-            raise StudyError(
-                f"{p}: [profiles.{profile}] unknown key(s) {sorted(bad)}; allowed: {sorted(PROFILE_KEYS)}"
-            )
-        d = {
-            **d,
-            **{k: v for k, v in prof.items() if k != "fixed"},
-            "fixed": {**d.get("fixed", {}), **prof.get("fixed", {})},
-        }
-        name, experiment = f"{name}-{profile}", f"{experiment}_{profile}"
-    seeds = tomlfile.seeds(d["seeds"], str(p), StudyError)
-    direction = d.get("direction", "maximize")
-    if direction not in ("maximize", "minimize"):
-        raise StudyError(f"{p}: 'direction' must be maximize or minimize, got {direction!r}")
-    objective = d.get("objective", "mean_over_training")
-    if objective not in OBJECTIVES:
-        raise StudyError(f"{p}: 'objective' must be one of {OBJECTIVES}, got {objective!r}")
-    n_trials = d.get("n_trials", 10)
-    if not isinstance(n_trials, int) or n_trials < 1:
-        raise StudyError(f"{p}: 'n_trials' must be a positive integer, got {n_trials!r}")
-    metric = str(d["metric"])
-    if not metric.startswith(schema.TEST_PREFIX):
-        raise StudyError(f"{p}: 'metric' must be a test metric ({schema.TEST_PREFIX}...), got {metric!r}")
-    params = d["params"]
-    if not isinstance(params, dict) or not params:
-        raise StudyError(f"{p}: 'params' must have at least one [params.<config key>] table")
-    for key, spec in params.items():
-        where = f"{p}: [params.{key}]"
-        if not isinstance(spec, dict):
-            raise StudyError(f"{where} must be a table")
-        bad = set(spec) - PARAM_KEYS
-        if bad:
-            raise StudyError(f"{where}: unknown field(s) {sorted(bad)}; allowed: {sorted(PARAM_KEYS)}")
-        if "choices" in spec:
-            if not isinstance(spec["choices"], list) or not spec["choices"]:
-                raise StudyError(f"{where}: 'choices' must be a non-empty list")
-        elif not ("low" in spec and "high" in spec) or not spec["low"] < spec["high"]:
-            raise StudyError(f"{where}: needs low < high (or choices)")
-        elif spec.get("log") and spec["low"] <= 0:
-            raise StudyError(f"{where}: a log-scale range needs low > 0")
-    fixed = tomlfile.flatten(d.get("fixed", {}))
-    pruner = d.get("pruner")
-    late = d.get("late_metrics", [])
-    if not isinstance(late, list) or not all(
-        isinstance(m, str) and m.startswith(schema.TEST_PREFIX) for m in late
-    ):
-        raise StudyError(f"{p}: 'late_metrics' must be a list of test metrics ({schema.TEST_PREFIX}...)")
-    study = StudySpec(
-        name=name,
-        path=p,
-        experiment=experiment,
-        env=str(d["env"]),
-        profile=profile,
-        late_metrics=list(late),
-        profiles=(DEFAULT_PROFILE, *profiles),
-        algo=str(d["algo"]),
-        seeds=seeds,
-        n_trials=n_trials,
-        metric=metric,
-        direction=direction,
-        objective=objective,
-        sampler_seed=int(d.get("sampler_seed", 0)),
-        n_startup_trials=int(d.get("n_startup_trials", 5)),
-        pruner=pruner,
-        fixed=fixed,
-        params=params,
-        storage=d.get("storage"),
-        description=str(d.get("description", "")),
-    )
-    # Validate the whole space now: the bounds of every parameter must resolve to a valid config.
-    for corner in ("low", "high"):
-        values = {k: (s["choices"][0] if "choices" in s else s[corner]) for k, s in params.items()}
-        try:
-            config.resolve(trial_overrides(study, values, seeds[0]))
-        except config.ConfigError as exc:
-            raise StudyError(
-                f"{p}: the search space at its '{corner}' corner {values} is not a valid run: {exc}"
-            ) from None
-    return study
-
-
-def trial_overrides(study: StudySpec, values: dict[str, Any], seed: int) -> dict[str, Any]:
-    return {"env": study.env, "algo": study.algo, **study.fixed, **values, "seed": seed}
-
-
-def storage_url(study: StudySpec) -> str:
-    env = os.environ.get("MASK_OPTUNA_STORAGE", "").strip()
-    if env:
-        return env
-    if study.storage:
-        return str(study.storage)
-    d = tracking.runs_dir() / "optuna"
-    d.mkdir(parents=True, exist_ok=True)
-    return f"sqlite:///{(d / 'optuna.db').as_posix()}"
 
 
 def _redact(url: str) -> str:
@@ -258,7 +61,7 @@ def suggest(trial, params: dict[str, dict[str, Any]]) -> dict[str, Any]:
 # ---- MLflow parent run ------------------------------------------------------------------------------------
 
 
-def parent_run(study: StudySpec, exp_id: str, storage: str) -> str:
+def parent_run(study: study_file.StudySpec, exp_id: str, storage: str) -> str:
     import optuna
 
     flt = (
@@ -326,7 +129,7 @@ class _TrialFailed(Exception):
     pass
 
 
-def _make_study(study: StudySpec, storage: str):
+def _make_study(study: study_file.StudySpec, storage: str):
     """The Optuna study on its storage. An RDB storage (SQLite by default, PostgreSQL on a cluster) records a
     heartbeat of every running trial; a trial whose driver died (no heartbeat for ``3 * HEARTBEAT_S``) is failed
     by Optuna's own mechanism and ``RetryHeartbeatStaleTrialCallback`` enqueues its parameters again, so the study
@@ -407,10 +210,10 @@ def _counted(ostudy) -> int:
     )
 
 
-def estimate_line(study: StudySpec, remaining: int, cpus: int) -> str:
+def estimate_line(study: study_file.StudySpec, remaining: int, cpus: int) -> str:
     """The wall-time bound of the trials left (no pruning), from the measured throughput."""
     cfg = config.resolve(
-        trial_overrides(
+        study_file.trial_overrides(
             study,
             {k: (s["choices"][0] if "choices" in s else s["low"]) for k, s in study.params.items()},
             study.seeds[0],
@@ -436,7 +239,7 @@ class TrialMonitor:
     """The sweep controller of one trial: reports the objective so far to Optuna as evaluations arrive (from
     the progress board) and, when the pruner says so, asks every seed of the trial to stop."""
 
-    def __init__(self, trial, study: StudySpec, uids: list[str], t_max: int):
+    def __init__(self, trial, study: study_file.StudySpec, uids: list[str], t_max: int):
         self.trial, self.study, self.uids, self.t_max = trial, study, uids, t_max
         self.reported: set[int] = set()
         self.pruned_at: int | None = None
@@ -481,7 +284,7 @@ def intermediate_values(curves: list[dict[int, float]], objective: str) -> list[
 
 
 def optimize(
-    study: StudySpec,
+    study: study_file.StudySpec,
     *,
     address: str | None = None,
     max_retries: int = sweep.DEFAULT_MAX_RETRIES,
@@ -490,11 +293,10 @@ def optimize(
     out=None,
 ) -> StudyOutcome:
     import optuna
-    from optuna.trial import TrialState
 
     out = out or sys.stdout
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    storage = storage_url(study)
+    storage = study_file.storage_url(study)
     ostudy = _make_study(study, storage)
     ostudy.set_user_attr("optuna_version", optuna.__version__)
     ostudy.set_user_attr("study_file", str(study.path))
@@ -515,33 +317,7 @@ def optimize(
 
     def objective(trial) -> float:
         values = suggest(trial, study.params)
-        specs = []
-        for seed in study.seeds:
-            ov = trial_overrides(study, values, seed)
-            cfg = config.resolve(ov)
-            label = f"trial {trial.number}"
-            tags = {
-                schema.TAG_EXPERIMENT: study.experiment,
-                schema.TAG_SERIES: label,
-                schema.TAG_STUDY: study.name,
-                schema.TAG_TRIAL: str(trial.number),
-                schema.TAG_ROLE: "trial",
-                "mlflow.parentRunId": parent,
-                schema.TAG_PROFILE: cfg.profile,
-            }
-            specs.append(
-                experiments.RunSpec(
-                    study.experiment,
-                    str(study.path),
-                    "study",
-                    label,
-                    seed,
-                    ov,
-                    config.run_key(cfg),
-                    int(cfg.t_max),
-                    tags,
-                )
-            )
+        specs = trial_specs(study, trial.number, values, parent)
         shown = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in values.items())
         print(
             f"[study {study.name}] trial {trial.number}: {shown} x seeds {study.seeds}", file=out, flush=True
@@ -563,37 +339,8 @@ def optimize(
             trial.set_user_attr("failure", reasons[:2000])
             raise _TrialFailed(reasons)
         if monitor.pruned_at is not None or any(o.status == "STOPPED" for o in res.outcomes):
-            step = monitor.pruned_at
-            reason = f"pruned at t_env={step}: objective so far below the pruner's threshold"
-            for rid in filter(None, run_ids):
-                tracking.set_tags(rid, {schema.TAG_PRUNED: reason})
-            trial.set_user_attr("steps_saved", monitor.steps_saved)
-            tracking.log_metrics(
-                parent,
-                {"study/pruned_at_step": float(step or 0), "study/steps_saved": float(monitor.steps_saved)},
-                step=trial.number,
-            )
-            print(
-                f"[study {study.name}] trial {trial.number} pruned at t_env={step}; "
-                f"{monitor.steps_saved:,} env steps saved",
-                file=out,
-                flush=True,
-            )
-            raise optuna.TrialPruned(reason)
-        curves = queries.seed_curves(run_ids, study.metric)
-        if any(not c for c in curves):
-            raise _TrialFailed(f"a run has no '{study.metric}' history (wrong metric for {study.env}?)")
-        for step, value in intermediate_values(curves, study.objective):  # steps the monitor did not see
-            if step not in monitor.reported:
-                trial.report(value, step)
-        trial.set_user_attr(
-            "seed_objectives", [aggregate.objective_value([c], study.objective) for c in curves]
-        )
-        for m in study.late_metrics:
-            trial.set_user_attr(f"late:{m}", aggregate.late_value(queries.seed_curves(run_ids, m)))
-        value = aggregate.objective_value(curves, study.objective)
-        tracking.log_metrics(parent, {"study/objective": value}, step=trial.number)
-        return value
+            raise optuna.TrialPruned(_record_pruned(study, trial, monitor, run_ids, parent, out))
+        return _record_complete(study, trial, monitor, run_ids, parent)
 
     def after(ostudy_, frozen) -> None:
         try:
@@ -630,6 +377,84 @@ def optimize(
 
                 ray.shutdown()
 
+    return _finish(study, ostudy, parent, new, storage)
+
+
+def trial_specs(study: study_file.StudySpec, number: int, values: dict[str, Any], parent: str) -> list:
+    """The runs of trial ``number`` (one per seed) at the parameter ``values``, children of the parent run."""
+    specs = []
+    for seed in study.seeds:
+        ov = study_file.trial_overrides(study, values, seed)
+        cfg = config.resolve(ov)
+        label = f"trial {number}"
+        tags = {
+            schema.TAG_EXPERIMENT: study.experiment,
+            schema.TAG_SERIES: label,
+            schema.TAG_STUDY: study.name,
+            schema.TAG_TRIAL: str(number),
+            schema.TAG_ROLE: "trial",
+            "mlflow.parentRunId": parent,
+            schema.TAG_PROFILE: cfg.profile,
+        }
+        specs.append(
+            experiments.RunSpec(
+                study.experiment,
+                str(study.path),
+                "study",
+                label,
+                seed,
+                ov,
+                config.run_key(cfg),
+                int(cfg.t_max),
+                tags,
+            )
+        )
+    return specs
+
+
+def _record_pruned(study, trial, monitor: TrialMonitor, run_ids: list, parent: str, out) -> str:
+    """A pruned trial: its runs tagged, the env steps it saved recorded; returns the reason."""
+    step = monitor.pruned_at
+    reason = f"pruned at t_env={step}: objective so far below the pruner's threshold"
+    for rid in filter(None, run_ids):
+        tracking.set_tags(rid, {schema.TAG_PRUNED: reason})
+    trial.set_user_attr("steps_saved", monitor.steps_saved)
+    tracking.log_metrics(
+        parent,
+        {"study/pruned_at_step": float(step or 0), "study/steps_saved": float(monitor.steps_saved)},
+        step=trial.number,
+    )
+    print(
+        f"[study {study.name}] trial {trial.number} pruned at t_env={step}; "
+        f"{monitor.steps_saved:,} env steps saved",
+        file=out,
+        flush=True,
+    )
+    return reason
+
+
+def _record_complete(study, trial, monitor: TrialMonitor, run_ids: list, parent: str) -> float:
+    """A completed trial: the intermediate values the monitor did not report, the per-seed objectives and
+    late metrics as user attributes; returns the objective."""
+    curves = queries.seed_curves(run_ids, study.metric)
+    if any(not c for c in curves):
+        raise _TrialFailed(f"a run has no '{study.metric}' history (wrong metric for {study.env}?)")
+    for step, value in intermediate_values(curves, study.objective):  # steps the monitor did not see
+        if step not in monitor.reported:
+            trial.report(value, step)
+    trial.set_user_attr("seed_objectives", [aggregate.objective_value([c], study.objective) for c in curves])
+    for m in study.late_metrics:
+        trial.set_user_attr(f"late:{m}", aggregate.late_value(queries.seed_curves(run_ids, m)))
+    value = aggregate.objective_value(curves, study.objective)
+    tracking.log_metrics(parent, {"study/objective": value}, step=trial.number)
+    return value
+
+
+def _finish(study, ostudy, parent: str, new: int, storage: str) -> StudyOutcome:
+    """The outcome of the study so far: counts, the best trial (tags on the parent run), importances and the
+    report (artifacts of the parent run, which ends FINISHED)."""
+    from optuna.trial import TrialState
+
     trials = ostudy.get_trials(deepcopy=False)
     retried = _retried(ostudy)
     n_complete = sum(t.state == TrialState.COMPLETE for t in trials)
@@ -652,7 +477,7 @@ def optimize(
             | {"mask.best.value": outcome.best_value, "mask.best.trial": ostudy.best_trial.number},
         )
     outcome.importances, imp_note = _importances(ostudy)
-    from mask.reports import study as study_report
+    from mask.reports import study as study_report  # matplotlib: only when a report is written
 
     outcome.reports = study_report.write(study, ostudy, outcome, _redact(storage), imp_note, reports_dir())
     if outcome.best_params is not None:
@@ -729,13 +554,13 @@ def run_study(
     max_retries: int = sweep.DEFAULT_MAX_RETRIES,
     n_trials: int | None = None,
     num_cpus: int | None = None,
-    profile: str = DEFAULT_PROFILE,
+    profile: str = study_file.DEFAULT_PROFILE,
 ) -> int:
     """``mask study FILE [--profile P]``: run (or resume) the study; print the best parameters. Exit code 0 if at
     least one trial completed, 1 if none did, 2 for a bad study file."""
     try:
-        study = load_study(path, profile)
-    except StudyError as exc:
+        study = study_file.load_study(path, profile)
+    except study_file.StudyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:

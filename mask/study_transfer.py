@@ -78,7 +78,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import schema, study, tracking, transfer
+from mask import schema, study, study_file, tracking, transfer
 
 FORMAT = "mask.study.v1"
 STUDIES_DIRNAME = "studies"
@@ -108,14 +108,14 @@ class StudyTransferError(ValueError):
     """An export or import that cannot be done; the message names the file or store and the problem."""
 
 
-def study_dir(spec: study.StudySpec, out_dir: str | Path | None = None) -> Path:
+def study_dir(spec: study_file.StudySpec, out_dir: str | Path | None = None) -> Path:
     """``<out_dir>/studies/<study>/`` (``out_dir`` default ``$MASK_HOME/reports``)."""
     return (
         (Path(out_dir) if out_dir is not None else transfer.default_out_dir()) / STUDIES_DIRNAME / spec.name
     )
 
 
-def spec_doc(spec: study.StudySpec) -> dict[str, Any]:
+def spec_doc(spec: study_file.StudySpec) -> dict[str, Any]:
     """What the trials of a study mean, as JSON: two declarations with the same one can share trials."""
     return json.loads(json.dumps({k: getattr(spec, k) for k in SPEC_KEYS}, sort_keys=True))
 
@@ -125,7 +125,7 @@ def _same(a: Any, b: Any) -> bool:
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 
-def _existing_study(spec: study.StudySpec, storage: str):
+def _existing_study(spec: study_file.StudySpec, storage: str):
     """The Optuna study of that name on the storage, or None."""
     import optuna
 
@@ -163,12 +163,12 @@ class ExportOutcome:
     states: dict[str, int] = field(default_factory=dict)
 
 
-def export_study(spec: study.StudySpec, out_dir: str | Path | None = None) -> ExportOutcome:
+def export_study(spec: study_file.StudySpec, out_dir: str | Path | None = None) -> ExportOutcome:
     """Write ``study.json`` and the trial runs to ``study_dir(spec, out_dir)`` (see the module docstring): the
     run files first, ``study.json`` last, so it never names a file that is not there."""
     from optuna.distributions import distribution_to_json
 
-    storage = study.storage_url(spec)
+    storage = study_file.storage_url(spec)
     ostudy = _existing_study(spec, storage)
     if ostudy is None:
         raise StudyTransferError(
@@ -402,7 +402,7 @@ def _plan(doc: dict[str, Any]) -> list[_Planned]:
     return planned
 
 
-def _source(spec: study.StudySpec, source: str | Path | None) -> Path:
+def _source(spec: study_file.StudySpec, source: str | Path | None) -> Path:
     p = Path(source) if source is not None else study_dir(spec)
     return p / STUDY_FILE if p.is_dir() or source is None else p
 
@@ -421,8 +421,8 @@ class ImportOutcome:
     created_study: bool = False
 
 
-def import_study(spec: study.StudySpec, source: str | Path | None = None) -> ImportOutcome:
-    """Load an exported study into this machine's Optuna storage (``study.storage_url``) and MLflow store (see
+def import_study(spec: study_file.StudySpec, source: str | Path | None = None) -> ImportOutcome:
+    """Load an exported study into this machine's Optuna storage (``study_file.storage_url``) and MLflow store (see
     the module docstring). ``source``: ``study.json`` or its folder (default ``study_dir(spec)``)."""
     path = _source(spec, source)
     if not path.is_file():
@@ -478,7 +478,7 @@ def import_study(spec: study.StudySpec, source: str | Path | None = None) -> Imp
     if parent_doc is not None and parent_doc.get("tags", {}).get(schema.TAG_STUDY) != spec.name:
         raise StudyTransferError(f"{path}: its parent run is not the parent run of study '{spec.name}'")
     # the Optuna storage: a study of that name must hold the file's first trials
-    storage = study.storage_url(spec)
+    storage = study_file.storage_url(spec)
     existing = _existing_study(spec, storage)
     have = existing.get_trials(deepcopy=False) if existing is not None else []
     if existing is not None:
@@ -560,7 +560,7 @@ def import_study(spec: study.StudySpec, source: str | Path | None = None) -> Imp
 # ---- the commands --------------------------------------------------------------------------------------
 
 
-def _run(path: str, profile: str, action: Callable[[study.StudySpec], Any]):
+def _run(path: str, profile: str, action: Callable[[study_file.StudySpec], Any]):
     """The study file's spec and ``action(spec)``'s result, or None after printing the one-line error."""
     import sys
 
@@ -568,14 +568,14 @@ def _run(path: str, profile: str, action: Callable[[study.StudySpec], Any]):
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
-        spec = study.load_study(path, profile)
+        spec = study_file.load_study(path, profile)
         return spec, action(spec)
-    except (study.StudyError, StudyTransferError) as exc:
+    except (study_file.StudyError, StudyTransferError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return None
 
 
-def run_export(path: str, *, profile: str = study.DEFAULT_PROFILE, out_dir: str | None = None) -> int:
+def run_export(path: str, *, profile: str = study_file.DEFAULT_PROFILE, out_dir: str | None = None) -> int:
     """``mask study-export FILE [--profile P] [--out DIR]``: exit 0, or 2 with one line naming the problem."""
     done = _run(path, profile, lambda spec: export_study(spec, out_dir))
     if done is None:
@@ -588,7 +588,7 @@ def run_export(path: str, *, profile: str = study.DEFAULT_PROFILE, out_dir: str 
     return 0
 
 
-def run_import(path: str, *, profile: str = study.DEFAULT_PROFILE, source: str | None = None) -> int:
+def run_import(path: str, *, profile: str = study_file.DEFAULT_PROFILE, source: str | None = None) -> int:
     """``mask study-import FILE [--profile P] [--from PATH]``: exit 0, or 2 with one line naming the problem
     (nothing written)."""
     done = _run(path, profile, lambda spec: import_study(spec, source))
@@ -600,6 +600,6 @@ def run_import(path: str, *, profile: str = study.DEFAULT_PROFILE, source: str |
         + (f" (incl. {res.retries} interrupted trial(s) enqueued again)" if res.retries else "")
         + f", {res.present} already present; {res.runs_imported} run(s) imported, {res.runs_present} already "
         f"present; continue with `mask study {spec.path}"
-        + (f" --profile {profile}`" if profile != study.DEFAULT_PROFILE else "`")
+        + (f" --profile {profile}`" if profile != study_file.DEFAULT_PROFILE else "`")
     )
     return 0

@@ -246,6 +246,216 @@ def prepare_tracking(specs: Sequence[RunSpec]) -> dict[str, str]:
     }
 
 
+class _Plan:
+    """What the sweep does with each run before anything starts: skipped (FINISHED in its experiment), left to
+    the process holding its lease (HELD), copied from an identical FINISHED run elsewhere, trained, or waiting for
+    the identical run of another experiment that this sweep trains (the same run key is the same config, seed and
+    results version, hence the same numbers: trained once, copied into the other experiments)."""
+
+    def __init__(self, specs: Sequence[RunSpec]):
+        self.exp_ids = prepare_tracking(specs)
+        self.outcomes: dict[str, Outcome] = {}
+        self.todo: list[RunSpec] = []
+        self.primary: dict[str, RunSpec] = {}
+        self.waiting: dict[str, list[RunSpec]] = {}
+        self.existing: dict[
+            str, Any
+        ] = {}  # uid -> the run's MLflow run (None: not started), for the estimate
+        for s in specs:
+            run = self.existing[s.uid] = tracking.find_run(self.exp_ids[s.experiment], s.run_key)
+            if run is not None and run.info.status == "FINISHED":
+                self.outcomes[s.uid] = Outcome(s, "SKIPPED", "already finished", run.info.run_id)
+                continue
+            if not tracking.lease_free(s.run_key):
+                self.outcomes[s.uid] = self.held(s)
+                continue
+            source = tracking.find_finished_anywhere(s.run_key)
+            if source is not None:
+                self.outcomes[s.uid] = self.copy_into(s, source.info.run_id)
+            elif s.run_key in self.primary:
+                self.waiting.setdefault(s.run_key, []).append(s)
+            else:
+                self.primary[s.run_key] = s
+                self.todo.append(s)
+
+    @staticmethod
+    def held(s: RunSpec) -> Outcome:
+        return Outcome(
+            s, "HELD", f"being trained by another process ({tracking.lease_holder(s.run_key) or '?'})"
+        )
+
+    def copy_into(self, s: RunSpec, source_id: str) -> Outcome:
+        with tracking.lease(
+            s.run_key, note=f"copy into {s.experiment}"
+        ) as got:  # one copy, even with two sweeps
+            if not got:
+                return self.held(s)
+            run = tracking.find_run(self.exp_ids[s.experiment], s.run_key)
+            if run is not None and run.info.status == "FINISHED":
+                return Outcome(s, "SKIPPED", "already finished", run.info.run_id)
+            rid = tracking.copy_run(source_id, self.exp_ids[s.experiment], s.tags)
+        return Outcome(s, "COPIED", f"identical run {source_id} (same run key) copied", rid)
+
+    def line(self, title: str, n_specs: int) -> str:
+        copied = sum(1 for o in self.outcomes.values() if o.status == "COPIED")
+        n_held = sum(1 for o in self.outcomes.values() if o.status == "HELD")
+        finished = len(self.outcomes) - copied - n_held
+        dup = sum(len(v) for v in self.waiting.values())
+        return (
+            f"[{title}] {n_specs} runs: {finished} already finished, "
+            + (f"{copied} copied from an identical run, " if copied else "")
+            + (f"{n_held} being trained by another process, " if n_held else "")
+            + f"{len(self.todo)} to run"
+            + (f" ({dup} more copied from those when they finish)" if dup else "")
+            + f" (tracking: {tracking.tracking_uri()})"
+        )
+
+
+class _Tasks:
+    """The runs in flight as Ray tasks: submitted, retried from their checkpoint when their worker died, their
+    results recorded in the plan's outcomes (and the identical runs waiting for them released), stopped on
+    request."""
+
+    def __init__(self, plan: _Plan, board, max_retries: int, retry_failed: bool, say: Callable[[str], None]):
+        import ray
+
+        self.plan, self.board, self.max_retries, self.retry_failed, self.say = (
+            plan,
+            board,
+            max_retries,
+            retry_failed,
+            say,
+        )
+        self.remote = ray.remote(execute)
+        self.renv = task_runtime_env()
+        self.inflight: dict[Any, tuple[RunSpec, int, float]] = {}
+        self.attempts: dict[str, int] = {}
+        self.stopping: dict[str, str] = {}  # uid -> reason, asked by the controller
+
+    def submit(self, s: RunSpec) -> None:
+        self.attempts[s.uid] = self.attempts.get(s.uid, 0) + 1
+        ref = self.remote.options(
+            num_cpus=1,
+            max_retries=0,
+            retry_exceptions=False,
+            runtime_env=self.renv,
+            name=f"mask:{s.experiment}:{s.series}:s{s.seed}"[:100],
+        ).remote(dataclasses.asdict(s), self.board, self.attempts[s.uid], self.retry_failed)
+        self.inflight[ref] = (s, self.attempts[s.uid], time.time())
+
+    def collect(self, ref) -> None:
+        """Record the result of the finished task ``ref`` (or retry it)."""
+        import ray
+
+        s, attempt, t_sub = self.inflight.pop(ref)
+        try:
+            res = ray.get(ref)
+        except Exception as exc:  # noqa: BLE001
+            self._died(s, attempt, t_sub, exc)
+            return
+        self._finished(s, attempt, res)
+
+    def _died(self, s: RunSpec, attempt: int, t_sub: float, exc: BaseException) -> None:
+        outcomes, name = self.plan.outcomes, type(exc).__name__
+        if s.uid in self.stopping:  # a queued task cancelled on request
+            outcomes[s.uid] = Outcome(s, "STOPPED", self.stopping[s.uid], attempts=attempt)
+            return
+        if _is_retryable(exc) and attempt <= self.max_retries:
+            self.say(
+                f"  worker died: {s.label} ({name}); retrying from its checkpoint "
+                f"(attempt {attempt + 1}/{self.max_retries + 1})"
+            )
+            self.submit(s)
+            return
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        outcomes[s.uid] = Outcome(
+            s,
+            "DIED",
+            f"{name} after {attempt} attempt(s): {first}"[:500],
+            attempts=attempt,
+            seconds=time.time() - t_sub,
+        )
+        self.say(f"  FAILED  {s.label}: {outcomes[s.uid].reason}")
+
+    def _finished(self, s: RunSpec, attempt: int, res: dict[str, Any]) -> None:
+        plan, say = self.plan, self.say
+        status = res.get("status", "ERROR")
+        oc = Outcome(
+            s,
+            status,
+            res.get("reason"),
+            res.get("run_id"),
+            attempt,
+            res.get("seconds", 0.0),
+            res.get("metrics") or {},
+        )
+        plan.outcomes[s.uid] = oc
+        waiting = plan.waiting.pop(s.run_key, [])
+        if status == "STOPPED":
+            say(f"  stopped {s.label}: {oc.reason}")
+            for w in waiting:
+                plan.outcomes[w.uid] = Outcome(w, "STOPPED", oc.reason)
+        elif status == "HELD":  # another sweep took it between our check and the task's start
+            say(f"  held    {s.label}: {oc.reason}")
+            for w in waiting:
+                plan.outcomes[w.uid] = plan.held(w)
+        elif oc.ok:
+            say(
+                f"  done    {s.label}: {status} in {progress.fmt_duration(oc.seconds)}"
+                + (f" (attempt {attempt})" if attempt > 1 else "")
+            )
+            for w in waiting:
+                plan.outcomes[w.uid] = plan.copy_into(w, oc.run_id)
+                say(f"  copied  {w.label}: identical to {s.label}")
+        else:
+            for w in waiting:  # train the duplicates themselves
+                self.submit(w)
+            say(f"  FAILED  {s.label}: {status}: {oc.reason}")
+            if res.get("traceback"):
+                say("    " + res["traceback"].strip().replace("\n", "\n    "))
+
+    def snapshot(self) -> dict[str, dict[str, Any]]:
+        import ray
+
+        try:
+            return ray.get(self.board.snapshot.remote(), timeout=10)
+        except Exception:  # noqa: BLE001
+            return {}
+
+    def stop(self, requests: dict[str, str], full: dict[str, dict[str, Any]]) -> None:
+        """Stop the runs ``requests`` names (uid -> reason): a running one checkpoints and ends KILLED with the
+        reason, a queued one is cancelled (never starts)."""
+        import ray
+
+        from mask.tracked_run import request_stop  # torch: imported where a run is stopped, not by the driver
+
+        for uid, reason in requests.items():
+            if uid in self.stopping:
+                continue
+            self.stopping[uid] = reason
+            for ref, (s, _, _) in list(self.inflight.items()):
+                if s.uid != uid:
+                    continue
+                if full.get(uid, {}).get("state") == "running":
+                    request_stop(s.experiment, s.run_key, reason)
+                else:
+                    ray.cancel(ref)
+
+    def interrupt(self, why: str) -> None:
+        """The runs in flight are asked to stop as a pruned trial is (checkpoint, KILLED with the reason) and
+        given a moment to do it before Ray is shut down under them."""
+        import ray
+
+        from mask.tracked_run import request_stop
+
+        for s, _, _ in list(self.inflight.values()):
+            with contextlib.suppress(Exception):
+                request_stop(s.experiment, s.run_key, f"sweep interrupted ({why})")
+        if self.inflight:
+            with contextlib.suppress(BaseException):
+                ray.wait(list(self.inflight), num_returns=len(self.inflight), timeout=STOP_GRACE_S)
+
+
 def run_specs(
     specs: Sequence[RunSpec],
     *,
@@ -275,61 +485,10 @@ def run_specs(
     def say(msg: str) -> None:
         print(msg, file=out, flush=True)
 
-    exp_ids = prepare_tracking(specs)
-    outcomes: dict[str, Outcome] = {}
-    todo: list[RunSpec] = []
-    # The same run key in two experiments (MASK K=4 in fig2, fig4 and the ablation) is the same config, seed and
-    # results version, hence the same numbers: it is trained once and copied into the other experiments.
-    primary: dict[str, RunSpec] = {}
-    waiting: dict[str, list[RunSpec]] = {}
-
-    def held(s: RunSpec) -> Outcome:
-        return Outcome(
-            s, "HELD", f"being trained by another process ({tracking.lease_holder(s.run_key) or '?'})"
-        )
-
-    def copy_into(s: RunSpec, source_id: str) -> Outcome:
-        with tracking.lease(
-            s.run_key, note=f"copy into {s.experiment}"
-        ) as got:  # one copy, even with two sweeps
-            if not got:
-                return held(s)
-            run = tracking.find_run(exp_ids[s.experiment], s.run_key)
-            if run is not None and run.info.status == "FINISHED":
-                return Outcome(s, "SKIPPED", "already finished", run.info.run_id)
-            rid = tracking.copy_run(source_id, exp_ids[s.experiment], s.tags)
-        return Outcome(s, "COPIED", f"identical run {source_id} (same run key) copied", rid)
-
-    existing: dict[str, Any] = {}  # uid -> the run's MLflow run (None: not started), for the estimate
-    for s in specs:
-        run = existing[s.uid] = tracking.find_run(exp_ids[s.experiment], s.run_key)
-        if run is not None and run.info.status == "FINISHED":
-            outcomes[s.uid] = Outcome(s, "SKIPPED", "already finished", run.info.run_id)
-            continue
-        if not tracking.lease_free(s.run_key):
-            outcomes[s.uid] = held(s)
-            continue
-        source = tracking.find_finished_anywhere(s.run_key)
-        if source is not None:
-            outcomes[s.uid] = copy_into(s, source.info.run_id)
-        elif s.run_key in primary:
-            waiting.setdefault(s.run_key, []).append(s)
-        else:
-            primary[s.run_key] = s
-            todo.append(s)
-    copied = sum(1 for o in outcomes.values() if o.status == "COPIED")
-    n_held = sum(1 for o in outcomes.values() if o.status == "HELD")
-    finished = len(outcomes) - copied - n_held
-    dup = sum(len(v) for v in waiting.values())
-    say(
-        f"[{title}] {len(specs)} runs: {finished} already finished, "
-        + (f"{copied} copied from an identical run, " if copied else "")
-        + (f"{n_held} being trained by another process, " if n_held else "")
-        + f"{len(todo)} to run"
-        + (f" ({dup} more copied from those when they finish)" if dup else "")
-        + f" (tracking: {tracking.tracking_uri()})"
-    )
-    if not todo:
+    plan = _Plan(specs)
+    outcomes = plan.outcomes
+    say(plan.line(title, len(specs)))
+    if not plan.todo:
         return SweepResult([outcomes[s.uid] for s in specs], time.time() - t0)
 
     import ray
@@ -337,155 +496,53 @@ def run_specs(
     started = connect(address, num_cpus)
     signals.reinstall()  # Ray's own SIGTERM handler in the driver would abort the process
     deferring = contextlib.ExitStack()
+    tasks = None
     try:
         cpus = int(ray.cluster_resources().get("CPU", 1))
         say(
             throughput.estimate_line(
                 title,
-                [(s.overrides, s.t_max, remaining_steps(s, existing[s.uid])) for s in todo],
+                [(s.overrides, s.t_max, remaining_steps(s, plan.existing[s.uid])) for s in plan.todo],
                 cpus,
-                copies=sum(len(v) for v in waiting.values()),
+                copies=sum(len(v) for v in plan.waiting.values()),
             )
         )
-        board = progress.make_board()
-        renv = task_runtime_env()
-        remote = ray.remote(execute)
+        tasks = _Tasks(plan, progress.make_board(), max_retries, retry_failed, say)
         labels = {s.uid: s.label for s in specs}
-        inflight: dict[Any, tuple[RunSpec, int, float]] = {}
-        attempts: dict[str, int] = {}
-
-        def submit(s: RunSpec) -> None:
-            attempts[s.uid] = attempts.get(s.uid, 0) + 1
-            ref = remote.options(
-                num_cpus=1,
-                max_retries=0,
-                retry_exceptions=False,
-                runtime_env=renv,
-                name=f"mask:{s.experiment}:{s.series}:s{s.seed}"[:100],
-            ).remote(dataclasses.asdict(s), board, attempts[s.uid], retry_failed)
-            inflight[ref] = (s, attempts[s.uid], time.time())
-
-        for s in todo:
-            submit(s)
+        for s in plan.todo:
+            tasks.submit(s)
         last_line = 0.0
-        done_count = len(outcomes)
-        stopping: dict[str, str] = {}  # uid -> reason, asked by the controller
         # a signal is raised between two polls, never inside Ray's own calls (which cannot pass it on)
         deferring.enter_context(signals.deferred_signals())
-        while inflight:
+        while tasks.inflight:
             signals.raise_pending()
-            ready, _ = ray.wait(list(inflight), num_returns=len(inflight), timeout=1.0)
+            ready, _ = ray.wait(list(tasks.inflight), num_returns=len(tasks.inflight), timeout=1.0)
             for ref in ready:
-                s, attempt, t_sub = inflight.pop(ref)
-                try:
-                    res = ray.get(ref)
-                except Exception as exc:  # noqa: BLE001
-                    name = type(exc).__name__
-                    if s.uid in stopping:  # a queued task cancelled on request
-                        outcomes[s.uid] = Outcome(s, "STOPPED", stopping[s.uid], attempts=attempt)
-                        continue
-                    if _is_retryable(exc) and attempt <= max_retries:
-                        say(
-                            f"  worker died: {s.label} ({name}); retrying from its checkpoint "
-                            f"(attempt {attempt + 1}/{max_retries + 1})"
-                        )
-                        submit(s)
-                        continue
-                    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-                    outcomes[s.uid] = Outcome(
-                        s,
-                        "DIED",
-                        f"{name} after {attempt} attempt(s): {first}"[:500],
-                        attempts=attempt,
-                        seconds=time.time() - t_sub,
-                    )
-                    say(f"  FAILED  {s.label}: {outcomes[s.uid].reason}")
-                    continue
-                status = res.get("status", "ERROR")
-                oc = Outcome(
-                    s,
-                    status,
-                    res.get("reason"),
-                    res.get("run_id"),
-                    attempt,
-                    res.get("seconds", 0.0),
-                    res.get("metrics") or {},
-                )
-                outcomes[s.uid] = oc
-                if status == "STOPPED":
-                    say(f"  stopped {s.label}: {oc.reason}")
-                    for w in waiting.pop(s.run_key, []):
-                        outcomes[w.uid] = Outcome(w, "STOPPED", oc.reason)
-                elif status == "HELD":  # another sweep took it between our check and the task's start
-                    say(f"  held    {s.label}: {oc.reason}")
-                    for w in waiting.pop(s.run_key, []):
-                        outcomes[w.uid] = held(w)
-                elif oc.ok:
-                    say(
-                        f"  done    {s.label}: {status} in {progress.fmt_duration(oc.seconds)}"
-                        + (f" (attempt {attempt})" if attempt > 1 else "")
-                    )
-                    for w in waiting.pop(s.run_key, []):
-                        outcomes[w.uid] = copy_into(w, oc.run_id)
-                        say(f"  copied  {w.label}: identical to {s.label}")
-                else:
-                    for w in waiting.pop(s.run_key, []):  # train the duplicates themselves
-                        submit(w)
-                    say(f"  FAILED  {s.label}: {status}: {oc.reason}")
-                    if res.get("traceback"):
-                        say("    " + res["traceback"].strip().replace("\n", "\n    "))
-            done_count = len(outcomes)
+                tasks.collect(ref)
             now = time.time()
-            snap = {}
-            if controller is not None and inflight:
-                try:
-                    full = ray.get(board.snapshot.remote(), timeout=10)
-                except Exception:  # noqa: BLE001
-                    full = {}
-                from mask.tracked_run import request_stop
-
-                for uid, reason in (controller(full) or {}).items():
-                    if uid in stopping:
-                        continue
-                    stopping[uid] = reason
-                    for ref, (s, _, _) in list(inflight.items()):
-                        if s.uid != uid:
-                            continue
-                        if full.get(uid, {}).get("state") == "running":
-                            request_stop(s.experiment, s.run_key, reason)
-                        else:
-                            ray.cancel(ref)  # not started yet: never starts
-            if monitor is not None or now - last_line >= interval_s or not inflight:
-                try:
-                    snap = ray.get(board.snapshot.remote(), timeout=10)
-                except Exception:  # noqa: BLE001
-                    snap = {}
-                inflight_keys = {s.uid for s, _, _ in inflight.values()}
+            if controller is not None and tasks.inflight:
+                full = tasks.snapshot()
+                tasks.stop(controller(full) or {}, full)
+            if monitor is not None or now - last_line >= interval_s or not tasks.inflight:
+                snap = tasks.snapshot()
+                inflight_keys = {s.uid for s, _, _ in tasks.inflight.values()}
                 running = {
                     k: v for k, v in snap.items() if k in inflight_keys and v.get("state") == "running"
                 }
                 if monitor is not None:
                     monitor(running)
-                if now - last_line >= interval_s and inflight:
-                    pending = sum(s.t_max for s, _, _ in inflight.values() if s.uid not in running)
+                if now - last_line >= interval_s and tasks.inflight:
+                    pending = sum(s.t_max for s, _, _ in tasks.inflight.values() if s.uid not in running)
                     failed = sum(1 for o in outcomes.values() if not o.ok)
                     st = progress.summarize(
-                        title, len(specs), done_count, failed, running, pending, labels, now - t0
+                        title, len(specs), len(outcomes), failed, running, pending, labels, now - t0
                     )
                     say(st.line)
                     last_line = now
     except (KeyboardInterrupt, Terminated) as exc:
-        # the runs in flight are asked to stop as a pruned trial is (checkpoint, KILLED with the reason) and
-        # given a moment to do it before Ray is shut down under them
         why = exc.name if isinstance(exc, Terminated) else "Ctrl-C"
-        from mask.tracked_run import request_stop
-
-        for s, _, _ in list(inflight.values()) if "inflight" in locals() else []:
-            with contextlib.suppress(Exception):
-                request_stop(s.experiment, s.run_key, f"sweep interrupted ({why})")
-        if "inflight" in locals() and inflight:
-            with contextlib.suppress(BaseException):
-                ray.wait(list(inflight), num_returns=len(inflight), timeout=STOP_GRACE_S)
+        if tasks is not None:
+            tasks.interrupt(why)
         say(
             f"[{title}] interrupted ({why}): run the same command again to resume (finished runs are skipped, "
             "unfinished ones resume from their checkpoints)"

@@ -1,16 +1,22 @@
 """The declared files (TOML in ``studies/``): where they live, reading one, and the pieces every kind shares.
 
 The kinds: experiment files (``mask.experiments``), robustness files (``mask.robustness``), study files
-(``mask.study``) and the profiles (``studies/profiles.toml``, ``mask.profiles``). Each kind raises its own
-subclass of ``FileError``; every message names the file and the offending entry.
+(``mask.study_file``) and the profiles (``studies/profiles.toml``, ``mask.profiles``). Each kind raises its own
+subclass of ``FileError``; every message names the file and the offending entry. The checks the kinds share
+(allowed and required keys, the ``[profiles.<name>]`` tables, name, table, integer and test-metric values) are
+one ``Schema`` per kind.
 """
 
 from __future__ import annotations
 
 import os
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from mask import schema as tags
+from mask import tracking
 
 
 class FileError(ValueError):
@@ -77,3 +83,92 @@ def seeds(value: Any, where: str, error: type[FileError] = FileError) -> list[in
     if len(set(vals)) != len(vals):
         raise error(f"{where}: 'seeds' has duplicates: {value!r}")
     return list(vals)
+
+
+@dataclass(frozen=True)
+class Schema:
+    """The shape of one kind of declared file and the checks of its values; every error is ``error`` and names
+    the file. ``profile_keys``: the keys a ``[profiles.<name>]`` table may hold (None: any)."""
+
+    kind: str  # "experiment file", "study file", ...
+    keys: frozenset[str]  # the allowed top-level keys
+    required: tuple[str, ...]
+    error: type[FileError] = FileError
+    profile_keys: frozenset[str] | None = None
+
+    def load(self, name: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
+        """Find and read the file and check its top-level keys."""
+        path, data = self.read(name)
+        self.check(data, path)
+        return path, data
+
+    def read(self, name: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
+        path = find_file(name, self.error, self.kind)
+        return path, read(path, self.error)
+
+    def check(self, data: dict[str, Any], path: Path) -> None:
+        """No unknown top-level key, every required one."""
+        unknown = set(data) - self.keys
+        if unknown:
+            raise self.error(
+                f"{path}: unknown top-level key(s) {sorted(unknown)}; allowed: {sorted(self.keys)}"
+            )
+        for key in self.required:
+            if key not in data:
+                raise self.error(f"{path}: missing required key '{key}'")
+
+    def table(self, data: dict[str, Any], key: str, path: Path) -> dict[str, Any]:
+        """The table ``key`` ({} when absent)."""
+        value = data.get(key, {})
+        if not isinstance(value, dict):
+            raise self.error(f"{path}: '{key}' must be a table")
+        return value
+
+    def profiles(self, data: dict[str, Any], path: Path) -> dict[str, dict[str, Any]]:
+        """The file's own ``[profiles.<name>]`` tables, each holding only ``profile_keys`` (when set)."""
+        value = data.get("profiles", {})
+        if not isinstance(value, dict) or not all(isinstance(v, dict) for v in value.values()):
+            raise self.error(f"{path}: 'profiles' must be tables ([profiles.<name>])")
+        for name, table in value.items():
+            bad = set(table) - self.profile_keys if self.profile_keys is not None else set()
+            if bad:
+                raise self.error(
+                    f"{path}: [profiles.{name}] unknown key(s) {sorted(bad)}; allowed: {sorted(self.profile_keys)}"
+                )
+        return value
+
+    def name(self, data: dict[str, Any], key: str, path: Path) -> str:
+        """A non-empty name that becomes a folder (``tracking.check_name``)."""
+        value = data[key]
+        if not isinstance(value, str) or not value.strip():
+            raise self.error(f"{path}: '{key}' must be a non-empty string")
+        try:
+            return tracking.check_name(value.strip(), f"'{key}' name")
+        except tracking.BadNameError as exc:
+            raise self.error(f"{path}: {exc}") from None
+
+    def integer(self, value: Any, where: str, minimum: int, what: str) -> int:
+        """An integer >= ``minimum`` (not a bool); ``what`` says what it must be in the message."""
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise self.error(f"{where} must be {what}, got {value!r}")
+        return value
+
+    def test_metrics(self, value: Any, key: str, path: Path) -> list[str]:
+        """A list of test metrics (``test/...``)."""
+        if not isinstance(value, list) or not all(
+            isinstance(m, str) and m.startswith(tags.TEST_PREFIX) for m in value
+        ):
+            raise self.error(f"{path}: '{key}' must be a list of test metrics ({tags.TEST_PREFIX}...)")
+        return list(value)
+
+    def reproduce(self, data: dict[str, Any], path: Path) -> int | None:
+        """The file's ``reproduce = <n>``: its place in the paper's manifest (``mask reproduce``), or None."""
+        place = data.get("reproduce")
+        if place is None:
+            return None
+        return self.integer(
+            place, f"{path}: 'reproduce'", 1, "a positive integer (its place in `mask reproduce`)"
+        )
+
+    def seeds(self, value: Any, where: str) -> list[int]:
+        return seeds(value, where, self.error)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from mask import schema, study, tracking
+from mask import schema, study, study_file, tracking
 
 STUDY = """
 study = "tiny_lr"
@@ -46,10 +46,10 @@ def home(tmp_path, monkeypatch):
 
 
 def test_shipped_studies_load():
-    a = study.load_study("study_alpha.toml")
+    a = study_file.load_study("study_alpha.toml")
     assert a.fixed["risk"] == "cvar" and set(a.params) == {"risk_param"}
     assert a.params["risk_param"]["low"] > 0 and a.params["risk_param"]["high"] == 1.0
-    lr = study.load_study("study_lambda_repr.toml")
+    lr = study_file.load_study("study_lambda_repr.toml")
     assert lr.params["lambda_repr"]["log"] is True and lr.metric == schema.M_TEST_WIN_GROUP
 
 
@@ -67,7 +67,7 @@ def test_bad_study_file_named(home, tmp_path, patch, needle, capsys):
     f = tmp_path / "s.toml"
     f.write_text(text)
     if needle is None:
-        study.load_study(f)
+        study_file.load_study(f)
         return
     assert study.run_study(f) == 2
     err = capsys.readouterr().err

@@ -12,7 +12,7 @@ import optuna
 import pytest
 from test_study import STUDY
 
-from mask import cli, schema, study, tracking
+from mask import cli, schema, study, study_file, tracking
 
 TINY = STUDY.replace('study = "tiny_lr"', 'study = "tiny_move"')
 
@@ -61,8 +61,8 @@ def _synthetic(f: Path) -> dict[int, list[str]]:
     from optuna.distributions import FloatDistribution
     from optuna.trial import TrialState, create_trial
 
-    spec = study.load_study(f)
-    storage = study.storage_url(spec)
+    spec = study_file.load_study(f)
+    storage = study_file.storage_url(spec)
     ost = study._make_study(spec, storage)
     tracking.ensure_store()
     exp = tracking.get_or_create_experiment(spec.experiment)
@@ -260,8 +260,8 @@ def test_bad_files_and_stores_are_refused_and_nothing_is_written(homes, tmp_path
     nothing_in(b)
 
     # a store that has a study of that name with other trials: refused, its trials untouched
-    spec = study.load_study(f)
-    ost = study._make_study(spec, study.storage_url(spec))
+    spec = study_file.load_study(f)
+    ost = study._make_study(spec, study_file.storage_url(spec))
     ost.enqueue_trial({"lambda_repr": 3.0})
     ost.add_trial(optuna.trial.create_trial(params={}, distributions={}, value=1.0))
     assert _main("study-import", f, "--from", folder) == 2
