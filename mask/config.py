@@ -34,7 +34,7 @@ class ConfigError(ValueError):
 
 # The allowed values of the keys that name a part are the keys of that slot's registry, beside the parts
 # (`choices()`): CHANNELS (mask/parts/channel.py), HEADS (heads.py), MIXERS (mixers.py), RISKS (risk.py),
-# REPR_LOSSES (encoder.py), OPTIMIZERS (optim.py). Which parts go together is declared by the parts too
+# REPR_LOSSES (encoder.py), OPTIMIZERS (optim.py), BUFFERS (buffer.py). Which parts go together is declared by the parts too
 # (a mixer's `accepts_heads`, a head's `distributional`, a channel's `needs_encoder`): `validate` reads it.
 
 
@@ -63,6 +63,7 @@ ADDED_KEYS: dict[str, Any] = {
     "grad_share_interval": 50,
     "rew_pred_target": "raw",
     "ste_scale": "absolute",
+    "buffer": "uniform",
 }
 
 
@@ -85,6 +86,7 @@ class RunConfig:
     # -- collection ----------------------------------------------------------------------------------
     num_envs: int = 1  # B parallel environment copies (1 = the original cadence)
     updates_per_collect: int = 1  # gradient steps each time B episodes have been completed
+    buffer: str = "uniform"  # replay buffer (mask.parts.buffer.BUFFERS)
     buffer_size: int = 5000  # replay capacity in episodes (FIFO)
     batch_size: int = 32  # episodes per gradient step
     # -- exploration ---------------------------------------------------------------------------------
@@ -186,6 +188,7 @@ _TYPES = get_type_hints(RunConfig)
 def choices() -> dict[str, tuple[str, ...]]:
     """The allowed values of every enumerated key. A key that names a part takes the names of its slot's
     registry, beside the parts (imported here, not at module import: they import torch)."""
+    from mask.parts.buffer import BUFFERS
     from mask.parts.channel import CHANNELS, STE_KINDS, STE_SCALES
     from mask.parts.encoder import REPR_LOSSES
     from mask.parts.heads import HEADS
@@ -204,6 +207,7 @@ def choices() -> dict[str, tuple[str, ...]]:
         "risk": tuple(RISKS),
         "repr_loss": tuple(REPR_LOSSES),
         "optimizer": tuple(OPTIMIZERS),
+        "buffer": tuple(BUFFERS),
         "quantile_weight": QUANTILE_WEIGHTS,
         "tau_sample": ("episode", "step"),
         "silence": ("zero", "flag"),

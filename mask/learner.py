@@ -32,14 +32,15 @@ import copy
 import math
 import time
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mask.buffer import Batch
 from mask.config import RunConfig
 from mask.mac import Controller, masked_argmax
 from mask.parts import lookup
+from mask.parts.buffer import Batch
 from mask.parts.channel import rate
 from mask.parts.encoder import REPR_LOSSES, ReprModel
 from mask.parts.losses import masked_mse, quantile_huber_loss
@@ -151,6 +152,9 @@ class Learner(nn.Module):
         self.optimiser = lookup(OPTIMIZERS, "optimizer", cfg.optimizer)(self.params, cfg)
         self.timings = {"forward": 0.0, "backward": 0.0, "total": 0.0}
         self.shared = self.shared_params()  # fixed for the learner's life: the measurement's parameter groups
+        self.priorities: np.ndarray | None = (
+            None  # the last update's per-episode priorities (update(priorities=))
+        )
         self._updates = 0  # measurement cadence when the caller does not give it (``update(measure=None)``)
         if cfg.repr_balance == "grad_ratio" and self.repr is not None:
             # moving averages of |g_RL| and |g_repr| on the shared modules and the number of measurements:
@@ -225,10 +229,14 @@ class Learner(nn.Module):
         onehot = F.one_hot(actions, self.n_actions).float()
         return torch.cat([torch.zeros_like(onehot[:, :1]), onehot[:, :-1]], dim=1)
 
-    def update(self, batch: Batch, inject_nan: bool = False, measure: bool | None = None) -> dict[str, float]:
+    def update(
+        self, batch: Batch, inject_nan: bool = False, measure: bool | None = None, priorities: bool = False
+    ) -> dict[str, float]:
         """One gradient step. ``measure``: whether to measure each loss's gradient on the shared modules this
         update (None: every ``grad_share_interval``-th call of this learner; the trainer passes its own update
-        counter's verdict, so that the cadence survives a resume)."""
+        counter's verdict, so that the cadence survives a resume). ``priorities``: also leave each sampled
+        episode's priority in ``self.priorities`` ([B]: its mean absolute TD error over its steps, the return
+        distributions' means compared), for a buffer that samples by priority."""
         cfg, t0 = self.cfg, time.perf_counter()
         if measure is None:
             measure = self._updates % cfg.grad_share_interval == 0
@@ -271,6 +279,10 @@ class Learner(nn.Module):
             target_tot = self.target_mixer(target_theta, state, target_taus)  # [B, T+1, Nq']
             targets = lambda_returns(rewards, batch.terminated, filled, target_tot, cfg.gamma, cfg.td_lambda)
 
+        if priorities:
+            with torch.no_grad():
+                td = (targets.mean(-1) - theta_tot.mean(-1)).abs() * filled  # [B, T]
+                self.priorities = (td.sum(1) / filled.sum(1).clamp_min(1.0)).numpy()
         if cfg.head == "q":
             loss_rl = masked_mse(theta_tot, targets, filled)
         else:

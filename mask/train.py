@@ -28,11 +28,11 @@ import numpy as np
 import torch
 
 from mask import envs, schema
-from mask.buffer import EpisodeBuffer, rng_from_state, rng_state
 from mask.checkpoint import CHECKPOINT_VERSION, CheckpointError, from_tensor, to_tensor
 from mask.config import RunConfig, run_key
 from mask.learner import Learner
 from mask.mac import Hidden, epsilon_greedy
+from mask.parts.buffer import buffer_from_config, rng_from_state, rng_state
 from mask.registry import get as get_algorithm
 
 
@@ -118,15 +118,7 @@ class Trainer:
         self.generator = torch.Generator().manual_seed(derive_seed(cfg.seed, 2))
         self.learner = Learner(cfg, s.n_agents, s.obs_dim, s.state_dim, s.n_actions, self.generator)
         self.learner.update_targets()
-        self.buffer = EpisodeBuffer(
-            cfg.buffer_size,
-            s.episode_limit,
-            s.n_agents,
-            s.obs_dim,
-            s.state_dim,
-            s.n_actions,
-            seed=derive_seed(cfg.seed, 3),
-        )
+        self.buffer = buffer_from_config(cfg, s, seed=derive_seed(cfg.seed, 3))
         self.rng = np.random.default_rng(derive_seed(cfg.seed, 4))  # exploration and channel noise
         self.uses_k = get_algorithm(cfg.algo).uses_k
         b = cfg.num_envs
@@ -239,11 +231,15 @@ class Trainer:
             for _ in range(cfg.updates_per_collect):
                 t0 = time.perf_counter()
                 inject = 0 < cfg.debug_nan_at_step <= c.t_env
+                batch = self.buffer.sample(cfg.batch_size)
                 losses = self.learner.update(
-                    self.buffer.sample(cfg.batch_size),
+                    batch,
                     inject_nan=inject,
                     measure=c.updates % cfg.grad_share_interval == 0,
+                    priorities=self.buffer.wants_priorities,
                 )
+                if self.buffer.wants_priorities:
+                    self.buffer.update_priorities(batch.index, self.learner.priorities)
                 c.updates += 1
                 since = c.updates if cfg.target_update_unit == "updates" else c.episodes
                 if since - c.last_target >= cfg.target_update_interval:

@@ -12,8 +12,8 @@ import torch
 from reference_update import reference_update
 
 from mask import experiments, registry
-from mask.buffer import _FIELDS, Batch
 from mask.config import resolve
+from mask.parts.buffer import _FIELDS, Batch
 from mask.train import Trainer
 
 # the environments of the paper's experiments

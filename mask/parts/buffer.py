@@ -1,16 +1,30 @@
-"""Episode replay buffer (pymarl's EpisodeBatch/ReplayBuffer, as preallocated NumPy arrays).
+"""The replay slot: ``BUFFERS`` (the config value ``buffer`` -> class), built by ``buffer_from_config``.
 
-Episodes are stored whole, padded to the environment's episode limit L: observation-like fields have L + 1
-steps (the last one is the bootstrap observation), transition fields have L. Sampling draws `batch_size`
-distinct episodes uniformly from the stored ones (FIFO capacity) and cuts the batch to its longest episode.
+``EpisodeBuffer`` ("uniform") is pymarl's EpisodeBatch/ReplayBuffer as preallocated NumPy arrays. Episodes are
+stored whole, padded to the environment's episode limit L: observation-like fields have L + 1 steps (the last
+one is the bootstrap observation), transition fields have L. Sampling draws `batch_size` distinct episodes
+uniformly from the stored ones (FIFO capacity) and cuts the batch to its longest episode.
+
+What a buffer declares: ``from_config(cfg, spec, seed)``; ``new_episode_arrays``, ``add``, ``can_sample``,
+``sample`` (a ``Batch`` whose ``index`` names the sampled slots), ``state_dict`` / ``load_state_dict`` (the
+checkpoint: tensors only); and ``wants_priorities``. A buffer that samples by priority sets it: after each update
+the trainer then passes back the learner's priority of every sampled episode (``Learner.update(...,
+priorities=True)`` leaves them in ``learner.priorities``) through ``update_priorities(batch.index, priorities)``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+
+from mask.parts import lookup
+
+if TYPE_CHECKING:
+    from mask.config import RunConfig
+    from mask.envs import EnvSpec
 
 # field name -> (steps: "obs" = L + 1 observation-like steps, "tr" = L transitions; dtype)
 _FIELDS = {
@@ -37,9 +51,26 @@ class Batch:
     reward: torch.Tensor
     terminated: torch.Tensor
     filled: torch.Tensor
+    index: np.ndarray | None = None  # the buffer slots sampled (for update_priorities)
 
 
 class EpisodeBuffer:
+    """Uniform replay of whole episodes (FIFO capacity)."""
+
+    wants_priorities = False  # uniform sampling: the learner computes no priorities
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, spec: EnvSpec, seed: int) -> EpisodeBuffer:
+        return cls(
+            cfg.buffer_size,
+            spec.episode_limit,
+            spec.n_agents,
+            spec.obs_dim,
+            spec.state_dim,
+            spec.n_actions,
+            seed,
+        )
+
     def __init__(
         self,
         capacity: int,
@@ -95,7 +126,10 @@ class EpisodeBuffer:
         for name, arr in self.data.items():
             steps = t + 1 if _FIELDS[name][0] == "obs" else t
             out[name] = torch.from_numpy(np.ascontiguousarray(arr[idx, :steps]))
-        return Batch(**out)
+        return Batch(**out, index=idx)
+
+    def update_priorities(self, index: np.ndarray, priorities: np.ndarray) -> None:
+        """The learner's priorities of the episodes in slots ``index`` (unused by uniform sampling)."""
 
     # -- checkpointing (tensors only, so that torch.load(weights_only=True) reads it) -------------------
     def state_dict(self) -> dict:
@@ -116,6 +150,15 @@ class EpisodeBuffer:
         self.lengths[:n] = state["lengths"].numpy()
         self.size, self.next = n, int(state["next"])
         self.rng = rng_from_state(state["rng"])
+
+
+# The replay slot: config value -> class (one line per buffer; docs/ARCHITECTURE.md, "Adding a part").
+BUFFERS: dict[str, type[EpisodeBuffer]] = {"uniform": EpisodeBuffer}
+
+
+def buffer_from_config(cfg: RunConfig, spec: EnvSpec, seed: int) -> EpisodeBuffer:
+    """The replay buffer ``cfg.buffer`` names, for an environment of ``spec``; an unknown name is an error."""
+    return lookup(BUFFERS, "buffer", cfg.buffer).from_config(cfg, spec, seed)
 
 
 def rng_state(rng: np.random.Generator) -> dict:
