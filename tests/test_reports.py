@@ -128,6 +128,44 @@ def _schedule_trace(seed):
     )
 
 
+HALLWAY_STEPS, GROUP0_CLOSES = 8, 4  # the synthetic Hallway Group episode: group 0 closes before step 4
+
+
+def _hallway_active():
+    """[T, N] which agents of the synthetic episode are in an open group (groups 0, 0, 1, 1, 1)."""
+    active = np.ones((HALLWAY_STEPS, 5), bool)
+    active[GROUP0_CLOSES:, :2] = False
+    return active
+
+
+def _hallway_grants(algo, k, seed):
+    """[T, N] the agents granted at each step: MASK the K agents of open groups first (lowest index first),
+    Random-K K agents drawn at random."""
+    active, rng = _hallway_active(), np.random.default_rng(100 + seed)
+    granted = np.zeros_like(active)
+    for t in range(HALLWAY_STEPS):
+        order = np.argsort(~active[t], kind="stable") if algo == "mask" else rng.permutation(5)
+        granted[t, order[:k]] = True
+    return granted
+
+
+def _hallway_trace(algo, k, seed):
+    """A Hallway Group trace: open agents at distance 10 - t from the goal, the closed group's at the goal."""
+    active = _hallway_active()
+    distance = np.where(active, 10 - np.arange(HALLWAY_STEPS)[:, None], 0)
+    granted = _hallway_grants(algo, k, seed)
+    return make_trace(
+        env="hallway_group",
+        algo=algo,
+        obs=np.stack([distance, active], axis=2),
+        actions=np.ones((HALLWAY_STEPS, 5), int),
+        rewards=np.zeros(HALLWAY_STEPS),
+        scheduled=granted,
+        transmit=granted,
+        k=k,
+    )
+
+
 def _macf_trace():
     t = np.arange(40) * 0.1
     v = np.stack([np.minimum(t, 0.95), np.minimum(0.9 * t, 0.9)], axis=1)
@@ -230,7 +268,13 @@ def _populate(store: Store) -> None:
         for k in range(6):
             for algo, label, level in (("mask", "MASK", mask_k[k]), ("random_k", "Random-K", random_k[k])):
                 store.run(
-                    "fig4", f"{label} (K={k})", algo, seed, {W: level + rng.normal(0, 0.03, STEPS.size)}, k=k
+                    "fig4",
+                    f"{label} (K={k})",
+                    algo,
+                    seed,
+                    {W: level + rng.normal(0, 0.03, STEPS.size)},
+                    k=k,
+                    trace=_hallway_trace(algo, k, seed),
                 )
         store.run("fig4", "MASIA", "masia", seed, {W: 1.75 + rng.normal(0, 0.03, STEPS.size)})
 
@@ -383,6 +427,67 @@ def test_claims_give_the_expected_verdicts(built):
     assert outcomes["hg_mask_optimal"]["precondition"] is None
     assert "random-play level" in md and "met (" in md
     assert "Student's t interval" in (out / "tables.md").read_text()
+
+
+def test_fig4_draws_each_seed_beside_its_mean_and_masia_as_a_level_with_its_band(built):
+    from mask.reports import figures, k_ablation
+    from mask.reports.aggregate import group
+    from mask.reports.catalog import FIG4
+
+    store, _, _, _ = built
+    W = schema.M_TEST_WIN_GROUP
+    result = group(FIG4, PROFILE, queries.fetch_runs(store.client, FIG4, PROFILE))
+    fig = figures.fig4_figure(result, k_ablation.collect(store.client, result, []))
+    ax = fig.axes[0]
+    drawn = {a.get_gid(): a for a in ax.get_children() if a.get_gid()}
+    masia = _seeds(store, "fig4", "MASIA", W, "average")
+    assert masia.size == 2 and np.allclose(drawn["masia-mean"].get_ydata(), masia.mean())
+    band = drawn["masia-band"]
+    assert (band.get_y(), band.get_y() + band.get_height()) == pytest.approx(
+        (masia.mean() - masia.std(ddof=1), masia.mean() + masia.std(ddof=1))
+    )
+    for algo, label, offset in (("mask", "MASK", -0.08), ("random_k", "Random-K", 0.08)):
+        seeds = [_seeds(store, "fig4", f"{label} (K={k})", W, "average") for k in range(6)]
+        mean = drawn[f"{algo}-mean"]
+        assert np.allclose(mean.get_xdata(), np.arange(6) + offset)
+        assert np.allclose(mean.get_ydata(), [s.mean() for s in seeds])
+        dots = drawn[f"{algo}-seeds"].get_offsets()
+        expected = [(k + 2.2 * offset, v) for k in range(6) for v in seeds[k]]
+        assert len(dots) == 12 and np.allclose(dots, expected)  # 2 seeds at each of the 6 K
+    assert "MASIA, all transmit (n=2): mean ± std" in [t.get_text() for t in ax.get_legend().get_texts()]
+
+
+def test_fig4_schedule_panel_and_table_show_the_useful_grant_share(built):
+    from mask.reports import figures, k_ablation
+    from mask.reports.aggregate import group
+    from mask.reports.catalog import FIG4
+
+    store, out, _, _ = built
+    result = group(FIG4, PROFILE, queries.fetch_runs(store.client, FIG4, PROFILE))
+    notes = []
+    data = k_ablation.collect(store.client, result, notes)
+    assert notes == [] and 0 not in data.schedule["mask"]  # nothing granted at K = 0: no share
+    ax_s = figures.fig4_figure(result, data).axes[1]
+    drawn = {a.get_gid(): a for a in ax_s.get_children() if a.get_gid()}
+    # contested steps: 4-7, after group 0 closed (3 of 5 useful); MASK grants the open agents first
+    mask = [min(k, 3) / k for k in range(1, 6)]
+    assert np.allclose(drawn["schedule-mask-granted"].get_ydata(), mask)
+    assert np.allclose(drawn["schedule-mask-chance"].get_ydata(), 3 / 5)
+    late = slice(GROUP0_CLOSES, None)
+    random = [
+        np.mean(
+            [_hallway_active()[late][_hallway_grants("random_k", k, seed)[late]].mean() for seed in (1, 2)]
+        )
+        for k in range(1, 6)
+    ]
+    assert np.allclose(drawn["schedule-random_k-granted"].get_ydata(), random)
+    assert random[-1] == mask[-1] == pytest.approx(3 / 5)  # K = N: everybody granted, the chance level
+    table = (out / "fig4_k_ablation.md").read_text()
+    assert "Useful grant share: in each run's traced final greedy episode, on its contested steps" in table
+    assert "| 0 | " in table and "none (nothing granted at K = 0)" in table
+    assert "| 0.750 ± 0.000 (0.750, 0.750; 4, 4 contested steps) | 0.600 ± 0.000 (0.600, 0.600) |" in table
+    masia = _seeds(store, "fig4", "MASIA", schema.M_TEST_WIN_GROUP, "average")
+    assert f"group-win averaged over training: {masia.mean():.2f} ± " in table
 
 
 def test_missing_failed_and_extra_runs_are_named(built):

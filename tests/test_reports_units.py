@@ -208,6 +208,41 @@ def test_a_plateau_of_untrained_curves_is_inconclusive():
     assert learned.precondition_value == pytest.approx(1.8, abs=0.02)
 
 
+FIG4_CLAIMS = ("k_improves", "k_largest_gain_0_2", "k_plateau_2", "k2_near_masia", "asig_beats_random")
+
+
+def test_figure4_claims_say_missing_series_then_learning_not_shown_and_decide_once_learned():
+    from mask.reports import claims
+    from mask.reports.catalog import FIG4, MASIA, MASK_BY_K, RANDOM_BY_K
+    from mask.reports.reference import HALLWAY_GROUP_RANDOM_WIN_GROUP
+
+    def verdicts(levels):
+        outcomes = {r.claim.id: r for r in claims.evaluate_all(_results(levels, FIG4))}
+        return {c: outcomes[c] for c in FIG4_CLAIMS}
+
+    # MASIA copied in, no MASK or Random-K run yet: every claim names its missing series
+    for r in verdicts({MASIA: 1.9}).values():
+        assert r.verdict == INCONCLUSIVE and r.reason.startswith("missing series: no runs of "), r.reason
+    assert "missing series: no runs of MASK (K=5) in fig4; no runs of MASK (K=0) in fig4" in (
+        verdicts({MASIA: 1.9})["k_improves"].reason
+    )
+    # every series present, none left the untrained level (random play's group-win): inconclusive, never
+    # reproduced on noise
+    untrained = HALLWAY_GROUP_RANDOM_WIN_GROUP
+    flat = dict.fromkeys([MASIA, *MASK_BY_K.values(), *RANDOM_BY_K.values()], untrained)
+    for r in verdicts(flat).values():
+        assert r.verdict == INCONCLUSIVE and r.precondition_met is False, r.claim.id
+        assert "learning not shown" in r.reason and "missing series" not in r.reason
+    # the paper's shape (gain up to K=2, then a plateau near MASIA, A-SIG above Random-K): all reproduced
+    shape = {MASIA: 1.8, **{MASK_BY_K[k]: v for k, v in enumerate((0.3, 1.2, 1.8, 1.8, 1.8, 1.8))}}
+    shape |= {RANDOM_BY_K[k]: v for k, v in enumerate((0.3, 0.6, 1.0, 1.3, 1.6, 1.8))}
+    assert {c: r.verdict for c, r in verdicts(shape).items()} == dict.fromkeys(FIG4_CLAIMS, REPRODUCED)
+    # and the opposite shape is decided as well: MASK losing with K, Random-K above A-SIG
+    worse = shape | {MASK_BY_K[k]: 1.6 - 0.08 * k for k in range(6)} | {RANDOM_BY_K[k]: 1.7 for k in range(6)}
+    got = verdicts(worse)
+    assert got["asig_beats_random"].verdict == NOT_REPRODUCED and got["k_improves"].verdict == NOT_REPRODUCED
+
+
 def test_macf_stability_needs_a_return_above_random_play():
     from mask.reports import claims
     from mask.reports.catalog import FIG3, MASK_K1
@@ -225,6 +260,8 @@ def test_every_learning_claim_declares_its_precondition():
 
     needing = {
         "hg_mask_matches_masia",
+        "k_improves",
+        "k_largest_gain_0_2",
         "k_plateau_2",
         "k2_near_masia",
         "asig_beats_random",
@@ -259,26 +296,72 @@ def test_random_play_levels_are_what_the_environment_gives():
     assert reference.HALLWAY_GROUP_RANDOM_WIN_GROUP < reference.HALLWAY_GROUP_OPTIMUM_WIN_GROUP / 2
 
 
-def test_useful_grant_share_counts_grants_to_open_groups_away_from_the_goal():
-    from mask.reports.traces import make_trace, parse_trace, useful_grant_share
+def _hallway(obs, scheduled, algo="mask"):
+    from mask.reports.traces import make_trace, parse_trace
 
-    # 2 steps, 3 agents, obs [distance, group open]: step 0 all useful; step 1 agent 0 at the goal, agent 2 closed
-    obs = [[[2, 1], [3, 1], [1, 1]], [[0, 1], [2, 1], [4, 0]]]
-    scheduled = [[True, False, True], [True, True, False]]  # grants: useful, useful, useless, useful
-    trace = parse_trace(
+    steps, n = np.shape(obs)[:2]
+    return parse_trace(
         make_trace(
             env="hallway_group",
-            algo="mask",
+            algo=algo,
             obs=obs,
-            actions=[[0, 0, 0], [0, 0, 0]],
-            rewards=[0.0, 0.0],
+            actions=np.zeros((steps, n)),
+            rewards=np.zeros(steps),
             scheduled=scheduled,
-            transmit=scheduled,
         )
     )
-    granted, everyone = useful_grant_share(trace)
-    assert granted == 3 / 4 and everyone == 4 / 6
-    none = parse_trace(
-        make_trace(env="hallway_group", algo="qmix", obs=obs, actions=[[0, 0, 0]] * 2, rewards=[0.0, 0.0])
+
+
+def test_useful_grant_share_counts_grants_to_useful_agents_on_contested_steps():
+    from mask.reports.traces import GrantShare, make_trace, parse_trace, useful_grant_share
+
+    # 4 steps, 3 agents, obs [distance, group open]. Step 0: all useful (not contested). Step 1: agent 0 at the
+    # goal with its group reopened (the shipped simultaneous arrival), agent 2's group closed: only agent 1
+    # useful. Step 2: agent 2 closed. Step 3: all closed (not contested).
+    obs = [
+        [[2, 1], [3, 1], [1, 1]],
+        [[0, 1], [2, 1], [4, 0]],
+        [[2, 1], [1, 1], [0, 0]],
+        [[0, 0], [0, 0], [0, 0]],
+    ]
+    scheduled = [[True, False, True], [True, True, False], [True, True, False], [True, True, False]]
+    share = useful_grant_share(_hallway(obs, scheduled))
+    # contested grants: step 1 one useful of two, step 2 two of two; useful agent-steps there: 1 + 2 of 6
+    assert share == GrantShare(granted=3 / 4, chance=3 / 6, steps=2)
+    assert useful_grant_share(_hallway(obs, np.zeros((4, 3), bool))) is None  # K = 0: nothing granted
+    assert useful_grant_share(_hallway(obs[:1] + obs[3:], scheduled[:2])) is None  # no contested step
+    everyone = useful_grant_share(_hallway(obs, np.ones((4, 3), bool)))
+    assert everyone.granted == everyone.chance == 3 / 6  # K = N: chance by construction
+    unscheduled = make_trace(
+        env="hallway_group", algo="qmix", obs=obs, actions=np.zeros((4, 3)), rewards=[0] * 4
     )
-    assert useful_grant_share(none) is None
+    assert useful_grant_share(parse_trace(unscheduled)) is None
+    macf = make_trace(
+        env="macf", algo="mask", obs=obs, actions=np.zeros((4, 3)), rewards=[0] * 4, scheduled=scheduled
+    )
+    assert useful_grant_share(parse_trace(macf)) is None  # the measure is Hallway Group's
+
+
+def test_useful_grant_share_of_a_uniform_random_grant_is_the_chance_level_on_average():
+    """The chance level is what K agents drawn uniformly at random each step get in expectation: the mean of
+    the measure over every choice of K-subsets, one per step, is the share of contested agent-steps that are
+    useful."""
+    from itertools import combinations, product
+
+    from mask.reports.traces import useful_grant_share
+
+    obs = [
+        [[2, 1], [3, 1], [1, 1], [2, 1]],
+        [[0, 0], [0, 0], [1, 1], [5, 1]],
+        [[0, 0], [0, 0], [0, 0], [4, 1]],
+    ]
+    n_agents, k = 4, 2
+    subsets = [np.isin(np.arange(n_agents), c) for c in combinations(range(n_agents), k)]
+    shares = [
+        useful_grant_share(_hallway(obs, np.array(grant), "random_k")) for grant in product(subsets, repeat=3)
+    ]
+    assert {s.chance for s in shares} == {3 / 8} and {s.steps for s in shares} == {
+        2
+    }  # steps 1, 2: 2 + 1 of 8
+    assert np.mean([s.granted for s in shares]) == pytest.approx(3 / 8, abs=1e-12)
+    assert min(s.granted for s in shares) == 0 and max(s.granted for s in shares) == 3 / 4  # worst and best

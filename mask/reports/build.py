@@ -10,29 +10,27 @@ from mlflow.exceptions import MlflowException
 
 from mask import schema
 from mask.config import RESULTS_VERSION
-from mask.reports import ablation, claims, diagnosis, fidelity, figures, ladder, tables
+from mask.reports import ablation, claims, diagnosis, fidelity, figures, k_ablation, ladder, tables
 from mask.reports.aggregate import ExperimentResult, Series, group
 from mask.reports.catalog import (
     EXPERIMENTS,
     FIG2,
     FIG3,
     FIG4,
-    MASK_BY_K,
     MASK_K1,
     MASK_K4,
     QMIX,
-    RANDOM_BY_K,
 )
 from mask.reports.queries import (
     budgets,
     count_runs,
     fetch_runs,
-    fetch_trace,
+    load_trace,
     resolve_tracking_uri,
     results_version,
     store_missing,
 )
-from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace, useful_grant_share
+from mask.reports.traces import TRACE_ARTIFACT, Trace
 from mask.tracking import BadNameError, check_name
 
 PROFILES = ("paper", "short", "quick")
@@ -151,10 +149,12 @@ def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[
     notes = data_notes(results) + version_notes(ignored)
     raster_trace, raster_note = _trace(client, results[FIG2.name].get(MASK_K4), notes)
     macf = [_trace(client, results[FIG3.name].get(s), notes) for s in (MASK_K1, QMIX)]
+    k_effect = k_ablation.collect(client, results[FIG4.name], notes)
     written = [
         *figures.fig2(results[FIG2.name], out),
         *figures.fig3(results[FIG3.name], out),
-        *figures.fig4(results[FIG4.name], out, _schedule_shares(client, results[FIG4.name], notes)),
+        *figures.fig4(results[FIG4.name], k_effect, out),
+        *k_ablation.write(k_effect, results[FIG4.name], out),
         *figures.erasure(results[FIG2.name], out),
         *figures.schedule_raster(raster_trace, raster_note, profile, out),
         *figures.macf_trajectories(macf, profile, out),
@@ -217,40 +217,13 @@ def version_notes(ignored: dict[str, list]) -> list[str]:
     return notes
 
 
-def _schedule_shares(
-    client: MlflowClient, result: ExperimentResult, notes: list[str]
-) -> dict[str, dict[int, list[tuple[float, float]]]]:
-    """Figure 4's schedule panel: per algorithm and K, each finished run's ``useful_grant_share`` of its traced
-    final episode (seed order)."""
-    out: dict[str, dict[int, list[tuple[float, float]]]] = {}
-    for algo, by_k in (("mask", MASK_BY_K), ("random_k", RANDOM_BY_K)):
-        for k, spec in by_k.items():
-            for run in result.get(spec).runs:
-                data = fetch_trace(client, run.run_id)
-                if data is None:
-                    continue
-                try:
-                    share = useful_grant_share(parse_trace(data))
-                except (ValueError, KeyError, TypeError) as err:
-                    notes.append(f"invalid {TRACE_ARTIFACT} in {run.describe()}: {err}")
-                    continue
-                if share is not None:
-                    out.setdefault(algo, {}).setdefault(k, []).append(share)
-    return out
-
-
 def _trace(client: MlflowClient, series: Series, notes: list[str]) -> tuple[Trace | None, str]:
     """The episode trace of the series' lowest-seed run that has one, and a note saying what it is."""
     if not series.runs:
         return None, f"no runs of {series.label}"
     for run in series.runs:
-        data = fetch_trace(client, run.run_id)
-        if data is None:
-            continue
-        try:
-            trace = parse_trace(data)
-        except (ValueError, KeyError, TypeError) as err:
-            notes.append(f"invalid {TRACE_ARTIFACT} in {run.describe()}: {err}")
+        trace = load_trace(client, run, notes)
+        if trace is None:
             continue
         when = f", after {trace.t_env:,} steps" if trace.t_env is not None else ""
         return trace, f"{series.label}, seed {run.seed}{when}"

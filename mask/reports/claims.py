@@ -4,13 +4,16 @@ A claim's reproduced value is a linear combination of series means over seeds (o
 a gap averaged over K) with its 95% Student's t interval (Welch-Satterthwaite degrees of freedom for a
 combination; ``mask.reports.aggregate.estimate``), whose coverage holds at the 2-5 seeds used. The verdict
 is a predicate on that interval only. A claim is *inconclusive* when the interval straddles the criterion's
-boundary, when a series it needs has no runs or when one has fewer than ``MIN_SEEDS`` seeds.
+boundary, when a series it needs has no runs (its reason starts "missing series: ") or when one has fewer
+than ``MIN_SEEDS`` seeds.
 
 Learning preconditions. A claim that presupposes learning (a plateau, "comparable", "matches", "beats", the
 MACF stability claims) would pass on untrained, flat and equal curves; a comparison of returns or crashes
 between MACF policies that never left the untrained level says nothing about the methods either (a car that
 never moves never crashes), so the MACF return and crash comparisons declare it too (added 2026-12-15, after
-seeing MACF runs that had not learned at 500k steps: it can only turn a verdict into *inconclusive*). Such a
+seeing MACF runs that had not learned at 500k steps: it can only turn a verdict into *inconclusive*), and so do
+Figure 4's gain claims (K=5 above K=0, the largest gain from K=0 to K=2: added 2026-12-16, before Figure 4's
+runs at MASK's adopted defaults existed), whose differences of untrained levels are noise. Such a
 claim declares a ``Learned`` precondition, fixed here with its criterion: the best of the series it compares
 (mean over seeds of the *final* value) must have left the untrained level, on Hallway Group at least half the
 optimum (``HALF_OPTIMUM`` = 1.0 of 2.0 group wins), on MACF a test return above the random-play level
@@ -67,6 +70,7 @@ STABLE_RETURN_STD = 100.0
 HALF_OPTIMUM = HALLWAY_GROUP_OPTIMUM_WIN_GROUP / 2
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 PIPELINE_CHECK = "pipeline check"
+MISSING = "missing series"  # how a claim's reason begins when a series it needs has no runs (or no metric)
 PIPELINE_CHECK_PROFILES = ("quick",)
 _CI = "the 95% CI"
 
@@ -263,6 +267,7 @@ CLAIMS = (
         "group-win averaged over training, MASK K=5 - K=0",
         (_k(5), _k(0, -1.0)),
         Above(0.0),
+        HG_LEARNED,
     ),
     Claim(
         "k_largest_gain_0_2",
@@ -271,6 +276,7 @@ CLAIMS = (
         "(K=2 - K=0) - (K=5 - K=2), MASK, averaged over training",
         (_k(2, 2.0), _k(0, -1.0), _k(5, -1.0)),
         Above(0.0),
+        HG_LEARNED,
     ),
     Claim(
         "k_plateau_2",
@@ -430,7 +436,8 @@ def evaluate(claim: Claim, results: dict[str, ExperimentResult]) -> ClaimResult:
             few.append(f"{name} has {values.size} seed (need >= {MIN_SEEDS})")
         samples.append(values)
     level, met, unlearned = precondition(claim, results)
-    reason = "; ".join(dict.fromkeys(missing + few + ([unlearned] if unlearned else [])))
+    absent = [f"{MISSING}: {'; '.join(dict.fromkeys(missing))}"] if missing else []
+    reason = "; ".join(absent + list(dict.fromkeys(few)) + ([unlearned] if unlearned else []))
     n = tuple(s.size for s in samples)
     if missing:
         return ClaimResult(claim, INCONCLUSIVE, math.nan, math.nan, math.nan, n, reason, level, met)

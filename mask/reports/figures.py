@@ -5,16 +5,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from mask import schema
-from mask.reports import style
+from mask.reports import k_ablation, style
 from mask.reports.aggregate import ExperimentResult, Series, curve
-from mask.reports.catalog import K_VALUES, MASIA, MASK_BY_K, MASK_K4, MASK_K4_ERASURE, RANDOM_BY_K
-from mask.reports.traces import Trace
+from mask.reports.catalog import K_VALUES, MASK_K4, MASK_K4_ERASURE
+from mask.reports.k_ablation import ALGO_NAMES, KAblation
+from mask.reports.traces import GrantShare, Trace
 
 WIN_LABEL = "test group-win rate (groups won per episode, 0-2)"
 OPTIMAL_WIN = 2.0
-ALGO_NAMES = {"mask": "MASK (A-SIG)", "random_k": "Random-K", "masia": "MASIA"}
 
 
 def _legend_label(series: Series) -> str:
@@ -116,40 +117,27 @@ def fig3(result: ExperimentResult, out_dir: Path) -> list[Path]:
 
 
 @style.styled
-def fig4(
-    result: ExperimentResult,
-    out_dir: Path,
-    schedule: dict[str, dict[int, list[tuple[float, float]]]] | None = None,
-) -> list[Path]:
-    """Left: group-win averaged over training against K (mean and std over seeds, each seed a dot beside it),
-    MASIA as a reference line. Right: how informative the schedule is, per K, from each run's traced final
-    episode (``traces.useful_grant_share``): the share of granted slots that went to an agent of a group still
-    open and away from the goal, beside the share of all agent-steps that were (a uniformly random grant's
-    expectation). ``schedule``: algo -> K -> one (granted share, all share) per seed."""
+def fig4(result: ExperimentResult, data: KAblation, out_dir: Path) -> list[Path]:
+    """Figure 4 (``fig4_figure``) as PNG and PDF."""
+    return style.save(fig4_figure(result, data), out_dir, k_ablation.FILE)
+
+
+@style.styled
+def fig4_figure(result: ExperimentResult, data: KAblation) -> Figure:
+    """Left: group-win averaged over training against K, per algorithm the mean with a std error bar over seeds
+    and each seed as a hollow dot beside it, MASIA (everybody transmits) as a dashed line with its std band.
+    Right: the schedule's informativeness per K (``k_ablation``: the useful grant share on the contested steps
+    of each run's traced final episode, beside its chance level). Artists carry a ``gid`` (``<algo>-mean``, ``<algo>-seeds``,
+    ``masia-mean``, ``masia-band``, ``schedule-<algo>-...``) so that tests can find them."""
     fig, (ax, ax_s) = style.new_figure(9.6, 3.9, ncols=2, width_ratios=(1.35, 1))
-    handles, notes = [], []
-    for offset, algo, by_k in ((-0.08, "mask", MASK_BY_K), (0.08, "random_k", RANDOM_BY_K)):
-        values = {k: result.get(by_k[k]).per_seed(schema.M_TEST_WIN_GROUP, "average") for k in K_VALUES}
-        present = [k for k in K_VALUES if values[k].size]
-        if present:
-            handles.append(
-                ax.errorbar(
-                    [k + offset for k in present],
-                    [values[k].mean() for k in present],
-                    yerr=[_std(values[k]) for k in present],
-                    color=style.color(algo),
-                    marker="o",
-                    capsize=3,
-                    linewidth=1.4,
-                    label=ALGO_NAMES[algo],
-                )
-            )
-            _seed_dots(ax, values, offset, style.color(algo))
-        else:
-            handles.append(style.absent_handle(ALGO_NAMES[algo], algo))
-        if len(present) < len(K_VALUES):
-            absent = ", ".join(str(k) for k in K_VALUES if k not in present)
-            notes.append(f"{ALGO_NAMES[algo]}: no runs at K = {absent}")
+    handles = [
+        _k_points(ax, algo, data.win[algo], offset) for algo, offset in zip(k_ablation.BY_ALGO, OFFSETS)
+    ]
+    notes = [
+        f"{ALGO_NAMES[algo]}: no runs at K = {', '.join(str(k) for k in K_VALUES if k not in by_k)}"
+        for algo, by_k in data.win.items()
+        if len(by_k) < len(K_VALUES)
+    ]
     if notes:
         ax.text(
             0.01,
@@ -161,25 +149,12 @@ def fig4(
             fontsize=7,
             color="0.35",
         )
-    masia = result.get(MASIA).per_seed(schema.M_TEST_WIN_GROUP, "average")
-    if masia.size:
-        mean, std = masia.mean(), _std(masia)
-        handles.append(
-            ax.axhline(
-                mean,
-                color=style.color("masia"),
-                linestyle="--",
-                linewidth=1.2,
-                label=f"MASIA, all transmit (n={masia.size})",
-            )
-        )
-        ax.axhspan(mean - std, mean + std, color=style.color("masia"), alpha=style.BAND_ALPHA, linewidth=0)
-    else:
-        handles.append(style.absent_handle("MASIA", "masia"))
+    handles.append(_masia_level(ax, data.masia))
     handles.append(
         ax.scatter([], [], s=12, facecolors="none", edgecolors="0.4", linewidths=0.8, label="one seed")
     )
     ax.set_xticks(K_VALUES)
+    ax.set_xlim(K_VALUES[0] - 0.5, K_VALUES[-1] + 0.5)
     ax.set_xlabel("K (agents allowed to transmit per step, of N = 5)")
     ax.set_ylabel("group-win rate averaged over training (0-2)")
     ax.set_ylim(0, OPTIMAL_WIN + 0.1)
@@ -192,53 +167,99 @@ def fig4(
             "mean ± std over seeds of each seed's average over training",
         )
     )
-    _schedule_panel(ax_s, schedule or {})
-    return style.save(fig, out_dir, "fig4_k_ablation")
+    _schedule_panel(ax_s, data.schedule)
+    return fig
 
 
-def _seed_dots(ax, values: dict[int, np.ndarray], offset: float, colour: str) -> None:
-    """Every seed's value at each K, a small hollow dot just outside the mean's marker."""
-    for k, v in values.items():
-        if v.size:
-            ax.scatter(
-                np.full(v.size, k + 2.2 * offset),
-                v,
-                s=12,
-                facecolors="none",
-                edgecolors=colour,
-                linewidths=0.8,
-                zorder=3,
-            )
+OFFSETS = (-0.08, 0.08)  # x offsets of MASK's and Random-K's points at each K (the seeds' dots: 2.2x)
 
 
-def _schedule_panel(ax, schedule: dict[str, dict[int, list[tuple[float, float]]]]) -> None:
+def _k_points(ax, algo: str, by_k: dict[int, np.ndarray], offset: float):
+    """One algorithm's mean ± std over seeds at each K that has runs, and each seed's dot; the legend handle."""
+    if not by_k:
+        return style.absent_handle(ALGO_NAMES[algo], algo)
+    ks = sorted(by_k)
+    handle = ax.errorbar(
+        [k + offset for k in ks],
+        [by_k[k].mean() for k in ks],
+        yerr=[_std(by_k[k]) for k in ks],
+        color=style.color(algo),
+        marker="o",
+        capsize=3,
+        linewidth=1.4,
+        label=ALGO_NAMES[algo],
+    )
+    handle.lines[0].set_gid(f"{algo}-mean")
+    _seed_dots(ax, by_k, offset, style.color(algo), f"{algo}-seeds")
+    return handle
+
+
+def _masia_level(ax, masia: np.ndarray):
+    """MASIA's mean over seeds as a dashed line across the panel, its std over seeds as a band; the handle."""
+    if not masia.size:
+        return style.absent_handle("MASIA", "masia")
+    mean, std = masia.mean(), _std(masia)
+    line = ax.axhline(
+        mean,
+        color=style.color("masia"),
+        linestyle="--",
+        linewidth=1.2,
+        label=f"MASIA, all transmit (n={masia.size}): mean ± std",
+        gid="masia-mean",
+    )
+    ax.axhspan(
+        mean - std,
+        mean + std,
+        color=style.color("masia"),
+        alpha=style.BAND_ALPHA,
+        linewidth=0,
+        gid="masia-band",
+    )
+    return line
+
+
+def _seed_dots(ax, values: dict[int, np.ndarray], offset: float, colour: str, gid: str) -> None:
+    """Every seed's value at each K, small hollow dots just outside the mean's marker (one artist)."""
+    points = [(k + 2.2 * offset, y) for k in sorted(values) for y in values[k]]
+    if points:
+        ax.scatter(
+            *zip(*points), s=12, facecolors="none", edgecolors=colour, linewidths=0.8, zorder=3, gid=gid
+        )
+
+
+def _schedule_panel(ax, schedule: dict[str, dict[int, list[GrantShare]]]) -> None:
+    """Per algorithm, the mean useful grant share over seeds at each K (solid, each seed a dot) and the mean
+    chance level of the same episodes (dotted)."""
     drawn = False
-    for offset, algo in ((-0.08, "mask"), (0.08, "random_k")):
+    for offset, algo in zip(OFFSETS, k_ablation.BY_ALGO):
         by_k = schedule.get(algo, {})
-        ks = [k for k in K_VALUES if by_k.get(k)]
+        ks = sorted(by_k)
         if not ks:
             continue
         drawn = True
-        granted = {k: np.array([g for g, _ in by_k[k]]) for k in ks}
+        granted = {k: np.array([s.granted for s in by_k[k]]) for k in ks}
         ax.plot(
             [k + offset for k in ks],
             [granted[k].mean() for k in ks],
             color=style.color(algo),
             marker="o",
             linewidth=1.4,
-            label=f"{ALGO_NAMES[algo]}: granted slots",
+            label=f"{ALGO_NAMES[algo]}: its grants",
+            gid=f"schedule-{algo}-granted",
         )
-        _seed_dots(ax, granted, offset, style.color(algo))
-        base = [float(np.mean([b for _, b in by_k[k]])) for k in ks]
+        _seed_dots(ax, granted, offset, style.color(algo), f"schedule-{algo}-seeds")
         ax.plot(
             [k + offset for k in ks],
-            base,
+            [np.mean([s.chance for s in by_k[k]]) for k in ks],
             color=style.color(algo),
             linestyle=":",
             linewidth=1.0,
-            label=f"{ALGO_NAMES[algo]}: all agent-steps",
+            label=f"{ALGO_NAMES[algo]}: chance (a random grant)",
+            gid=f"schedule-{algo}-chance",
         )
-    if not drawn:
+    if drawn:
+        ax.text(K_VALUES[0], 0.5, "nothing\ngranted", ha="center", va="center", fontsize=7, color="0.35")
+    else:
         ax.text(
             0.5,
             0.5,
@@ -251,8 +272,10 @@ def _schedule_panel(ax, schedule: dict[str, dict[int, list[tuple[float, float]]]
     ax.set_xlim(K_VALUES[0] - 0.5, K_VALUES[-1] + 0.5)
     ax.set_ylim(0, 1.05)
     ax.set_xlabel("K")
-    ax.set_ylabel("share useful (group open, agent away from the goal)")
-    ax.set_title("Who is granted: the traced final episode of each run", fontsize=9)
+    ax.set_ylabel("share of grants to useful agents\n(group open, agent away from the goal)")
+    ax.set_title(
+        "Who is granted when it matters\n(contested steps of each run's traced final episode)", fontsize=9
+    )
     if drawn:
         ax.legend(loc="lower right", frameon=False, fontsize=7)
 

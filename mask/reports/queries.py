@@ -33,7 +33,7 @@ from mlflow.environment_variables import MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR
 
 from mask import schema, tracking
 from mask.reports.catalog import ExperimentSpec
-from mask.reports.traces import TRACE_ARTIFACT
+from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace
 
 
 def resolve_tracking_uri(tracking_uri: str | None = None) -> str:
@@ -240,3 +240,15 @@ def fetch_trace(client: MlflowClient, run_id: str) -> dict | None:
         local = client.download_artifacts(run_id, TRACE_ARTIFACT, tmp)
         with open(local) as fh:
             return json.load(fh)
+
+
+def load_trace(client: MlflowClient, run: RunRecord, notes: list[str]) -> Trace | None:
+    """The run's parsed episode trace, or ``None`` when it has none or an invalid one (which adds a note)."""
+    data = fetch_trace(client, run.run_id)
+    if data is None:
+        return None
+    try:
+        return parse_trace(data)
+    except (ValueError, KeyError, TypeError) as err:
+        notes.append(f"invalid {TRACE_ARTIFACT} in {run.describe()}: {err}")
+        return None

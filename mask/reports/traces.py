@@ -173,18 +173,44 @@ def _observations(value, shape: tuple[int, int]) -> np.ndarray:
     return arr
 
 
-def useful_grant_share(trace: Trace) -> tuple[float, float] | None:
-    """Hallway Group: how informative the schedule of a traced episode was.
+@dataclass(frozen=True)
+class GrantShare:
+    """How informative the schedule of one traced Hallway Group episode was (``useful_grant_share``)."""
 
-    An agent-step is *useful* when the agent's group is still open and the agent is not at the goal (its
-    observation [distance to the goal, group open] reads distance > 0 and open = 1): only then does its
-    observation say something the team can still act on. Returns (share of the granted agent-steps that were
-    useful, share of all agent-steps that were useful: what a uniformly random grant gets in expectation in the
-    same episode), or None without grants or outside Hallway Group."""
-    if trace.env != "hallway_group" or trace.obs is None or trace.scheduled is None:
+    granted: float  # share of the slots granted on contested steps that went to useful agents
+    chance: float  # share of the agent-steps of the contested steps that were useful
+    steps: int  # contested steps
+
+
+def useful_agents(trace: Trace) -> np.ndarray | None:
+    """Hallway Group: [T, N] whether agent i is *useful* at step t, i.e. its group is still open and it is not
+    at the goal (its observation [distance to the goal, group open] reads distance > 0 and open = 1): only then
+    does its observation say something the team can still act on. A group that closed (won or failed) has
+    open = 0; the members of groups that arrived in the same step are reopened at the goal as shipped
+    (``mask.envs.hallway``), distance 0. None outside Hallway Group or without observations."""
+    if trace.env != "hallway_group" or trace.obs is None:
         return None
-    useful = (trace.obs[..., 0] > 0) & (trace.obs[..., 1] > 0)
-    granted = trace.scheduled
+    return (trace.obs[..., 0] > 0) & (trace.obs[..., 1] > 0)
+
+
+def useful_grant_share(trace: Trace) -> GrantShare | None:
+    """Hallway Group: how informative the schedule of a traced episode was, on its *contested* steps, those on
+    which some but not all agents are useful (``useful_agents``). On the other steps every schedule grants the
+    same share (all or nothing useful), so they would only pull every scheduler toward the same number.
+
+    ``granted``: the share of the channel slots granted on contested steps (agent i scheduled at step t) that
+    went to useful agents. ``chance``: the share of the contested agent-steps that were useful, which is what K
+    agents drawn uniformly at random each step get in expectation (each agent is granted with probability
+    K/N). None without a schedule, without a contested step with a grant (K = 0 grants nothing) or outside
+    Hallway Group; at K = N every agent is granted, so ``granted`` equals ``chance`` by construction."""
+    useful = useful_agents(trace)
+    if useful is None or trace.scheduled is None:
+        return None
+    n_useful = useful.sum(axis=1)
+    contested = (n_useful > 0) & (n_useful < trace.n_agents)
+    granted = trace.scheduled[contested]
     if not granted.any():
         return None
-    return float(useful[granted].mean()), float(useful.mean())
+    return GrantShare(
+        float(useful[contested][granted].mean()), float(useful[contested].mean()), int(contested.sum())
+    )
