@@ -108,3 +108,32 @@ def test_series_keys_from_a_file(tmp_path):
         ("mask", "MASK (K=3, p=0.5)", 3, 0.5),
         ("mask", "MASK (K=N)", 5, None),
     ]
+
+
+def test_figure4_random_k_differs_from_mask_only_in_who_is_granted_and_shared_runs_have_one_key():
+    """Random-K at MASK's defaults (its declaration is MASK's with the random channel), so that Figure 4 compares
+    schedulers only; and Figure 4's runs that Figure 2 and the component ladder also declare have the same run
+    key there, so that the sweep copies them instead of training them again."""
+    import dataclasses
+
+    from mask import config
+
+    def plan(name):
+        return {(s.series, s.seed): s for s in experiments.expand(experiments.load_experiment(name), "short")}
+
+    fig4, fig2, ladder = plan("fig4_k_ablation"), plan("fig2_hallway_group"), plan("ablation_mask_components")
+    for k in range(6):
+        for seed in (1, 2, 3):
+            mask, rand = fig4[(f"MASK (K={k})", seed)], fig4[(f"Random-K (K={k})", seed)]
+            a = dataclasses.asdict(config.resolve(mask.overrides))
+            b = dataclasses.asdict(config.resolve(rand.overrides))
+            assert {key for key in a if a[key] != b[key]} == {"algo", "channel"}, (k, seed)
+            assert (b["channel"], b["k"]) == ("random", k)
+    for seed in (1, 2, 3):
+        key = fig4[("MASK (K=4)", seed)].run_key
+        assert (
+            key == fig2[("MASK (K=4)", seed)].run_key == ladder[("MASK + balance + flag (K=4)", seed)].run_key
+        )
+        assert (
+            fig4[("MASIA", seed)].run_key == fig2[("MASIA", seed)].run_key == ladder[("MASIA", seed)].run_key
+        )

@@ -2,8 +2,9 @@
 
 Modules: ``catalog`` (expected experiments and series), ``queries`` (MLflow), ``aggregate`` (grouping,
 curves, statistics), ``style`` + ``figures`` (plots), ``tables``, ``claims``, ``traces`` (the episode-trace
-artifact format, shared with the trainer), ``ladder`` (the component ladders' verdicts), ``diagnosis`` (the
-Hallway Group plateau diagnosis), ``build`` (the entry point).
+artifact format, shared with the trainer), ``k_ablation`` (Figure 4's numbers and the table beside it),
+``ladder`` (the component ladders' verdicts), ``diagnosis`` (the Hallway Group plateau diagnosis), ``build``
+(the entry point).
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ The trainer logs it at the end of a run as the JSON artifact ``traces/episode.js
 
     mlflow.log_dict(make_trace(...), TRACE_ARTIFACT)
 
-and ``make figures`` draws the schedule raster and the MACF trajectories from it. Format
+and ``make figures`` draws the schedule raster, the MACF trajectories, Figure 4's useful grant share
+(``useful_grant_share``) and the plateau diagnosis from it. Format
 (``"format": "mask.trace.v1"``); T = steps of the episode, N = agents, d_o = observation size; entry t of
 every per-step list belongs to environment step t (t = 0..T-1) of the episode:
 
