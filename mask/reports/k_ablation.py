@@ -130,7 +130,8 @@ def markdown(data: KAblation, result: ExperimentResult) -> str:
         (
             "Group-win averaged over training: each seed's mean test group-win over all of its evaluations "
             "(0-2 groups won per episode); cells are mean ± std over seeds (ddof = 1), then each seed's value in "
-            "seed order. " + USEFUL_DEFINITION
+            "seed order (for the share: each run whose traced episode has a contested step, then the number of "
+            "those steps in each). " + USEFUL_DEFINITION
         ),
         "",
         "| K | "
