@@ -65,7 +65,8 @@ def test_export_writes_one_small_file_per_finished_run(exported):
     assert doc["format"] == transfer.FORMAT and doc["status"] == "FINISHED"
     assert doc["tags"][schema.TAG_RUN_KEY] == doc["run_key"] and files[0].name == transfer.file_name(doc)
     traced = [json.loads(f.read_text()) for f in files if "traces/episode.json" in f.read_text()]
-    assert len(traced) == 2  # the schedule-raster and MACF runs carry their episode trace
+    # the schedule-raster and MACF runs carry their episode trace, and Figure 4's MASK and Random-K runs theirs
+    assert len(traced) == 2 + 2 * 6 * 2  # 2 seeds x 6 K x 2 schedulers
     assert max(f.stat().st_size for f in files) < 100_000
 
 
