@@ -10,20 +10,31 @@ from mlflow.exceptions import MlflowException
 
 from mask import experiments, profiles, robustness, schema, tomlfile
 from mask.config import RESULTS_VERSION
-from mask.reports import ablation, catalog, claims, diagnosis, fidelity, figures, generic, ladder, tables
+from mask.reports import (
+    ablation,
+    catalog,
+    claims,
+    diagnosis,
+    fidelity,
+    figures,
+    generic,
+    k_ablation,
+    ladder,
+    tables,
+)
 from mask.reports import robustness as robustness_report
 from mask.reports.aggregate import ExperimentResult, Series, group
 from mask.reports.catalog import ExperimentSpec
 from mask.reports.queries import (
     count_runs,
     fetch_runs,
-    fetch_trace,
+    load_trace,
     profiles_found,
     resolve_tracking_uri,
     results_version,
     store_missing,
 )
-from mask.traces import TRACE_ARTIFACT, Trace, parse_trace, useful_grant_share
+from mask.traces import TRACE_ARTIFACT, Trace
 from mask.tracking import BadNameError, check_name
 
 HOW_TO_MAKE_RUNS = (
@@ -139,10 +150,12 @@ def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[
     fig2, fig3, fig4 = results[p.fig2.name], results[p.fig3.name], results[p.fig4.name]
     raster_trace, raster_note = _trace(client, fig2.get(p.mask_k4), notes)
     macf = [_trace(client, fig3.get(s), notes) for s in (p.mask_k1, p.qmix)]
+    k_effect = k_ablation.collect(client, fig4, notes)
     written = [
         *figures.fig2(fig2, out),
         *figures.fig3(fig3, out),
-        *figures.fig4(fig4, out, _schedule_shares(client, fig4, notes)),
+        *figures.fig4(fig4, k_effect, out),
+        *k_ablation.write(k_effect, fig4, out),
         *figures.erasure(fig2, out),
         *figures.schedule_raster(raster_trace, raster_note, profile, out),
         *figures.macf_trajectories(macf, profile, out),
@@ -205,41 +218,13 @@ def version_notes(ignored: dict[str, list]) -> list[str]:
     return notes
 
 
-def _schedule_shares(
-    client: MlflowClient, result: ExperimentResult, notes: list[str]
-) -> dict[str, dict[int, list[tuple[float, float]]]]:
-    """Figure 4's schedule panel: per algorithm and K, each finished run's ``useful_grant_share`` of its traced
-    final episode (seed order)."""
-    out: dict[str, dict[int, list[tuple[float, float]]]] = {}
-    p = catalog.paper()
-    for algo, by_k in (("mask", p.mask_by_k), ("random_k", p.random_by_k)):
-        for k, spec in by_k.items():
-            for run in result.get(spec).runs:
-                data = fetch_trace(client, run.run_id)
-                if data is None:
-                    continue
-                try:
-                    share = useful_grant_share(parse_trace(data))
-                except (ValueError, KeyError, TypeError) as err:
-                    notes.append(f"invalid {TRACE_ARTIFACT} in {run.describe()}: {err}")
-                    continue
-                if share is not None:
-                    out.setdefault(algo, {}).setdefault(k, []).append(share)
-    return out
-
-
 def _trace(client: MlflowClient, series: Series, notes: list[str]) -> tuple[Trace | None, str]:
     """The episode trace of the series' lowest-seed run that has one, and a note saying what it is."""
     if not series.runs:
         return None, f"no runs of {series.label}"
     for run in series.runs:
-        data = fetch_trace(client, run.run_id)
-        if data is None:
-            continue
-        try:
-            trace = parse_trace(data)
-        except (ValueError, KeyError, TypeError) as err:
-            notes.append(f"invalid {TRACE_ARTIFACT} in {run.describe()}: {err}")
+        trace = load_trace(client, run, notes)
+        if trace is None:
             continue
         when = f", after {trace.t_env:,} steps" if trace.t_env is not None else ""
         return trace, f"{series.label}, seed {run.seed}{when}"

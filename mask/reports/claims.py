@@ -4,13 +4,15 @@ A claim's reproduced value is a linear combination of series means over seeds (o
 a gap averaged over K) with its 95% Student's t interval (Welch-Satterthwaite degrees of freedom for a
 combination; ``mask.reports.aggregate.estimate``), whose coverage holds at the 2-5 seeds used. The verdict
 is a predicate on that interval only. A claim is *inconclusive* when the interval straddles the criterion's
-boundary, when a series it needs has no runs or when one has fewer than ``MIN_SEEDS`` seeds.
+boundary, when a series it needs has no runs (its reason starts "missing series: ") or when one has fewer
+than ``MIN_SEEDS`` seeds.
 
 Learning preconditions. A claim that presupposes learning (a plateau, "comparable", "matches", "beats", the
 MACF stability claims) would pass on untrained, flat and equal curves; a comparison of returns or crashes
 between MACF policies that never left the untrained level says nothing about the methods either (a car that
-never moves never crashes), so the MACF return and crash comparisons declare it too (a precondition can only turn a verdict into
-*inconclusive*). Such a
+never moves never crashes), so the MACF return and crash comparisons declare it too, and so do Figure 4's gain
+claims (K=5 above K=0, the largest gain from K=0 to K=2), whose differences of untrained levels are noise (a
+precondition can only turn a verdict into *inconclusive*). Such a
 claim declares a ``Learned`` precondition, fixed here with its criterion: the best of the series it compares
 (mean over seeds of the *final* value) must have left the untrained level, on Hallway Group at least half the
 optimum (``HALF_OPTIMUM`` = 1.0 of 2.0 group wins), on MACF a test return above the random-play level
@@ -58,6 +60,7 @@ HALF_OPTIMUM = HALLWAY_GROUP_OPTIMUM / 2
 MACF_RANDOM_RETURN = envs.facts("macf").random_play["return"]
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 PIPELINE_CHECK = "pipeline check"
+MISSING = "missing series"  # how a claim's reason begins when a series it needs has no runs (or no metric)
 _CI = "the 95% CI"
 
 
@@ -254,6 +257,7 @@ def all_claims() -> tuple[Claim, ...]:
             "group-win averaged over training, MASK K=5 - K=0",
             (_k(5), _k(0, -1.0)),
             Above(0.0),
+            HG_LEARNED,
         ),
         Claim(
             "k_largest_gain_0_2",
@@ -262,6 +266,7 @@ def all_claims() -> tuple[Claim, ...]:
             "(K=2 - K=0) - (K=5 - K=2), MASK, averaged over training",
             (_k(2, 2.0), _k(0, -1.0), _k(5, -1.0)),
             Above(0.0),
+            HG_LEARNED,
         ),
         Claim(
             "k_plateau_2",
@@ -421,7 +426,8 @@ def evaluate(claim: Claim, results: dict[str, ExperimentResult]) -> ClaimResult:
             few.append(f"{name} has {values.size} seed (need >= {MIN_SEEDS})")
         samples.append(values)
     level, met, unlearned = precondition(claim, results)
-    reason = "; ".join(dict.fromkeys(missing + few + ([unlearned] if unlearned else [])))
+    absent = [f"{MISSING}: {'; '.join(dict.fromkeys(missing))}"] if missing else []
+    reason = "; ".join(absent + list(dict.fromkeys(few)) + ([unlearned] if unlearned else []))
     n = tuple(s.size for s in samples)
     if missing:
         return ClaimResult(claim, INCONCLUSIVE, math.nan, math.nan, math.nan, n, reason, level, met)
