@@ -113,10 +113,10 @@ def load_experiment(path: str | os.PathLike) -> Experiment:
     own_profiles = SCHEMA.profiles(data, path)
     common = SCHEMA.table(data, "common", path)
     env = str(data["env"])
-    shared = {name: prof.for_env(env) for name, prof in profiles.load().items()}
-    merged = {name: prof for name, prof in shared.items() if prof is not None}
-    for name, own in own_profiles.items():  # the file's own keys over the shared profile of that name
-        merged[name] = {**merged.get(name, {}), **flatten(own)}
+    shared = {p: prof.for_env(env) for p, prof in profiles.load().items()}
+    merged = {p: prof for p, prof in shared.items() if prof is not None}
+    for p, own in own_profiles.items():  # the file's own keys over the shared profile of that name
+        merged[p] = {**merged.get(p, {}), **flatten(own)}
     return Experiment(
         name=name,
         path=path,

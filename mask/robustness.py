@@ -65,7 +65,7 @@ class RobustnessError(experiments.ExperimentError):
 
 
 SCHEMA = tomlfile.Schema(
-    "robustness file",
+    "experiment file",  # of kind "robustness"
     frozenset(
         {
             "kind",

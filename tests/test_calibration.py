@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from mask import config, envs
+from mask import config, envs, profiles
 from mask.checkpoint import load_checkpoint
 from mask.config import ConfigError, resolve, run_key
 from mask.parts.encoder import AttentionEncoder
@@ -197,7 +197,10 @@ def test_added_keys_at_their_neutral_value_keep_the_run_key():
         cfg = resolve(overrides)
         for key, neutral in config.ADDED_KEYS.items():
             assert getattr(cfg, key) == neutral  # these run at the neutral value
-        legacy = {k: v for k, v in cfg.to_dict().items() if k not in config.ADDED_KEYS}
+        legacy = {k: v for k, v in cfg.to_dict().items() if k not in config.ADDED_KEYS and k != "profile"}
+        legacy["budget"] = profiles.run_key_name(
+            cfg.profile
+        )  # the run key names the profile as results version 2 did
         assert run_key(cfg) == _key_of(legacy), overrides  # the payload of a config without the new keys
     base = resolve(v2_mask)
     for key, value in (("silence", "flag"), ("repr_balance", "grad_ratio"), ("rew_pred_target", "rl")):
