@@ -232,13 +232,16 @@ class Trainer:
                 t0 = time.perf_counter()
                 inject = 0 < cfg.debug_nan_at_step <= c.t_env
                 batch = self.buffer.sample(cfg.batch_size)
+                wants = (
+                    self.buffer.wants_priorities
+                )  # asked for only then: the uniform buffer's update is as before
                 losses = self.learner.update(
                     batch,
                     inject_nan=inject,
                     measure=c.updates % cfg.grad_share_interval == 0,
-                    priorities=self.buffer.wants_priorities,
+                    **({"priorities": True} if wants else {}),
                 )
-                if self.buffer.wants_priorities:
+                if wants:
                     self.buffer.update_priorities(batch.index, self.learner.priorities)
                 c.updates += 1
                 since = c.updates if cfg.target_update_unit == "updates" else c.episodes
