@@ -11,7 +11,8 @@ overriding the one before:
 
 Every key is checked: an unknown key (with the closest known one suggested), a value of the wrong type or an
 impossible value raises `ConfigError` before anything runs. The run key is a hash of the resolved config
-minus the settings that cannot change the numbers (logging and checkpoint cadence, tracking location).
+minus the settings that cannot change the numbers (logging and checkpoint cadence, tracking location), plus
+its results version (`mask.versions`).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, get_type_hints
 
-from mask import envs
+from mask import envs, versions
 
 
 class ConfigError(ValueError):
@@ -48,19 +49,11 @@ QUICK_T_MAX = {"hallway_group": 60_000, "hallway": 30_000, "macf": 60_000}
 # Keys that do not change a run's numbers: excluded from the run key so that they can be changed on resume.
 NON_RESULT_KEYS = frozenset({"log_interval", "checkpoint_interval"})
 
-# The results version: bumped whenever a change to the code alters what runs compute for an unchanged config
-# (a bug fix in what the learner sees, a changed default, a new loss term). It is part of every run key and the
-# tag ``mask.results_version`` of every run, so a store made by older code never hands its runs to
-# ``mask reproduce`` as finished, nor to ``make figures`` as current. History:
-#   1  the first harness (commits up to ff80b6d, 2026-12-14);
-#   2  previous-action input zero at t = 0 while acting (as in replay); A-SIG scores computed in float64 and
-#      rounded to float32 (schedules independent of the batch shape); L_AE / L_pred exclude the bootstrap
-#      observation after a terminal step (MASIA's mask); MASIA anneals epsilon over 100k steps on MACF like
-#      every other algorithm there.
-RESULTS_VERSION = 2
+# The results version of a run enters its run key: `mask.versions` holds it, per component of the config (a
+# change to MASK's parts does not make QMIX's runs stale), with the rule and its history.
 
-# Keys added to RunConfig after results version 2, with the value under which a run computes what it computed
-# before the key existed. At that value a key stays out of the run key (`run_key`): a new option is not a new
+# Keys added to RunConfig after results version 2 (`versions.BASE`), with the value under which a run computes
+# what it computed before the key existed. At that value a key stays out of the run key (`run_key`): a new option is not a new
 # experiment for the runs that do not use it. A new default of an algorithm (a value other than this one) does
 # change that algorithm's run keys, and only its.
 ADDED_KEYS: dict[str, Any] = {
@@ -518,12 +511,14 @@ def _check_parts(cfg: RunConfig) -> None:
 def run_key(cfg: RunConfig) -> str:
     """A stable hash of everything that can change the run's numbers. A key added to `RunConfig` after results
     version 2 enters the hash only when it differs from its `ADDED_KEYS` value (what the code computed before the
-    key existed), so that adding an option keeps the keys of every run that does not use it."""
+    key existed), so that adding an option keeps the keys of every run that does not use it. The results version is
+    the config's own (`mask.versions.results_version`: 2 for every config until a bump names a component it uses).
+    """
     payload = {
         k: v
         for k, v in cfg.to_dict().items()
         if k not in NON_RESULT_KEYS and not (k in ADDED_KEYS and v == ADDED_KEYS[k])
     }
-    payload["results_version"] = RESULTS_VERSION
+    payload["results_version"] = versions.results_version(cfg)
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]

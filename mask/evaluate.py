@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mask import config, schema, tracking
+from mask import config, schema, tracking, versions
 from mask.policy import POLICY_ARTIFACT, POLICY_SUFFIX
 
 EVAL_INDEX_BASE = 2 * 10**6  # evaluation indices of `mask eval` (the training grid uses 0.., the trace 10**6)
@@ -293,7 +293,7 @@ def _log(
         schema.TAG_SEED: str(seed),
         schema.TAG_ERASURE: repr(float(cfg.erasure_p)),
         schema.TAG_RUN_KEY: config.run_key(cfg),
-        schema.TAG_RESULTS_VERSION: str(config.RESULTS_VERSION),
+        **versions.run_tags(cfg),
         "mask.eval_source": source.where,
     }
     if train_run is not None:

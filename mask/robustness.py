@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import experiments, schema, tracking
+from mask import experiments, schema, tracking, versions
 
 KIND = "robustness"
 TOP_KEYS = {
@@ -273,16 +273,15 @@ def source_labels(source: experiments.Experiment) -> list[str]:
     return list(series_algos(source))
 
 
-def eval_key(run_key: str, axis: str, value: Any, episodes: int | None, eval_seed: int) -> str:
-    from mask import config
-
+def eval_key(run_key: str, axis: str, value: Any, episodes: int | None, eval_seed: int, version: int) -> str:
+    """The key of one evaluation; ``version``: the results version of the evaluated config."""
     payload = {
         "run_key": run_key,
         "axis": axis,
         "value": value,
         "episodes": episodes,
         "eval_seed": eval_seed,
-        "results_version": config.RESULTS_VERSION,
+        "results_version": version,
     }
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -323,7 +322,7 @@ def plan(rob: Robustness, profile: str) -> list[Task]:
                     value,
                     overrides,
                     n,
-                    eval_key(spec.run_key, rob.axis, value, n, rob.eval_seed),
+                    eval_key(spec.run_key, rob.axis, value, n, rob.eval_seed, versions.results_version(cfg)),
                 )
             )
     return tasks
@@ -334,8 +333,6 @@ def plan(rob: Robustness, profile: str) -> list[Task]:
 
 def _finished_sources(rob: Robustness, profile: str) -> dict[str, Any]:
     """run key -> the FINISHED training run of the source experiment at ``profile`` (current version)."""
-    from mask.reports.queries import is_current
-
     c = tracking.client()
     exp = tracking.retry(c.get_experiment_by_name, rob.source.name)
     if exp is None:
@@ -346,7 +343,7 @@ def _finished_sources(rob: Robustness, profile: str) -> dict[str, Any]:
     out = {}
     for run in runs:
         tags = run.data.tags
-        if tags.get(schema.TAG_ROLE) == "eval" or not is_current(tags):
+        if tags.get(schema.TAG_ROLE) == "eval" or not versions.is_current(tags, run.data.params):
             continue
         out.setdefault(tags.get(schema.TAG_RUN_KEY, ""), run)
     return out

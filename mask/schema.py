@@ -17,7 +17,9 @@ TAG_ERASURE = "mask.erasure_p"  # probability that a score reaches the arbiter (
 TAG_BUDGET = "mask.budget"  # "quick" | "paper" | "custom"
 TAG_PROFILE = TAG_BUDGET  # the declared experiments' profile is the budget name
 TAG_RUN_KEY = "mask.run_key"  # hash of the resolved config: identifies a run across restarts
-TAG_RESULTS_VERSION = "mask.results_version"  # mask.config.RESULTS_VERSION of the code that made the run
+TAG_RESULTS_VERSION = "mask.results_version"  # mask.versions.results_version of the run's config (in its key)
+TAG_COMPONENTS = "mask.components"  # the components its results version is read from (mask.versions)
+TAG_NUMERICS = "mask.numerics"  # mask.versions.NUMERICS of the code that made it ("1+2": resumed)
 TAG_EXPERIMENT = "mask.experiment"  # declared experiment name (e.g. "fig2"), "" for ad-hoc runs
 TAG_SERIES = "mask.series"  # the curve a run belongs to in its declared experiment, e.g. "MASK (K=4)"
 TAG_GIT_COMMIT = "mask.git_commit"

@@ -115,8 +115,7 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
     (see module doc); {} when the store cannot be read."""
     import statistics
 
-    from mask import schema, tracking
-    from mask.config import RESULTS_VERSION
+    from mask import schema, tracking, versions
 
     try:
         c = client or tracking.client()
@@ -128,7 +127,7 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
             if (
                 tags.get(schema.TAG_ROLE, "run") not in ("run", "trial")
                 or schema.TAG_COPIED_FROM in tags
-                or tags.get(schema.TAG_RESULTS_VERSION) != str(RESULTS_VERSION)
+                or not versions.is_current(tags, run.data.params)
             ):
                 continue
             if run.data.metrics.get(schema.M_TEST_RETURN) is None:

@@ -6,8 +6,9 @@ not logged twice), a deterministic failure (divergence) is reported again withou
 `retry_failed`). Only one process trains a run key at a time: the run's lease (`tracking.lease`) is held while it
 trains, and a second process asking for the same run key gets status HELD at once.
 
-A run's MLflow record: tags (``run_tags``: algorithm, environment, K, seed, run key, results version, git commit,
-package versions), parameters (``flat_params``: the resolved config, environment parameters as ``env.<name>``),
+A run's MLflow record: tags (``run_tags``: algorithm, environment, K, seed, run key, results version and the
+components it is read from, numerics (``mask.versions``; a run resumed under other numerics names both), git
+commit, package versions), parameters (``flat_params``: the resolved config, environment parameters as ``env.<name>``),
 the ``config.json`` artifact, every metric with step = t_env, and at the end the trained networks
 (``model.pt``) and one traced greedy episode (``episode_trace``, the ``mask.reports.traces`` format).
 
@@ -36,9 +37,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from mask import envs, schema, tracking
+from mask import envs, schema, tracking, versions
 from mask.checkpoint import CHECKPOINT_NAME, CHECKPOINT_VERSION, checkpoint_dir, resume_state, save_checkpoint
-from mask.config import RESULTS_VERSION, RunConfig, run_key
+from mask.config import RunConfig, run_key
 from mask.learner import DivergenceError
 from mask.provenance import git_commit, package_versions
 from mask.registry import get as get_algorithm
@@ -115,7 +116,7 @@ def run_tags(cfg: RunConfig, key: str) -> dict[str, str]:
         schema.TAG_RUN_KEY: key,
         schema.TAG_GIT_COMMIT: git_commit(),
         schema.TAG_ROLE: "run",
-        schema.TAG_RESULTS_VERSION: str(RESULTS_VERSION),
+        **versions.run_tags(cfg),
     }
     tags.update({schema.TAG_VERSIONS_PREFIX + k: v for k, v in package_versions().items()})
     return tags
@@ -236,6 +237,8 @@ def _train_leased(
                 floor[k] = max(steps)
         if schema.TAG_FAILURE in run.data.tags:  # a failed run tried again: the old reason no longer holds
             tracking.retry(client.delete_tag, run_id, schema.TAG_FAILURE)
+        numerics = versions.resumed_numerics(run.data.tags.get(schema.TAG_NUMERICS))
+        tracking.set_tags(run_id, {**versions.run_tags(cfg), schema.TAG_NUMERICS: numerics}, c=client)
         tracking.retry(client.update_run, run_id, status="RUNNING")
     else:
         all_tags = run_tags(cfg, key)

@@ -1,11 +1,12 @@
 """Behaviour pinned across refactors: a fixed config and seed give the run key and the metric history recorded
 in ``tests/fixtures/behaviour_pin.json`` (recorded by ``tests/fixtures/record_behaviour.py`` before the issue-14
-refactor), and every declared experiment keeps the run keys of its series (they name runs already trained)."""
+refactor), and every declared experiment keeps the run keys of its series (they name runs already trained). The
+pin is re-recorded only with a results bump (the run key changes) or a numerics bump (``mask.versions``): the
+recorder refuses anything else."""
 
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -17,18 +18,6 @@ sys.path.insert(0, str(FIXTURES))
 import record_behaviour  # noqa: E402
 
 PIN = json.loads((FIXTURES / "behaviour_pin.json").read_text())
-
-
-def _same_history(got: list, want: list) -> bool:
-    return len(got) == len(want) and all(
-        gs == ws
-        and (
-            gv == wv
-            or (math.isnan(gv) and math.isnan(wv))
-            or math.isclose(gv, wv, rel_tol=1e-6, abs_tol=1e-9)
-        )
-        for (gs, gv), (ws, wv) in zip(got, want)
-    )
 
 
 @pytest.mark.parametrize("name", sorted(PIN["runs"]))
@@ -43,24 +32,35 @@ def test_a_pinned_config_gives_the_recorded_run_key_and_metric_history(home, nam
     diagnostics = ("train/repr_weight", "train/score_abs", "train/score_spread")
     assert all(k.startswith("train/grad_") or k in diagnostics for k in new), sorted(new)
     for key, history in want["history"].items():
-        assert _same_history(got["history"][key], history), key
+        assert record_behaviour.same_history(got["history"][key], history), key
     assert got["trace_sha256"] == want["trace_sha256"]  # the trace but the networks' float outputs: exact
-    assert _same_floats(got["trace_network"], want["trace_network"])  # those: within a relative 1e-5
+    assert record_behaviour.same_floats(got["trace_network"], want["trace_network"])  # those: within 1e-5
 
 
-def _same_floats(got, want) -> bool:
-    """Nested lists (or dicts) of the same shape, with the same None and bool entries, floats within 1e-5."""
-    if isinstance(want, dict):
-        return (
-            isinstance(got, dict)
-            and got.keys() == want.keys()
-            and all(_same_floats(got[k], want[k]) for k in want)
-        )
-    if isinstance(want, list):
-        return isinstance(got, list) and len(got) == len(want) and all(map(_same_floats, got, want))
-    if isinstance(want, float) and isinstance(got, float):
-        return math.isclose(got, want, rel_tol=1e-5, abs_tol=1e-6)
-    return got == want
+def test_the_pin_was_recorded_under_the_codes_numerics():
+    from mask import versions
+
+    assert PIN.get("numerics") == versions.NUMERICS, (
+        f"the behaviour pin was recorded under numerics {PIN.get('numerics')} and the code's are "
+        f"{versions.NUMERICS}: re-record it (tests/fixtures/record_behaviour.py) in the commit that bumps NUMERICS"
+    )
+
+
+def test_the_recorder_refuses_changed_numbers_under_the_same_run_key_and_numerics():
+    (name, want) = next(iter(PIN["runs"].items()))
+    key = next(iter(want["history"]))
+    moved = json.loads(json.dumps(want))
+    moved["history"][key][-1][1] += 1.0  # the same run key, other numbers
+    old = {"numerics": 1, "runs": {name: want}}
+    (line,) = record_behaviour.refusals(old, {name: moved}, numerics=1)
+    assert name in line and key in line and "RESULTS_HISTORY" in line
+    assert record_behaviour.refusals(old, {name: moved}, numerics=2) == []  # a numerics bump
+    rekeyed = {**moved, "run_key": "0" * 16}  # a results bump: the key moved with the numbers
+    assert record_behaviour.refusals(old, {name: rekeyed}, numerics=1) == []
+    assert record_behaviour.refusals(old, {name: json.loads(json.dumps(want))}, numerics=1) == []
+    # a pin that still holds keeps its recorded entry; one that changed is replaced
+    assert record_behaviour.merged(old, {name: moved})[name] is moved
+    assert record_behaviour.merged(old, {name: json.loads(json.dumps(want))})[name] is want
 
 
 def test_every_declared_experiment_keeps_its_run_keys():

@@ -207,7 +207,7 @@ def test_added_keys_at_their_neutral_value_keep_the_run_key():
 
 def _key_of(values: dict) -> str:
     payload = {k: v for k, v in values.items() if k not in config.NON_RESULT_KEYS}
-    payload["results_version"] = config.RESULTS_VERSION
+    payload["results_version"] = 2  # results version 2 (mask.versions.BASE) of every config
     text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

@@ -16,8 +16,8 @@ import pytest
 from mlflow.entities import Metric
 from scipy import stats
 
-from mask import config, schema
 from mask import experiments as mask_experiments
+from mask import schema, versions
 from mask.reports import queries
 from mask.reports.build import build_all
 from mask.reports.traces import TRACE_ARTIFACT, make_trace
@@ -79,7 +79,7 @@ class Store:
             schema.TAG_ROLE: "run",
             schema.TAG_RUN_KEY: _declared_key(experiment, label, seed, budget)
             or f"{algo}-k{k}-p{erasure}-s{seed}-{budget}-{status}".replace("/", "_"),
-            schema.TAG_RESULTS_VERSION: str(config.RESULTS_VERSION),
+            schema.TAG_RESULTS_VERSION: str(versions.BASE),
         }
         if status == "FAILED":
             tags[schema.TAG_FAILURE] = "NaN loss"
@@ -422,13 +422,13 @@ def test_without_a_profile_every_profile_with_runs_gets_its_own_folder(built, tm
     assert {c["id"]: c["verdict"] for c in paper} == EXPECTED_VERDICTS
 
 
-def test_only_runs_of_the_current_results_version_are_reported(tmp_path, monkeypatch):
-    from mask import config
-
-    monkeypatch.setattr(config, "RESULTS_VERSION", 7, raising=False)
+def test_only_runs_of_the_results_version_of_their_config_are_reported(tmp_path, monkeypatch):
+    """A results bump of one algorithm (here ``algo.qmix``, version 3) leaves QMIX's runs of version 2 out and
+    keeps the runs of every other algorithm at version 2 current."""
+    one_bump = (versions.Bump(3, ("algo.qmix",), "a change of QMIX's meaning"),)
+    monkeypatch.setattr(versions, "RESULTS_HISTORY", one_bump)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     store = Store(uri, mlflow.MlflowClient(uri), str(tmp_path / "artifacts"))
-    current = {schema.TAG_RESULTS_VERSION: "7"}
     for seed in (1, 2, 3):
         store.run(
             "fig2",
@@ -436,15 +436,16 @@ def test_only_runs_of_the_current_results_version_are_reported(tmp_path, monkeyp
             "qmix",
             seed,
             {schema.M_TEST_WIN_GROUP: 0.4 + 0.01 * seed * np.ones(STEPS.size)},
-            extra_tags=current,
+            extra_tags={schema.TAG_RESULTS_VERSION: "3"},
         )
+        store.run("fig2", "MASIA", "masia", seed, {schema.M_TEST_WIN_GROUP: 1.5 * np.ones(STEPS.size)})
     store.run(
         "fig2",
         "QMIX",
         "qmix",
         4,
         {schema.M_TEST_WIN_GROUP: 5 * np.ones(STEPS.size)},
-        extra_tags={schema.TAG_RESULTS_VERSION: "6"},
+        extra_tags={schema.TAG_RESULTS_VERSION: "2"},
     )
     store.run(
         "fig2",
@@ -455,15 +456,53 @@ def test_only_runs_of_the_current_results_version_are_reported(tmp_path, monkeyp
         extra_tags={schema.TAG_RESULTS_VERSION: None},
     )  # made before versions existed
     lines: list[str] = []
+
+    def fig2_rows(out) -> dict[str, dict]:  # the final group-win of each series
+        with (out / PROFILE / "summary.csv").open() as fh:
+            return {
+                r["series"]: r
+                for r in csv.DictReader(fh)
+                if r["table"] == "fig2" and r["metric"] == schema.M_TEST_WIN_GROUP and r["summary"] == "final"
+            }
+
     assert build_all(tmp_path / "out", profile=PROFILE, tracking_uri=uri, echo=lines.append) == 0
-    with (tmp_path / "out" / PROFILE / "summary.csv").open() as fh:
-        row = next(r for r in csv.DictReader(fh) if r["table"] == "fig2" and r["series"] == "QMIX")
-    assert row["n_seeds"] == "3" and float(row["mean"]) == pytest.approx(0.42)
-    assert "fig2: 2 run(s) of another results version (6, none; current 7) left out" in "\n".join(lines)
-    monkeypatch.setattr(config, "RESULTS_VERSION", 8)
+    rows = fig2_rows(tmp_path / "out")
+    assert rows["QMIX"]["n_seeds"] == "3" and float(rows["QMIX"]["mean"]) == pytest.approx(0.42)
+    assert rows["MASIA"]["n_seeds"] == "3"  # QMIX's bump is not MASIA's
+    assert "fig2: 2 run(s) of another results version (2, none; current 3) left out" in "\n".join(lines)
+    monkeypatch.setattr(versions, "RESULTS_HISTORY", (*one_bump, versions.Bump(4, ("algo.qmix",), "again")))
     lines.clear()
-    assert build_all(tmp_path / "out8", profile=PROFILE, tracking_uri=uri, echo=lines.append) == 0
-    assert "No runs of the declared experiments" in lines[0]
+    assert build_all(tmp_path / "out4", profile=PROFILE, tracking_uri=uri, echo=lines.append) == 0
+    rows = fig2_rows(tmp_path / "out4")
+    assert rows["QMIX"]["n_seeds"] == "0" and rows["MASIA"]["n_seeds"] == "3"
+    assert "fig2: 5 run(s) of another results version (2, 3, none; current 4) left out" in "\n".join(lines)
+
+
+def test_the_tables_and_claims_name_the_numerics_of_their_runs(tmp_path):
+    """Reports may mix numerics (float orders): the claims and each table say which its runs carry."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    store = Store(uri, mlflow.MlflowClient(uri), str(tmp_path / "artifacts"))
+    for seed, numerics in ((1, "1"), (2, "1"), (3, "2")):
+        store.run(
+            "fig2",
+            "QMIX",
+            "qmix",
+            seed,
+            {schema.M_TEST_WIN_GROUP: 0.5 * np.ones(STEPS.size)},
+            extra_tags={schema.TAG_NUMERICS: numerics},
+        )
+    store.run("fig2", "MASIA", "masia", 1, {schema.M_TEST_WIN_GROUP: np.ones(STEPS.size)})  # untagged
+    assert build_all(tmp_path / "out", profile=PROFILE, tracking_uri=uri, echo=lambda _: None) == 0
+    out = tmp_path / "out" / PROFILE
+    claims_md = (out / "claims.md").read_text()
+    (line,) = [ln for ln in claims_md.splitlines() if ln.startswith("Numerics")]
+    assert "1 (2 runs), 2 (1 run), none (1 run)" in line
+    tables_md = (out / "tables.md").read_text()
+    assert "Numerics: 1 (2 runs), 2 (1 run), none (1 run)." in tables_md  # the Figure 2 table's caption
+    assert "Numerics: 1 (2 runs), 2 (1 run), none (1 run)" in (out / "tables.tex").read_text()
+    with (out / "summary.csv").open() as fh:
+        rows = {r["series"]: r for r in csv.DictReader(fh) if r["table"] == "fig2"}
+    assert rows["QMIX"]["numerics"] == "1 (2 runs), 2 (1 run)" and rows["MASIA"]["numerics"] == "none (1 run)"
 
 
 def test_a_users_experiment_gets_generic_figures_and_tables(tmp_path):

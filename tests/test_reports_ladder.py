@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 from mlflow.entities import Metric
 
-from mask import config, schema
+from mask import schema, versions
 from mask.reports import diagnosis, ladder
 from mask.reports.build import build_all
 from mask.reports.traces import TRACE_ARTIFACT, make_trace
 
 PROFILE = "paper"
-VERSION = str(config.RESULTS_VERSION)
+VERSION = str(versions.BASE)  # the results version of every config until a bump (mask.versions)
 STEPS = np.arange(0, 200_001, 10_000)  # 21 evaluations
 FLAT = np.ones(STEPS.size)
 
@@ -163,7 +163,7 @@ def hg(tmp_path):
 def test_each_rung_gets_the_verdict_of_the_rule(hg, tmp_path):
     store, path, _ = hg
     out = tmp_path / "out"
-    written = ladder.write(store.client, PROFILE, out, VERSION, files=[path])
+    written = ladder.write(store.client, PROFILE, out, files=[path])
     assert sorted(p.name for p in written) == [
         "hallway_group_ladder.md",
         "hallway_group_ladder.pdf",
@@ -198,7 +198,7 @@ def test_each_rung_gets_the_verdict_of_the_rule(hg, tmp_path):
 def test_first_reach_final_and_mean_over_training_per_seed(hg, tmp_path):
     store, path, curves = hg
     out = tmp_path / "out"
-    ladder.write(store.client, PROFILE, out, VERSION, files=[path])
+    ladder.write(store.client, PROFILE, out, files=[path])
     rows = _rows((out / "hallway_group_ladder.md").read_text(), "label")
     steps = STEPS
     late = steps >= 0.9 * steps[-1]  # the last 10% of the steps: 180k, 190k, 200k
@@ -265,7 +265,7 @@ def test_the_macf_ladder_reads_the_return_and_the_crashes(tmp_path):
     for seed in (1, 2):
         store.run("macf_ladder", "No crashes logged", seed, {R: -500 * FLAT}, k=1)  # the return alone: better
     out = tmp_path / "out"
-    ladder.write(store.client, PROFILE, out, VERSION, files=[path])
+    ladder.write(store.client, PROFILE, out, files=[path])
     md = (out / "macf_ladder.md").read_text()
     rows = _rows(md, "rank")
     assert {label: cells[6] for label, cells in rows.items()} == {
@@ -291,17 +291,18 @@ def test_a_ladder_without_finished_runs_writes_nothing(tmp_path):
     store = Store(tmp_path)
     path = _ladder_file(tmp_path, "hallway_group", ["A", "B"])
     store.run("hallway_group_ladder", "A", 1, {schema.M_TEST_WIN_GROUP: FLAT}, status="RUNNING")
-    assert ladder.write(store.client, PROFILE, tmp_path / "out", VERSION, files=[path]) == []
-    other = str(int(VERSION) + 1) if VERSION.isdigit() else VERSION + "x"
-    store.run("hallway_group_ladder", "A", 2, {schema.M_TEST_WIN_GROUP: FLAT})
-    assert ladder.write(store.client, PROFILE, tmp_path / "out", other, files=[path]) == []
+    assert ladder.write(store.client, PROFILE, tmp_path / "out", files=[path]) == []
+    old = store.run("hallway_group_ladder", "A", 2, {schema.M_TEST_WIN_GROUP: FLAT})
+    store.client.set_tag(old, schema.TAG_RESULTS_VERSION, "1")  # made by older code: not current
+    assert ladder.write(store.client, PROFILE, tmp_path / "out", files=[path]) == []
+    assert ladder.write(store.client, PROFILE, tmp_path / "out", current_only=False, files=[path]) != []
 
 
 def test_the_report_is_the_same_file_when_built_twice(hg, tmp_path):
     store, path, _ = hg
     first, second = tmp_path / "first", tmp_path / "second"
-    names = [p.name for p in ladder.write(store.client, PROFILE, first, VERSION, files=[path])]
-    assert names == [p.name for p in ladder.write(store.client, PROFILE, second, VERSION, files=[path])]
+    names = [p.name for p in ladder.write(store.client, PROFILE, first, files=[path])]
+    assert names == [p.name for p in ladder.write(store.client, PROFILE, second, files=[path])]
     for name in names:
         assert filecmp.cmp(first / name, second / name, shallow=False), name
 
@@ -397,18 +398,18 @@ def _fig2_and_ladder(store, with_fix=True):
 def test_the_diagnosis_picks_the_plateaued_seed_and_the_best_fix(tmp_path):
     store = Store(tmp_path)
     ids = _fig2_and_ladder(store)
-    assert diagnosis.plateaued_run(store.client, PROFILE, VERSION) == ids[3]
-    assert diagnosis.best_fix_run(store.client, PROFILE, VERSION) == ids["fix"]
+    assert diagnosis.plateaued_run(store.client, PROFILE) == ids[3]
+    assert diagnosis.best_fix_run(store.client, PROFILE) == ids["fix"]
     out = tmp_path / "out"
-    written = diagnosis.write(store.client, PROFILE, out, VERSION)
+    written = diagnosis.write(store.client, PROFILE, out)
     assert sorted(p.name for p in written) == [
         "diagnosis_plateau.md",
         "diagnosis_plateau.pdf",
         "diagnosis_plateau.png",
     ]
     md = (out / "diagnosis_plateau.md").read_text()
-    assert f"| plateaued seed | `{ids[3][:8]}` | fig2 | MASK (K=4) | 3 | 1.00 | never |" in md
-    assert "| MASK + balance (K=4) | 1 | 1.95 | 0 |" in md
+    assert f"| plateaued seed | `{ids[3][:8]}` | fig2 | MASK (K=4) | 3 | none | 1.00 | never |" in md
+    assert "| MASK + balance (K=4) | 1 | none | 1.95 | 0 |" in md
     assert "group 0 (agents 0, 1) won at step 1; group 1 (agents 2, 3, 4) failed at step 2" in md
     assert "plateaued seed: gradient measurements" in md and "not logged by this run" in md
     assert "best 'MASK +' ladder run: gradient" not in md
@@ -418,17 +419,17 @@ def test_the_diagnosis_is_written_without_gradient_metrics_or_a_fixed_run(tmp_pa
     store = Store(tmp_path)
     _fig2_and_ladder(store, with_fix=False)
     out = tmp_path / "out"
-    written = diagnosis.write(store.client, PROFILE, out, VERSION)
+    written = diagnosis.write(store.client, PROFILE, out)
     assert (out / "diagnosis_plateau.png").stat().st_size > 1000 and len(written) == 3
     md = (out / "diagnosis_plateau.md").read_text()
     assert "| best 'MASK +' ladder run | none |" in md
     assert "no finished run of a 'MASK + ...' series in ablation_mask_components (profile paper)" in md
     assert "gradient measurements (train/grad_*, train/repr_weight) not logged by this run" in md
     again = tmp_path / "again"
-    diagnosis.write(store.client, PROFILE, again, VERSION)
+    diagnosis.write(store.client, PROFILE, again)
     assert (again / "diagnosis_plateau.md").read_bytes() == md.encode()
     (tmp_path / "empty").mkdir()
-    assert diagnosis.write(Store(tmp_path / "empty").client, PROFILE, tmp_path / "none", VERSION) == []
+    assert diagnosis.write(Store(tmp_path / "empty").client, PROFILE, tmp_path / "none") == []
 
 
 def test_runs_at_a_superseded_default_are_left_out_of_the_figures_and_named(tmp_path):
@@ -460,7 +461,7 @@ def test_runs_at_a_superseded_default_are_left_out_of_the_figures_and_named(tmp_
     (note,) = build.version_notes({FIG2.name: ignored})
     assert "1 run(s) whose run key the experiment file no longer declares" in note and "MASK (K=4)" in note
     # the ladder's and the ablation's selections read the same rule
-    got = {r.info.run_id for r in ladder.profile_runs(store.client, FIG2.name, PROFILE, VERSION)}
+    got = {r.info.run_id for r in ladder.profile_runs(store.client, FIG2.name, PROFILE)}
     assert got == {new, by_hand}
     # an experiment no file declares keeps every current run
     assert declared_keys("no_such_experiment", PROFILE) is None

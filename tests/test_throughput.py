@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from mask import schema, throughput, tracking
-from mask.config import RESULTS_VERSION
+from mask import schema, throughput, tracking, versions
 
 
 def test_run_rate_is_total_steps_over_total_time():
@@ -19,7 +18,7 @@ def _run(exp, algo, rates, status="FINISHED", **tags):
     base = {
         schema.TAG_ALGO: algo,
         schema.TAG_ENV: "hallway_group",
-        schema.TAG_RESULTS_VERSION: str(RESULTS_VERSION),
+        schema.TAG_RESULTS_VERSION: str(versions.BASE),
     }
     rid = tracking.create_run(exp, algo, {**base, **tags})
     for i, r in enumerate(rates, 1):

@@ -14,7 +14,7 @@ import numpy as np
 
 from mask import schema
 from mask.reports import style
-from mask.reports.queries import declared_keys, history, key_declared
+from mask.reports.queries import history, numerics_line, profile_runs
 
 EXPERIMENT = "ablation_mask_losses"
 METRIC = schema.M_TEST_WIN_GROUP
@@ -23,25 +23,18 @@ LAST_EVALS = 5
 
 
 def fetch(
-    client, profile: str, results_version: str | None
-) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
-    """series label -> seed -> (steps, values) of the finished runs."""
-    exp = client.get_experiment_by_name(EXPERIMENT)
-    if exp is None:
-        return {}
-    filt = f"tags.`{schema.TAG_BUDGET}` = '{profile}' and attributes.status = 'FINISHED'"
-    if results_version is not None:
-        filt += f" and tags.`{schema.TAG_RESULTS_VERSION}` = '{results_version}'"
-    keys = declared_keys(EXPERIMENT, profile)
-    out: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
-    for run in client.search_runs([exp.experiment_id], filt, max_results=1000):
-        if not key_declared(run.data.tags, keys):
-            continue  # a run at another configuration of its series (e.g. MASK's old defaults)
+    client, profile: str, current_only: bool = True
+) -> tuple[dict[str, dict[str, tuple[np.ndarray, np.ndarray]]], list[dict[str, str]]]:
+    """series label -> seed -> (steps, values) of the finished runs (``queries.profile_runs``), and their tags."""
+    data: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+    tags = []
+    for run in profile_runs(client, EXPERIMENT, profile, current_only, finished_only=True):
         label = run.data.tags.get(schema.TAG_SERIES, run.data.tags.get(schema.TAG_ALGO, "?"))
         steps, values = history(client, run.info.run_id, METRIC)
         if steps.size:
-            out.setdefault(label, {})[run.data.tags.get(schema.TAG_SEED, "?")] = (steps, values)
-    return out
+            data.setdefault(label, {})[run.data.tags.get(schema.TAG_SEED, "?")] = (steps, values)
+            tags.append(dict(run.data.tags))
+    return data, tags
 
 
 def first_reach(steps: np.ndarray, values: np.ndarray, threshold: float = THRESHOLD) -> int | None:
@@ -50,8 +43,8 @@ def first_reach(steps: np.ndarray, values: np.ndarray, threshold: float = THRESH
 
 
 @style.styled
-def write(client, profile: str, out_dir: Path, results_version: str | None) -> list[Path]:
-    data = fetch(client, profile, results_version)
+def write(client, profile: str, out_dir: Path, current_only: bool = True) -> list[Path]:
+    data, tags = fetch(client, profile, current_only)
     if not data:
         return []
     rows = []
@@ -90,6 +83,8 @@ def write(client, profile: str, out_dir: Path, results_version: str | None) -> l
                 "Literal (`mask_paper`): one-step target, argmax on the target network, L_AE + latent-space L_pred "
                 "(k = 1..H), no reward term. Hallway Group, K = 4, greedy test of 100 episodes every 10k steps."
             ),
+            "",
+            numerics_line(tags),
             "",
             (
                 f"| series | seed | first step with test group-win >= {THRESHOLD} | value at the end | "

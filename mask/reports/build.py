@@ -8,8 +8,7 @@ from pathlib import Path
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
-from mask import schema
-from mask.config import RESULTS_VERSION
+from mask import schema, versions
 from mask.reports import ablation, claims, diagnosis, fidelity, figures, ladder, tables
 from mask.reports.aggregate import ExperimentResult, Series, group
 from mask.reports.catalog import (
@@ -28,8 +27,8 @@ from mask.reports.queries import (
     count_runs,
     fetch_runs,
     fetch_trace,
+    numerics_line,
     resolve_tracking_uri,
-    results_version,
     store_missing,
 )
 from mask.reports.traces import TRACE_ARTIFACT, Trace, parse_trace, useful_grant_share
@@ -149,6 +148,7 @@ def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[
     }
     out.mkdir(parents=True, exist_ok=True)
     notes = data_notes(results) + version_notes(ignored)
+    reported = [run for r in results.values() for s in r.series for run in s.runs]
     raster_trace, raster_note = _trace(client, results[FIG2.name].get(MASK_K4), notes)
     macf = [_trace(client, results[FIG3.name].get(s), notes) for s in (MASK_K1, QMIX)]
     written = [
@@ -159,11 +159,11 @@ def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[
         *figures.schedule_raster(raster_trace, raster_note, profile, out),
         *figures.macf_trajectories(macf, profile, out),
         *tables.write(results, out),
-        *claims.write(claims.evaluate_all(results, profile), profile, notes, out),
-        *fidelity.write(client, profile, out, str(RESULTS_VERSION)),
-        *ablation.write(client, profile, out, str(RESULTS_VERSION)),
-        *ladder.write(client, profile, out, str(RESULTS_VERSION)),
-        *diagnosis.write(client, profile, out, str(RESULTS_VERSION)),
+        *claims.write(claims.evaluate_all(results, profile), profile, notes, out, numerics_line(reported)),
+        *fidelity.write(client, profile, out),
+        *ablation.write(client, profile, out),
+        *ladder.write(client, profile, out),
+        *diagnosis.write(client, profile, out),
     ]
     echo(
         f"Reports for profile {profile}"
@@ -194,20 +194,20 @@ def data_notes(results: dict[str, ExperimentResult]) -> list[str]:
 
 
 def version_notes(ignored: dict[str, list]) -> list[str]:
-    """One note per experiment that has runs of another results version, and one per experiment that has runs
-    of the current version whose run key its file no longer declares (a series at an old default), each left
-    out of every statistic."""
-    current = results_version()
+    """One note per experiment that has runs of another results version than the code gives their configs, and
+    one per experiment that has runs of the current version whose run key its file no longer declares (a series
+    at an old default), each left out of every statistic."""
     notes = []
     for name, runs in ignored.items():
-        old = [r for r in runs if r.tags.get(schema.TAG_RESULTS_VERSION, "none") != current]
+        old = [r for r in runs if not versions.is_current(r.tags, r.params)]
         if old:
-            versions = sorted({r.tags.get(schema.TAG_RESULTS_VERSION, "none") for r in old})
+            made = sorted({r.tags.get(schema.TAG_RESULTS_VERSION, "none") for r in old})
+            now = sorted({versions.current_version(r.tags, r.params) for r in old})
             notes.append(
-                f"{name}: {len(old)} run(s) of another results version ({', '.join(versions)}; "
-                f"current {current}) left out"
+                f"{name}: {len(old)} run(s) of another results version ({', '.join(made)}; "
+                f"current {', '.join(now)}) left out"
             )
-        current_version = [r for r in runs if r.tags.get(schema.TAG_RESULTS_VERSION, "none") == current]
+        current_version = [r for r in runs if versions.is_current(r.tags, r.params)]
         superseded = sorted({r.tags.get(schema.TAG_SERIES, "?") for r in current_version})
         if superseded:
             notes.append(

@@ -466,7 +466,8 @@ def _value_text(r: ClaimResult) -> str:
     return f"{number(r.value, digits)}{interval}"
 
 
-def markdown(outcomes: list[ClaimResult], profile: str, notes: list[str]) -> str:
+def markdown(outcomes: list[ClaimResult], profile: str, notes: list[str], numerics: str | None = None) -> str:
+    """claims.md; ``numerics``: the line naming the numerics of the runs (``queries.numerics_line``)."""
     pipeline = profile in PIPELINE_CHECK_PROFILES
     label = "" if profile == "paper" or pipeline else f" ({profile} profile)"
     lines = [f"# Claims check: profile {profile}", ""]
@@ -498,6 +499,7 @@ def markdown(outcomes: list[ClaimResult], profile: str, notes: list[str]) -> str
             "averaged over training / late-training: `tables.md`."
         ),
         "",
+        *([numerics, ""] if numerics else []),
         "| # | claim | paper | reproduced quantity | value [95% CI] | seeds | criterion | precondition | verdict |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -516,10 +518,12 @@ def markdown(outcomes: list[ClaimResult], profile: str, notes: list[str]) -> str
     return "\n".join(lines) + "\n"
 
 
-def write(outcomes: list[ClaimResult], profile: str, notes: list[str], out_dir: Path) -> list[Path]:
+def write(
+    outcomes: list[ClaimResult], profile: str, notes: list[str], out_dir: Path, numerics: str | None = None
+) -> list[Path]:
     """claims.md (for people) and claims.json (for scripts and CI)."""
     md, js = out_dir / "claims.md", out_dir / "claims.json"
-    md.write_text(markdown(outcomes, profile, notes))
+    md.write_text(markdown(outcomes, profile, notes, numerics))
     js.write_text(
         json.dumps(
             [

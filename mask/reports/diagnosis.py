@@ -40,8 +40,8 @@ from mask.reports import style
 from mask.reports.ablation import THRESHOLD, first_reach
 from mask.reports.aggregate import series_key, summarize
 from mask.reports.catalog import FIG2, MASK_K4
-from mask.reports.ladder import LADDER_FILES, profile_runs
-from mask.reports.queries import fetch_trace, history
+from mask.reports.ladder import LADDER_FILES
+from mask.reports.queries import fetch_trace, history, profile_runs
 from mask.reports.traces import TRACE_ARTIFACT
 
 NAME = "diagnosis_plateau"
@@ -72,6 +72,7 @@ class Column:
     experiment: str = ""
     label: str = ""
     seed: str = ""
+    numerics: str = ""  # the run's numerics tag (schema.TAG_NUMERICS; "none": made before it was recorded)
     histories: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     group_ids: tuple[int, ...] | None = None
     group_ids_note: str = ""
@@ -103,23 +104,23 @@ def _seed_key(run) -> tuple[int, str]:
     return (int(seed), "") if seed.lstrip("-").isdigit() else (0, seed)
 
 
-def plateaued_run(client, profile: str, results_version: str | None) -> str | None:
+def plateaued_run(client, profile: str, current_only: bool = True) -> str | None:
     """The Figure 2 MASK (K=4) run with the lowest final test group-win (ties: the lowest seed)."""
     scored = [
         (final, _seed_key(run), run.info.run_id)
-        for run in profile_runs(client, FIG2.name, profile, results_version, finished_only=True)
+        for run in profile_runs(client, FIG2.name, profile, current_only, finished_only=True)
         if MASK_K4.matches(series_key(run.data.tags)) and (final := _final_win(client, run)) is not None
     ]
     return min(scored)[2] if scored else None
 
 
-def best_fix_run(client, profile: str, results_version: str | None) -> str | None:
+def best_fix_run(client, profile: str, current_only: bool = True) -> str | None:
     """The ladder run with the highest final test group-win among the series whose label starts with
     ``FIX_PREFIX`` (ties: the series label, then the lowest seed)."""
     ladder = experiments.load_experiment(LADDER_FILES[0]).name
     scored = [
         (-final, run.data.tags.get(schema.TAG_SERIES, ""), _seed_key(run), run.info.run_id)
-        for run in profile_runs(client, ladder, profile, results_version, finished_only=True)
+        for run in profile_runs(client, ladder, profile, current_only, finished_only=True)
         if run.data.tags.get(schema.TAG_SERIES, "").startswith(FIX_PREFIX)
         and (final := _final_win(client, run)) is not None
     ]
@@ -140,6 +141,7 @@ def load_column(client, role: str, run_id: str | None, why_none: str) -> Column:
     col.experiment = exp.name if exp else tags.get(schema.TAG_EXPERIMENT, "?")
     col.label = tags.get(schema.TAG_SERIES, tags.get(schema.TAG_ALGO, "?"))
     col.seed = tags.get(schema.TAG_SEED, "?")
+    col.numerics = tags.get(schema.TAG_NUMERICS, "none")
     for key in (W, BOTH, *GRAD_METRICS, REPR_WEIGHT):
         if key in run.data.metrics:
             col.histories[key] = history(client, run_id, key)
@@ -419,12 +421,12 @@ def markdown(columns: list[Column], profile: str) -> str:
             "scorer, the cosine between the two losses' gradients, and the weight of L_repr, over training."
         ),
         "",
-        "| column | run key | experiment | series | seed | final group-win | first step >= 1.9 |",
-        "|---|---|---|---|---|---|---|",
+        "| column | run key | experiment | series | seed | numerics | final group-win | first step >= 1.9 |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for col in columns:
         if col.run_id is None:
-            lines.append(f"| {col.role} | none | | | | | |")
+            lines.append(f"| {col.role} | none | | | | | | |")
             continue
         final, reach = "-", "-"
         if W in col.histories:
@@ -432,7 +434,8 @@ def markdown(columns: list[Column], profile: str) -> str:
             hit = first_reach(*col.histories[W])
             reach = style.steps_label(hit) if hit is not None else "never"
         lines.append(
-            f"| {col.role} | `{col.run_key}` | {col.experiment} | {col.label} | {col.seed} | {final} | {reach} |"
+            f"| {col.role} | `{col.run_key}` | {col.experiment} | {col.label} | {col.seed} | {col.numerics} | "
+            f"{final} | {reach} |"
         )
     lines += ["", "Traced episode, per group:", ""]
     for col in columns:
@@ -464,15 +467,15 @@ def write(
     client,
     profile: str,
     out_dir: Path,
-    results_version: str | None,
+    current_only: bool = True,
     run_ids: Sequence[str | None] | None = None,
 ) -> list[Path]:
     """The diagnosis figure and its note for two runs (``run_ids``; a None entry or no ``run_ids``: the default
     run of that column, module docstring). Nothing is written when neither column has a run."""
     given = list(run_ids) if run_ids is not None else [None, None]
     given += [None] * (2 - len(given))
-    plateaued = given[0] or plateaued_run(client, profile, results_version)
-    fixed = given[1] or best_fix_run(client, profile, results_version)
+    plateaued = given[0] or plateaued_run(client, profile, current_only)
+    fixed = given[1] or best_fix_run(client, profile, current_only)
     if plateaued is None and fixed is None:
         return []
     ladder = experiments.load_experiment(LADDER_FILES[0]).name

@@ -26,7 +26,7 @@ import numpy as np
 
 from mask import schema
 from mask.reports import style
-from mask.reports.queries import history
+from mask.reports.queries import history, is_current, numerics_line
 
 REFERENCE_DIR = Path(__file__).with_name("reference_curves")
 SMOOTH_STEPS = 50_000
@@ -133,23 +133,29 @@ def compare(
     return cmp
 
 
-def fetch_ours(client, ref: Reference, profile: str, results_version: str | None) -> list:
-    """Every finished run of the baseline on the environment for ``profile``, in any experiment."""
+def fetch_ours(
+    client, ref: Reference, profile: str, current_only: bool = True
+) -> tuple[list, list[dict[str, str]]]:
+    """Every finished run of the baseline on the environment for ``profile``, in any experiment (of the current
+    results version unless ``current_only`` is false), one per seed: (label, steps, values) each, and their tags."""
     filt = (
         f"tags.`{schema.TAG_ALGO}` = '{ref.algo}' and tags.`{schema.TAG_ENV}` = '{ref.env}' and "
         f"tags.`{schema.TAG_BUDGET}` = '{profile}' and attributes.status = 'FINISHED'"
     )
-    if results_version is not None:
-        filt += f" and tags.`{schema.TAG_RESULTS_VERSION}` = '{results_version}'"
     exps = [e.experiment_id for e in client.search_experiments()]
     runs = client.search_runs(exps, filt, max_results=1000) if exps else []
     by_seed: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
+    tags: dict[str, dict[str, str]] = {}
     for run in runs:  # one run per seed (the same config may sit in several experiments: identical numbers)
         seed = run.data.tags.get(schema.TAG_SEED, "?")
         if seed in by_seed or ref.metric not in run.data.metrics:
             continue
+        if current_only and not is_current(run.data.tags, run.data.params):
+            continue
         by_seed[seed] = (f"ours seed {seed}", *history(client, run.info.run_id, ref.metric))
-    return [by_seed[s] for s in sorted(by_seed, key=lambda x: (len(x), x))]
+        tags[seed] = dict(run.data.tags)
+    order = sorted(by_seed, key=lambda x: (len(x), x))
+    return [by_seed[s] for s in order], [tags[s] for s in order]
 
 
 @style.styled
@@ -197,11 +203,13 @@ def figure(cmp: Comparison, profile: str, out_dir: Path) -> list[Path]:
     return style.save(fig, out_dir, f"fidelity_{ref.algo}_{ref.env}")
 
 
-def write(client, profile: str, out_dir: Path, results_version: str | None) -> list[Path]:
+def write(client, profile: str, out_dir: Path, current_only: bool = True) -> list[Path]:
     """The fidelity figures and ``fidelity.md`` for ``profile``."""
-    rows, written = [], []
+    rows, written, used = [], [], []
     for ref in REFERENCES:
-        cmp = compare(ref, fetch_ours(client, ref, profile, results_version))
+        ours, tags = fetch_ours(client, ref, profile, current_only)
+        used += tags
+        cmp = compare(ref, ours)
         written += figure(cmp, profile, out_dir)
         where = ", ".join(style.steps_label(s) for s in cmp.separated_steps[:12])
         more = " ..." if len(cmp.separated_steps) > 12 else ""
@@ -221,6 +229,8 @@ def write(client, profile: str, out_dir: Path, results_version: str | None) -> l
             ),
             "|---|---|---|---|---|---|---|---|---|",
             *rows,
+            "",
+            numerics_line(used),
             "",
             (
                 "Figures: `fidelity_<algo>_<env>.png`. The original curves: "

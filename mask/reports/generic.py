@@ -21,7 +21,7 @@ from mask import schema
 from mask.reports import style
 from mask.reports.aggregate import INTERVAL_METHOD, Series, curve, estimate, test_interval
 from mask.reports.catalog import ExperimentSpec
-from mask.reports.queries import declare, fetch_runs
+from mask.reports.queries import declare, fetch_runs, numerics_line
 
 DEFAULT_METRICS = {
     "hallway_group": (schema.M_TEST_WIN_GROUP, schema.M_TEST_RETURN),
@@ -112,6 +112,8 @@ def build(client, exp, profile: str, out_root: Path) -> list[Path]:
             f"Mean over seeds with a 95% interval ({INTERVAL_METHOD}); final = the last "
             "10% of training steps, average = every evaluation."
         ),
+        "",
+        numerics_line(r for s in series for r in s.runs),
         "",
         head,
         "|---|---|---|---|---|",

@@ -35,7 +35,7 @@ from mask import experiments, schema
 from mask.reports import style
 from mask.reports.ablation import THRESHOLD, first_reach
 from mask.reports.aggregate import Series, curve, summarize, test_interval
-from mask.reports.queries import RunRecord, declared_keys, history, key_declared
+from mask.reports.queries import RunRecord, history, numerics_line, profile_runs
 
 LADDER_FILES = ("ablation_mask_components.toml", "ablation_mask_components_macf.toml")
 REFERENCE_PREFIX = (
@@ -145,38 +145,14 @@ def declared_rungs(exp: experiments.Experiment, profile: str) -> list[Rung]:
     return rungs
 
 
-def profile_runs(
-    client, experiment: str, profile: str, results_version: str | None, finished_only: bool = False
-) -> list:
-    """The MLflow runs of ``experiment`` tagged with budget ``profile`` and ``results_version`` (None: any) whose
-    run key the experiment's file declares (``queries.declared_keys``), the selection of ``ablation.fetch``;
-    with ``finished_only`` the FINISHED ones only."""
-    mlflow_exp = client.get_experiment_by_name(experiment)
-    if mlflow_exp is None:
-        return []
-    filt = f"tags.`{schema.TAG_BUDGET}` = '{profile}'"
-    if finished_only:
-        filt += " and attributes.status = 'FINISHED'"
-    if results_version is not None:
-        filt += f" and tags.`{schema.TAG_RESULTS_VERSION}` = '{results_version}'"
-    keys = declared_keys(experiment, profile)
-    runs, token = [], None
-    while True:
-        page = client.search_runs([mlflow_exp.experiment_id], filt, max_results=1000, page_token=token)
-        runs.extend(r for r in page if key_declared(r.data.tags, keys))
-        token = page.token
-        if not token:
-            return runs
-
-
 def fetch(
-    client, exp: experiments.Experiment, profile: str, results_version: str | None
+    client, exp: experiments.Experiment, profile: str, current_only: bool = True
 ) -> tuple[list[Rung], list[str]]:
-    """The declared rungs filled with the experiment's runs of ``profile`` (and ``results_version``, as
-    ``ablation.fetch`` selects them); finished runs make the numbers, the others are named. Also returns the
-    labels of runs outside the declared series."""
+    """The declared rungs filled with the experiment's runs of ``profile`` (``queries.profile_runs``: of the
+    current results version unless ``current_only`` is false); finished runs make the numbers, the others are
+    named. Also returns the labels of runs outside the declared series."""
     rungs = declared_rungs(exp, profile)
-    runs = profile_runs(client, exp.name, profile, results_version)
+    runs = profile_runs(client, exp.name, profile, current_only)
     by_label = {r.label: r for r in rungs}
     extra: set[str] = set()
     finished = RunStatus.to_string(RunStatus.FINISHED)
@@ -322,6 +298,8 @@ def markdown(exp: experiments.Experiment, rungs: list[Rung], extra: list[str], p
             "training = mean of all its evaluations; per series, the mean over its finished seeds. Only finished "
             "runs count; unfinished ones are named beside their series."
         ),
+        "",
+        numerics_line(r for rung in rungs for r in rung.records),
         "",
         "## Rungs",
         "",
@@ -503,13 +481,13 @@ def figure(exp: experiments.Experiment, rungs: list[Rung], profile: str, out_dir
 
 
 def write(
-    client, profile: str, out_dir: Path, results_version: str | None, files: Sequence[str] = LADDER_FILES
+    client, profile: str, out_dir: Path, current_only: bool = True, files: Sequence[str] = LADDER_FILES
 ) -> list[Path]:
     """The report and figure of every ladder file with finished runs of ``profile``; returns the files."""
     written: list[Path] = []
     for file in files:
         exp = experiments.load_experiment(experiments.find_file(file))
-        rungs, extra = fetch(client, exp, profile, results_version)
+        rungs, extra = fetch(client, exp, profile, current_only)
         if not any(r.n for r in rungs):
             continue
         out_dir.mkdir(parents=True, exist_ok=True)

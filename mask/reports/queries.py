@@ -3,9 +3,11 @@
 One ``search_runs`` per declared experiment (filtered by budget tag), then ``get_metric_history`` for the
 few metric keys a report needs, and the episode-trace artifact of a handful of runs.
 
-Results version: when the code defines ``mask.config.RESULTS_VERSION`` (bumped whenever a change alters what
-runs compute), only runs tagged ``schema.TAG_RESULTS_VERSION`` with that value are reported; runs of another
-version, or made before versions existed (no tag), are left out and named in the reports' data notes.
+Results version: only runs whose ``schema.TAG_RESULTS_VERSION`` is the one the code gives their config now
+(``mask.versions.is_current``: per component, so a bump of MASK's parts leaves QMIX's runs current) are
+reported; runs of another version, or made before versions existed (no tag), are left out and named in the
+reports' data notes. Numerics (float order, ``schema.TAG_NUMERICS``) may be mixed: every table names those its
+runs carry (``numerics_line``).
 
 Declared run keys: a run of a declared experiment counts only if its run key is one the experiment file gives
 under the run's profile (``declared_keys``). A new default of one algorithm changes that algorithm's run keys
@@ -22,6 +24,8 @@ import json
 import os
 import tempfile
 import tomllib
+from collections import Counter
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from unittest import mock
@@ -31,7 +35,7 @@ from mlflow import MlflowClient
 from mlflow.entities import RunStatus, ViewType
 from mlflow.environment_variables import MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR
 
-from mask import schema, tracking
+from mask import schema, tracking, versions
 from mask.reports.catalog import ExperimentSpec
 from mask.reports.traces import TRACE_ARTIFACT
 
@@ -56,6 +60,7 @@ class RunRecord:
     status: str
     tags: dict[str, str]
     histories: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    params: dict[str, str] = field(default_factory=dict)  # the logged config (fetch_runs)
 
     @property
     def failed(self) -> bool:
@@ -79,18 +84,25 @@ def budget_filter(profile: str) -> str:
     return f"tags.`{schema.TAG_BUDGET}` = '{profile}'"
 
 
-def results_version() -> str | None:
-    """``mask.config.RESULTS_VERSION`` as a tag value, or None when the code does not define one."""
-    from mask import config
-
-    version = getattr(config, "RESULTS_VERSION", None)
-    return None if version is None else str(version)
+def is_current(tags: Mapping[str, str], params: Mapping[str, str] | None = None) -> bool:
+    """True for a run of the results version the code gives its config (``mask.versions.is_current``)."""
+    return versions.is_current(tags, params)
 
 
-def is_current(tags: dict[str, str]) -> bool:
-    """True for a run of the current results version (always true when the code defines none)."""
-    version = results_version()
-    return version is None or tags.get(schema.TAG_RESULTS_VERSION) == version
+def numerics_counts(runs: Iterable[Mapping[str, str] | RunRecord]) -> str:
+    """The numerics (``schema.TAG_NUMERICS``) of ``runs`` (tag dicts or records) with their counts, e.g.
+    "1 (12 runs), none (3 runs)"; "none": made before numerics were recorded."""
+    tags = [r.tags if isinstance(r, RunRecord) else r for r in runs]
+    counts = Counter(t.get(schema.TAG_NUMERICS, "none") for t in tags)
+    return ", ".join(f"{n} ({c} run{'' if c == 1 else 's'})" for n, c in sorted(counts.items())) or "no runs"
+
+
+def numerics_line(runs: Iterable[Mapping[str, str] | RunRecord]) -> str:
+    """The line a report prints to name the numerics of the runs it reports (``numerics_counts``)."""
+    return (
+        f"Numerics (float order, tag `{schema.TAG_NUMERICS}`, `mask/versions.py`; none: made before it was "
+        f"recorded): {numerics_counts(runs)}."
+    )
 
 
 _DECLARED_FILES: dict[str, Path] = {}  # experiment name -> a file given to `mask figures` that declares it
@@ -153,9 +165,34 @@ def key_declared(tags: dict[str, str], declared: Declared | None) -> bool:
     return key in declared.keys
 
 
-def is_declared(tags: dict[str, str], declared: Declared | None) -> bool:
+def is_declared(
+    tags: dict[str, str], declared: Declared | None, params: Mapping[str, str] | None = None
+) -> bool:
     """True for a run of the current results version that ``key_declared`` keeps."""
-    return is_current(tags) and key_declared(tags, declared)
+    return is_current(tags, params) and key_declared(tags, declared)
+
+
+def profile_runs(
+    client: MlflowClient,
+    experiment: str,
+    profile: str,
+    current_only: bool = True,
+    finished_only: bool = False,
+) -> list:
+    """The MLflow runs of ``experiment`` tagged with budget ``profile`` whose run key the experiment's file
+    declares (``declared_keys``); with ``current_only`` those of the current results version (``is_current``),
+    with ``finished_only`` the FINISHED ones. The selection of the ablation, ladder and diagnosis reports."""
+    mlflow_exp = client.get_experiment_by_name(experiment)
+    if mlflow_exp is None:
+        return []
+    filt = budget_filter(profile) + (" and attributes.status = 'FINISHED'" if finished_only else "")
+    keys = declared_keys(experiment, profile)
+    return [
+        run
+        for run in _search(client, mlflow_exp.experiment_id, filt)
+        if key_declared(run.data.tags, keys)
+        and (not current_only or is_current(run.data.tags, run.data.params))
+    ]
 
 
 def history(client: MlflowClient, run_id: str, key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -189,7 +226,7 @@ def budgets(client: MlflowClient, experiments: tuple[ExperimentSpec, ...]) -> se
             out |= {
                 run.data.tags[schema.TAG_BUDGET]
                 for run in _search(client, exp.experiment_id, "")
-                if schema.TAG_BUDGET in run.data.tags and is_current(run.data.tags)
+                if schema.TAG_BUDGET in run.data.tags and is_current(run.data.tags, run.data.params)
             }
     return out
 
@@ -201,7 +238,7 @@ def count_runs(client: MlflowClient, experiments: tuple[ExperimentSpec, ...], pr
         exp = client.get_experiment_by_name(spec.name)
         if exp is not None:
             runs = _search(client, exp.experiment_id, budget_filter(profile))
-            total += sum(1 for run in runs if is_current(run.data.tags))
+            total += sum(1 for run in runs if is_current(run.data.tags, run.data.params))
     return total
 
 
@@ -218,7 +255,8 @@ def fetch_runs(
     records = []
     for run in _search(client, exp.experiment_id, budget_filter(profile)):
         rec = RunRecord(run.info.run_id, run.info.run_name or "", run.info.status, dict(run.data.tags))
-        if not is_declared(rec.tags, keys):
+        rec.params = dict(run.data.params)
+        if not is_declared(rec.tags, keys, rec.params):
             if ignored is not None:
                 ignored.append(rec)
             continue

@@ -25,13 +25,16 @@ from mask import schema
 from mask.reports import style
 from mask.reports.aggregate import INTERVAL_METHOD, estimate
 from mask.reports.generic import fmt_estimate
-from mask.reports.queries import _search, budget_filter, is_current
+from mask.reports.queries import _search, budget_filter, is_current, numerics_line
 from mask.robustness import series_algos
 
 
-def evaluations(client, rob, profile: str) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
+def evaluations(
+    client, rob, profile: str, used: list[dict[str, str]] | None = None
+) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
     """series -> axis value (JSON text) -> training seed -> {metric: value}, from the FINISHED evaluation runs
-    of ``rob`` (a ``mask.robustness.Robustness``) at ``profile`` of the current results version."""
+    of ``rob`` (a ``mask.robustness.Robustness``) at ``profile`` of the current results version; the tags of
+    those runs are appended to ``used``."""
     from mask.robustness import TAG_EVAL_KEY, TAG_VALUE, RobustnessError, plan
 
     exp = client.get_experiment_by_name(rob.name)
@@ -44,7 +47,7 @@ def evaluations(client, rob, profile: str) -> dict[str, dict[str, dict[str, dict
     latest: dict[str, object] = {}
     for run in _search(client, exp.experiment_id, budget_filter(profile)):
         tags = run.data.tags
-        if run.info.status != "FINISHED" or not is_current(tags) or TAG_VALUE not in tags:
+        if run.info.status != "FINISHED" or not is_current(tags, run.data.params) or TAG_VALUE not in tags:
             continue
         if declared is not None and tags.get(TAG_EVAL_KEY) not in declared:
             continue
@@ -54,6 +57,8 @@ def evaluations(client, rob, profile: str) -> dict[str, dict[str, dict[str, dict
     out: dict = defaultdict(lambda: defaultdict(dict))
     for run in latest.values():
         tags = run.data.tags
+        if used is not None:
+            used.append(dict(tags))
         out[tags.get(schema.TAG_SERIES, "?")][tags[TAG_VALUE]][tags.get(schema.TAG_SEED, "?")] = {
             m: float(v) for m, v in run.data.metrics.items()
         }
@@ -175,7 +180,8 @@ def _figure(rob, rows, metric: str, profile: str, out: Path) -> list[Path]:
 
 def build(client, rob, profile: str, out_root: Path) -> list[Path]:
     """Every figure and table of the robustness experiment ``rob`` for ``profile``; [] without evaluations."""
-    data = evaluations(client, rob, profile)
+    used: list[dict[str, str]] = []
+    data = evaluations(client, rob, profile, used)
     if not data:
         return []
     out = out_root / rob.name
@@ -194,6 +200,8 @@ def build(client, rob, profile: str, out_root: Path) -> list[Path]:
             f"(evaluation seed {rob.eval_seed}, the same episodes at every value). Mean over training seeds with a "
             f"95% interval ({INTERVAL_METHOD})."
         ),
+        "",
+        numerics_line(used),
         "",
         "| series | " + rob.axis + " | metric | seeds | mean [95% interval] |",
         "|---|---|---|---|---|",

@@ -22,6 +22,7 @@ from mask.reports.aggregate import (
     estimate,
 )
 from mask.reports.catalog import FIG2, FIG3, FIG4, MASK_K4, MASK_K4_ERASURE, SeriesSpec
+from mask.reports.queries import numerics_counts
 
 
 @dataclass(frozen=True)
@@ -74,7 +75,9 @@ DEFINITIONS = (
     "mean ± t(0.975, n - 1) * std / sqrt(n)]. Final = mean of a seed's test "
     f"evaluations in the last {FINAL_FRACTION:.0%} of its steps; averaged over training = mean of all its test "
     f"evaluations; late-training std = std of its test curve over the last {LATE_FRACTION:.0%} of its steps. "
-    "Env steps = training environment steps of the longest seed. FAILED runs are excluded."
+    "Env steps = training environment steps of the longest seed. FAILED runs are excluded. Numerics: the float "
+    "order of the runs' code (tag `mask.numerics`, `mask/versions.py`; none: made before it was recorded), which "
+    "a table may mix."
 )
 
 
@@ -123,8 +126,9 @@ def _seeds_text(series: Series) -> str:
     return f"{series.n_seeds}" + (f" (+{len(series.failed)} failed)" if series.failed else "")
 
 
-def _caption(table: TableSpec, result: ExperimentResult) -> str:
-    return f"{table.title}. Budget: profile {result.profile}, {result.seed_counts()}."
+def _caption(table: TableSpec, result: ExperimentResult, table_rows: list[Row]) -> str:
+    numerics = numerics_counts(run for row in table_rows for run in row.series.runs)
+    return f"{table.title}. Budget: profile {result.profile}, {result.seed_counts()}. Numerics: {numerics}."
 
 
 def _headers(table: TableSpec) -> list[str]:
@@ -139,7 +143,7 @@ def _cells(row: Row) -> list[str]:
 def markdown(table: TableSpec, result: ExperimentResult, table_rows: list[Row]) -> str:
     headers = _headers(table)
     lines = [
-        f"### {_caption(table, result)}",
+        f"### {_caption(table, result, table_rows)}",
         "",
         "| " + " | ".join(headers) + " |",
         "|" + "---|" * len(headers),
@@ -168,7 +172,7 @@ def latex(table: TableSpec, result: ExperimentResult, table_rows: list[Row]) -> 
         r"\begin{table}[t]",
         r"\centering",
         r"\scriptsize",
-        rf"\caption{{{_tex(_caption(table, result))} {_tex(DEFINITIONS)}}}",
+        rf"\caption{{{_tex(_caption(table, result, table_rows))} {_tex(DEFINITIONS)}}}",
         rf"\label{{tab:{table.name}}}",
         r"\begin{tabular}{l" + "r" * (len(headers) - 1) + "}",
         r"\toprule",
@@ -207,6 +211,7 @@ def write(results: dict[str, ExperimentResult], out_dir: Path) -> list[Path]:
                         "std": e.std,
                         "ci_lo": e.lo,
                         "ci_hi": e.hi,
+                        "numerics": numerics_counts(row.series.runs),
                     }
                 )
     paths = [out_dir / "tables.md", out_dir / "tables.tex", out_dir / "summary.csv"]
