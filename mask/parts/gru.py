@@ -168,7 +168,7 @@ class _GRUFunction(torch.autograd.Function):
         dgh2 = dgh.view(total, 3 * hd)
         grad_w_hh = dgh2.t() @ h_prev
         grad_b_hh = dgh2.sum(0)
-        dgi = dgh.clone()
+        dgi = dgh  # used up: the input gradient is written over it (no copy)
         torch.mul(dh_all, a, out=dgi[:, 2])  # the input part of n is not multiplied by r
         grad_h0 = None
         if ctx.needs_input_grad[1]:
