@@ -82,7 +82,9 @@ RESULTS_HISTORY: tuple[Bump, ...] = ()
 # The numerics of the code: the float order of the learner's computation.
 #   1  the float order of the code when numerics were first tagged (issue 22). Runs made before carry no
 #      ``mask.numerics`` tag (reports: "none"); their ``mask.git_commit`` says which code made them.
-NUMERICS = 1
+#   2  the GRU backward's gate coefficients in 10 ops, most in place, instead of 13 (mask/parts/gru.py; the same
+#      products regrouped: outputs and gradients within 2.4e-7 relative of numerics 1's).
+NUMERICS = 2
 
 
 def _get(values: Any, key: str) -> Any:

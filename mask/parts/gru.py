@@ -137,10 +137,13 @@ class _GRUFunction(torch.autograd.Function):
         r, z = rz[:, :hd], rz[:, hd:]
         # d(pre-activations) = coef * dh for every row at once: dn_pre = dh (1 - z)(1 - n^2), d gh_n = dn_pre r,
         # d r_pre = dn_pre gh_n r (1 - r), d z_pre = dh (h_prev - n) z (1 - z)
-        a = (1 - z) * (1 - n * n)
+        # numerics 2 (mask.versions): 10 ops, most in place, instead of 13 with a temporary each
+        one = out.new_ones(())
+        zc = torch.sub(one, z)  # 1 - z
+        a = torch.addcmul(one, n, n, value=-1).mul_(zc)  # (1 - z)(1 - n^2)
         coef = out.new_empty(total, 3, hd)
-        torch.mul(a * ghn, r * (1 - r), out=coef[:, 0])
-        torch.mul((h_prev - n) * z, 1 - z, out=coef[:, 1])
+        torch.mul(a, ghn, out=coef[:, 0]).mul_(torch.addcmul(r, r, r, value=-1))  # a gh_n r (1 - r)
+        torch.sub(h_prev, n, out=coef[:, 1]).mul_(z).mul_(zc)  # (h_prev - n) z (1 - z)
         torch.mul(a, r, out=coef[:, 2])
         dgh = torch.empty_like(coef)  # gradient of gh = h W_hh^T + b_hh
         dh_all = torch.empty_like(out)  # total gradient reaching each packed output
