@@ -76,8 +76,8 @@ DEFINITIONS = (
     f"evaluations in the last {FINAL_FRACTION:.0%} of its steps; averaged over training = mean of all its test "
     f"evaluations; late-training std = std of its test curve over the last {LATE_FRACTION:.0%} of its steps. "
     "Env steps = training environment steps of the longest seed. FAILED runs are excluded. Numerics: the float "
-    "order of the runs' code (tag `mask.numerics`, `mask/versions.py`; none: made before it was recorded), which "
-    "a table may mix."
+    "order of the runs' code (tag mask.numerics, mask/versions.py; none: made before it was recorded), which a "
+    "table may mix."
 )
 
 
