@@ -76,7 +76,9 @@ class Bump:
     what: str
 
 
-# Every results version after BASE, oldest first, versions increasing (one sequence across components).
+# Every results version after BASE, oldest first, versions increasing (one sequence across components). A bump:
+# append e.g. ``Bump(3, ("head.iqn",), "the IQN head's embedding fixed")``, the next number after the last entry
+# (or BASE); the configs using one of its components get new run keys, every other config keeps its own.
 RESULTS_HISTORY: tuple[Bump, ...] = ()
 
 # The numerics of the code: the float order of the learner's computation.
