@@ -25,8 +25,7 @@ import heapq
 from collections.abc import Sequence
 from typing import Any
 
-from mask import envs, schema, tracking
-from mask.config import RESULTS_VERSION
+from mask import currency, envs, schema, tracking
 from mask.progress import fmt_duration
 
 SAME_COST = {"mask_paper": "mask"}  # variants that cost what their base costs (measured as their base)
@@ -108,7 +107,7 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
             if (
                 tags.get(schema.TAG_ROLE, "run") not in ("run", "trial")
                 or schema.TAG_COPIED_FROM in tags
-                or tags.get(schema.TAG_RESULTS_VERSION) != str(RESULTS_VERSION)
+                or not currency.is_current(tags, run.data.params)
             ):
                 continue
             if run.data.metrics.get(schema.M_TEST_RETURN) is None:

@@ -8,8 +8,7 @@ from pathlib import Path
 from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
-from mask import experiments, profiles, robustness, schema, tomlfile
-from mask.config import RESULTS_VERSION
+from mask import currency, experiments, profiles, robustness, schema, tomlfile
 from mask.reports import (
     ablation,
     catalog,
@@ -29,9 +28,9 @@ from mask.reports.queries import (
     count_runs,
     fetch_runs,
     load_trace,
+    numerics_line,
     profiles_found,
     resolve_tracking_uri,
-    results_version,
     store_missing,
 )
 from mask.traces import TRACE_ARTIFACT, Trace
@@ -147,6 +146,7 @@ def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[
     }
     out.mkdir(parents=True, exist_ok=True)
     notes = data_notes(results) + version_notes(ignored)
+    reported = [run for r in results.values() for s in r.series for run in s.runs]
     fig2, fig3, fig4 = results[p.fig2.name], results[p.fig3.name], results[p.fig4.name]
     raster_trace, raster_note = _trace(client, fig2.get(p.mask_k4), notes)
     macf = [_trace(client, fig3.get(s), notes) for s in (p.mask_k1, p.qmix)]
@@ -160,11 +160,11 @@ def build_profile(client: MlflowClient, profile: str, out: Path, echo: Callable[
         *figures.schedule_raster(raster_trace, raster_note, profile, out),
         *figures.macf_trajectories(macf, profile, out),
         *tables.write(results, out),
-        *claims.write(claims.evaluate_all(results, profile), profile, notes, out),
-        *fidelity.write(client, profile, out, str(RESULTS_VERSION)),
-        *ablation.write(client, profile, out, str(RESULTS_VERSION)),
-        *ladder.write(client, profile, out, str(RESULTS_VERSION)),
-        *diagnosis.write(client, profile, out, str(RESULTS_VERSION)),
+        *claims.write(claims.evaluate_all(results, profile), profile, notes, out, numerics_line(reported)),
+        *fidelity.write(client, profile, out),
+        *ablation.write(client, profile, out),
+        *ladder.write(client, profile, out),
+        *diagnosis.write(client, profile, out),
     ]
     echo(
         f"Reports for profile {profile}"
@@ -195,20 +195,20 @@ def data_notes(results: dict[str, ExperimentResult]) -> list[str]:
 
 
 def version_notes(ignored: dict[str, list]) -> list[str]:
-    """One note per experiment that has runs of another results version, and one per experiment that has runs
-    of the current version whose run key its file no longer declares (a series at an old default), each left
-    out of every statistic."""
-    current = results_version()
+    """One note per experiment that has runs of another results version than the code gives their configs, and
+    one per experiment that has runs of the current version whose run key its file no longer declares (a series
+    at an old default), each left out of every statistic."""
     notes = []
     for name, runs in ignored.items():
-        old = [r for r in runs if r.tags.get(schema.TAG_RESULTS_VERSION, "none") != current]
+        old = [r for r in runs if not currency.is_current(r.tags, r.params)]
         if old:
-            versions = sorted({r.tags.get(schema.TAG_RESULTS_VERSION, "none") for r in old})
+            made = sorted({r.tags.get(schema.TAG_RESULTS_VERSION, "none") for r in old})
+            now = sorted({currency.current_version(r.tags, r.params) for r in old})
             notes.append(
-                f"{name}: {len(old)} run(s) of another results version ({', '.join(versions)}; "
-                f"current {current}) left out"
+                f"{name}: {len(old)} run(s) of another results version ({', '.join(made)}; "
+                f"current {', '.join(now)}) left out"
             )
-        current_version = [r for r in runs if r.tags.get(schema.TAG_RESULTS_VERSION, "none") == current]
+        current_version = [r for r in runs if currency.is_current(r.tags, r.params)]
         superseded = sorted({r.tags.get(schema.TAG_SERIES, "?") for r in current_version})
         if superseded:
             notes.append(
