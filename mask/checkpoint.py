@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mask import tracking
+from mask import paths
 
 CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -43,10 +43,8 @@ class CheckpointError(RuntimeError):
 
 def checkpoint_dir(experiment: str, key: str) -> Path:
     """``runs/checkpoints/<experiment>/<run key>/``; a name that is not a plain folder name
-    (``tracking.check_name``) is refused, so nothing is ever written outside ``runs/``."""
-    return tracking.home_path(
-        "checkpoints", tracking.check_name(experiment), tracking.check_name(key, "run key")
-    )
+    (``paths.check_name``) is refused, so nothing is ever written outside ``runs/``."""
+    return paths.home_path("checkpoints", paths.check_name(experiment), paths.check_name(key, "run key"))
 
 
 def to_tensor(a: np.ndarray) -> dict:

@@ -99,7 +99,7 @@ def _progress_printer(prefix: str = ""):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from mask import config, profiles, schema, tracking
+    from mask import config, paths, profiles, schema, tracking
     from mask.checkpoint import CheckpointError
     from mask.signals import Terminated, signal_handlers
     from mask.tracked_run import train
@@ -118,9 +118,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             overrides[key] = value
     if args.profile:
         overrides["profile"] = args.profile
-    experiment = tracking.check_name(
-        schema.DEFAULT_EXPERIMENT if args.experiment is None else args.experiment
-    )
+    experiment = paths.check_name(schema.DEFAULT_EXPERIMENT if args.experiment is None else args.experiment)
     cfg = config.resolve(overrides)
     if args.profile and profiles.get(args.profile).for_env(cfg.env) is None:
         raise config.ConfigError(
@@ -198,12 +196,12 @@ def cmd_study_import(args: argparse.Namespace) -> int:
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
-    from mask import tracking
+    from mask import paths, store
     from mask.reports.build import build_all
 
-    tracking.check_store()  # a bad URI or a corrupt database: one line, exit 2, nothing touched
+    store.check_store()  # a bad URI or a corrupt database: one line, exit 2, nothing touched
     return build_all(
-        out_dir=args.out or str(tracking.project_home() / "reports"),
+        out_dir=args.out or str(paths.project_home() / "reports"),
         profile=args.profile,
         files=args.files or None,
     )
@@ -248,10 +246,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from mask import tracking, transfer
+    from mask import store, transfer
 
-    uri = tracking.tracking_uri()
-    db = tracking.sqlite_path(uri)
+    uri = store.tracking_uri()
+    db = store.sqlite_path(uri)
     if db is not None and not db.exists():
         print(f"No MLflow store at {uri}: nothing to export.")
         return 0
@@ -297,9 +295,9 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_ui(args: argparse.Namespace) -> int:
-    from mask import tracking
+    from mask import mlflow_ui
 
-    return tracking.ui(host=args.host, port=args.port)
+    return mlflow_ui.ui(host=args.host, port=args.port)
 
 
 def cmd_algorithms(args: argparse.Namespace) -> int:
@@ -511,7 +509,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from mask.config import ConfigError
-    from mask.tracking import BadNameError, TrackingError
+    from mask.paths import BadNameError
+    from mask.store import TrackingError
 
     args = build_parser(argv).parse_args(argv)
     try:
@@ -523,7 +522,7 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except Exception as exc:
-        from mask.tracking import store_error
+        from mask.store import store_error
 
         damaged = store_error(exc)  # a damaged store met by a query: one line, not a traceback or SQL
         if damaged is None:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mask import config, schema, tracking, versions
+from mask import config, paths, schema, store, tracking, versions
 from mask.policy import POLICY_ARTIFACT, POLICY_SUFFIX
 
 EVAL_INDEX_BASE = 2 * 10**6  # evaluation indices of `mask eval` (the training grid uses 0.., the trace 10**6)
@@ -62,8 +62,8 @@ def _load_torch(path: Path) -> dict:
 
 
 def _run_by_key(run_key: str):
-    c = tracking.client()
-    ids = [e.experiment_id for e in tracking.retry(c.search_experiments)]
+    c = store.client()
+    ids = [e.experiment_id for e in store.retry(c.search_experiments)]
     runs = (
         tracking.search_runs(
             ids,
@@ -107,25 +107,25 @@ def load_source(ref: str) -> Source:
                 )
             cfg = _logged_config(run)
         return Source(cfg, state["learner"], run, str(path))
-    c = tracking.client()
+    c = store.client()
     run = None
     if re.fullmatch(r"[0-9a-f]{32}", ref):
         from mlflow.exceptions import MlflowException
 
         try:
-            run = tracking.retry(c.get_run, ref)
+            run = store.retry(c.get_run, ref)
         except MlflowException:
             run = None
     if run is None and re.fullmatch(r"[0-9a-f]{16}", ref):
         run = _run_by_key(ref)
     if run is None:
         raise EvalError(
-            f"unknown run {ref!r}: not an MLflow run id, a run key or a model file in {tracking.tracking_uri()}"
+            f"unknown run {ref!r}: not an MLflow run id, a run key or a model file in {store.tracking_uri()}"
         )
-    names = {f.path for f in tracking.retry(c.list_artifacts, run.info.run_id)}
+    names = {f.path for f in store.retry(c.list_artifacts, run.info.run_id)}
     if "model.pt" not in names and POLICY_ARTIFACT in names:  # an imported run: its policy travelled with it
         with tempfile.TemporaryDirectory() as tmp:
-            local = Path(tracking.retry(c.download_artifacts, run.info.run_id, POLICY_ARTIFACT, tmp))
+            local = Path(store.retry(c.download_artifacts, run.info.run_id, POLICY_ARTIFACT, tmp))
             return _policy_source(local.read_bytes(), run, f"run {run.info.run_id}")
     if "model.pt" not in names:
         if run.info.status == "FINISHED":
@@ -139,7 +139,7 @@ def load_source(ref: str) -> Source:
             "it has not finished training"
         )
     with tempfile.TemporaryDirectory() as tmp:
-        local = Path(tracking.retry(c.download_artifacts, run.info.run_id, "model.pt", tmp))
+        local = Path(store.retry(c.download_artifacts, run.info.run_id, "model.pt", tmp))
         state = _load_torch(local)
     return Source(state.get("config") or _logged_config(run), state["learner"], run, f"run {run.info.run_id}")
 
@@ -155,10 +155,10 @@ def _policy_source(data: bytes, run, where: str) -> Source:
 
 
 def _logged_config(run) -> dict:
-    c = tracking.client()
+    c = store.client()
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            local = tracking.retry(c.download_artifacts, run.info.run_id, "config.json", tmp)
+            local = store.retry(c.download_artifacts, run.info.run_id, "config.json", tmp)
         except Exception:  # noqa: BLE001
             raise EvalError(f"run {run.info.run_id} has no config.json artifact") from None
         return json.loads(Path(local).read_text())
@@ -248,7 +248,7 @@ def evaluate(
                 out_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="mask-eval-")))
                 temporary = True
             elif out_dir is None:
-                out_dir = tracking.project_home() / "renders"
+                out_dir = paths.project_home() / "renders"
             out_dir = Path(out_dir)
             out_dir.mkdir(parents=True, exist_ok=True)
             artifact = (render_gif if render == "gif" else render_ansi)(trace, out_dir)

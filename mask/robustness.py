@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import config, currency, envs, experiments, schema, tomlfile, tracking, versions
+from mask import config, currency, envs, experiments, schema, store, tomlfile, tracking, versions
 
 KIND = "robustness"
 TAG_AXIS = "mask.robustness.axis"
@@ -317,8 +317,8 @@ def plan(rob: Robustness, profile: str) -> list[Task]:
 
 def _finished_sources(rob: Robustness, profile: str) -> dict[str, Any]:
     """run key -> the FINISHED training run of the source experiment at ``profile`` (current version)."""
-    c = tracking.client()
-    exp = tracking.retry(c.get_experiment_by_name, rob.source.name)
+    c = store.client()
+    exp = store.retry(c.get_experiment_by_name, rob.source.name)
     if exp is None:
         return {}
     runs = tracking.search_runs(
@@ -334,8 +334,8 @@ def _finished_sources(rob: Robustness, profile: str) -> dict[str, Any]:
 
 
 def _done_keys(rob: Robustness) -> set[str]:
-    c = tracking.client()
-    exp = tracking.retry(c.get_experiment_by_name, rob.name)
+    c = store.client()
+    exp = store.retry(c.get_experiment_by_name, rob.name)
     if exp is None:
         return set()
     runs = tracking.search_runs([exp.experiment_id], "attributes.status = 'FINISHED'")
@@ -444,7 +444,7 @@ def run_files(files: Sequence[str | os.PathLike], profile: str) -> int:
     for rob in robs:
         try:
             codes.append(run(rob.path, profile).exit_code)
-        except tracking.TrackingError as exc:
+        except store.TrackingError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
     return max(codes)

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import config, experiments, progress, schema, study_file, sweep, throughput, tracking
+from mask import config, experiments, paths, progress, schema, store, study_file, sweep, throughput, tracking
 from mask.reports import aggregate, queries
 
 HEARTBEAT_S = int(os.environ.get("MASK_OPTUNA_HEARTBEAT", "10"))  # Optuna RDB heartbeat of a running trial
@@ -34,7 +34,7 @@ RETRY_OF = "retry_of"  # user attr of an enqueued copy of an interrupted trial: 
 
 def _redact(url: str) -> str:
     """The storage as reports and tags name it: relative to MASK_HOME, a password masked."""
-    return tracking.shown_uri(url)
+    return store.shown_uri(url)
 
 
 def suggest(trial, params: dict[str, dict[str, Any]]) -> dict[str, Any]:
@@ -81,7 +81,7 @@ def parent_run(study: study_file.StudySpec, exp_id: str, storage: str) -> str:
     }
     if runs:
         rid = runs[0].info.run_id
-        tracking.retry(tracking.client().update_run, rid, status="RUNNING")
+        store.retry(store.client().update_run, rid, status="RUNNING")
         tracking.set_tags(rid, tags)
         return rid
     rid = tracking.create_run(exp_id, f"study {study.name}", tags)
@@ -311,7 +311,7 @@ def optimize(
         flush=True,
     )
 
-    tracking.ensure_store()
+    store.ensure_store()
     exp_id = tracking.get_or_create_experiment(study.experiment)
     parent = parent_run(study, exp_id, storage)
 
@@ -500,7 +500,7 @@ def _importances(ostudy) -> tuple[dict[str, float], str]:
 
 
 def reports_dir() -> Path:
-    d = tracking.project_home() / "reports"
+    d = paths.project_home() / "reports"
     d.mkdir(parents=True, exist_ok=True)
     return d
 
@@ -513,7 +513,7 @@ def dashboard(host: str = "127.0.0.1", port: int = 8080, storage: str | None = N
 
     url = storage or os.environ.get("MASK_OPTUNA_STORAGE", "").strip() or None
     if url is None:
-        db = tracking.runs_dir() / "optuna" / "optuna.db"
+        db = paths.runs_dir() / "optuna" / "optuna.db"
         if not db.exists():
             print(
                 f"no Optuna storage at {db}: run a study first (make study STUDY=lambda_repr)",

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import config, schema, tomlfile, tracking
+from mask import config, paths, schema, tomlfile
 
 DEFAULT_PROFILE = "default"
 OBJECTIVES = ("mean_over_training", "final")
@@ -198,6 +198,6 @@ def storage_url(study: StudySpec) -> str:
         return env
     if study.storage:
         return str(study.storage)
-    d = tracking.runs_dir() / "optuna"
+    d = paths.runs_dir() / "optuna"
     d.mkdir(parents=True, exist_ok=True)
     return f"sqlite:///{(d / 'optuna.db').as_posix()}"

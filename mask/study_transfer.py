@@ -78,7 +78,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import schema, study, study_file, tracking, transfer
+from mask import schema, store, study, study_file, tracking, transfer
 
 FORMAT = "mask.study.v1"
 STUDIES_DIRNAME = "studies"
@@ -172,14 +172,14 @@ def export_study(spec: study_file.StudySpec, out_dir: str | Path | None = None) 
     ostudy = _existing_study(spec, storage)
     if ostudy is None:
         raise StudyTransferError(
-            f"no study '{spec.name}' in the Optuna storage {tracking.shown_uri(storage)}: nothing to export "
+            f"no study '{spec.name}' in the Optuna storage {store.shown_uri(storage)}: nothing to export "
             f"(run `mask study {spec.path}` first)"
         )
     folder = study_dir(spec, out_dir)
     trials = ostudy.get_trials(deepcopy=False)
-    db = tracking.sqlite_path(tracking.tracking_uri())
+    db = store.sqlite_path(store.tracking_uri())
     has_store = db is None or db.exists()
-    c = tracking.client() if has_store else None
+    c = store.client() if has_store else None
     runs: dict[str, tuple[str | None, str | None]] = {}  # old run id -> (run key, file)
     for t in trials:
         if t.state.name not in ("COMPLETE", "PRUNED", "FAIL"):
@@ -188,7 +188,7 @@ def export_study(spec: study_file.StudySpec, out_dir: str | Path | None = None) 
             key = file = None
             if rid and c is not None:
                 try:
-                    run = tracking.retry(c.get_run, rid)
+                    run = store.retry(c.get_run, rid)
                 except Exception:  # noqa: BLE001 - a run deleted from the store: the trial names none
                     run = None
                 if run is not None:
@@ -201,7 +201,7 @@ def export_study(spec: study_file.StudySpec, out_dir: str | Path | None = None) 
     wanted = {rid for rid, (_, file) in runs.items() if file}
     parent = None
     if c is not None:
-        exp = tracking.retry(c.get_experiment_by_name, spec.experiment)
+        exp = store.retry(c.get_experiment_by_name, spec.experiment)
         if exp is not None:
             p = _parent(c, exp.experiment_id, spec.name)
             parent = transfer.run_document(c, p) if p is not None else None
@@ -484,23 +484,23 @@ def import_study(spec: study_file.StudySpec, source: str | Path | None = None) -
     if existing is not None:
         if existing.direction.name.lower() != spec.direction:
             raise StudyTransferError(
-                f"the Optuna storage {tracking.shown_uri(storage)} has a study '{spec.name}' that is "
+                f"the Optuna storage {store.shown_uri(storage)} has a study '{spec.name}' that is "
                 f"{existing.direction.name.lower()}d, not {spec.direction}d: not imported"
             )
         for p, t in zip(planned, have):
             if not p.matches(t):
                 raise StudyTransferError(
-                    f"the Optuna storage {tracking.shown_uri(storage)} already has a study '{spec.name}' with "
+                    f"the Optuna storage {store.shown_uri(storage)} already has a study '{spec.name}' with "
                     f"other trials (trial {t.number} is {t.state.name} with {t.params} there, "
                     f"{(p.frozen.state.name if p.frozen is not None else 'WAITING')} in {path}): not imported; "
                     "import into a fresh store (MASK_HOME, MASK_OPTUNA_STORAGE)"
                 )
     # the MLflow store: a run key of the file must not have a run in another state
-    tracking.check_store()  # a bad or damaged store: TrackingError, one line
-    db = tracking.sqlite_path(tracking.tracking_uri())
+    store.check_store()  # a bad or damaged store: TrackingError, one line
+    db = store.sqlite_path(store.tracking_uri())
     exp = None
     if db is None or db.exists():
-        exp = tracking.retry(tracking.client().get_experiment_by_name, spec.experiment)
+        exp = store.retry(store.client().get_experiment_by_name, spec.experiment)
     if exp is not None:
         for f, d, _ in loaded:
             run = tracking.find_run(exp.experiment_id, d["run_key"])
@@ -510,8 +510,8 @@ def import_study(spec: study_file.StudySpec, source: str | Path | None = None) -
                     f"{run.info.run_id} with run key {d['run_key']}, the file a {d['status']} one: not imported"
                 )
     # ---- writes, each idempotent: runs by run key, the parent by its tags, trials by number ----
-    tracking.ensure_store()
-    c = tracking.client()
+    store.ensure_store()
+    c = store.client()
     result = (
         transfer.import_runs(paths, statuses=RUN_STATUSES) if paths else transfer.ImportResult([], [], [])
     )

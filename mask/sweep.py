@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import progress, schema, signals, throughput, tracking
+from mask import leases, paths, progress, schema, signals, store, throughput, tracking
 from mask.experiments import ExperimentError, RunSpec, expand_files, manifest
 from mask.signals import Terminated, signal_handlers
 from mask.tomlfile import source_root
@@ -107,8 +107,8 @@ def task_runtime_env() -> dict[str, Any]:
     """What every task needs to see: where the project's runs live and where to log (resolved on the driver:
     workers of a cluster do not inherit the driver's environment)."""
     env_vars = {
-        "MASK_HOME": str(tracking.project_home()),
-        "MLFLOW_TRACKING_URI": tracking.tracking_uri(),
+        "MASK_HOME": str(paths.project_home()),
+        "MLFLOW_TRACKING_URI": store.tracking_uri(),
         "MLFLOW_DISABLE_TELEMETRY": os.environ.get("MLFLOW_DISABLE_TELEMETRY", "true"),
         "DO_NOT_TRACK": os.environ.get("DO_NOT_TRACK", "true"),
     }
@@ -240,7 +240,7 @@ def _is_retryable(exc: BaseException) -> bool:
 
 def prepare_tracking(specs: Sequence[RunSpec]) -> dict[str, str]:
     """Create the store and every experiment before fan-out; return experiment name -> id."""
-    tracking.ensure_store()
+    store.ensure_store()
     return {
         name: tracking.get_or_create_experiment(name) for name in dict.fromkeys(s.experiment for s in specs)
     }
@@ -266,7 +266,7 @@ class _Plan:
             if run is not None and run.info.status == "FINISHED":
                 self.outcomes[s.uid] = Outcome(s, "SKIPPED", "already finished", run.info.run_id)
                 continue
-            if not tracking.lease_free(s.run_key):
+            if not leases.lease_free(s.run_key):
                 self.outcomes[s.uid] = self.held(s)
                 continue
             source = tracking.find_finished_anywhere(s.run_key)
@@ -281,11 +281,11 @@ class _Plan:
     @staticmethod
     def held(s: RunSpec) -> Outcome:
         return Outcome(
-            s, "HELD", f"being trained by another process ({tracking.lease_holder(s.run_key) or '?'})"
+            s, "HELD", f"being trained by another process ({leases.lease_holder(s.run_key) or '?'})"
         )
 
     def copy_into(self, s: RunSpec, source_id: str) -> Outcome:
-        with tracking.lease(
+        with leases.lease(
             s.run_key, note=f"copy into {s.experiment}"
         ) as got:  # one copy, even with two sweeps
             if not got:
@@ -307,7 +307,7 @@ class _Plan:
             + (f"{n_held} being trained by another process, " if n_held else "")
             + f"{len(self.todo)} to run"
             + (f" ({dup} more copied from those when they finish)" if dup else "")
-            + f" (tracking: {tracking.tracking_uri()})"
+            + f" (tracking: {store.tracking_uri()})"
         )
 
 
@@ -627,7 +627,7 @@ def sweep(
             return 130
         except Terminated as exc:
             return exc.exit_code
-        except tracking.TrackingError as exc:
+        except store.TrackingError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         print_summary(result, title)

@@ -25,7 +25,7 @@ import heapq
 from collections.abc import Sequence
 from typing import Any
 
-from mask import currency, envs, schema, tracking
+from mask import currency, envs, schema, store, tracking
 from mask.progress import fmt_duration
 
 SAME_COST = {"mask_paper": "mask"}  # variants that cost what their base costs (measured as their base)
@@ -98,8 +98,8 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
     import statistics
 
     try:
-        c = client or tracking.client()
-        ids = [e.experiment_id for e in tracking.retry(c.search_experiments)]
+        c = client or store.client()
+        ids = [e.experiment_id for e in store.retry(c.search_experiments)]
         runs = tracking.search_runs(ids, "attributes.status = 'FINISHED'", c=c) if ids else []
         rates: dict[tuple[str, str], list[tuple[int, int, float]]] = {}  # key -> (end, start, rate)
         for run in runs:
@@ -112,7 +112,7 @@ def observed_rates(client=None) -> dict[tuple[str, str], float]:
                 continue
             if run.data.metrics.get(schema.M_TEST_RETURN) is None:
                 continue
-            hist = tracking.retry(c.get_metric_history, run.info.run_id, schema.M_ENV_STEPS_PER_S)
+            hist = store.retry(c.get_metric_history, run.info.run_id, schema.M_ENV_STEPS_PER_S)
             if not hist or max(m.step for m in hist) < MIN_OBSERVED_STEPS:
                 continue
             rate = run_rate([(m.step, m.value) for m in sorted(hist, key=lambda m: (m.step, m.timestamp))])

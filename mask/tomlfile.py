@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mask import paths
 from mask import schema as tags
-from mask import tracking
 
 
 class FileError(ValueError):
@@ -138,13 +138,13 @@ class Schema:
         return value
 
     def name(self, data: dict[str, Any], key: str, path: Path) -> str:
-        """A non-empty name that becomes a folder (``tracking.check_name``)."""
+        """A non-empty name that becomes a folder (``paths.check_name``)."""
         value = data[key]
         if not isinstance(value, str) or not value.strip():
             raise self.error(f"{path}: '{key}' must be a non-empty string")
         try:
-            return tracking.check_name(value.strip(), f"'{key}' name")
-        except tracking.BadNameError as exc:
+            return paths.check_name(value.strip(), f"'{key}' name")
+        except paths.BadNameError as exc:
             raise self.error(f"{path}: {exc}") from None
 
     def integer(self, value: Any, where: str, minimum: int, what: str) -> int:

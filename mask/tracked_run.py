@@ -3,7 +3,7 @@
 `train(cfg, ...)` is idempotent: a FINISHED run with the same run key in the experiment is skipped, an
 unfinished one resumes from its last checkpoint into the same MLflow run (metrics it had already logged are
 not logged twice), a deterministic failure (divergence) is reported again without rerunning (unless
-`retry_failed`). Only one process trains a run key at a time: the run's lease (`tracking.lease`) is held while it
+`retry_failed`). Only one process trains a run key at a time: the run's lease (`leases.lease`) is held while it
 trains, and a second process asking for the same run key gets status HELD at once.
 
 A run's MLflow record: tags (``run_tags``: algorithm, environment, K, seed, run key, results version and the
@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mask import envs, schema, tracking, versions
+from mask import envs, leases, schema, store, tracking, versions
 from mask.checkpoint import CHECKPOINT_NAME, CHECKPOINT_VERSION, checkpoint_dir, resume_state, save_checkpoint
 from mask.config import RunConfig, run_key
 from mask.learner import DivergenceError
@@ -178,7 +178,7 @@ def train(
 ) -> RunResult:
     """Run (or resume, or skip) one training run and record it in MLflow. See the module doc.
 
-    The run is trained under its lease (``tracking.lease``: an exclusive lock on ``runs/leases/<run key>.lock``):
+    The run is trained under its lease (``leases.lease``: an exclusive lock on ``runs/leases/<run key>.lock``):
     if another process holds it (another sweep is training the same run key), nothing is done and the result
     has status HELD. ``retry_failed``: a run that FAILED by diverging is trained again (resumed from its last
     checkpoint into the same MLflow run, its failure tag removed) instead of being reported as failed.
@@ -186,17 +186,17 @@ def train(
     previous, none); a damaged one is a CheckpointError and nothing is changed."""
     key = run_key(cfg)
     ckpt_path = checkpoint_dir(experiment, key) / CHECKPOINT_NAME  # validates the experiment name first
-    tracking.ensure_store()
-    client = tracking.client()
+    store.ensure_store()
+    client = store.client()
     exp_id = tracking.get_or_create_experiment(experiment)
-    with tracking.lease(key, note=f"experiment {experiment}") as held:
+    with leases.lease(key, note=f"experiment {experiment}") as held:
         if not held:
             return RunResult(
                 "",
                 key,
                 "HELD",
                 {},
-                f"being trained by another process ({tracking.lease_holder(key) or 'unknown'})",
+                f"being trained by another process ({leases.lease_holder(key) or 'unknown'})",
             )
         return _train_leased(
             cfg, key, exp_id, ckpt_path, client, tags, progress, callbacks, retry_failed, from_checkpoint
@@ -236,10 +236,10 @@ def _train_leased(
             if steps:
                 floor[k] = max(steps)
         if schema.TAG_FAILURE in run.data.tags:  # a failed run tried again: the old reason no longer holds
-            tracking.retry(client.delete_tag, run_id, schema.TAG_FAILURE)
+            store.retry(client.delete_tag, run_id, schema.TAG_FAILURE)
         numerics = versions.resumed_numerics(run.data.tags.get(schema.TAG_NUMERICS))
         tracking.set_tags(run_id, {**versions.run_tags(cfg), schema.TAG_NUMERICS: numerics}, c=client)
-        tracking.retry(client.update_run, run_id, status="RUNNING")
+        store.retry(client.update_run, run_id, status="RUNNING")
     else:
         all_tags = run_tags(cfg, key)
         all_tags.update(tags or {})
@@ -311,4 +311,4 @@ def _log_final_artifacts(trainer: Trainer, run_id: str, client) -> None:
         )
         tracking.log_artifact(run_id, model, c=client)
     steps = trainer.evaluate(index=TRACE_EVAL_INDEX, trace=True)["trace_steps"]
-    tracking.retry(client.log_dict, run_id, episode_trace(trainer, steps), TRACE_ARTIFACT)
+    store.retry(client.log_dict, run_id, episode_trace(trainer, steps), TRACE_ARTIFACT)

@@ -7,12 +7,12 @@ in ``studies/``) and of ``mask train`` (experiment ``adhoc``) to
 the acting networks, float32, lzma; about 150 KB for MASK on Hallway Group), when the store has the run's
 weights: its ``model.pt``, the policy an import logged, or else its final checkpoint in
 ``runs/checkpoints/<experiment>/<run key>/``. ``mask import PATH...`` (files, or folders whose ``*.json`` files
-are read) loads such files into the current store (``mask.tracking.tracking_uri``), each policy as the run's
+are read) loads such files into the current store (``mask.store.tracking_uri``), each policy as the run's
 ``policy.pt.xz`` artifact, from which ``mask eval`` and the robustness experiments act. ``make import``
 imports every ``reports/*/runs``: on a new machine ``make import figures`` rebuilds every committed figure in
 seconds, without training.
 
-Names that become paths are checked as ``mask train`` checks them (``tracking.check_name``): the experiment,
+Names that become paths are checked as ``mask train`` checks them (``paths.check_name``): the experiment,
 the run key and the budget tag of an imported file (they become ``runs/checkpoints/<experiment>/<run key>/``,
 ``runs/leases/<run key>.lock`` and ``reports/<budget>/``), the budget of every exported run, and every path
 export writes must stay inside its folder; export works out every path before it writes the first file.
@@ -66,7 +66,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import schema, tracking
+from mask import paths, schema, store, tracking
 
 FORMAT = "mask.run.v1"
 ARTIFACTS = ("config.json", "traces/episode.json")  # the JSON artifacts that travel (TRACE_ARTIFACT incl.)
@@ -124,14 +124,14 @@ def _artifacts(client, run_id: str) -> dict[str, Any]:
 
     present = set()
     for folder in sorted({str(Path(a).parent) for a in ARTIFACTS}):  # "." is the artifact root
-        listed = tracking.retry(client.list_artifacts, run_id, None if folder == "." else folder)
+        listed = store.retry(client.list_artifacts, run_id, None if folder == "." else folder)
         present |= {f.path for f in listed if not f.is_dir}
     out = {}
     quiet = mock.patch.dict(os.environ, {MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR.name: "false"})
     with tempfile.TemporaryDirectory() as tmp, quiet:
         for path in ARTIFACTS:
             if path in present:
-                local = tracking.retry(client.download_artifacts, run_id, path, tmp)
+                local = store.retry(client.download_artifacts, run_id, path, tmp)
                 with open(local) as fh:
                     out[path] = json.load(fh)
     return out
@@ -144,7 +144,7 @@ def run_document(client, run) -> dict[str, Any]:
     metrics = {}
     for key in sorted(run.data.metrics):
         hist = sorted(
-            tracking.retry(client.get_metric_history, run_id, key),
+            store.retry(client.get_metric_history, run_id, key),
             key=lambda m: (m.step, m.timestamp, m.value),
         )
         metrics[key] = {
@@ -173,7 +173,7 @@ _EXPERIMENT_NAMES: dict[tuple[str, str], str] = {}
 def _experiment_name(client, experiment_id: str) -> str:
     key = (client.tracking_uri, experiment_id)
     if key not in _EXPERIMENT_NAMES:
-        _EXPERIMENT_NAMES[key] = tracking.retry(client.get_experiment, experiment_id).name
+        _EXPERIMENT_NAMES[key] = store.retry(client.get_experiment, experiment_id).name
     return _EXPERIMENT_NAMES[key]
 
 
@@ -223,7 +223,7 @@ def exported_experiments() -> tuple[str, ...]:
 
 def default_out_dir() -> Path:
     """``$MASK_HOME/reports`` (the working directory's ``reports`` when MASK_HOME is unset)."""
-    return tracking.project_home() / "reports"
+    return paths.project_home() / "reports"
 
 
 def _inside(folder: Path, path: Path) -> bool:
@@ -244,23 +244,23 @@ def run_policy(client, run, experiment: str) -> bytes | None:
     from mask import checkpoint, policy
 
     run_id = run.info.run_id
-    names = {f.path for f in tracking.retry(client.list_artifacts, run_id) if not f.is_dir}
+    names = {f.path for f in store.retry(client.list_artifacts, run_id) if not f.is_dir}
     quiet = mock.patch.dict(os.environ, {"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"})
     with tempfile.TemporaryDirectory() as tmp, quiet:
         if policy.POLICY_ARTIFACT in names:
-            local = tracking.retry(client.download_artifacts, run_id, policy.POLICY_ARTIFACT, tmp)
+            local = store.retry(client.download_artifacts, run_id, policy.POLICY_ARTIFACT, tmp)
             return Path(local).read_bytes()
         state = None
         if "model.pt" in names:
             import torch
 
-            local = tracking.retry(client.download_artifacts, run_id, "model.pt", tmp)
+            local = store.retry(client.download_artifacts, run_id, "model.pt", tmp)
             state = torch.load(local, map_location="cpu", weights_only=True)
         else:
             key = run.data.tags.get(schema.TAG_RUN_KEY, "")
             try:
                 path = checkpoint.checkpoint_dir(experiment, key) / checkpoint.CHECKPOINT_NAME
-            except tracking.BadNameError:
+            except paths.BadNameError:
                 return None
             if not path.is_file() or checkpoint.verify(path) is False:  # none, or damaged on disk
                 return None
@@ -278,7 +278,7 @@ def _logged_config(client, run_id: str) -> dict | None:
 
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            local = tracking.retry(client.download_artifacts, run_id, "config.json", tmp)
+            local = store.retry(client.download_artifacts, run_id, "config.json", tmp)
         except Exception:  # noqa: BLE001 - no config artifact: no policy either
             return None
         return json.loads(Path(local).read_text())
@@ -324,7 +324,7 @@ def export_runs(
     from mask import policy
 
     out = Path(out_dir) if out_dir is not None else default_out_dir()
-    c = tracking.client(uri)
+    c = store.client(uri)
     result = ExportResult([], [])
     query = (
         f"attributes.status = '{_FINISHED}'"
@@ -336,7 +336,7 @@ def export_runs(
         query += f" and tags.`{schema.TAG_PROFILE}` = {tracking.quote(profile)}"
     planned: list[tuple[Path, str, bytes | None]] = []
     for name in experiments if experiments is not None else exported_experiments():
-        exp = tracking.retry(c.get_experiment_by_name, name)
+        exp = store.retry(c.get_experiment_by_name, name)
         if exp is None or exp.lifecycle_stage != "active":
             continue
         for run in sorted(tracking.search_runs(exp.experiment_id, query, c=c), key=lambda r: r.info.run_id):
@@ -438,8 +438,8 @@ def _metrics(value: Any) -> dict[str, dict[str, list]]:
 
 def _check_path_name(value: str, what: str, under: str = "runs/") -> str:
     try:
-        return tracking.check_name(value, what, under)
-    except tracking.BadNameError as exc:
+        return paths.check_name(value, what, under)
+    except paths.BadNameError as exc:
         raise TransferError(str(exc)) from None
 
 
@@ -647,7 +647,7 @@ def _batches(tags: list, params: list, metrics: list):
 def _has_weights(c, run_id: str) -> bool:
     from mask.policy import POLICY_ARTIFACT
 
-    names = {f.path for f in tracking.retry(c.list_artifacts, run_id)}
+    names = {f.path for f in store.retry(c.list_artifacts, run_id)}
     return bool(names & {POLICY_ARTIFACT, "model.pt"})
 
 
@@ -659,7 +659,7 @@ def _log_policy(c, run_id: str, weights: bytes) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         local = Path(tmp) / POLICY_ARTIFACT
         local.write_bytes(weights)
-        tracking.retry(c.log_artifact, run_id, str(local))
+        store.retry(c.log_artifact, run_id, str(local))
 
 
 def create_run(c, experiment_id: str, doc: dict[str, Any], weights: bytes | None = None) -> str:
@@ -675,19 +675,19 @@ def create_run(c, experiment_id: str, doc: dict[str, Any], weights: bytes | None
         for key, h in sorted(doc["metrics"].items())
         for s, t, v in zip(h["step"], h["timestamp"], h["value"])
     ]
-    run = tracking.retry(c.create_run, experiment_id, start_time=doc["start_time"], run_name=run_name)
+    run = store.retry(c.create_run, experiment_id, start_time=doc["start_time"], run_name=run_name)
     run_id = run.info.run_id
     try:
         for t, p, m in _batches(tags, params, metrics):
-            tracking.retry(c.log_batch, run_id, metrics=m, params=p, tags=t)
+            store.retry(c.log_batch, run_id, metrics=m, params=p, tags=t)
         for path, content in sorted(doc["artifacts"].items()):
-            tracking.retry(c.log_dict, run_id, content, path)
+            store.retry(c.log_dict, run_id, content, path)
         if weights is not None:
             _log_policy(c, run_id, weights)
-        tracking.retry(c.set_terminated, run_id, doc.get("status", _FINISHED), end_time=doc["end_time"])
+        store.retry(c.set_terminated, run_id, doc.get("status", _FINISHED), end_time=doc["end_time"])
     except BaseException:
         with contextlib.suppress(Exception):
-            tracking.retry(c.delete_run, run_id)
+            store.retry(c.delete_run, run_id)
         raise
     return run_id
 
@@ -710,7 +710,7 @@ def import_runs(
     result = ImportResult([], [], [])
     if not docs:
         return result
-    c = tracking.client(uri)
+    c = store.client(uri)
     names = sorted({doc["experiment"] for _, doc, _ in docs})
     exp_ids = {name: tracking.get_or_create_experiment(name, c=c) for name in names}
     runs = {name: _existing(c, exp_id) for name, exp_id in exp_ids.items()}

@@ -144,9 +144,9 @@ def _sqlite_foreign(path):
 def _mlflow_truncated(path):
     import shutil
 
-    from mask import tracking
+    from mask import store
 
-    tracking.ensure_store(f"sqlite:///{path.parent / 'full' / 'mlflow.db'}")
+    store.ensure_store(f"sqlite:///{path.parent / 'full' / 'mlflow.db'}")
     shutil.copy(path.parent / "full" / "mlflow.db", path)
     with open(path, "r+b") as fh:
         fh.truncate(8192)  # the SQLite header is intact, the rest is gone
@@ -194,16 +194,16 @@ def test_experiment_name_outside_runs_is_refused(tmp_path):
 
 @pytest.mark.parametrize("name", ["a/b", "..", ".hidden", "x" * 101, "tab\tname", "", "/abs"])
 def test_bad_experiment_names(tmp_path, monkeypatch, capsys, name):
-    from mask import checkpoint, cli, tracking
+    from mask import checkpoint, cli, paths
 
     monkeypatch.setenv("MASK_HOME", str(tmp_path / "home"))
     assert cli.main(["train", "--set", "t_max=100", "--experiment", name]) == 2
     assert "bad experiment name" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
-    with pytest.raises(tracking.BadNameError):
+    with pytest.raises(paths.BadNameError):
         checkpoint.checkpoint_dir(name, "0123456789abcdef")
-    with pytest.raises(tracking.BadNameError):
-        tracking.home_path("checkpoints", "..", "..", "x")
+    with pytest.raises(paths.BadNameError):
+        paths.home_path("checkpoints", "..", "..", "x")
 
 
 def test_a_store_damaged_past_its_header_is_refused_before_anything_writes(tmp_path, monkeypatch, capsys):
@@ -216,11 +216,11 @@ def test_a_store_damaged_past_its_header_is_refused_before_anything_writes(tmp_p
 
     from mlflow.entities import Metric
 
-    from mask import cli, schema, tracking
+    from mask import cli, schema, store, tracking
 
     monkeypatch.setenv("MASK_HOME", str(tmp_path))
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    c = tracking.client()
+    c = store.client()
     exp = tracking.get_or_create_experiment("fig2", c=c)
     for i in range(12):  # enough rows that the middle of the file is tables and indexes, not free pages
         rid = tracking.create_run(
@@ -263,9 +263,9 @@ def test_a_store_damaged_past_its_header_is_refused_before_anything_writes(tmp_p
         ["figures", "--out", str(tmp_path / "figs")],
     ):
         # a new process each time, as a user's commands are: the check runs once per process and store
-        monkeypatch.setattr(tracking, "_ensured", set())
-        monkeypatch.setattr(tracking, "_checked", set(), raising=False)
-        monkeypatch.setattr(tracking, "_clients", {})
+        monkeypatch.setattr(store, "_ensured", set())
+        monkeypatch.setattr(store, "_checked", set(), raising=False)
+        monkeypatch.setattr(store, "_clients", {})
         assert cli.main(args) == 2, args
         err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
         assert len(err) == 1 and str(db) in err[0] and "corrupt" in err[0], (args, err)
@@ -282,11 +282,11 @@ def test_a_damaged_page_met_by_a_query_is_one_line_not_a_traceback(tmp_path, mon
     import sqlalchemy.exc
     from mlflow.exceptions import MlflowException
 
-    from mask import cli, tracking, transfer
+    from mask import cli, store, transfer
 
     monkeypatch.setenv("MASK_HOME", str(tmp_path))
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    tracking.ensure_store()
+    store.ensure_store()
     low = sqlite3.DatabaseError("database disk image is malformed")
     wrapped = sqlalchemy.exc.DatabaseError("SELECT metrics.key, ... FROM metrics WHERE ...", {}, low)
 
@@ -298,4 +298,4 @@ def test_a_damaged_page_met_by_a_query_is_one_line_not_a_traceback(tmp_path, mon
     assert cli.main(["export"]) == 2
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(err) == 1 and "mlflow.db" in err[0] and "is corrupt" in err[0] and "SELECT" not in err[0], err
-    assert tracking.store_error(ValueError("unrelated")) is None
+    assert store.store_error(ValueError("unrelated")) is None

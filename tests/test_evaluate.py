@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from mask import cli, registry, schema, tracking
+from mask import cli, registry, schema, store, tracking
 from mask.checkpoint import CHECKPOINT_NAME, checkpoint_dir
 from mask.config import resolve
 from mask.tracked_run import train
@@ -41,7 +41,7 @@ def test_eval_every_algorithm_by_run_id(home, algo, env, capsys):
     out = capsys.readouterr().out
     assert "3 greedy episodes" in out and "test/return_mean" in out and "logged as evaluation run" in out
     ev = tracking.search_runs(
-        tracking.client().get_experiment_by_name("evaltest").experiment_id,
+        store.client().get_experiment_by_name("evaltest").experiment_id,
         f"tags.`{schema.TAG_ROLE}` = 'eval'",
     )
     assert len(ev) == 1 and ev[0].data.tags[schema.TAG_EVAL_OF] == res.run_id
@@ -81,10 +81,10 @@ def test_eval_renders_an_episode(home, tmp_path, render, suffix, capsys):
         text = out.read_text()
         assert "t=  0" in text and "[T]" in text  # K = 4 of 5 agents transmit
     ev = tracking.search_runs(
-        tracking.client().get_experiment_by_name("evaltest").experiment_id,
+        store.client().get_experiment_by_name("evaltest").experiment_id,
         f"tags.`{schema.TAG_ROLE}` = 'eval'",
     )
-    assert [f.path for f in tracking.client().list_artifacts(ev[0].info.run_id, "render")] == [
+    assert [f.path for f in store.client().list_artifacts(ev[0].info.run_id, "render")] == [
         f"render/{out.name}"
     ]
 

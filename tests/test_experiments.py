@@ -78,7 +78,7 @@ def test_a_new_shared_profile_is_one_table(tmp_path, monkeypatch):
 
 def test_sweep_and_study_read_files_through_the_shared_module():
     src = inspect.getsource(study)
-    assert "sweep._" not in src and "tracking._" not in src and "tomllib" not in src
+    assert "sweep._" not in src and "tracking._" not in src and "store._" not in src and "tomllib" not in src
 
 
 def test_catalog_holds_no_series_list_and_follows_the_files():

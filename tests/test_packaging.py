@@ -203,8 +203,8 @@ def test_installed_mask_reproduce_runs(installed):
     assert (installed["home"] / "runs" / "mlflow.db").is_file()
     assert not any(work.iterdir())  # nothing written in the working directory
     code = (
-        "from mask import tracking, schema; c = tracking.client(); e = c.get_experiment_by_name('smoke'); "
-        "rs = tracking.search_runs(e.experiment_id); "
+        "from mask import schema, store, tracking; c = store.client(); "
+        "e = c.get_experiment_by_name('smoke'); rs = tracking.search_runs(e.experiment_id); "
         "print(sorted(r.info.status for r in rs), {r.data.tags[schema.TAG_GIT_COMMIT] for r in rs})"
     )
     out = run([installed["py"], "-c", code], cwd=work, env=env)

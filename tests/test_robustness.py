@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from mask import cli, experiments, robustness, schema, tracking, transfer
+from mask import cli, experiments, robustness, schema, store, tracking, transfer
 from mask.config import resolve
 from mask.reports.build import build_all
 from mask.tracked_run import train
@@ -62,7 +62,7 @@ def _train(src, seeds):
 
 
 def _evals():
-    exp = tracking.client().get_experiment_by_name("rob_exp")
+    exp = store.client().get_experiment_by_name("rob_exp")
     return tracking.search_runs([exp.experiment_id], "") if exp else []
 
 
@@ -85,12 +85,12 @@ def test_robustness_evaluates_every_finished_run_once_and_resumes(files, tmp_pat
     assert len(runs) == 4 and len({r.data.tags[robustness.TAG_EVAL_KEY] for r in runs}) == 4
     by = {(r.data.tags[schema.TAG_SEED], json.loads(r.data.tags[robustness.TAG_VALUE])): r for r in runs}
     assert set(by) == {("1", 1.0), ("1", 0.0), ("2", 1.0), ("2", 0.0)}
-    train_exp = tracking.client().get_experiment_by_name("src_exp").experiment_id
+    train_exp = store.client().get_experiment_by_name("src_exp").experiment_id
     for (seed, p), r in by.items():
         tags = r.data.tags
         assert tags[schema.TAG_SERIES] == "MASK (K=2)" and tags[schema.TAG_PROFILE] == "tiny"
         assert tags[schema.TAG_ROLE] == "eval" and float(tags[schema.TAG_ERASURE]) == p
-        parent = tracking.client().get_run(tags[schema.TAG_EVAL_OF])
+        parent = store.client().get_run(tags[schema.TAG_EVAL_OF])
         assert parent.info.experiment_id == train_exp and parent.data.tags[schema.TAG_SEED] == seed
         assert "mlflow.parentRunId" not in tags  # another experiment: linked by mask.eval_of only
         # the axis really reached the channel: nobody transmits at p = 0, K of N may at p = 1
@@ -112,7 +112,7 @@ def test_robustness_evaluates_every_finished_run_once_and_resumes(files, tmp_pat
     assert {r.data.tags[schema.TAG_RUN_KEY] for r in runs} == {
         r.data.tags[robustness.TAG_EVAL_KEY] for r in runs
     }
-    c = tracking.client()
+    c = store.client()
     for r in runs:
         (tmp_path / f"{r.info.run_id}.json").write_text(transfer.dumps(transfer.run_document(c, r)))
     monkeypatch.setenv("MASK_HOME", str(tmp_path / "other"))
@@ -197,7 +197,7 @@ def test_exported_weights_make_an_imported_run_evaluable_and_robustness_rerunnab
     imported = transfer.import_runs([out / "tiny" / "runs"])
     assert len(imported.imported) == 1 and imported.without_weights == []
     run = tracking.search_runs(
-        [tracking.client().get_experiment_by_name("src_exp").experiment_id], "", max_results=1
+        [store.client().get_experiment_by_name("src_exp").experiment_id], "", max_results=1
     )[0]
     res = evaluate.evaluate(run.info.run_id, render="gif", out_dir=tmp_path / "gif", episodes=2)
     assert res["artifact"].name == "episode.gif" and res["artifact"].read_bytes()[:6] in (

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from mask import schema, study, study_file, tracking
+from mask import schema, store, study, study_file, tracking
 
 STUDY = """
 study = "tiny_lr"
@@ -101,7 +101,7 @@ def test_study_runs_resumes_and_records_runs(home, tmp_path, capsys):
     # both trials report the running mean of the seed-mean curve at each evaluation step
     assert all(sorted(t.intermediate_values) == [0, 200, 400] for t in ost.trials)
 
-    c = tracking.client()
+    c = store.client()
     exp = c.get_experiment_by_name("study_tiny_lr").experiment_id
     runs = tracking.search_runs(exp)
     parents = [r for r in runs if r.data.tags.get(schema.TAG_ROLE) == "study_parent"]
@@ -238,7 +238,7 @@ def test_a_trial_below_the_median_is_stopped_early_and_recorded_pruned(home, tmp
     pruned = ost.trials[2]
     assert pruned.params == {"k": 0} and pruned.user_attrs["steps_saved"] > 4000
     assert "trial 2 pruned at t_env=" in out and "env steps saved" in out
-    exp = tracking.client().get_experiment_by_name("study_tiny_prune").experiment_id
+    exp = store.client().get_experiment_by_name("study_tiny_prune").experiment_id
     runs = tracking.search_runs(exp, f"tags.`{schema.TAG_TRIAL}` = '2'")
     assert len(runs) == 2
     for r in runs:
@@ -298,7 +298,7 @@ def test_a_killed_study_resumes_and_reruns_the_interrupted_trial(home, tmp_path)
     trials = optuna.load_study(study_name="tiny_kill", storage=storage).trials
     assert [t.state.name for t in trials] == ["FAIL", "COMPLETE"]
     assert trials[1].params == trials[0].params
-    exp = tracking.client().get_experiment_by_name("study_tiny_kill").experiment_id
+    exp = store.client().get_experiment_by_name("study_tiny_kill").experiment_id
     children = [r for r in tracking.search_runs(exp) if r.data.tags.get(schema.TAG_ROLE) == "trial"]
     assert len(children) == 2 and all(r.info.status == "FINISHED" for r in children)  # resumed, not new runs
     for r in children:

@@ -12,7 +12,7 @@ import optuna
 import pytest
 from test_study import STUDY
 
-from mask import cli, schema, study, study_file, tracking
+from mask import cli, paths, schema, store, study, study_file, tracking
 
 TINY = STUDY.replace('study = "tiny_lr"', 'study = "tiny_move"')
 
@@ -41,7 +41,7 @@ def _ostudy(name: str = "tiny_move"):
     """The Optuna study in the current MASK_HOME, or None."""
     import optuna
 
-    storage = f"sqlite:///{tracking.runs_dir() / 'optuna' / 'optuna.db'}"
+    storage = f"sqlite:///{paths.runs_dir() / 'optuna' / 'optuna.db'}"
     if name not in optuna.get_all_study_names(storage):
         return None
     return optuna.load_study(study_name=name, storage=storage)
@@ -49,9 +49,9 @@ def _ostudy(name: str = "tiny_move"):
 
 def _runs(experiment: str = "study_tiny_move"):
     """The runs of the experiment in the current MASK_HOME (no store: none; none is created)."""
-    if not tracking.sqlite_path(tracking.tracking_uri()).exists():
+    if not store.sqlite_path(store.tracking_uri()).exists():
         return []
-    exp = tracking.client().get_experiment_by_name(experiment)
+    exp = store.client().get_experiment_by_name(experiment)
     return tracking.search_runs(exp.experiment_id) if exp is not None else []
 
 
@@ -64,7 +64,7 @@ def _synthetic(f: Path) -> dict[int, list[str]]:
     spec = study_file.load_study(f)
     storage = study_file.storage_url(spec)
     ost = study._make_study(spec, storage)
-    tracking.ensure_store()
+    store.ensure_store()
     exp = tracking.get_or_create_experiment(spec.experiment)
     parent = study.parent_run(spec, exp, storage)
     tracking.log_metrics(parent, {"study/objective": 0.5}, step=0)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from mask import config, experiments, schema, sweep, tracking
+from mask import config, experiments, schema, store, sweep, tracking
 from mask.reports import catalog
 
 # A budget the real trainer finishes in seconds: tiny replay and batch so that updates start at once.
@@ -205,7 +205,7 @@ def test_sweep_2x2_then_nothing(home, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "4 runs: 0 already finished, 4 to run" in out
     assert "summary: 4 runs" in out and "estimate: 4 runs" in out
-    exp = tracking.client().get_experiment_by_name("two")
+    exp = store.client().get_experiment_by_name("two")
     runs = tracking.search_runs(exp.experiment_id)
     assert len(runs) == 4
     assert {(r.data.tags[schema.TAG_SERIES], r.data.tags[schema.TAG_SEED]) for r in runs} == {
@@ -271,7 +271,7 @@ def test_sweep_survives_killed_worker_and_divergence(home, tmp_path):
     assert res.exit_code == 1
     assert "worker died: faults | A | seed 1" in text and "FAILED   faults | B | seed 1" in text
 
-    c = tracking.client()
+    c = store.client()
     exp = c.get_experiment_by_name("faults").experiment_id
     runs = tracking.search_runs(exp)
     assert len(runs) == 2  # the retry resumed into the same MLflow run
@@ -312,7 +312,7 @@ def test_a_worker_stopped_by_sigterm_checkpoints_and_marks_its_run_killed(home, 
     assert sent, "the worker was never seen mid-run"
     (oa,) = res.outcomes
     assert oa.status == "DIED", (oa, out.getvalue())
-    exp = tracking.client().get_experiment_by_name("term").experiment_id
+    exp = store.client().get_experiment_by_name("term").experiment_id
     run = tracking.find_run(exp, a.run_key)
     assert run.info.status == "KILLED"
     reason = run.data.tags[schema.TAG_FAILURE]
@@ -347,11 +347,7 @@ def test_sigterm_on_the_sweep_driver_stops_its_runs_cleanly(home, tmp_path):
     while time.time() < deadline:
         time.sleep(1.0)
         assert proc.poll() is None, proc.communicate()[0]
-        exp = (
-            tracking.client().get_experiment_by_name("drv")
-            if (home / "runs" / "mlflow.db").exists()
-            else None
-        )
+        exp = store.client().get_experiment_by_name("drv") if (home / "runs" / "mlflow.db").exists() else None
         run = tracking.find_run(exp.experiment_id, a.run_key) if exp else None
         if run is not None and schema.M_EPSILON in run.data.metrics:
             break
@@ -374,7 +370,7 @@ def test_a_run_declared_by_two_experiments_is_trained_once_and_copied(home, tmp_
     assert sweep.sweep([a, b], "tiny", num_cpus=2) == 0
     out = capsys.readouterr().out
     assert "1 to run (1 more copied from those when they finish)" in out and "copied  exp_b" in out
-    c = tracking.client()
+    c = store.client()
     (run_a,) = tracking.search_runs(c.get_experiment_by_name("exp_a").experiment_id)
     (run_b,) = tracking.search_runs(c.get_experiment_by_name("exp_b").experiment_id)
     assert run_b.info.status == "FINISHED" and run_b.data.tags[schema.TAG_COPIED_FROM] == run_a.info.run_id

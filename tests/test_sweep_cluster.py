@@ -201,10 +201,10 @@ def test_readme_cluster_recipe_ray_client(cluster, tmp_path):
     assert f"Connecting to the Ray cluster at {cluster['client']}" in out.stdout
     assert "summary: 2 runs" in out.stdout and "2 finished" in out.stdout
 
-    from mask import tracking
+    from mask import store
 
     uri = f"sqlite:///{home / 'runs' / 'mlflow.db'}"
-    c = tracking.client(uri)
+    c = store.client(uri)
     runs = c.search_runs([c.get_experiment_by_name("cli_client").experiment_id])
     assert sorted(r.data.tags[schema.TAG_SEED] for r in runs) == ["1", "2"]
     for r in runs:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from test_sweep import write_experiment
 
-from mask import schema, sweep, tracking
+from mask import schema, store, sweep, tracking
 
 BUDGET = {
     "t_max": 2000,
@@ -97,7 +97,7 @@ def test_two_sweeps_at_once_train_every_run_once(home, tmp_path, capsys):
     assert "HELD" in statuses, results  # the two sweeps did meet on the same runs
     assert sum(s == "COPIED" for s in statuses) == 2, results  # conc_b's two runs, copied once each
 
-    c = tracking.client()
+    c = store.client()
     runs_a = tracking.search_runs(c.get_experiment_by_name("conc_a").experiment_id)
     runs_b = tracking.search_runs(c.get_experiment_by_name("conc_b").experiment_id)
     assert len(runs_a) == 4 and len(runs_b) == 2

@@ -1,4 +1,5 @@
-"""mask.tracking: store resolution, race-safe store/experiment creation, concurrent logging on SQLite."""
+"""The store, runs and UI (mask.paths, mask.store, mask.tracking, mask.mlflow_ui): store resolution,
+race-safe store/experiment creation, concurrent logging on SQLite, the UI's links and its shutdown."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from mask import schema, tracking
+from mask import mlflow_ui, paths, schema, store, tracking
 
 N_PROCS = 8
 N_STEPS = 150  # log_metrics calls per process (2 metrics each: 300 metrics per process)
@@ -28,21 +29,21 @@ def home(tmp_path, monkeypatch):
 
 
 def test_resolution(home, monkeypatch):
-    assert tracking.project_home() == home.resolve()
-    assert tracking.runs_dir() == home.resolve() / "runs"
-    uri = tracking.tracking_uri()
+    assert paths.project_home() == home.resolve()
+    assert paths.runs_dir() == home.resolve() / "runs"
+    uri = store.tracking_uri()
     assert uri == f"sqlite:///{home.resolve()}/runs/mlflow.db"
-    assert tracking.sqlite_path(uri) == home.resolve() / "runs" / "mlflow.db"
-    assert tracking.artifact_root(uri) == (home.resolve() / "runs" / "artifacts").as_uri()
+    assert store.sqlite_path(uri) == home.resolve() / "runs" / "mlflow.db"
+    assert store.artifact_root(uri) == (home.resolve() / "runs" / "artifacts").as_uri()
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5999")
-    assert tracking.tracking_uri() == "http://127.0.0.1:5999"
-    assert tracking.artifact_root() is None
-    tracking.ensure_store()  # no-op for a server: nothing is contacted
+    assert store.tracking_uri() == "http://127.0.0.1:5999"
+    assert store.artifact_root() is None
+    store.ensure_store()  # no-op for a server: nothing is contacted
     assert os.environ["MLFLOW_DISABLE_TELEMETRY"] == "true"
 
 
 def test_run_lifecycle(home):
-    c = tracking.client()
+    c = store.client()
     assert not (home / "mlruns").exists()
     exp = tracking.get_or_create_experiment("life")
     assert tracking.get_or_create_experiment("life") == exp
@@ -87,9 +88,9 @@ def test_retry_transient_only():
             )
         return "ok"
 
-    before = tracking.STATS["retries"]
-    assert tracking.retry(flaky) == "ok" and len(calls) == 3
-    assert tracking.STATS["retries"] - before == 2
+    before = store.STATS["retries"]
+    assert store.retry(flaky) == "ok" and len(calls) == 3
+    assert store.STATS["retries"] - before == 2
 
     def bad():
         calls.append(1)
@@ -97,7 +98,7 @@ def test_retry_transient_only():
 
     calls.clear()
     with pytest.raises(MlflowException):
-        tracking.retry(bad)
+        store.retry(bad)
     assert len(calls) == 1  # not transient: no retry
 
 
@@ -107,7 +108,7 @@ WORKER = (
     import json, sys, time
     import pathlib
     go, idx = pathlib.Path(sys.argv[1]), int(sys.argv[2])
-    from mask import schema, tracking
+    from mask import schema, store, tracking
     import mlflow.tracking  # imported before the start line: the race below is on the store, not imports
     (go.parent / f"ready{idx}").touch()
     while not go.exists():    # everybody imported: start at the same moment
@@ -119,7 +120,7 @@ WORKER = (
     for s in range(N_STEPS):
         tracking.log_metrics(rid, {"m/a": s * 1.0, "m/b": idx + s}, step=s)
     tracking.set_terminated(rid, "FINISHED")
-    print(json.dumps({"run_id": rid, "exp": exp, "s": time.time() - t0, **tracking.STATS}))
+    print(json.dumps({"run_id": rid, "exp": exp, "s": time.time() - t0, **store.STATS}))
     """
     )
     .replace("N_PARAMS", str(N_PARAMS))
@@ -163,7 +164,7 @@ def test_concurrent_logging_fresh_store(home):
     assert len({o["exp"] for o in outs}) == 1
     print("per-process seconds:", [round(o["s"], 1) for o in outs], "retries:", [o["retries"] for o in outs])
 
-    c = tracking.client()
+    c = store.client()
     runs = tracking.search_runs(outs[0]["exp"])
     assert len(runs) == N_PROCS
     for o in outs:
@@ -176,7 +177,7 @@ def test_concurrent_logging_fresh_store(home):
 
 
 def test_experiments_are_tagged_as_model_training_for_the_ui(home):
-    c = tracking.client()
+    c = store.client()
     exp_id = tracking.get_or_create_experiment("kind")
     assert c.get_experiment(exp_id).tags[tracking.EXPERIMENT_KIND_TAG] == "custom_model_development"
     old = c.create_experiment("made_before")  # an experiment of an older store, untagged
@@ -188,12 +189,12 @@ def test_ui_links_open_each_experiment_on_its_runs_table(home):
     exp_id = tracking.get_or_create_experiment("linked")
     for name in ("a", "b"):
         tracking.set_terminated(tracking.create_run(exp_id, name, {}))
-    lines = tracking.experiment_links("http://127.0.0.1:5000")
+    lines = mlflow_ui.experiment_links("http://127.0.0.1:5000")
     assert (
         f"linked (2 runs): http://127.0.0.1:5000/#/experiments/{exp_id}/runs?workflowType=machine_learning"
         in "\n".join(lines)
     )
-    assert tracking.experiment_url("http://h:1", "7", charts=True).endswith("&compareRunsMode=CHART")
+    assert mlflow_ui.experiment_url("http://h:1", "7", charts=True).endswith("&compareRunsMode=CHART")
 
 
 def test_ui_stops_its_server_on_sigterm(home):
@@ -232,12 +233,12 @@ def test_stores_are_named_relative_to_mask_home_in_what_is_committed(home):
     """Study reports printed the absolute storage path of the machine that made them (sqlite:////...)."""
     from pathlib import Path
 
-    from mask import study, tracking
+    from mask import store, study
 
     inside = f"sqlite:///{home / 'runs' / 'optuna' / 'optuna.db'}"
-    assert tracking.shown_uri(inside) == "sqlite:///$MASK_HOME/runs/optuna/optuna.db"
+    assert store.shown_uri(inside) == "sqlite:///$MASK_HOME/runs/optuna/optuna.db"
     assert study._redact(inside) == "sqlite:///$MASK_HOME/runs/optuna/optuna.db"
-    assert tracking.shown_uri("postgresql://me:secret@db/x") == "postgresql://me:***@db/x"
+    assert store.shown_uri("postgresql://me:secret@db/x") == "postgresql://me:***@db/x"
     reports = Path(__file__).resolve().parent.parent / "reports"
     for path in reports.rglob("*.md"):
         assert "sqlite:////" not in path.read_text(encoding="utf-8"), path

@@ -7,7 +7,7 @@ import pytest
 import torch
 from reference_targets import td_lambda_targets
 
-from mask import envs, registry, schema, tracking
+from mask import envs, registry, schema, store, tracking
 from mask.checkpoint import CHECKPOINT_NAME, CheckpointError, checkpoint_dir
 from mask.config import resolve
 from mask.learner import lambda_returns
@@ -65,7 +65,7 @@ def test_a_finished_run_is_skipped(home, tiny):
     first = train(cfg, experiment="idem")
     again = train(cfg, experiment="idem")
     assert again.status == "SKIPPED" and again.run_id == first.run_id
-    client = tracking.client()
+    client = store.client()
     exp = client.get_experiment_by_name("idem")
     assert len(tracking.search_runs(exp.experiment_id)) == 1
 
@@ -96,7 +96,7 @@ def test_a_killed_run_resumes_into_the_same_mlflow_run_without_gaps_or_duplicate
         train_module.Trainer.collect_step = original
     resumed = train(cfg, experiment="interrupted")
     assert resumed.status == "FINISHED"
-    exp = tracking.client().get_experiment_by_name("interrupted")
+    exp = store.client().get_experiment_by_name("interrupted")
     assert len(tracking.search_runs(exp.experiment_id)) == 1
     for key in (schema.M_TEST_RETURN, schema.M_TEST_WIN_GROUP, schema.M_TEST_COMM_RATE, schema.M_LOSS):
         assert _history(resumed.run_id, key) == _history(reference.run_id, key), key
@@ -107,7 +107,7 @@ def test_a_corrupt_checkpoint_is_a_clear_error_and_destroys_nothing(home, tiny):
     result = train(cfg, experiment="corrupt")
     run = tracking.get_run(result.run_id)
     # pretend the run died: an unfinished run with a checkpoint that got truncated
-    tracking.client().update_run(result.run_id, status="FAILED")
+    store.client().update_run(result.run_id, status="FAILED")
     path = checkpoint_dir("corrupt", result.run_key) / CHECKPOINT_NAME
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(CheckpointError, match="corrupt or unreadable"):
@@ -325,7 +325,7 @@ def test_a_signal_on_mask_train_checkpoints_marks_the_run_killed_and_exits_with_
         time.sleep(1.0)
         assert proc.poll() is None, proc.communicate()
         exp = (
-            tracking.client().get_experiment_by_name("signals")
+            store.client().get_experiment_by_name("signals")
             if (home / "runs" / "mlflow.db").exists()
             else None
         )

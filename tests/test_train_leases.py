@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from mask import schema, sweep, tracking
+from mask import leases, paths, schema, sweep, tracking
 from mask.checkpoint import CHECKPOINT_NAME, checkpoint_dir
 from mask.config import resolve
 from mask.learner import DivergenceError, Learner
@@ -20,14 +20,14 @@ def test_a_held_run_is_left_alone(home, tiny):
     from mask.config import run_key
 
     key = run_key(cfg)
-    with tracking.lease(key, note="test") as got:
-        assert got and not tracking.lease_free(key)
+    with leases.lease(key, note="test") as got:
+        assert got and not leases.lease_free(key)
         res = train(cfg, experiment="leased")
         assert res.status == "HELD" and f"pid {os.getpid()}" in res.reason and "test" in res.reason
     exp = tracking.get_or_create_experiment("leased")
     assert tracking.search_runs(exp) == []  # nothing was recorded
     assert not checkpoint_dir("leased", key).exists()
-    assert tracking.lease_free(key)  # released with the block
+    assert leases.lease_free(key)  # released with the block
     assert train(cfg, experiment="leased").status == "FINISHED"
 
 
@@ -105,6 +105,6 @@ def test_everything_a_run_writes_is_inside_mask_home(tmp_path, monkeypatch, tiny
     assert (home / "runs" / "leases" / f"{res.run_key}.lock").is_file()
     for p in home.rglob("*"):
         assert p.resolve().is_relative_to(home.resolve())  # no symlink points out either
-    with pytest.raises(tracking.BadNameError):
+    with pytest.raises(paths.BadNameError):
         train(resolve({"algo": "mask", **tiny}), experiment="../outside")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cwd", "home"]

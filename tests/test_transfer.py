@@ -185,13 +185,13 @@ def test_a_missing_path_is_a_clear_error(tmp_path):
 def test_a_real_trained_run_round_trips_exactly(home, tiny, tmp_path):
     """A run as the trainer logs it (params, ~30 metrics, config.json and the episode trace) survives
     export -> import -> export byte for byte, and stays compact."""
-    from mask import tracked_run, tracking
+    from mask import store, tracked_run
 
     cfg = config.resolve(
         {"algo": "mask", "env": "hallway_group", "k": 4, "seed": 1, "profile": "quick", **tiny}
     )
     assert tracked_run.train(cfg, experiment="fig2").status == "FINISHED"
-    first = transfer.export_runs(tmp_path / "a", uri=tracking.tracking_uri())
+    first = transfer.export_runs(tmp_path / "a", uri=store.tracking_uri())
     assert len(first.files) == 1 and first.files[0].parent == tmp_path / "a" / "quick" / "runs"
     doc = json.loads(first.files[0].read_text())
     assert set(doc["artifacts"]) == {"config.json", "traces/episode.json"} and len(doc["metrics"]) > 20
@@ -265,9 +265,9 @@ def test_import_refuses_names_that_would_become_paths(home, tmp_path, capsys, ch
 def test_export_refuses_a_path_outside_its_folder(home, tmp_path, capsys):
     """A store that already holds a run with a bad budget tag (written by other tools): export writes nothing."""
     from mask import cli as mask_cli
-    from mask import tracking
+    from mask import store, tracking
 
-    c = tracking.client()
+    c = store.client()
     exp = tracking.get_or_create_experiment("fig2", c=c)
     ok = tracking.create_run(exp, "ok", {schema.TAG_RUN_KEY: "fedcba9876543210", schema.TAG_PROFILE: "short"})
     tracking.set_terminated(ok, "FINISHED")

@@ -9,6 +9,7 @@ from mlflow import MlflowClient
 from mlflow.exceptions import MlflowException
 
 from mask import currency, experiments, profiles, robustness, schema, tomlfile
+from mask.paths import BadNameError, check_name
 from mask.reports import (
     ablation,
     catalog,
@@ -34,7 +35,6 @@ from mask.reports.queries import (
     store_missing,
 )
 from mask.traces import TRACE_ARTIFACT, Trace
-from mask.tracking import BadNameError, check_name
 
 HOW_TO_MAKE_RUNS = (
     "Make them with `make reproduce PROFILE=quick` (short budget, minutes) or "

@@ -35,19 +35,19 @@ from mlflow import MlflowClient
 from mlflow.entities import RunStatus, ViewType
 from mlflow.environment_variables import MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR
 
-from mask import currency, experiments, schema, tomlfile, tracking
+from mask import currency, experiments, schema, store, tomlfile, tracking
 from mask.reports.catalog import ExperimentSpec
 from mask.traces import TRACE_ARTIFACT, Trace, parse_trace
 
 
 def resolve_tracking_uri(tracking_uri: str | None = None) -> str:
-    """``tracking_uri`` if given, else the project's store (``mask.tracking.tracking_uri``)."""
-    return tracking_uri or tracking.tracking_uri()
+    """``tracking_uri`` if given, else the project's store (``mask.store.tracking_uri``)."""
+    return tracking_uri or store.tracking_uri()
 
 
 def store_missing(tracking_uri: str) -> bool:
     """True for a SQLite store whose file does not exist (opening it would create an empty database)."""
-    db = tracking.sqlite_path(tracking_uri)
+    db = store.sqlite_path(tracking_uri)
     return db is not None and not db.exists()
 
 
