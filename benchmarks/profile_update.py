@@ -22,13 +22,12 @@ import time
 
 import torch
 from common import RecurrenceClock, paper_trainer  # benchmarks/ is sys.path[0] when run as a script
+from torch.utils.flop_counter import FlopCounterMode
 
 from mask.parts import gru
 
 
 def profile_update(tr, updates: int, gflops: float) -> None:
-    from torch.utils.flop_counter import FlopCounterMode
-
     algo, env = tr.cfg.algo, tr.cfg.env
     learner, batch_size = tr.learner, tr.cfg.batch_size
     batches = [tr.buffer.sample(batch_size) for _ in range(updates + 5)]

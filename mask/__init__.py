@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util as _importlib_util
 import os as _os
+import sys as _sys
+from pathlib import Path as _Path
 
 # MLflow (>= 3.2) sends anonymous usage telemetry by default. A research tool should not do that on its
 # users' behalf: it is off unless the user opts in with MASK_MLFLOW_TELEMETRY=1.
@@ -18,22 +21,18 @@ def _source_checkout_baselines() -> None:
     ``mask/baselines/`` (pyproject: package-dir ``mask.baselines = "baselines"``), so that no top-level
     ``baselines`` package is installed. In a source checkout (PYTHONPATH, a Ray job's working_dir) they are
     the repository's ``baselines/`` folder beside ``mask/``: register that folder as ``mask.baselines``."""
-    import importlib.util
-    import sys
-    from pathlib import Path
-
     name = __name__ + ".baselines"
-    here = Path(__file__).resolve().parent
-    if name in sys.modules or (here / "baselines" / "__init__.py").is_file():
+    here = _Path(__file__).resolve().parent
+    if name in _sys.modules or (here / "baselines" / "__init__.py").is_file():
         return
     src = here.parent / "baselines"
     if not (src / "__init__.py").is_file():
         return
-    spec = importlib.util.spec_from_file_location(
+    spec = _importlib_util.spec_from_file_location(
         name, src / "__init__.py", submodule_search_locations=[str(src)]
     )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
+    module = _importlib_util.module_from_spec(spec)
+    _sys.modules[name] = module
     spec.loader.exec_module(module)
 
 

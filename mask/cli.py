@@ -12,6 +12,12 @@ import sys
 import time
 from pathlib import Path
 
+from mask import __version__, mlflow_ui, paths, registry, schema, store, tracking, transfer
+from mask.signals import Terminated, signal_handlers
+
+# Modules that load torch, PettingZoo (mask.envs, mask.config), Optuna or matplotlib are imported by the
+# commands that use them.
+
 EXIT_BAD_INPUT = 2
 EXIT_FAILED = 1
 
@@ -20,7 +26,7 @@ def _train_help(algo: str | None = None, env: str | None = None) -> str:
     """The epilog of `mask train --help`: every config key with its default and meaning; with ``--algo`` (and
     ``--env``) also the value that algorithm runs at where its declaration changes the default; every
     environment's parameters with their defaults; the registered algorithms."""
-    from mask import config, envs, registry
+    from mask import config, envs
     from mask.config import RunConfig, field_docs
 
     docs, defaults = field_docs(), RunConfig()
@@ -99,9 +105,8 @@ def _progress_printer(prefix: str = ""):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from mask import config, paths, profiles, schema, tracking
+    from mask import config, profiles
     from mask.checkpoint import CheckpointError
-    from mask.signals import Terminated, signal_handlers
     from mask.tracked_run import train
 
     overrides = config.parse_set(args.set or [])
@@ -196,7 +201,6 @@ def cmd_study_import(args: argparse.Namespace) -> int:
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
-    from mask import paths, store
     from mask.reports.build import build_all
 
     store.check_store()  # a bad URI or a corrupt database: one line, exit 2, nothing touched
@@ -246,8 +250,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from mask import store, transfer
-
     uri = store.tracking_uri()
     db = store.sqlite_path(uri)
     if db is not None and not db.exists():
@@ -272,8 +274,6 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from mask import transfer
-
     try:
         result = transfer.import_runs(args.paths)
     except transfer.TransferError as exc:
@@ -295,14 +295,10 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_ui(args: argparse.Namespace) -> int:
-    from mask import mlflow_ui
-
     return mlflow_ui.ui(host=args.host, port=args.port)
 
 
 def cmd_algorithms(args: argparse.Namespace) -> int:
-    from mask import registry
-
     for name in registry.names():
         spec = registry.get(name)
         print(f"{name}: {spec.source}")
@@ -332,7 +328,7 @@ def _add_max_retries(p: argparse.ArgumentParser) -> None:
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The parser; ``argv`` (default: the command line) only chooses what `mask train --help` shows
     (``--algo`` / ``--env``)."""
-    from mask import __version__, envs, profiles, registry
+    from mask import envs, profiles
     from mask.checkpoint import RESUME_CHOICES
 
     argv = sys.argv[1:] if argv is None else argv
@@ -509,22 +505,22 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from mask.config import ConfigError
-    from mask.paths import BadNameError
-    from mask.store import TrackingError
 
     args = build_parser(argv).parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, BadNameError, TrackingError) as exc:  # one line naming the problem, nothing changed
+    except (
+        ConfigError,
+        paths.BadNameError,
+        store.TrackingError,
+    ) as exc:  # one line naming the problem, nothing changed
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:  # Ctrl-C outside a training loop: nothing half-done to report
         print("interrupted", file=sys.stderr)
         return 130
     except Exception as exc:
-        from mask.store import store_error
-
-        damaged = store_error(exc)  # a damaged store met by a query: one line, not a traceback or SQL
+        damaged = store.store_error(exc)  # a damaged store met by a query: one line, not a traceback or SQL
         if damaged is None:
             raise
         print(f"error: {damaged}", file=sys.stderr)

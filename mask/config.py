@@ -21,8 +21,11 @@ import contextlib
 import dataclasses
 import difflib
 import hashlib
+import inspect
+import io
 import json
 import math
+import tokenize
 from dataclasses import dataclass, field, fields
 from typing import Any, get_type_hints
 
@@ -214,10 +217,6 @@ def choices() -> dict[str, tuple[str, ...]]:
 def field_docs() -> dict[str, str]:
     """The comment on each field's line of `RunConfig`, for `mask train --help` (every field has one:
     tests/test_cli.py checks it), followed by the allowed values of an enumerated key (`choices()`)."""
-    import inspect
-    import io
-    import tokenize
-
     docs: dict[str, str] = {}
     source = inspect.getsource(RunConfig)
     tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
@@ -473,7 +472,8 @@ def validate(cfg: RunConfig) -> None:
 
 def _check_parts(cfg: RunConfig) -> None:
     """The compatibility rules the parts declare: the risk parameter (``RiskMeasure``), a head's
-    ``distributional``, a mixer's ``accepts_heads``, a channel's ``needs_encoder``."""
+    ``distributional``, a mixer's ``accepts_heads``, a channel's ``needs_encoder`` (the parts import torch:
+    imported here, as in ``choices``)."""
     from mask.parts.channel import CHANNELS
     from mask.parts.heads import HEADS
     from mask.parts.mixers import MIXERS

@@ -18,17 +18,23 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from unittest import mock
+from urllib.parse import unquote, urlparse
 
 import numpy as np
 import torch
 
-from mask import config, paths, schema, store, tracking, versions
-from mask.policy import POLICY_ARTIFACT, POLICY_SUFFIX
+from mask import config, envs, paths, schema, store, tracking, versions
+from mask.checkpoint import CHECKPOINT_NAME, PREVIOUS_NAME, verify
+from mask.policy import POLICY_ARTIFACT, POLICY_SUFFIX, PolicyError, read_policy
+from mask.tracked_run import episode_trace
+from mask.train import Trainer
 
 EVAL_INDEX_BASE = 2 * 10**6  # evaluation indices of `mask eval` (the training grid uses 0.., the trace 10**6)
 RENDERS = ("none", "ansi", "gif")
@@ -87,8 +93,6 @@ def load_source(ref: str) -> Source:
     if path.suffix == ".pt" or path.exists():
         if not path.is_file():
             raise EvalError(f"no such model or checkpoint file: {path}")
-        from mask.checkpoint import CHECKPOINT_NAME, PREVIOUS_NAME, verify
-
         if (
             path.name in (CHECKPOINT_NAME, PREVIOUS_NAME) and verify(path) is False
         ):  # a checkpoint whose folder records the digests it was written with
@@ -145,8 +149,6 @@ def load_source(ref: str) -> Source:
 
 
 def _policy_source(data: bytes, run, where: str) -> Source:
-    from mask.policy import PolicyError, read_policy
-
     try:
         state = read_policy(data, where)
     except PolicyError as exc:
@@ -166,9 +168,6 @@ def _logged_config(run) -> dict:
 
 def build(source: Source, overrides: dict[str, Any]):
     """A Trainer for the evaluation config with the source's weights loaded; raises EvalError."""
-    from mask import envs
-    from mask.train import Trainer
-
     base = {k: v for k, v in source.config.items() if k in config.RunConfig.__dataclass_fields__}
     env, params = base.get("env", "hallway_group"), dict(base.get("env_params", {}))
     new_params = {**params, **{k[4:]: v for k, v in overrides.items() if k.startswith("env.")}}
@@ -228,9 +227,6 @@ def evaluate(
         overrides["test_episodes"] = episodes
     if erasure is not None:
         overrides["erasure_p"] = erasure
-    import os
-    from unittest import mock
-
     with mock.patch.dict(os.environ, {"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"}):
         source = load_source(ref)
     trainer = build(source, overrides)
@@ -241,8 +237,6 @@ def evaluate(
     with contextlib.ExitStack() as stack:
         artifact, temporary = None, False
         if render != "none":
-            from mask.tracked_run import episode_trace
-
             trace = episode_trace(trainer, result["trace_steps"])
             if out_dir is None and log:  # kept as the evaluation run's artifact only: no folder left behind
                 out_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="mask-eval-")))
@@ -265,8 +259,6 @@ def _stored_artifact(run_id: str, name: str) -> Path | str:
     else its URI."""
     uri = tracking.get_run(run_id).info.artifact_uri.rstrip("/") + f"/render/{name}"
     if uri.startswith("file:"):
-        from urllib.parse import unquote, urlparse
-
         return Path(unquote(urlparse(uri).path))
     return uri
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import subprocess
 import sys
 
@@ -72,7 +73,6 @@ def ui(host: str = "127.0.0.1", port: int = 5000) -> int:
     print(f"MLflow UI over {uri}\n  open http://{host}:{port}  (Ctrl-C to stop)", flush=True)
     for line in experiment_links(f"http://{host}:{port}", uri):
         print(line, flush=True)
-    import signal
 
     proc = subprocess.Popen(cmd, start_new_session=True)  # its own process group: the server and its workers
 

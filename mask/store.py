@@ -27,6 +27,7 @@ import contextlib
 import os
 import random
 import re
+import sqlite3
 import threading
 import time
 from collections.abc import Callable
@@ -216,7 +217,6 @@ def _check_sqlite_file(db: Path, uri: str) -> None:
             f"{_store_label(uri)}: {db} is not an SQLite database (corrupt or another kind of "
             "file); move it aside (or restore a backup) to start a new store"
         )
-    import sqlite3
 
     try:  # read-only: nothing is written into (or beside) a file that is not a sound MLflow store
         # immutable: no locks and no -wal / -shm files are created beside it (a WAL not yet checkpointed is
@@ -250,8 +250,6 @@ def _quick_check(db: Path, uri: str) -> None:
     before anything writes into it. A connection that respects the writers' locks, not ``immutable``, so that
     a checkpoint of the write-ahead log in progress in another process is never read half-done; a store
     busy beyond the timeout is not checked (the next process will)."""
-    import sqlite3
-
     with _lock:
         if db in _checked:
             return
@@ -280,8 +278,6 @@ def store_error(exc: BaseException) -> TrackingError | None:
     """A TrackingError (one line) for an exception that says the SQLite store is damaged, found in ``exc``'s
     chain (a malformed page that quick_check could not see, met by a query), else None. The line quotes the
     database driver's own message, never the SQL statement around it."""
-    import sqlite3
-
     import sqlalchemy.exc
     from mlflow.exceptions import MlflowException
 

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import subprocess
 import sys
 import warnings
 from dataclasses import dataclass, field
@@ -508,9 +510,6 @@ def reports_dir() -> Path:
 def dashboard(host: str = "127.0.0.1", port: int = 8080, storage: str | None = None) -> int:
     """``mask study-ui``: optuna-dashboard over the study storage, bound to ``host`` (loopback by default);
     stops its server on Ctrl-C or SIGTERM."""
-    import signal
-    import subprocess
-
     url = storage or os.environ.get("MASK_OPTUNA_STORAGE", "").strip() or None
     if url is None:
         db = paths.runs_dir() / "optuna" / "optuna.db"

@@ -73,6 +73,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import re
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -562,8 +563,6 @@ def import_study(spec: study_file.StudySpec, source: str | Path | None = None) -
 
 def _run(path: str, profile: str, action: Callable[[study_file.StudySpec], Any]):
     """The study file's spec and ``action(spec)``'s result, or None after printing the one-line error."""
-    import sys
-
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)

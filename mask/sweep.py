@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mask import leases, paths, progress, schema, signals, store, throughput, tracking
+from mask import leases, paths, progress, robustness, schema, signals, store, throughput, tracking
 from mask.experiments import ExperimentError, RunSpec, expand_files, manifest
 from mask.signals import Terminated, signal_handlers
 from mask.tomlfile import source_root
@@ -596,8 +596,6 @@ def sweep(
 ) -> int:
     """Run the declared experiment files under ``profile``; returns the exit code (0 ok, 1 a run failed,
     2 bad input)."""
-    from mask import robustness
-
     title = title or f"{profile}"
     try:
         kinds = {Path(f): robustness.file_kind(f) for f in files}

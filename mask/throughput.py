@@ -22,6 +22,7 @@ The estimate is runs x remaining budget / these rates, scheduled first-come firs
 from __future__ import annotations
 
 import heapq
+import statistics
 from collections.abc import Sequence
 from typing import Any
 
@@ -95,8 +96,6 @@ def run_rate(points: Sequence[tuple[int, float]]) -> float | None:
 def observed_rates(client=None) -> dict[tuple[str, str], float]:
     """(algorithm, environment) -> median env steps/s of this store's ``RECENT_RUNS`` last finished training runs
     (see module doc); {} when the store cannot be read."""
-    import statistics
-
     try:
         c = client or store.client()
         ids = [e.experiment_id for e in store.retry(c.search_experiments)]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import random
+import tempfile
 import time
 from collections.abc import Iterable, Mapping
 from typing import Any
@@ -123,8 +124,6 @@ def copy_run(source_run_id: str, experiment_id: str, tags: Mapping[str, Any] | N
     history with its steps and timestamps, and every artifact; the copy is tagged ``schema.TAG_COPIED_FROM``
     with the source run id and ends FINISHED. Used when the same run key (same resolved config, seed and
     results version, hence the same numbers) is declared by two experiments, so it is trained once."""
-    import tempfile
-
     from mlflow.entities import Metric
 
     c = _c(c)
@@ -143,7 +142,7 @@ def copy_run(source_run_id: str, experiment_id: str, tags: Mapping[str, Any] | N
         for chunk in _chunks(items, MAX_METRICS_PER_BATCH):
             retry(c.log_batch, run_id, metrics=chunk)
         if retry(c.list_artifacts, source_run_id):
-            from unittest import mock
+            from unittest import mock  # it imports asyncio: not when this module is imported
 
             quiet = mock.patch.dict(os.environ, {"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"})
             with tempfile.TemporaryDirectory() as tmp, quiet:

@@ -60,13 +60,18 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
+import tempfile
 from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from mask import paths, schema, store, tracking
+
+# Imported by the functions that use them: MLflow, mask.policy and mask.checkpoint (torch), unittest.mock (it
+# imports asyncio) and the modules of the declared files (mask.envs: PettingZoo).
 
 FORMAT = "mask.run.v1"
 ARTIFACTS = ("config.json", "traces/episode.json")  # the JSON artifacts that travel (TRACE_ARTIFACT incl.)
@@ -116,8 +121,6 @@ def _is_int(x: Any) -> bool:
 
 def _artifacts(client, run_id: str) -> dict[str, Any]:
     """The run's travelling JSON artifacts, parsed."""
-    import os
-    import tempfile
     from unittest import mock
 
     from mlflow.environment_variables import MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR
@@ -227,8 +230,6 @@ def default_out_dir() -> Path:
 
 
 def _inside(folder: Path, path: Path) -> bool:
-    import os
-
     base = Path(os.path.abspath(folder))
     return Path(os.path.abspath(path)).is_relative_to(base)
 
@@ -237,8 +238,6 @@ def run_policy(client, run, experiment: str) -> bytes | None:
     """The compressed policy of a finished run, or None if the store has no weights of it: the run's own
     ``model.pt`` (the final networks the trainer logs), else the policy an import logged, else the run's
     final checkpoint in the store's run folder (``runs/checkpoints/<experiment>/<run key>/checkpoint.pt``)."""
-    import os
-    import tempfile
     from unittest import mock
 
     from mask import checkpoint, policy
@@ -274,8 +273,6 @@ def run_policy(client, run, experiment: str) -> bytes | None:
 
 
 def _logged_config(client, run_id: str) -> dict | None:
-    import tempfile
-
     with tempfile.TemporaryDirectory() as tmp:
         try:
             local = store.retry(client.download_artifacts, run_id, "config.json", tmp)
@@ -652,8 +649,6 @@ def _has_weights(c, run_id: str) -> bool:
 
 
 def _log_policy(c, run_id: str, weights: bytes) -> None:
-    import tempfile
-
     from mask.policy import POLICY_ARTIFACT
 
     with tempfile.TemporaryDirectory() as tmp:

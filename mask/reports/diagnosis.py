@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from matplotlib.colors import to_rgb
+from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
 
 from mask import experiments, schema
@@ -263,9 +265,6 @@ def _agent_label(col: Column, i: int) -> str:
 
 
 def _panel_schedule(ax, col: Column) -> None:
-    from matplotlib.colors import to_rgb
-    from matplotlib.patches import Patch
-
     trace = col.trace
     if trace is None or trace.get("scheduled") is None:
         style.absent_panel(ax, "no traced episode with a schedule" if col.run_id else "no run")

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from matplotlib.lines import Line2D
 from mlflow.entities import RunStatus
 
 from mask import experiments, schema, tomlfile
@@ -415,8 +416,6 @@ def _panel_title(i: int, rung: Rung, env: str) -> str:
 @style.styled
 def figure(exp: experiments.Experiment, rungs: list[Rung], profile: str, out_dir: Path) -> list[Path]:
     """Small multiples: one panel per rung (shared axes), each seed thin, the mean over seeds thick."""
-    from matplotlib.lines import Line2D
-
     env = exp.env
     metrics = METRICS.get(env, (schema.M_TEST_RETURN,))
     records = [r for rung in rungs for r in rung.records]

@@ -37,7 +37,7 @@ def random_play(
 ) -> dict[str, tuple[float, float]]:
     """Per-episode metrics of uniform random play: ``{metric: (mean, standard error)}`` over ``n_episodes``
     episodes reset with seeds ``0 .. n_episodes - 1`` (one batched copy per episode)."""
-    from mask import envs
+    from mask import envs  # PettingZoo: loaded only when random play is measured
 
     core = envs.make_batched(env, n_episodes, **params)
     core.reset(seed=list(range(n_episodes)))

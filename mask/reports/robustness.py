@@ -15,6 +15,7 @@ number. An evaluation made twice (same ``mask.eval_key``) counts once, the lates
 from __future__ import annotations
 
 import csv
+import json
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -26,7 +27,7 @@ from mask.reports import style
 from mask.reports.aggregate import INTERVAL_METHOD, estimate
 from mask.reports.generic import fmt_estimate
 from mask.reports.queries import _search, is_current, numerics_line, profile_filter
-from mask.robustness import series_algos
+from mask.robustness import TAG_EVAL_KEY, TAG_VALUE, RobustnessError, plan, series_algos
 
 
 def evaluations(
@@ -35,8 +36,6 @@ def evaluations(
     """series -> axis value (JSON text) -> training seed -> {metric: value}, from the FINISHED evaluation runs
     of ``rob`` (a ``mask.robustness.Robustness``) at ``profile`` of the current results version; the tags of
     those runs are appended to ``used``."""
-    from mask.robustness import TAG_EVAL_KEY, TAG_VALUE, RobustnessError, plan
-
     exp = client.get_experiment_by_name(rob.name)
     if exp is None:
         return {}
@@ -72,8 +71,6 @@ def _axis_label(axis: str) -> str:
 
 
 def _x(value_text: str) -> float:
-    import json
-
     v = json.loads(value_text)
     if isinstance(v, (int, float)):
         return float(v)
@@ -84,8 +81,6 @@ def _x(value_text: str) -> float:
 
 def _rows(rob, data):
     """(series, value text, metric, Estimate) for every series in declared order, values in axis order."""
-    import json
-
     order = [json.dumps(v) for v in rob.values]
     rows = []
     for series in [s for s in rob.from_series if s in data] + sorted(set(data) - set(rob.from_series)):

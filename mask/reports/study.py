@@ -215,7 +215,7 @@ def _pruner_text(study) -> str:
 def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) -> list[Path]:
     """Write the report and its plots to ``out_dir``; return the files. Sets ``outcome.best_named`` and
     ``outcome.best_why_not`` (whether the report names a best value), so that the CLI's summary agrees."""
-    import matplotlib
+    import matplotlib  # pyplot (for Optuna's plots) only here, after choosing the Agg backend
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
