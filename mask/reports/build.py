@@ -200,7 +200,9 @@ def version_notes(ignored: dict[str, list]) -> list[str]:
     at an old default), each left out of every statistic."""
     notes = []
     for name, runs in ignored.items():
-        old = [r for r in runs if not currency.is_current(r.tags, r.params)]
+        old, superseded_runs = [], []
+        for r in runs:
+            (superseded_runs if currency.is_current(r.tags, r.params) else old).append(r)
         if old:
             made = sorted({r.tags.get(schema.TAG_RESULTS_VERSION, "none") for r in old})
             now = sorted({currency.current_version(r.tags, r.params) for r in old})
@@ -208,11 +210,10 @@ def version_notes(ignored: dict[str, list]) -> list[str]:
                 f"{name}: {len(old)} run(s) of another results version ({', '.join(made)}; "
                 f"current {', '.join(now)}) left out"
             )
-        current_version = [r for r in runs if currency.is_current(r.tags, r.params)]
-        superseded = sorted({r.tags.get(schema.TAG_SERIES, "?") for r in current_version})
+        superseded = sorted({r.tags.get(schema.TAG_SERIES, "?") for r in superseded_runs})
         if superseded:
             notes.append(
-                f"{name}: {len(current_version)} run(s) whose run key the experiment file no longer declares "
+                f"{name}: {len(superseded_runs)} run(s) whose run key the experiment file no longer declares "
                 f"(a setting of the series has changed since: {', '.join(superseded)}) left out"
             )
     return notes
