@@ -18,17 +18,23 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from unittest import mock
+from urllib.parse import unquote, urlparse
 
 import numpy as np
 import torch
 
-from mask import config, schema, tracking, versions
-from mask.policy import POLICY_ARTIFACT, POLICY_SUFFIX
+from mask import config, envs, paths, schema, store, tracking, versions
+from mask.checkpoint import CHECKPOINT_NAME, PREVIOUS_NAME, verify
+from mask.policy import POLICY_ARTIFACT, POLICY_SUFFIX, PolicyError, read_policy
+from mask.tracked_run import episode_trace
+from mask.train import Trainer
 
 EVAL_INDEX_BASE = 2 * 10**6  # evaluation indices of `mask eval` (the training grid uses 0.., the trace 10**6)
 RENDERS = ("none", "ansi", "gif")
@@ -62,8 +68,8 @@ def _load_torch(path: Path) -> dict:
 
 
 def _run_by_key(run_key: str):
-    c = tracking.client()
-    ids = [e.experiment_id for e in tracking.retry(c.search_experiments)]
+    c = store.client()
+    ids = [e.experiment_id for e in store.retry(c.search_experiments)]
     runs = (
         tracking.search_runs(
             ids,
@@ -87,8 +93,6 @@ def load_source(ref: str) -> Source:
     if path.suffix == ".pt" or path.exists():
         if not path.is_file():
             raise EvalError(f"no such model or checkpoint file: {path}")
-        from mask.checkpoint import CHECKPOINT_NAME, PREVIOUS_NAME, verify
-
         if (
             path.name in (CHECKPOINT_NAME, PREVIOUS_NAME) and verify(path) is False
         ):  # a checkpoint whose folder records the digests it was written with
@@ -107,25 +111,25 @@ def load_source(ref: str) -> Source:
                 )
             cfg = _logged_config(run)
         return Source(cfg, state["learner"], run, str(path))
-    c = tracking.client()
+    c = store.client()
     run = None
     if re.fullmatch(r"[0-9a-f]{32}", ref):
         from mlflow.exceptions import MlflowException
 
         try:
-            run = tracking.retry(c.get_run, ref)
+            run = store.retry(c.get_run, ref)
         except MlflowException:
             run = None
     if run is None and re.fullmatch(r"[0-9a-f]{16}", ref):
         run = _run_by_key(ref)
     if run is None:
         raise EvalError(
-            f"unknown run {ref!r}: not an MLflow run id, a run key or a model file in {tracking.tracking_uri()}"
+            f"unknown run {ref!r}: not an MLflow run id, a run key or a model file in {store.tracking_uri()}"
         )
-    names = {f.path for f in tracking.retry(c.list_artifacts, run.info.run_id)}
+    names = {f.path for f in store.retry(c.list_artifacts, run.info.run_id)}
     if "model.pt" not in names and POLICY_ARTIFACT in names:  # an imported run: its policy travelled with it
         with tempfile.TemporaryDirectory() as tmp:
-            local = Path(tracking.retry(c.download_artifacts, run.info.run_id, POLICY_ARTIFACT, tmp))
+            local = Path(store.retry(c.download_artifacts, run.info.run_id, POLICY_ARTIFACT, tmp))
             return _policy_source(local.read_bytes(), run, f"run {run.info.run_id}")
     if "model.pt" not in names:
         if run.info.status == "FINISHED":
@@ -139,14 +143,12 @@ def load_source(ref: str) -> Source:
             "it has not finished training"
         )
     with tempfile.TemporaryDirectory() as tmp:
-        local = Path(tracking.retry(c.download_artifacts, run.info.run_id, "model.pt", tmp))
+        local = Path(store.retry(c.download_artifacts, run.info.run_id, "model.pt", tmp))
         state = _load_torch(local)
     return Source(state.get("config") or _logged_config(run), state["learner"], run, f"run {run.info.run_id}")
 
 
 def _policy_source(data: bytes, run, where: str) -> Source:
-    from mask.policy import PolicyError, read_policy
-
     try:
         state = read_policy(data, where)
     except PolicyError as exc:
@@ -155,10 +157,10 @@ def _policy_source(data: bytes, run, where: str) -> Source:
 
 
 def _logged_config(run) -> dict:
-    c = tracking.client()
+    c = store.client()
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            local = tracking.retry(c.download_artifacts, run.info.run_id, "config.json", tmp)
+            local = store.retry(c.download_artifacts, run.info.run_id, "config.json", tmp)
         except Exception:  # noqa: BLE001
             raise EvalError(f"run {run.info.run_id} has no config.json artifact") from None
         return json.loads(Path(local).read_text())
@@ -166,9 +168,6 @@ def _logged_config(run) -> dict:
 
 def build(source: Source, overrides: dict[str, Any]):
     """A Trainer for the evaluation config with the source's weights loaded; raises EvalError."""
-    from mask import envs
-    from mask.train import Trainer
-
     base = {k: v for k, v in source.config.items() if k in config.RunConfig.__dataclass_fields__}
     env, params = base.get("env", "hallway_group"), dict(base.get("env_params", {}))
     new_params = {**params, **{k[4:]: v for k, v in overrides.items() if k.startswith("env.")}}
@@ -228,9 +227,6 @@ def evaluate(
         overrides["test_episodes"] = episodes
     if erasure is not None:
         overrides["erasure_p"] = erasure
-    import os
-    from unittest import mock
-
     with mock.patch.dict(os.environ, {"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"}):
         source = load_source(ref)
     trainer = build(source, overrides)
@@ -241,14 +237,12 @@ def evaluate(
     with contextlib.ExitStack() as stack:
         artifact, temporary = None, False
         if render != "none":
-            from mask.tracked_run import episode_trace
-
             trace = episode_trace(trainer, result["trace_steps"])
             if out_dir is None and log:  # kept as the evaluation run's artifact only: no folder left behind
                 out_dir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="mask-eval-")))
                 temporary = True
             elif out_dir is None:
-                out_dir = tracking.project_home() / "renders"
+                out_dir = paths.project_home() / "renders"
             out_dir = Path(out_dir)
             out_dir.mkdir(parents=True, exist_ok=True)
             artifact = (render_gif if render == "gif" else render_ansi)(trace, out_dir)
@@ -265,8 +259,6 @@ def _stored_artifact(run_id: str, name: str) -> Path | str:
     else its URI."""
     uri = tracking.get_run(run_id).info.artifact_uri.rstrip("/") + f"/render/{name}"
     if uri.startswith("file:"):
-        from urllib.parse import unquote, urlparse
-
         return Path(unquote(urlparse(uri).path))
     return uri
 
