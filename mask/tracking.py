@@ -7,7 +7,6 @@ None) and retries a busy store (``mask.store.retry``).
 
 from __future__ import annotations
 
-import math
 import os
 import random
 import tempfile
@@ -233,7 +232,3 @@ def log_artifact(run_id: str, path: str | os.PathLike, artifact_path: str | None
 
 def get_run(run_id: str, c=None):
     return retry(_c(c).get_run, run_id)
-
-
-def finite(value: float) -> bool:
-    return isinstance(value, (int, float)) and math.isfinite(value)
