@@ -60,14 +60,14 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
 
     def timed_sample(n):
         nonlocal sample_s
-        t0 = time.perfcounter()
+        t0 = time.perf_counter()
         out = original_sample(n)
-        sample_s += time.perfcounter() - t0
+        sample_s += time.perf_counter() - t0
         return out
 
     buffer.sample = timed_sample
     t_env0, upd0, ep0 = counter(tr, "t_env"), counter(tr, "updates"), counter(tr, "episodes")
-    t0, cpu0 = time.perfcounter(), time.process_time()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     update_cpu = 0.0
     original_update = learner.update
 
@@ -84,7 +84,7 @@ def measure(algo: str, env: str, episodes: int, warmup: int) -> dict:
         while counter(tr, "episodes") - ep0 < episodes:
             tr.collect_step()
             tr.maybe_update()
-    wall = time.perfcounter() - t0
+    wall = time.perf_counter() - t0
     tm = learner.timings
     update_s = tm["total"] + sample_s
     n_up = max(counter(tr, "updates") - upd0, 1)

@@ -1,0 +1,43 @@
+"""The benchmark scripts run (`make bench`, docs/PERFORMANCE.md): each at its smallest size, in its own process as a
+user starts it, printing its table. No figure is asserted: speed belongs to the benchmarks, not to tests."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(script: str, *args: str) -> str:
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / script), *args],
+        check=False,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_bench_train_prints_its_table():
+    out = _run(
+        "bench_train.py", "--algos", "qmix", "--envs", "hallway_group", "--episodes", "1", "--warmup", "1"
+    )
+    assert "steps/s" in out and "qmix" in out.lower()
+
+
+def test_profile_update_prints_its_split():
+    out = _run("profile_update.py", "--algos", "qmix", "--updates", "1")
+    assert "qmix" in out.lower() and "ms" in out
+
+
+@pytest.mark.parametrize("args", [("--seconds", "0.05")])
+def test_bench_env_prints_its_rates(args):
+    out = _run("bench_env.py", *args)
+    assert "steps/s" in out or "/s" in out
