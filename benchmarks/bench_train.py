@@ -172,6 +172,11 @@ def _print_row(label: str, r: dict, ratio: str, cpu_ratio: str) -> None:
     )
 
 
+def _times(rev: dict, this: dict, key: str) -> str:
+    """How many times cheaper this checkout is on ``key``; '-' where a side made no update."""
+    return f"{rev[key] / this[key]:.2f}x" if rev[key] > 0 and this[key] > 0 else "-"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=40, help="measured episodes per pair (default 40)")
@@ -238,10 +243,9 @@ def main() -> int:
             _print_row(sha, rev, "1.00x", "1.00x")
             print(
                 f"{'':<24} {'cheaper':<9} {'':>9} {'':>7} {'':>9} {'':>7} {'':>8} "
-                f"{rev['update_ms'] / this['update_ms']:>8.2f}x "
-                f"{rev['forward_ms'] / this['forward_ms']:>6.2f}x {rev['backward_ms'] / this['backward_ms']:>6.2f}x "
-                f"{rev['outside_ms'] / max(this['outside_ms'], 1e-9):>6.2f}x {'':>7} "
-                f"{rev['update_cpu_ms'] / this['update_cpu_ms']:>8.2f}x"
+                f"{_times(rev, this, 'update_ms'):>9} {_times(rev, this, 'forward_ms'):>7} "
+                f"{_times(rev, this, 'backward_ms'):>7} {_times(rev, this, 'outside_ms'):>7} {'':>7} "
+                f"{_times(rev, this, 'update_cpu_ms'):>9}"
             )
     print(
         "\nsteps/s: env steps per wall second with training; steps/cpu: per CPU second of the process (less "

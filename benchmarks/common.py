@@ -24,7 +24,15 @@ def paper_trainer(algo: str, env: str, warmup: int):
     overrides = {"algo": algo, "env": env, "seed": 1, "profile": "paper"}
     if algo in ("mask", "random_k"):
         overrides["k"] = 4 if env == "hallway_group" else 1
-    cfg = config.resolve(overrides)
+    try:
+        cfg = config.resolve(overrides)
+    except (
+        config.ConfigError
+    ) as exc:  # a revision before profiles had one name (``--vs-rev``) calls it budget
+        if "'profile'" not in str(exc):
+            raise
+        overrides["budget"] = overrides.pop("profile")
+        cfg = config.resolve(overrides)
     torch.set_num_threads(cfg.torch_threads)
     tr = Trainer(cfg)
     while counter(tr, "episodes") < warmup:

@@ -32,6 +32,16 @@ def test_bench_train_prints_its_table():
     assert "steps/s" in out and "qmix" in out.lower()
 
 
+def test_bench_train_measures_the_speed_targets_baseline_revision():
+    """``--vs-rev`` runs this checkout's harness on a revision's code: here ff80b6d, the baseline of the speed
+    targets in docs/PERFORMANCE.md, whose config still named the profile ``budget``."""
+    out = _run(
+        "bench_train.py", "--vs-rev", "ff80b6d", "--algos", "qmix", "--envs", "hallway_group",
+        "--episodes", "1", "--warmup", "1",
+    )  # fmt: skip
+    assert "ff80b6d" in out and "cheaper" in out
+
+
 def test_profile_update_prints_its_split():
     out = _run("profile_update.py", "--algos", "qmix", "--updates", "1")
     assert "qmix" in out.lower() and "ms" in out
