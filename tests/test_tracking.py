@@ -222,7 +222,8 @@ def test_ui_stops_its_server_on_sigterm(home):
         time.sleep(0.5)
     assert listening(), "the UI server should be up"
     proc.send_signal(signal.SIGTERM)
-    proc.wait(timeout=30)
+    # the server's workers shut down in seconds when idle; it took over 30 s on a loaded machine
+    proc.wait(timeout=120)
     deadline = time.time() + 15
     while time.time() < deadline and listening():
         time.sleep(0.5)
