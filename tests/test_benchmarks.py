@@ -7,8 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -44,10 +42,9 @@ def test_bench_train_measures_the_speed_targets_baseline_revision():
 
 def test_profile_update_prints_its_split():
     out = _run("profile_update.py", "--algos", "qmix", "--updates", "1")
-    assert "qmix" in out.lower() and "ms" in out
+    assert "qmix" in out and "ms/update" in out and "GRU recurrences" in out
 
 
-@pytest.mark.parametrize("args", [("--seconds", "0.05")])
-def test_bench_env_prints_its_rates(args):
-    out = _run("bench_env.py", *args)
-    assert "steps/s" in out or "/s" in out
+def test_bench_env_prints_its_rates():
+    out = _run("bench_env.py", "--seconds", "0.05")
+    assert "agent-steps/s" in out and "hallway_group" in out and "macf" in out
