@@ -63,6 +63,12 @@ M_TEST_RETURN = "test/return_mean"
 M_TEST_CRASHES = "test/crashes_mean"  # MACF crashes per episode
 M_TEST_SCHEDULED_RATE = "test/scheduled_rate"  # fraction of agent-steps granted by the arbiter
 M_TEST_COMM_RATE = "test/comm_rate"  # fraction of agent-steps that actually transmitted (post-erasure)
+# How informative the schedule was, over the test episodes' contested steps (mask.traces.grant_counts; only
+# where the environment defines useful agents, Hallway Group): the share of the granted slots that went to
+# useful agents, its chance level (what K agents drawn at random would get), and the number of contested steps
+M_TEST_USEFUL_SHARE = "test/useful_grant_share"
+M_TEST_USEFUL_CHANCE = "test/useful_grant_chance"
+M_TEST_CONTESTED_STEPS = "test/contested_steps"
 
 # Training-side metrics (logged every log_interval environment steps). Every value the learner's update returns
 # is logged as train_metric(<its name>), the interval's mean over the updates ("train/loss_rl", "train/loss_repr",

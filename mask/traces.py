@@ -43,6 +43,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mask import envs
+
 TRACE_ARTIFACT = "traces/episode.json"
 TRACE_FORMAT = "mask.trace.v1"
 _PER_AGENT = ("scores", "scheduled", "transmit", "positions", "velocities")
@@ -176,42 +178,55 @@ def _observations(value, shape: tuple[int, int]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class GrantShare:
-    """How informative the schedule of one traced Hallway Group episode was (``useful_grant_share``)."""
+    """How informative a Hallway Group schedule was, on its *contested* steps (``grant_counts``)."""
 
     granted: float  # share of the slots granted on contested steps that went to useful agents
     chance: float  # share of the agent-steps of the contested steps that were useful
     steps: int  # contested steps
 
 
-def useful_agents(trace: Trace) -> np.ndarray | None:
-    """Hallway Group: [T, N] whether agent i is *useful* at step t, i.e. its group is still open and it is not
-    at the goal (its observation [distance to the goal, group open] reads distance > 0 and open = 1): only then
-    does its observation say something the team can still act on. A group that closed (won or failed) has
-    open = 0; the members of groups that arrived in the same step are reopened at the goal as shipped
-    (``mask.envs.hallway``), distance 0. None outside Hallway Group or without observations."""
-    if trace.env != "hallway_group" or trace.obs is None:
+def grant_counts(useful: np.ndarray, scheduled: np.ndarray) -> np.ndarray:
+    """[..., N] bool *useful* agents (``Facts.useful_agents``) and granted ones at the same steps -> int64
+    counts ``[contested steps, granted slots, granted slots that went to useful agents, useful agent-steps]``
+    over the *contested* steps, those on which some but not all agents are useful. On the other steps every
+    schedule grants the same share (all or nothing useful), so they would only pull every scheduler toward the
+    same number. Counts of several episodes add up (``Trainer.evaluate`` sums them over its test episodes)."""
+    useful = np.asarray(useful, dtype=bool)
+    scheduled = np.asarray(scheduled, dtype=bool)
+    n_useful = useful.sum(axis=-1)
+    contested = (n_useful > 0) & (n_useful < useful.shape[-1])
+    granted, hit = scheduled[contested], useful[contested]
+    return np.array([contested.sum(), granted.sum(), (granted & hit).sum(), hit.sum()], dtype=np.int64)
+
+
+def grant_share(counts: np.ndarray, n_agents: int) -> GrantShare | None:
+    """The :class:`GrantShare` of ``grant_counts``: ``granted``, the share of the channel slots granted on
+    contested steps that went to useful agents; ``chance``, the share of the contested agent-steps that were
+    useful, which is what K agents drawn uniformly at random each step get in expectation (each agent is
+    granted with probability K/N). None without a contested step with a grant (K = 0 grants nothing); at K = N
+    every agent is granted, so ``granted`` equals ``chance`` by construction."""
+    steps, granted, hit, useful = (int(c) for c in counts)
+    if granted == 0:
         return None
-    return (trace.obs[..., 0] > 0) & (trace.obs[..., 1] > 0)
+    return GrantShare(hit / granted, useful / (steps * n_agents), steps)
+
+
+def useful_agents(trace: Trace) -> np.ndarray | None:
+    """[T, N] whether agent i is *useful* at step t (the environment's ``Facts.useful_agents``; Hallway Group:
+    its group is still open and it is not at the goal). None for an environment that does not define it or a
+    trace without observations."""
+    if trace.obs is None:
+        return None
+    if trace.env not in envs.names():
+        return None
+    fact = envs.facts(trace.env).useful_agents
+    return None if fact is None else fact(trace.obs)
 
 
 def useful_grant_share(trace: Trace) -> GrantShare | None:
-    """Hallway Group: how informative the schedule of a traced episode was, on its *contested* steps, those on
-    which some but not all agents are useful (``useful_agents``). On the other steps every schedule grants the
-    same share (all or nothing useful), so they would only pull every scheduler toward the same number.
-
-    ``granted``: the share of the channel slots granted on contested steps (agent i scheduled at step t) that
-    went to useful agents. ``chance``: the share of the contested agent-steps that were useful, which is what K
-    agents drawn uniformly at random each step get in expectation (each agent is granted with probability
-    K/N). None without a schedule, without a contested step with a grant (K = 0 grants nothing) or outside
-    Hallway Group; at K = N every agent is granted, so ``granted`` equals ``chance`` by construction."""
+    """How informative the schedule of one traced episode was (``grant_counts``, ``grant_share``). None without
+    a schedule, for an environment without ``useful_agents``, or as ``grant_share``."""
     useful = useful_agents(trace)
     if useful is None or trace.scheduled is None:
         return None
-    n_useful = useful.sum(axis=1)
-    contested = (n_useful > 0) & (n_useful < trace.n_agents)
-    granted = trace.scheduled[contested]
-    if not granted.any():
-        return None
-    return GrantShare(
-        float(useful[contested][granted].mean()), float(useful[contested].mean()), int(contested.sum())
-    )
+    return grant_share(grant_counts(useful, trace.scheduled), trace.n_agents)

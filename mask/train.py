@@ -34,6 +34,7 @@ from mask.learner import Learner
 from mask.mac import Hidden, epsilon_greedy
 from mask.parts.buffer import buffer_from_config, rng_from_state, rng_state
 from mask.registry import get as get_algorithm
+from mask.traces import grant_counts, grant_share
 
 
 @dataclass
@@ -266,6 +267,8 @@ class Trainer:
         active = np.ones(n_eval, bool)
         results = {name: np.zeros(n_eval) for name in self.spec.metric_names}
         scheduled = transmitted = agent_steps = 0.0
+        useful_fn = envs.facts(self.cfg.env).useful_agents if self.cfg.env in envs.names() else None
+        grants = np.zeros(4, np.int64)  # traces.grant_counts over the test episodes' steps
         steps: list[dict] = []
         mac = self.learner.mac
         mac.eval()
@@ -278,6 +281,8 @@ class Trainer:
                 scheduled += float(ch.scheduled[live].sum())
                 transmitted += float(ch.transmit[live].sum())
                 agent_steps += float(active.sum()) * self.n
+                if useful_fn is not None:
+                    grants += grant_counts(useful_fn(obs[active]), ch.scheduled[live][:, 0].numpy())
                 if trace and active[0]:
                     steps.append(
                         {
@@ -303,6 +308,11 @@ class Trainer:
             out[schema.test_std(name)] = float(values.std())
         out[schema.M_TEST_SCHEDULED_RATE] = scheduled / max(agent_steps, 1.0)
         out[schema.M_TEST_COMM_RATE] = transmitted / max(agent_steps, 1.0)
+        share = grant_share(grants, self.n) if useful_fn is not None else None
+        if share is not None:
+            out[schema.M_TEST_USEFUL_SHARE] = share.granted
+            out[schema.M_TEST_USEFUL_CHANCE] = share.chance
+            out[schema.M_TEST_CONTESTED_STEPS] = float(share.steps)
         if trace:
             out["trace_steps"] = steps
         return out

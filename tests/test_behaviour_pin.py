@@ -17,6 +17,8 @@ sys.path.insert(0, str(FIXTURES))
 
 import record_behaviour  # noqa: E402
 
+from mask import schema  # noqa: E402
+
 PIN = json.loads((FIXTURES / "behaviour_pin.json").read_text())
 
 
@@ -26,10 +28,19 @@ def test_a_pinned_config_gives_the_recorded_run_key_and_metric_history(home, nam
     got = record_behaviour.record_run(want["overrides"])
     assert got["run_key"] == want["run_key"]
     # every pinned metric is still logged; the only new ones are the loss-balance diagnostics, which measure
-    # the update without changing it (their histories are pinned by the tests of the learner)
+    # the update without changing it (their histories are pinned by the tests of the learner), and the
+    # schedule's informativeness, counted in the greedy tests without changing them
+    # (tests/test_committed_policies.py)
     assert set(want["history"]) <= set(got["history"])
     new = set(got["history"]) - set(want["history"])
-    diagnostics = ("train/repr_weight", "train/score_abs", "train/score_spread")
+    diagnostics = (
+        "train/repr_weight",
+        "train/score_abs",
+        "train/score_spread",
+        schema.M_TEST_USEFUL_SHARE,
+        schema.M_TEST_USEFUL_CHANCE,
+        schema.M_TEST_CONTESTED_STEPS,
+    )
     assert all(k.startswith("train/grad_") or k in diagnostics for k in new), sorted(new)
     for key, history in want["history"].items():
         assert record_behaviour.same_history(got["history"][key], history), key

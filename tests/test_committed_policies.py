@@ -55,3 +55,25 @@ def test_a_committed_policy_gives_its_committed_robustness_evaluation(home, seri
     for metric in METRICS:
         # evaluations.csv holds 6 significant digits
         assert res["metrics"][metric] == pytest.approx(recorded[metric], rel=1e-5, abs=1e-9), metric
+
+
+def test_the_evaluation_counts_the_schedule_as_the_traced_episode_does(home):
+    """``test/useful_grant_*`` (counted in ``Trainer.evaluate`` over its test episodes) and the traced
+    episode's ``useful_grant_share`` count the same grants: with one test episode, the traced one, they agree
+    exactly; with ten, the evaluation counts the contested steps of all ten."""
+    from mask import schema
+    from mask.traces import parse_trace, useful_grant_share
+    from mask.tracked_run import episode_trace
+
+    weights, _ = _committed("MASK (K=4)", 1)
+    source = evaluate.load_source(str(weights))
+    trainer = evaluate.build(source, {"test_episodes": 1})
+    result = trainer.evaluate(index=evaluate.EVAL_INDEX_BASE, trace=True)
+    one = useful_grant_share(parse_trace(episode_trace(trainer, result["trace_steps"])))
+    assert one is not None and one.steps > 0 and one.granted > one.chance  # it grants the agents that matter
+    assert result[schema.M_TEST_USEFUL_SHARE] == pytest.approx(one.granted, abs=1e-12)
+    assert result[schema.M_TEST_USEFUL_CHANCE] == pytest.approx(one.chance, abs=1e-12)
+    assert result[schema.M_TEST_CONTESTED_STEPS] == one.steps
+    ten = evaluate.build(source, {"test_episodes": 10}).evaluate(index=evaluate.EVAL_INDEX_BASE)
+    assert ten[schema.M_TEST_CONTESTED_STEPS] > one.steps
+    assert ten[schema.M_TEST_USEFUL_CHANCE] < ten[schema.M_TEST_USEFUL_SHARE] <= 1

@@ -485,7 +485,8 @@ def test_fig4_schedule_panel_and_table_show_the_useful_grant_share(built):
     assert np.allclose(drawn["schedule-random_k-granted"].get_ydata(), random)
     assert random[-1] == mask[-1] == pytest.approx(3 / 5)  # K = N: everybody granted, the chance level
     table = (out / "fig4_k_ablation.md").read_text()
-    assert "Useful grant share: in each run's traced final greedy episode, on its contested steps" in table
+    assert "Useful grant share: on the contested steps of each run's final greedy test episodes" in table
+    assert "from a final evaluation: 0 runs; from a traced episode: 20 runs" in table
     assert "| 0 | " in table and "none (nothing granted at K = 0)" in table
     assert "| 0.750 ± 0.000 (0.750, 0.750; 4, 4 contested steps) | 0.600 ± 0.000 (0.600, 0.600) |" in table
     masia = _seeds(store, "fig4", "MASIA", schema.M_TEST_WIN_GROUP, "average")

@@ -10,7 +10,7 @@ how to advance all copies one step, and how to read observations and the state o
 from __future__ import annotations
 
 import abc
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -52,6 +52,10 @@ class Facts:
     # algorithm -> env steps/s per run with training, one run per core: the wall-time estimate's fallback until
     # a store has measured its own (mask/throughput.py)
     steps_per_s: Mapping[str, float] = field(default_factory=dict)
+    # [..., N, d_o] observations -> [..., N] bool: whether agent i's observation is one the team can still act
+    # on (Hallway Group: its group open and it not at the goal). Defines how informative a schedule is
+    # (mask.traces.grant_counts: the test/useful_grant_* metrics, Figure 4's share); None: not defined
+    useful_agents: Callable[[np.ndarray], np.ndarray] | None = None
 
     def headline_tests(self) -> tuple[str, ...]:
         """The test metrics of ``headline_metrics`` (``test/<name>_mean``)."""

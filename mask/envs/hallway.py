@@ -95,6 +95,14 @@ def hallway_params(**given) -> dict:
     }
 
 
+def useful_agents(obs: np.ndarray) -> np.ndarray:
+    """Hallway Group: [..., N, 2] observations ``[position, active]`` -> [..., N] whether agent i is *useful*:
+    its group is still open (active = 1) and it is not at the goal (position > 0), so that its observation says
+    something the team can still act on. A group that closed (won or failed) reads active = 0; the members of
+    groups that arrived in the same step are reopened at the goal as shipped (position 0)."""
+    return (obs[..., 0] > 0) & (obs[..., 1] > 0)
+
+
 class HallwayGroupCore(ArrayCore):
     """B copies of Hallway Group. Observation ``[position_i, active_i]``, state ``[pos_0, act_0, ...]`` (spec 2.4)."""
 
@@ -111,6 +119,7 @@ class HallwayGroupCore(ArrayCore):
         random_play={"win_group": 0.029},  # mask/reports/reference.py
         optimum={"win_group": 2.0},  # both groups win (spec 2.5)
         steps_per_s={"qmix": 158.3, "riskq": 118.7, "masia": 89.5, "mask": 74.0, "random_k": 74.0},
+        useful_agents=useful_agents,
     )
     n_actions = 3
     metric_names = ("return", "length", "win_group", "battle_won")

@@ -126,7 +126,7 @@ def fig4_figure(result: ExperimentResult, data: KAblation) -> Figure:
     """Left: group-win averaged over training against K, per algorithm the mean with a std error bar over seeds
     and each seed as a hollow dot beside it, MASIA (everybody transmits) as a dashed line with its std band.
     Right: the schedule's informativeness per K (``k_ablation``: the useful grant share on the contested steps
-    of each run's traced final episode, beside its chance level). Artists carry a ``gid`` (``<algo>-mean``, ``<algo>-seeds``,
+    of each run's final test episodes, beside its chance level). Artists carry a ``gid`` (``<algo>-mean``, ``<algo>-seeds``,
     ``masia-mean``, ``masia-band``, ``schedule-<algo>-...``) so that tests can find them."""
     k_values = catalog.paper().k_values
     fig, (ax, ax_s) = style.new_figure(9.6, 3.9, ncols=2, width_ratios=(1.35, 1))
@@ -264,7 +264,7 @@ def _schedule_panel(ax, schedule: dict[str, dict[int, list[GrantShare]]]) -> Non
         ax.text(
             0.5,
             0.5,
-            "no traced episodes of Figure 4's runs",
+            "no schedule of Figure 4's runs with a contested step",
             ha="center",
             va="center",
             transform=ax.transAxes,
@@ -275,7 +275,7 @@ def _schedule_panel(ax, schedule: dict[str, dict[int, list[GrantShare]]]) -> Non
     ax.set_xlabel("K")
     ax.set_ylabel("share of grants to useful agents\n(group open, agent away from the goal)")
     ax.set_title(
-        "Who is granted when it matters\n(contested steps of each run's traced final episode)", fontsize=9
+        "Who is granted when it matters\n(contested steps of each run's final test episodes)", fontsize=9
     )
     if drawn:
         ax.legend(loc="lower right", frameon=False, fontsize=7)

@@ -6,17 +6,19 @@
 - **group-win averaged over training**, per algorithm (MASK's learned A-SIG scheduler, Random-K) and K = 0..5:
   each seed's mean test group-win over all of its evaluations (``aggregate.summarize``, ``"average"``: the
   paper's Figure 4 quantity), and MASIA's (everybody transmits), the full-communication reference;
-- **useful grant share** (``traces.useful_grant_share``), per algorithm and K: in each run's traced final greedy
-  episode (``traces/episode.json``), on the *contested* steps (some but not all agents useful), the share of
-  the granted channel slots (agent i scheduled at step t) that went to a *useful* agent: one whose group is
-  still open and who is not at the goal, i.e. whose observation the team can still act on. Its **chance
-  level** is the share of the contested agent-steps of the same episode that were useful: what K agents drawn
-  uniformly at random each step get in expectation (each agent is granted with probability K/N at every
-  step). Above chance: the scheduler prefers the agents that still matter. The other steps are left out
-  because every schedule grants the same share there (all useful before any group closes, none once both
-  have). Undefined at K = 0 (no grant) and for an episode without a contested step; at K = N every agent is
-  granted, so the share is the chance level by construction. Random-K's share is a draw around its own chance
-  level: a check of the measure.
+- **useful grant share** (``traces.grant_share``), per algorithm and K: on the *contested* steps (some but not
+  all agents useful) of each run's final greedy test episodes, the share of the granted channel slots (agent i
+  scheduled at step t) that went to a *useful* agent: one whose group is still open and who is not at the
+  goal, i.e. whose observation the team can still act on (``Facts.useful_agents``). Its **chance level** is
+  the share of the contested agent-steps of the same episodes that were useful: what K agents drawn uniformly
+  at random each step get in expectation (each agent is granted with probability K/N at every step). Above
+  chance: the scheduler prefers the agents that still matter. The other steps are left out because every
+  schedule grants the same share there (all useful before any group closes, none once both have). Undefined
+  at K = 0 (no grant) and for episodes without a contested step; at K = N every agent is granted, so the share
+  is the chance level by construction. Random-K's share is a draw around its own chance level: a check of the
+  measure. Source, per run: the final evaluation's ``test/useful_grant_share`` (every test episode, logged by
+  runs made since it exists), else its one traced final episode (``traces/episode.json``), which is one
+  of the same policy's greedy episodes (tested: ``tests/test_committed_policies.py``).
 """
 
 from __future__ import annotations
@@ -39,13 +41,15 @@ from mask.traces import GrantShare, useful_grant_share
 ALGO_NAMES = {"mask": "MASK (A-SIG)", "random_k": "Random-K", "masia": "MASIA"}
 FILE = "fig4_k_ablation"
 USEFUL_DEFINITION = (
-    "Useful grant share: in each run's traced final greedy episode, on its contested steps (some but not all "
+    "Useful grant share: on the contested steps of each run's final greedy test episodes (some but not all "
     "agents useful; on the others every schedule grants the same share), the share of the granted channel "
     "slots (agent i scheduled at step t) that went to a useful agent, one whose group is still open and who is "
     "not at the goal (its observation [distance, group open] reads distance > 0 and open = 1). Chance: the "
-    "share of the contested agent-steps of the same episode that were useful, what K agents drawn uniformly "
-    "at random each step get in expectation. Undefined at K = 0 (nothing granted) and for an episode without "
-    "a contested step; equal to chance at K = 5 (everybody granted)."
+    "share of the contested agent-steps of the same episodes that were useful, what K agents drawn uniformly "
+    "at random each step get in expectation. Undefined at K = 0 (nothing granted) and for episodes without "
+    "a contested step; equal to chance at K = 5 (everybody granted). Per run, from its final evaluation "
+    "(`test/useful_grant_share`, all of its test episodes) where it logged one, else from its one traced final "
+    "episode."
 )
 
 
@@ -58,6 +62,7 @@ class KAblation:
     win: dict[str, dict[int, np.ndarray]]
     masia: np.ndarray
     schedule: dict[str, dict[int, list[GrantShare]]]
+    share_sources: dict[str, int]
 
 
 def by_algo() -> dict[str, dict[int, SeriesSpec]]:
@@ -67,11 +72,11 @@ def by_algo() -> dict[str, dict[int, SeriesSpec]]:
 
 
 def collect(client: MlflowClient, result: ExperimentResult, notes: list[str]) -> KAblation:
-    """Figure 4's numbers from the grouped runs of ``fig4`` and their traced episodes (an invalid trace adds
-    a note and counts as absent)."""
-    return KAblation(
-        win_by_k(result), _average_win(result, catalog.paper().masia), schedule_by_k(client, result, notes)
-    )
+    """Figure 4's numbers from the grouped runs of ``fig4``, their final evaluations and traced episodes (an
+    invalid trace adds a note and counts as absent)."""
+    sources: dict[str, int] = {"evaluation": 0, "trace": 0}
+    schedule = schedule_by_k(client, result, notes, sources)
+    return KAblation(win_by_k(result), _average_win(result, catalog.paper().masia), schedule, sources)
 
 
 def _average_win(result: ExperimentResult, spec) -> np.ndarray:
@@ -87,16 +92,37 @@ def win_by_k(result: ExperimentResult) -> dict[str, dict[int, np.ndarray]]:
     return out
 
 
+def run_share(client: MlflowClient, run, notes: list[str]) -> tuple[GrantShare | None, str]:
+    """(the run's useful grant share, where it came from): its final evaluation's ``test/useful_grant_*``
+    metrics when it logged them ("evaluation"), else its traced final episode ("trace")."""
+    metrics = client.get_run(run.run_id).data.metrics  # the latest value of each: the final evaluation's
+    if schema.M_TEST_USEFUL_SHARE in metrics:
+        share = GrantShare(
+            metrics[schema.M_TEST_USEFUL_SHARE],
+            metrics[schema.M_TEST_USEFUL_CHANCE],
+            int(metrics[schema.M_TEST_CONTESTED_STEPS]),
+        )
+        return share, "evaluation"
+    trace = load_trace(client, run, notes)
+    return (None if trace is None else useful_grant_share(trace)), "trace"
+
+
 def schedule_by_k(
-    client: MlflowClient, result: ExperimentResult, notes: list[str]
+    client: MlflowClient, result: ExperimentResult, notes: list[str], sources: dict[str, int] | None = None
 ) -> dict[str, dict[int, list[GrantShare]]]:
-    """Algorithm -> K -> the useful grant share of each run's traced episode that has one, in seed order."""
+    """Algorithm -> K -> the useful grant share (``run_share``) of each run that has one, in seed order;
+    ``sources`` counts where they came from."""
     out: dict[str, dict[int, list[GrantShare]]] = {}
     for algo, by_k in by_algo().items():
         out[algo] = {}
         for k in catalog.paper().k_values:
-            traces = (load_trace(client, run, notes) for run in result.get(by_k[k]).runs)
-            shares = [s for s in (useful_grant_share(t) for t in traces if t is not None) if s is not None]
+            shares = []
+            for run in result.get(by_k[k]).runs:
+                share, source = run_share(client, run, notes)
+                if share is not None:
+                    shares.append(share)
+                    if sources is not None:
+                        sources[source] = sources.get(source, 0) + 1
             if shares:
                 out[algo][k] = shares
     return out
@@ -125,7 +151,7 @@ def _schedule_cells(data: KAblation, algo: str, k: int) -> tuple[str, str]:
         return _mean_std([s.granted for s in shares], steps), _mean_std([s.chance for s in shares])
     if k == 0:
         return "none (nothing granted at K = 0)", "-"
-    return ("no traced episode with a contested step" if k in data.win[algo] else "no runs"), "-"
+    return ("no contested step with a grant" if k in data.win[algo] else "no runs"), "-"
 
 
 def markdown(data: KAblation, result: ExperimentResult) -> str:
@@ -138,8 +164,8 @@ def markdown(data: KAblation, result: ExperimentResult) -> str:
         (
             "Group-win averaged over training: each seed's mean test group-win over all of its evaluations "
             "(0-2 groups won per episode); cells are mean ± std over seeds (ddof = 1), then each seed's value in "
-            "seed order (for the share: each run whose traced episode has a contested step, then the number of "
-            "those steps in each). " + USEFUL_DEFINITION
+            "seed order (for the share: each run that has one, then the number of contested steps in each). "
+            + USEFUL_DEFINITION
         ),
         "",
         "| K | "
@@ -155,6 +181,15 @@ def markdown(data: KAblation, result: ExperimentResult) -> str:
         lines.append(f"| {k} | " + " | ".join(wins + shares) + " |")
     masia = _mean_std(data.masia) if data.masia.size else "no runs"
     lines += ["", f"MASIA (everybody transmits), group-win averaged over training: {masia}.", ""]
+    if any(data.share_sources.values()):
+        src = data.share_sources
+        lines += [
+            (
+                f"Useful grant shares from a final evaluation: {src.get('evaluation', 0)} runs; from a traced "
+                f"episode: {src.get('trace', 0)} runs."
+            ),
+            "",
+        ]
     return "\n".join(lines)
 
 
