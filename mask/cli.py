@@ -163,6 +163,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    if args.plan:
+        from mask import planning
+
+        return planning.describe(args.files or None, args.profile, num_cpus=args.num_cpus)
     from mask import sweep
 
     return sweep.reproduce(
@@ -383,6 +387,13 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     _add_max_retries(p)
     p.add_argument("--num-cpus", type=int, dest="num_cpus", help="CPUs of the local Ray (default: all)")
     p.add_argument("--retry-failed", "--force", action="store_true", dest="retry_failed", help=_RETRY_HELP)
+    p.add_argument(
+        "--plan",
+        action="store_true",
+        help="print what would be skipped, copied and trained (per series, with the env steps left) and the "
+        "wall-time estimate on --num-cpus CPUs (default: this machine's), and the evaluations to make; trains, "
+        "copies and writes nothing",
+    )
     p.add_argument(
         "files",
         nargs="*",

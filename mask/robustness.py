@@ -315,7 +315,7 @@ def plan(rob: Robustness, profile: str) -> list[Task]:
 # ---- running ------------------------------------------------------------------------------------------
 
 
-def _finished_sources(rob: Robustness, profile: str) -> dict[str, Any]:
+def finished_sources(rob: Robustness, profile: str) -> dict[str, Any]:
     """run key -> the FINISHED training run of the source experiment at ``profile`` (current version)."""
     c = store.client()
     exp = store.retry(c.get_experiment_by_name, rob.source.name)
@@ -333,7 +333,8 @@ def _finished_sources(rob: Robustness, profile: str) -> dict[str, Any]:
     return out
 
 
-def _done_keys(rob: Robustness) -> set[str]:
+def done_keys(rob: Robustness) -> set[str]:
+    """The evaluation keys of ``rob`` already FINISHED in its experiment."""
     c = store.client()
     exp = store.retry(c.get_experiment_by_name, rob.name)
     if exp is None:
@@ -351,8 +352,8 @@ def run(path: str | os.PathLike, profile: str, echo: Callable[[str], None] = pri
     rob = load(path)
     tasks = plan(rob, profile)
     tracking.get_or_create_experiment(rob.name)
-    sources = _finished_sources(rob, profile)
-    done = _done_keys(rob)
+    sources = finished_sources(rob, profile)
+    done = done_keys(rob)
     result = Result()
     todo = []
     for t in tasks:

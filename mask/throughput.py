@@ -144,11 +144,16 @@ def estimate_seconds(
 
 
 def estimate_line(
-    title: str, runs: Sequence[tuple[dict[str, Any], int, int]], cpus: int, copies: int = 0
+    title: str,
+    runs: Sequence[tuple[dict[str, Any], int, int]],
+    cpus: int,
+    copies: int = 0,
+    observed: dict[tuple[str, str], float] | None = None,
 ) -> str:
-    """'[title] estimate: ...' for runs given as (overrides, t_max, remaining steps)."""
+    """'[title] estimate: ...' for runs given as (overrides, t_max, remaining steps), at the ``observed`` rates
+    (default: this store's, ``observed_rates``)."""
     total = sum(r for _, _, r in runs)
-    observed = observed_rates()
+    observed = observed_rates() if observed is None else observed
     pairs = {rate_key(o.get("algo", "mask"), o.get("env", "hallway_group"), observed) for o, _, _ in runs}
     seen = sorted(pairs & set(observed))
     seconds = estimate_seconds([(o, r) for o, _, r in runs], cpus, observed)
