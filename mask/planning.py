@@ -22,8 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mask import leases, robustness, store, throughput, tracking
-from mask.experiments import ExperimentError, RunSpec, expand_files, manifest
-from mask.sweep import remaining_steps
+from mask.experiments import ExperimentError, RunSpec, manifest
+from mask.sweep import read_files, remaining_steps
 
 STATES = ("finished", "held", "copy", "copy after", "train")
 
@@ -141,14 +141,7 @@ def describe(
     empty = not _store_exists()
     paths = [Path(f) for f in files] if files else [e.path for e in manifest()]
     try:
-        kinds = {p: robustness.file_kind(p) for p in paths}
-        unknown = {str(f): k for f, k in kinds.items() if k not in ("training", robustness.KIND)}
-        if unknown:
-            raise ExperimentError(f"unknown experiment kind(s) {unknown}; known: training, {robustness.KIND}")
-        specs = expand_files([p for p, k in kinds.items() if k == "training"], profile)
-        evaluations = [p for p, k in kinds.items() if k == robustness.KIND]
-        for p in evaluations:
-            robustness.plan(robustness.load(p), profile)
+        specs, evaluations = read_files(paths, profile)
         decisions = decide(specs)
         cpus = num_cpus or os.cpu_count() or 1
         lines = series_lines(decisions, title)

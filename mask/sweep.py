@@ -584,6 +584,20 @@ def print_summary(result: SweepResult, title: str, out=None) -> None:
     out.flush()
 
 
+def read_files(files: Sequence[str | os.PathLike], profile: str) -> tuple[list[RunSpec], list[Path]]:
+    """(the runs of the training files, the robustness files) among ``files`` under ``profile``, every file
+    read and checked (``ExperimentError`` names the first bad one) before anything starts."""
+    kinds = {Path(f): robustness.file_kind(f) for f in files}
+    unknown = {str(f): k for f, k in kinds.items() if k not in ("training", robustness.KIND)}
+    if unknown:
+        raise ExperimentError(f"unknown experiment kind(s) {unknown}; known: training, {robustness.KIND}")
+    evaluations = [f for f, k in kinds.items() if k == robustness.KIND]
+    specs = expand_files([f for f, k in kinds.items() if k == "training"], profile)
+    for f in evaluations:
+        robustness.plan(robustness.load(f), profile)
+    return specs, evaluations
+
+
 def sweep(
     files: Sequence[str | os.PathLike],
     profile: str,
@@ -598,14 +612,7 @@ def sweep(
     2 bad input)."""
     title = title or f"{profile}"
     try:
-        kinds = {Path(f): robustness.file_kind(f) for f in files}
-        unknown = {str(f): k for f, k in kinds.items() if k not in ("training", robustness.KIND)}
-        if unknown:
-            raise ExperimentError(f"unknown experiment kind(s) {unknown}; known: training, {robustness.KIND}")
-        evaluations = [f for f, k in kinds.items() if k == robustness.KIND]
-        specs = expand_files([f for f, k in kinds.items() if k == "training"], profile)
-        for f in evaluations:  # every file is checked before the first run starts
-            robustness.plan(robustness.load(f), profile)
+        specs, evaluations = read_files(files, profile)
     except ExperimentError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
