@@ -262,7 +262,7 @@ def test_the_macf_ladder_reads_the_return_and_the_crashes(tmp_path):
                 {R: (ret + 10 * seed) * FLAT, C: (crashes + 0.1 * seed) * FLAT},
                 k=1,
             )
-    for seed in (1, 2):
+    for seed in (1, 2, 3):
         store.run("macf_ladder", "No crashes logged", seed, {R: -500 * FLAT}, k=1)  # the return alone: better
     out = tmp_path / "out"
     ladder.write(store.client, PROFILE, out, files=[path])
@@ -466,3 +466,26 @@ def test_runs_at_a_superseded_default_are_left_out_of_the_figures_and_named(tmp_
     assert got == {new, by_hand}
     # an experiment no file declares keeps every current run
     assert declared_keys("no_such_experiment", PROFILE) is None
+
+
+def test_a_rung_with_fewer_than_three_finished_seeds_gets_no_verdict_yet():
+    def rung(reached, finished, declared):
+        seeds = [
+            ladder.seed_result(
+                str(i),
+                {schema.M_TEST_WIN_GROUP: (STEPS, _step_curve(50_000 if i < reached else None))},
+                "hallway_group",
+            )
+            for i in range(finished)
+        ]
+        r = ladder.Rung(f"{reached} of {finished}", "mask", tuple(range(declared)))
+        r.seeds = seeds
+        return r
+
+    reference = rung(1, 5, 5)
+    one_seed = rung(1, 1, 3)  # 1 of 1 reached: a share of 1 from a single seed
+    assert ladder.compare(reference, one_seed, "hallway_group") == ladder.TOO_FEW
+    assert ladder.compare(one_seed, reference, "hallway_group") == ladder.TOO_FEW
+    assert ladder.against_reference(reference, one_seed, "hallway_group") == ladder.TOO_FEW
+    assert ladder.compare(reference, rung(2, 3, 3), "hallway_group") == ladder.BETTER  # 3 finished: a verdict
+    assert ladder.compare(reference, rung(2, 2, 2), "hallway_group") == ladder.BETTER  # it declares only 2

@@ -5,7 +5,8 @@ time, so that the change that costs MASK the optimum (if one does) shows as a ru
 Per ladder file with finished runs of the profile, ``<experiment>.md`` and a figure ``<experiment>.png`` / ``.pdf``:
 the rungs in the order the file declares its series (a series without finished runs is listed as not run yet,
 with its declared seed count), per seed and per series the numbers the verdict rule reads, and per rung a
-verdict against the rung above it and against the series "MASK as it was (...)".
+verdict against the rung above it and against the series "MASK as it was (...)", once both have at least
+``MIN_SEEDS`` (3) finished seeds (or every seed they declare, if fewer).
 
 The verdict rule is the one written in the Hallway Group file's header before any run:
 
@@ -51,6 +52,10 @@ PANEL_COLUMNS = 3  # small multiples per row on Hallway Group (MACF: one column 
 
 BETTER, WORSE, NO_SEPARATION = "better", "worse", "no separation"
 MISSING = "no comparison (missing runs)"
+# A verdict needs at least this many finished seeds on each side (the issue's "at least 3 seeds per series";
+# outcomes on Hallway Group are bimodal, so one or two seeds say nothing about a count rule)
+MIN_SEEDS = 3
+TOO_FEW = f"no verdict yet (fewer than {MIN_SEEDS} finished seeds)"
 SUPPORTED = "supported as a new default"
 NOT_SUPPORTED = "not supported"
 
@@ -188,10 +193,18 @@ def fetch(
 # ---- the rule ----------------------------------------------------------------------------------------
 
 
+def _too_few(rung: Rung) -> bool:
+    """Fewer finished seeds than a verdict needs: ``MIN_SEEDS``, or every declared seed if it declares fewer."""
+    return rung.n < min(MIN_SEEDS, len(rung.declared_seeds))
+
+
 def compare(before: Rung | None, after: Rung, env: str) -> str:
-    """The verdict on ``after`` against ``before`` by the file's rule (module docstring)."""
+    """The verdict on ``after`` against ``before`` by the file's rule (module docstring); none while either
+    rung has fewer finished seeds than ``MIN_SEEDS``."""
     if before is None or not before.n or not after.n:
         return MISSING
+    if _too_few(before) or _too_few(after):
+        return TOO_FEW
     if env == "hallway_group":
         share_before, share_after = before.reached / before.n, after.reached / after.n
         if share_after > share_before and after.mean_average >= before.mean_average:
@@ -213,8 +226,8 @@ def against_reference(reference: Rung | None, rung: Rung, env: str) -> str:
     if rung is reference:
         return "(the reference)"
     verdict = compare(reference, rung, env)
-    if verdict == MISSING:
-        return MISSING
+    if verdict in (MISSING, TOO_FEW):
+        return verdict
     return SUPPORTED if verdict == BETTER else f"{NOT_SUPPORTED} ({verdict})"
 
 
@@ -295,7 +308,8 @@ def markdown(exp: experiments.Experiment, rungs: list[Rung], extra: list[str], p
             f"With {_seed_span(rungs)} seeds per series this is a count rule, not a significance test: it says which "
             "way the seeds lean. Final = mean of a seed's evaluations in the last 10% of its steps; mean over "
             "training = mean of all its evaluations; per series, the mean over its finished seeds. Only finished "
-            "runs count; unfinished ones are named beside their series."
+            "runs count; unfinished ones are named beside their series. A verdict waits until both rungs have "
+            f"at least {MIN_SEEDS} finished seeds (or every seed they declare, if fewer)."
         ),
         "",
         numerics_line(r for rung in rungs for r in rung.records),
