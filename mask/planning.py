@@ -43,12 +43,12 @@ def _store_exists() -> bool:
     return db is None or db.exists()
 
 
-def decide(specs: Sequence[RunSpec]) -> list[Decision]:
+def decide(specs: Sequence[RunSpec], exists: bool = True) -> list[Decision]:
     """What ``sweep.run_specs`` would do with each of ``specs`` now, read from the store without writing to
-    it."""
+    it (``exists``: whether there is a store, ``_store_exists``)."""
     if not specs:
         return []
-    c = store.client() if _store_exists() else None  # no store: nothing finished, held or to copy yet
+    c = store.client() if exists else None  # no store: nothing finished, held or to copy yet
     exp_ids: dict[str, str | None] = {}
     for name in dict.fromkeys(s.experiment for s in specs):
         exp = None if c is None else store.retry(c.get_experiment_by_name, name)
@@ -97,7 +97,7 @@ def series_lines(decisions: Sequence[Decision], title: str) -> list[str]:
     return lines
 
 
-def total_line(decisions: Sequence[Decision], title: str, cpus: int) -> str:
+def total_line(decisions: Sequence[Decision], title: str, cpus: int, exists: bool = True) -> str:
     """The counts over every run, then the wall-time estimate of the runs to train."""
     counts = ", ".join(f"{sum(d.state == st for d in decisions)} {st}" for st in STATES)
     todo = [d for d in decisions if d.state == "train"]
@@ -108,18 +108,19 @@ def total_line(decisions: Sequence[Decision], title: str, cpus: int) -> str:
         [(d.spec.overrides, d.spec.t_max, d.steps_left) for d in todo],
         cpus,
         copies=sum(d.state == "copy after" for d in decisions),
-        observed=None if _store_exists() else {},
+        observed=None if exists else {},
     )
     return f"[{title}] {len(decisions)} runs: {counts}\n{estimate}"
 
 
-def evaluation_lines(files: Sequence[str | os.PathLike], profile: str, title: str) -> list[str]:
+def evaluation_lines(
+    files: Sequence[str | os.PathLike], profile: str, title: str, exists: bool = True
+) -> list[str]:
     """Per robustness file: evaluations made, to make, and of those how many wait for their training run."""
     lines = []
     for f in files:
         rob = robustness.load(f)
         tasks = robustness.plan(rob, profile)
-        exists = _store_exists()
         done = robustness.done_keys(rob) if exists else set()
         sources = robustness.finished_sources(rob, profile) if exists else {}
         todo = [t for t in tasks if t.eval_key not in done]
@@ -142,16 +143,13 @@ def describe(
     paths = [Path(f) for f in files] if files else [e.path for e in manifest()]
     try:
         specs, evaluations = read_files(paths, profile)
-        decisions = decide(specs)
+        decisions = decide(specs, not empty)
         cpus = num_cpus or os.cpu_count() or 1
         lines = series_lines(decisions, title)
         if decisions:
-            lines.append(total_line(decisions, title, cpus))
-        lines += evaluation_lines(evaluations, profile, title)
-    except ExperimentError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except store.TrackingError as exc:
+            lines.append(total_line(decisions, title, cpus, not empty))
+        lines += evaluation_lines(evaluations, profile, title, not empty)
+    except (ExperimentError, store.TrackingError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if empty:

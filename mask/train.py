@@ -267,7 +267,7 @@ class Trainer:
         active = np.ones(n_eval, bool)
         results = {name: np.zeros(n_eval) for name in self.spec.metric_names}
         scheduled = transmitted = agent_steps = 0.0
-        useful_fn = envs.facts(self.cfg.env).useful_agents if self.cfg.env in envs.names() else None
+        useful_fn = envs.facts(self.cfg.env).useful_agents
         grants = np.zeros(4, np.int64)  # traces.grant_counts over the test episodes' steps
         steps: list[dict] = []
         mac = self.learner.mac
