@@ -219,13 +219,7 @@ def _check_sqlite_file(db: Path, uri: str) -> None:
         )
 
     try:  # read-only: nothing is written into (or beside) a file that is not a sound MLflow store
-        # immutable: no locks and no -wal / -shm files are created beside it (a WAL not yet checkpointed is
-        # not seen: at worst a table is missed, and MLflow itself reports the problem)
-        con = sqlite3.connect(f"{db.as_uri()}?mode=ro&immutable=1", uri=True)
-        try:
-            tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-        finally:
-            con.close()
+        tables = _table_names(db)
     except sqlite3.DatabaseError as exc:
         if "locked" in str(exc) or "busy" in str(exc):
             return  # a writer at work: the store itself will wait for it
@@ -239,6 +233,27 @@ def _check_sqlite_file(db: Path, uri: str) -> None:
             f"{', '.join(sorted(tables)[:5])}); point MASK_HOME or MLFLOW_TRACKING_URI elsewhere"
         )
     _quick_check(db, uri)
+
+
+def _table_names(db: Path) -> set[str]:
+    """The tables of SQLite file ``db``, read without writing anything.
+
+    First over an ``immutable`` connection: no locks, and no -wal / -shm files created beside a file that may
+    not be a store at all (a WAL not yet checkpointed is not seen: at worst a table is missed, and MLflow
+    itself reports the problem). ``immutable`` also promises SQLite that nobody writes the file, which is
+    false for a store in use: another process checkpointing its WAL at that moment makes the read see pages
+    half-written ("database disk image is malformed"; eight processes opening a fresh store at once met it).
+    So a failed read is repeated over a read-only connection that respects the writers' locks, and only its
+    error is the file's."""
+
+    def read(params: str, timeout: float = 5.0) -> set[str]:
+        with contextlib.closing(sqlite3.connect(f"{db.as_uri()}?{params}", uri=True, timeout=timeout)) as con:
+            return {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+
+    try:
+        return read("mode=ro&immutable=1")
+    except sqlite3.DatabaseError:
+        return read("mode=ro", timeout=10.0)
 
 
 _checked: set[Path] = set()

@@ -176,6 +176,56 @@ def test_concurrent_logging_fresh_store(home):
             assert [m.step for m in hist] == list(range(N_STEPS)), key
 
 
+def test_a_store_read_in_the_middle_of_another_process_checkpoint_is_not_called_corrupt(tmp_path):
+    """`test_concurrent_logging_fresh_store` failed once: a process opening the store read it while another
+    was copying its write-ahead log into the main file, over an ``immutable`` connection that ignores the WAL,
+    saw half-written pages and refused the store as corrupt. The state is built here: the main file holds the
+    checkpoint's first page but not the pages after it, the WAL and its index still hold the transaction. A
+    reader that respects the WAL sees a sound store; the check must say so, and must not touch the file."""
+    import sqlite3
+
+    db = tmp_path / "mlflow.db"
+    writer = sqlite3.connect(db)
+    writer.execute("PRAGMA journal_mode=WAL")
+    writer.execute("CREATE TABLE alembic_version (version_num TEXT)")
+    writer.commit()
+    writer.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    size_before = db.stat().st_size
+    writer.execute("PRAGMA wal_autocheckpoint=0")
+    writer.execute("CREATE TABLE experiments (experiment_id INTEGER PRIMARY KEY, name TEXT)")
+    writer.executemany("INSERT INTO experiments (name) VALUES (?)", [("x" * 200,)] * 500)
+    writer.commit()
+    shm = db.with_name(db.name + "-shm")
+    index_before = shm.read_bytes()  # nothing copied back yet
+    writer.execute("PRAGMA wal_checkpoint(PASSIVE)")
+    with open(
+        db, "r+b"
+    ) as fh:  # the checkpoint part way: page 1 is new, the pages it points to are not there
+        fh.truncate(size_before)
+    shm.write_bytes(index_before)  # and the WAL index does not yet say they were copied
+    try:
+        with pytest.raises(sqlite3.DatabaseError, match="malformed"):  # what the old check read
+            con = sqlite3.connect(f"{db.as_uri()}?mode=ro&immutable=1", uri=True)
+            try:
+                con.execute("SELECT count(*) FROM experiments").fetchall()
+            finally:
+                con.close()
+        content = db.read_bytes()
+        uri = f"sqlite:///{db}"
+        store._check_sqlite_file(db, uri)  # no TrackingError
+        assert db.read_bytes() == content
+        assert store._table_names(db) >= {"alembic_version", "experiments"}
+    finally:
+        writer.close()
+
+    db.write_bytes(content[:4096] + b"\x00garbage" * 800)  # and a file damaged for good still is refused
+    for side in (shm, db.with_name(db.name + "-wal")):
+        side.unlink(missing_ok=True)
+    store._checked.discard(db)
+    with pytest.raises(store.TrackingError, match=r"cannot be read|is corrupt"):
+        store._check_sqlite_file(db, uri)
+
+
 def test_experiments_are_tagged_as_model_training_for_the_ui(home):
     c = store.client()
     exp_id = tracking.get_or_create_experiment("kind")
@@ -217,13 +267,22 @@ def test_ui_stops_its_server_on_sigterm(home):
         with socket.socket() as s:
             return s.connect_ex(("127.0.0.1", port)) == 0
 
-    deadline = time.time() + 240  # the MLflow server starts in 5-60 s, slower on a loaded machine
-    while time.time() < deadline and not listening():
-        time.sleep(0.5)
-    assert listening(), "the UI server should be up"
-    proc.send_signal(signal.SIGTERM)
-    # the server's workers shut down in seconds when idle; it took over 30 s on a loaded machine
-    proc.wait(timeout=120)
+    try:
+        deadline = time.time() + 240  # the MLflow server starts in 5-60 s, slower on a loaded machine
+        while time.time() < deadline and not listening():
+            time.sleep(0.5)
+        assert listening(), "the UI server should be up"
+        proc.send_signal(signal.SIGTERM)
+        # the server's workers shut down in seconds when idle; it took over 30 s on a loaded machine
+        proc.wait(timeout=120)
+    finally:  # a failed assertion above must not leave `mask ui` and its server running after the suite
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)  # `mask ui` stops its server's process group on SIGTERM
+            try:
+                proc.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
     deadline = time.time() + 15
     while time.time() < deadline and listening():
         time.sleep(0.5)
