@@ -54,3 +54,28 @@ def test_first_reach_of_the_threshold():
     steps = np.array([0, 10, 20, 30])
     assert ablation.first_reach(steps, np.array([0.0, 1.0, 1.95, 2.0])) == 20
     assert ablation.first_reach(steps, np.array([0.0, 1.0, 1.5, 1.8])) is None
+
+
+def _run(seed: int, t_max: int, rid: str):
+    from types import SimpleNamespace
+
+    from mask import schema
+
+    data = SimpleNamespace(tags={schema.TAG_SEED: str(seed)}, params={"t_max": str(t_max)}, metrics={})
+    return SimpleNamespace(data=data, info=SimpleNamespace(run_id=rid))
+
+
+def test_our_seeds_are_taken_at_one_budget_never_mixed():
+    """Two QMIX runs at 1M steps (made ahead of the short profile's new MACF budget) beside three at 500k: the
+    comparison took seeds 1-2 at 1M and seed 3 at 500k, one spread of two experiments. It takes one budget:
+    the one with the most seeds, the longer one on a tie."""
+    old = [_run(s, 500_000, f"old{s}") for s in (1, 2, 3)]
+    new = [_run(s, 1_000_000, f"new{s}") for s in (1, 2)]
+    picked = fidelity.pick_runs(new + old)  # newest first, as MLflow returns them
+    assert [(s, r.info.run_id) for s, r in picked] == [("1", "old1"), ("2", "old2"), ("3", "old3")]
+    third = _run(3, 1_000_000, "new3")
+    picked = fidelity.pick_runs([third, *new, *old])
+    assert [r.info.run_id for _, r in picked] == ["new1", "new2", "new3"]
+    twice = [_run(10, 500_000, "a"), _run(10, 500_000, "b"), _run(2, 500_000, "c")]
+    assert [(s, r.info.run_id) for s, r in fidelity.pick_runs(twice)] == [("2", "c"), ("10", "a")]
+    assert fidelity.pick_runs([]) == []

@@ -196,8 +196,8 @@ def data_notes(results: dict[str, ExperimentResult]) -> list[str]:
 
 def version_notes(ignored: dict[str, list]) -> list[str]:
     """One note per experiment that has runs of another results version than the code gives their configs, and
-    one per experiment that has runs of the current version whose run key its file no longer declares (a series
-    at an old default), each left out of every statistic."""
+    one per experiment that has runs of the current version whose run key its file does not declare (a series
+    at an old default, or at a budget the profile does not give yet), each left out of every statistic."""
     notes = []
     for name, runs in ignored.items():
         old, superseded_runs = [], []
@@ -213,8 +213,9 @@ def version_notes(ignored: dict[str, list]) -> list[str]:
         superseded = sorted({r.tags.get(schema.TAG_SERIES, "?") for r in superseded_runs})
         if superseded:
             notes.append(
-                f"{name}: {len(superseded_runs)} run(s) whose run key the experiment file no longer declares "
-                f"(a setting of the series has changed since: {', '.join(superseded)}) left out"
+                f"{name}: {len(superseded_runs)} run(s) whose run key the experiment file does not declare under "
+                f"this profile (made at another setting of the series, an old default or another budget: "
+                f"{', '.join(superseded)}) left out"
             )
     return notes
 

@@ -136,26 +136,40 @@ def compare(
 def fetch_ours(
     client, ref: Reference, profile: str, current_only: bool = True
 ) -> tuple[list, list[dict[str, str]]]:
-    """Every finished run of the baseline on the environment for ``profile``, in any experiment (of the current
-    results version unless ``current_only`` is false), one per seed: (label, steps, values) each, and their tags."""
+    """The finished runs of the baseline on the environment for ``profile``, in any experiment (of the current
+    results version unless ``current_only`` is false), one per seed and all at one budget (``pick_runs``):
+    (label, steps, values) each, and their tags."""
     filt = (
         f"tags.`{schema.TAG_ALGO}` = '{ref.algo}' and tags.`{schema.TAG_ENV}` = '{ref.env}' and "
         f"tags.`{schema.TAG_PROFILE}` = '{profile}' and attributes.status = 'FINISHED'"
     )
     exps = [e.experiment_id for e in client.search_experiments()]
     runs = client.search_runs(exps, filt, max_results=1000) if exps else []
-    by_seed: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
-    tags: dict[str, dict[str, str]] = {}
-    for run in runs:  # one run per seed (the same config may sit in several experiments: identical numbers)
+    usable = [
+        r
+        for r in runs
+        if ref.metric in r.data.metrics and (not current_only or is_current(r.data.tags, r.data.params))
+    ]
+    chosen = pick_runs(usable)
+    ours = [(f"ours seed {s}", *history(client, r.info.run_id, ref.metric)) for s, r in chosen]
+    return ours, [dict(r.data.tags) for _, r in chosen]
+
+
+def pick_runs(runs: list) -> list[tuple[str, object]]:
+    """(seed, run) pairs, one run per seed, every one at the same budget (``t_max``): the budget with the most
+    seeds, the longer one on a tie. A profile can hold runs at two budgets (an experiment file's own budget, or
+    runs made ahead of a profile's new budget), and one seed at 500k steps beside two at 1M would make a spread
+    of different experiments. Within a budget the first run of a seed wins (the same config may sit in several
+    experiments, with identical numbers). Seeds in their natural order."""
+    by_budget: dict[int, dict[str, object]] = {}
+    for run in runs:
+        budget = int(float(run.data.params.get("t_max", 0) or 0))
         seed = run.data.tags.get(schema.TAG_SEED, "?")
-        if seed in by_seed or ref.metric not in run.data.metrics:
-            continue
-        if current_only and not is_current(run.data.tags, run.data.params):
-            continue
-        by_seed[seed] = (f"ours seed {seed}", *history(client, run.info.run_id, ref.metric))
-        tags[seed] = dict(run.data.tags)
-    order = sorted(by_seed, key=lambda x: (len(x), x))
-    return [by_seed[s] for s in order], [tags[s] for s in order]
+        by_budget.setdefault(budget, {}).setdefault(seed, run)
+    if not by_budget:
+        return []
+    best = by_budget[max(by_budget, key=lambda b: (len(by_budget[b]), b))]
+    return [(s, best[s]) for s in sorted(best, key=lambda x: (len(x), x))]
 
 
 @style.styled
