@@ -65,6 +65,9 @@ SPEC = register(
                 # QMIX and MASIA do; RiskQ's code does not), and L_repr's reward term predicts those rewards
                 "standardise_rewards": True,
                 "rew_pred_target": "rl",
+                # the loss balance is Hallway Group's fix: with the value scale, MACF learns better at the fixed
+                # weight (the MACF ladder: "value scale + silence flag" against "all fixes", deviations below)
+                "repr_balance": "fixed",
             }
         },
         source="Aydin & Ceran, MASK (this paper); parts from MASIA (chenf-ai/MASIA@0106fea) and RiskQ "
@@ -103,10 +106,11 @@ SPEC = register(
             (
                 "L_repr's weight is balanced against L_RL's gradient on the shared encoder and A-SIG scorer "
                 "(repr_balance = grad_ratio: w = min(lambda_repr, |g_RL| / |g_repr|), running norms, lambda_repr = 1 "
-                "its cap; the paper: a fixed lambda of unstated value). Evidence, with the silence flag below "
+                "its cap; the paper: a fixed lambda of unstated value), on Hallway Group; MACF keeps the fixed "
+                "weight lambda_repr = 1 (below). Evidence, with the silence flag below "
                 "(reports/short/ablation_mask_components.md, Hallway Group K=4, 5 seeds): a group-win of 1.9 "
-                "reached on 4 seeds against 3 of MASK as it was, mean over training 1.20 against 1.04; each fix "
-                "alone not yet run; `repr_balance=fixed` or mask_paper"
+                "reached on 4 seeds against 3 of MASK as it was, mean over training 1.20 against 1.03; each fix "
+                "alone on 1 of 3; `repr_balance=fixed` or mask_paper"
             ),
             (
                 "a silent agent's encoder slot carries its gate bit b_i beside b_i o_i (silence = flag; the paper's "
@@ -116,10 +120,12 @@ SPEC = register(
             (
                 "MACF: rewards standardised by their running statistics (EPyMARL's standardise_rewards, as our QMIX "
                 "and MASIA) and L_repr's reward term trained on those rewards (rew_pred_target = rl); the paper names "
-                "no reward scale. Evidence, with the two fixes above (reports/short/ablation_mask_components_macf.md, "
-                "K=1, 3 seeds): mean test return over training -1729 against -10508, 1.8 crashes per episode at "
-                "the end against 50.4; "
-                "`standardise_rewards=false rew_pred_target=raw`"
+                "no reward scale; with the silence flag and the fixed weight of L_repr (repr_balance = fixed: the "
+                "loss balance is not MACF's default). Evidence (reports/short/ablation_mask_components_macf.md, "
+                "K=1, 3 seeds each): MASK as it was, mean test return over training -10508 and 50.4 crashes per "
+                "episode at the end; the value scale with the flag -1741 and 0.1 ('no separation' against the value scale alone: lower return, fewer crashes); with the flag and the balance "
+                "-1729 and 1.8; the value scale alone (zero-fill) -940 and 0.5. "
+                "`standardise_rewards=false rew_pred_target=raw`, `repr_balance=grad_ratio`"
             ),
         ),
     )

@@ -43,7 +43,7 @@ def test_a_pinned_config_gives_the_recorded_run_key_and_metric_history(home, nam
     )
     assert all(k.startswith("train/grad_") or k in diagnostics for k in new), sorted(new)
     for key, history in want["history"].items():
-        assert record_behaviour.same_history(got["history"][key], history), key
+        assert record_behaviour.same_history(got["history"][key], history, key), key
     assert got["trace_sha256"] == want["trace_sha256"]  # the trace but the networks' float outputs: exact
     assert record_behaviour.same_floats(got["trace_network"], want["trace_network"])  # those: within 1e-5
 
@@ -72,6 +72,16 @@ def test_the_recorder_refuses_changed_numbers_under_the_same_run_key_and_numeric
     # a pin that still holds keeps its recorded entry; one that changed is replaced
     assert record_behaviour.merged(old, {name: moved})[name] is moved
     assert record_behaviour.merged(old, {name: json.loads(json.dumps(want))})[name] is want
+
+
+def test_gradient_diagnostics_are_pinned_at_the_network_floats_tolerance():
+    # the case met on a second CPU: a cosine of nearly orthogonal float32 gradients moved by a relative 1.1e-6
+    want = [[100, 0.07375527628452835]]
+    cpu = [[100, 0.07375519488714714]]
+    assert record_behaviour.same_history(cpu, want, "train/grad_cos_encoder")
+    assert not record_behaviour.same_history(cpu, want, "train/loss")  # every other history: within 1e-6
+    assert not record_behaviour.same_history([[100, 0.0738]], want, "train/grad_cos_encoder")  # a real change
+    assert not record_behaviour.same_history([[110, want[0][1]]], want, "train/grad_cos_encoder")  # the steps
 
 
 def test_every_declared_experiment_keeps_its_run_keys():

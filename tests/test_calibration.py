@@ -170,10 +170,11 @@ def test_the_flag_passes_the_gate_a_gradient_for_a_zero_observation():
 def test_mask_config_choices_and_the_literal_zero_fill():
     # the component ladder's decision: MASK flags silence and balances its losses; the paper's forms stay the
     # literal variant
-    for env in ("hallway_group", "macf"):
+    # (the loss balance on Hallway Group only: the MACF ladder keeps MACF at the fixed weight)
+    for env, balance in (("hallway_group", "grad_ratio"), ("macf", "fixed")):
         for algo in ("mask", "random_k"):
             cfg = resolve({"algo": algo, "env": env})
-            assert (cfg.silence, cfg.repr_balance) == ("flag", "grad_ratio"), (algo, env)
+            assert (cfg.silence, cfg.repr_balance) == ("flag", balance), (algo, env)
         lit = resolve({"algo": "mask_paper", "env": env})
         assert (lit.silence, lit.repr_balance) == ("zero", "fixed"), env
     # the value scale is MACF's only
