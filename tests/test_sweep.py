@@ -324,7 +324,9 @@ def test_a_worker_stopped_by_sigterm_checkpoints_and_marks_its_run_killed(home, 
 
 def test_sigterm_on_the_sweep_driver_stops_its_runs_cleanly(home, tmp_path):
     """The driver of a sweep (`mask reproduce`) stopped by SIGTERM left its runs RUNNING; now it asks each run
-    in flight to stop (checkpoint, KILLED with the reason), waits for them, and exits 143."""
+    in flight to stop (checkpoint, KILLED with the reason), waits for them, and exits 143. A queued run (one
+    core, two runs) is cancelled: it used to start on the core the stopped run freed, open its MLflow run and
+    be left RUNNING when Ray shut down under it."""
     import subprocess
     import sys
 
@@ -332,9 +334,9 @@ def test_sigterm_on_the_sweep_driver_stops_its_runs_cleanly(home, tmp_path):
 
     budget = dict(TINY, t_max=40000, checkpoint_interval=20000, test_interval=20000)
     f = write_experiment(
-        tmp_path / "drv.toml", "drv", [{"label": "A", "algo": "qmix"}], seeds=[1], budget=budget
+        tmp_path / "drv.toml", "drv", [{"label": "A", "algo": "qmix"}], seeds=[1, 2], budget=budget
     )
-    (a,) = experiments.expand(experiments.load_experiment(f), "tiny")
+    specs = experiments.expand(experiments.load_experiment(f), "tiny")
     code = "import sys; from mask import sweep; sys.exit(sweep.sweep([sys.argv[1]], 'tiny', num_cpus=1))"
     proc = subprocess.Popen(
         [sys.executable, "-c", code, str(f)],
@@ -344,14 +346,16 @@ def test_sigterm_on_the_sweep_driver_stops_its_runs_cleanly(home, tmp_path):
         env={**os.environ},
     )
     run, deadline = None, time.time() + 240
-    while time.time() < deadline:
+    while run is None and time.time() < deadline:
         time.sleep(1.0)
         assert proc.poll() is None, proc.communicate()[0]
         exp = store.client().get_experiment_by_name("drv") if (home / "runs" / "mlflow.db").exists() else None
-        run = tracking.find_run(exp.experiment_id, a.run_key) if exp else None
-        if run is not None and schema.M_EPSILON in run.data.metrics:
-            break
-    assert run is not None and schema.M_EPSILON in run.data.metrics, "the run never started training"
+        for s in specs if exp else ():
+            got = tracking.find_run(exp.experiment_id, s.run_key)
+            if got is not None and schema.M_EPSILON in got.data.metrics:
+                run, a = got, s  # the run on the one core; the other is queued behind it
+    assert run is not None, "no run started training"
+    (queued,) = [s for s in specs if s is not a]
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=180)
     assert proc.returncode == 143, out
@@ -361,6 +365,8 @@ def test_sigterm_on_the_sweep_driver_stops_its_runs_cleanly(home, tmp_path):
     assert "sweep interrupted (SIGTERM)" in run.data.tags[schema.TAG_FAILURE]
     state = checkpoint.resume_state(checkpoint.checkpoint_dir("drv", a.run_key) / checkpoint.CHECKPOINT_NAME)
     assert state["counters"]["t_env"] == int(run.data.tags[schema.TAG_STOPPED_AT]) > 0
+    late = tracking.find_run(run.info.experiment_id, queued.run_key)
+    assert late is None, (late.info.status, out)  # cancelled before it started: no MLflow run, none RUNNING
 
 
 def test_a_run_declared_by_two_experiments_is_trained_once_and_copied(home, tmp_path, capsys):
