@@ -443,22 +443,15 @@ class _Tasks:
 
     def interrupt(self, why: str) -> None:
         """The runs in flight are asked to stop as a pruned trial is (checkpoint, KILLED with the reason) and
-        given a moment to do it before Ray is shut down under them. The queued ones are cancelled first: a
-        stop request older than a run's start is ignored, so a task that Ray started on a core freed by a
+        given a moment to do it before Ray is shut down under them; the queued ones are cancelled (``stop``). A
+        stop request older than a run's start is ignored, so a queued task that Ray started on a core freed by a
         stopping run would otherwise open its MLflow run and be shut down under it, left RUNNING. (Ray's cancel
         of a task that started since the snapshot raises KeyboardInterrupt in it: KILLED, "interrupted".)"""
         import ray
 
-        from mask.tracked_run import request_stop
-
-        board = self.snapshot()
-        for ref, (s, _, _) in list(self.inflight.items()):
-            if board.get(s.uid, {}).get("state") != "running":
-                with contextlib.suppress(Exception):
-                    ray.cancel(ref)
-        for s, _, _ in list(self.inflight.values()):
-            with contextlib.suppress(Exception):
-                request_stop(s.experiment, s.run_key, f"sweep interrupted ({why})")
+        reason = f"sweep interrupted ({why})"
+        with contextlib.suppress(Exception):
+            self.stop({s.uid: reason for s, _, _ in self.inflight.values()}, self.snapshot())
         if self.inflight:
             with contextlib.suppress(BaseException):
                 ray.wait(list(self.inflight), num_returns=len(self.inflight), timeout=STOP_GRACE_S)
