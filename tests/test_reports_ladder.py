@@ -460,7 +460,10 @@ def test_runs_at_a_superseded_default_are_left_out_of_the_figures_and_named(tmp_
     assert got == {new, by_hand}
     assert [r.run_id for r in ignored] == [old]
     (note,) = build.version_notes({FIG2.name: ignored})
-    assert "1 run(s) whose run key the experiment file does not declare under this profile" in note and "MASK (K=4)" in note
+    assert (
+        "1 run(s) whose run key the experiment file does not declare under this profile" in note
+        and "MASK (K=4)" in note
+    )
     # the ladder's and the ablation's selections read the same rule
     got = {r.info.run_id for r in ladder.profile_runs(store.client, FIG2.name, PROFILE)}
     assert got == {new, by_hand}
