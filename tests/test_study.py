@@ -234,7 +234,8 @@ def test_a_trial_below_the_median_is_stopped_early_and_recorded_pruned(home, tmp
     out = capsys.readouterr().out
     ost = optuna.load_study(study_name="tiny_prune", storage=storage)
     states = [t.state.name for t in ost.trials]
-    assert states == ["COMPLETE", "COMPLETE", "PRUNED"], states
+    # the driver's output says what the monitor saw (the sweep's progress lines of each trial)
+    assert states == ["COMPLETE", "COMPLETE", "PRUNED"], (states, out[-4000:])
     pruned = ost.trials[2]
     assert pruned.params == {"k": 0} and pruned.user_attrs["steps_saved"] > 4000
     assert "trial 2 pruned at t_env=" in out and "env steps saved" in out
