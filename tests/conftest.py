@@ -44,7 +44,8 @@ def tiny():
 # (or a `ray start --head` cluster, or a sweep from a built wheel): they run one after the other on one worker,
 # so that two Ray clusters never compete for the same two cores while their runs are timed or killed. (Two
 # groups, one per worker, were tried: no faster on 2 cores, and the cluster test's servers then started too
-# slowly.) This group is the suite's critical path: about 850 of the 945 s measured from a fresh clone.
+# slowly.) This group is the suite's critical path, and it waits more than it computes: 2026-12-17, a fresh
+# clone on an idle 2-core machine took 1346 s for 26.5 min of CPU (about 1.2 cores busy), over the 15-min target.
 RAY_MODULES = {
     "test_sweep.py",
     "test_sweep_cluster.py",
