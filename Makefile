@@ -24,8 +24,8 @@ $(VENV)/.setup-stamp: pyproject.toml
 	$(PY) -m pip install --quiet $(PIP_INDEX) -e '.[$(EXTRAS)]'
 	touch $@
 
-# One pytest worker per core (PYTEST_WORKERS=0: in this process); Ray-starting modules share one worker
-# (tests/conftest.py).
+# One pytest worker per core (PYTEST_WORKERS=0: in this process); the Ray-starting modules form two groups,
+# one worker each (tests/conftest.py).
 PYTEST_WORKERS ?= auto
 test: setup
 	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --durations=15 tests

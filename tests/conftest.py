@@ -41,23 +41,28 @@ def tiny():
 
 
 # `make test` runs the suite on every core (pytest-xdist, --dist loadgroup). The modules below start a local Ray
-# (or a `ray start --head` cluster, or a sweep from a built wheel): they run one after the other on one worker,
-# so that two Ray clusters never compete for the same two cores while their runs are timed or killed. (Two
-# groups, one per worker, were tried: no faster on 2 cores, and the cluster test's servers then started too
-# slowly.) This group is the suite's critical path, and it waits more than it computes: 2026-12-17, a fresh
-# clone on an idle 2-core machine took 1346 s for 26.5 min of CPU (about 1.2 cores busy), over the 15-min target.
-RAY_MODULES = {
-    "test_sweep.py",
-    "test_sweep_cluster.py",
-    "test_sweep_concurrent.py",
-    "test_study.py",
-    "test_study_transfer.py",
-    "test_cli.py",
-    "test_packaging.py",
+# (or a `ray start --head` cluster, or a sweep from a built wheel). They form two groups, each run one module
+# after the other on one worker, so that at most two Ray clusters share the two cores at once. The groups are
+# balanced by their measured cost: the study modules (a killed study's resume, a study moved between stores,
+# pruning) against the sweep, cluster, CLI and packaging modules. History: one group was the suite's critical
+# path and waited more than it computed (2026-12-17, a fresh clone on an idle 2-core machine: 1346 s of wall for
+# 26.5 min of CPU, about 1.2 cores busy, over the 15-min target); two groups let one group's waits (Ray and
+# server start-ups, subprocess polls) overlap the other's training.
+RAY_GROUPS = {
+    "ray-study": {"test_study.py", "test_study_transfer.py"},
+    "ray-sweep": {
+        "test_sweep.py",
+        "test_sweep_cluster.py",
+        "test_sweep_concurrent.py",
+        "test_cli.py",
+        "test_packaging.py",
+    },
 }
+RAY_MODULES = {m: g for g, ms in RAY_GROUPS.items() for m in ms}
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.path.name in RAY_MODULES:
-            item.add_marker(pytest.mark.xdist_group("ray"))
+        group = RAY_MODULES.get(item.path.name)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
