@@ -24,9 +24,9 @@ $(VENV)/.setup-stamp: pyproject.toml
 	$(PY) -m pip install --quiet $(PIP_INDEX) -e '.[$(EXTRAS)]'
 	touch $@
 
-# One pytest worker per core (PYTEST_WORKERS=0: in this process); the Ray-starting modules form two groups,
-# one worker each (tests/conftest.py).
-PYTEST_WORKERS ?= auto
+# One pytest worker per core plus one (PYTEST_WORKERS=0: in this process): the Ray-starting modules form two
+# groups, one worker each, and the extra worker runs the other tests while they wait (tests/conftest.py).
+PYTEST_WORKERS ?= $(shell expr $$(nproc) + 1)
 test: setup
 	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --durations=15 tests
 

@@ -40,14 +40,15 @@ def tiny():
     return dict(TINY)
 
 
-# `make test` runs the suite on every core (pytest-xdist, --dist loadgroup). The modules below start a local Ray
-# (or a `ray start --head` cluster, or a sweep from a built wheel). They form two groups, each run one module
-# after the other on one worker, so that at most two Ray clusters share the two cores at once. The groups are
-# balanced by their measured cost: the study modules (a killed study's resume, a study moved between stores,
-# pruning) against the sweep, cluster, CLI and packaging modules. History: one group was the suite's critical
-# path and waited more than it computed (2026-12-17, a fresh clone on an idle 2-core machine: 1346 s of wall for
-# 26.5 min of CPU, about 1.2 cores busy, over the 15-min target); two groups let one group's waits (Ray and
-# server start-ups, subprocess polls) overlap the other's training.
+# `make test` runs the suite on one pytest-xdist worker per core plus one (--dist loadgroup). The modules below
+# start a local Ray (or a `ray start --head` cluster, or a sweep from a built wheel). They form two groups, each
+# run one module after the other on one worker, so that at most two Ray clusters share the cores at once; xdist
+# hands the largest units out first, so two workers take the two groups and the extra worker runs the other
+# tests beside them. The Ray groups wait more than they compute (Ray and server start-ups, subprocess polls,
+# heartbeat grace periods), so the third worker's tests fill their waits. Measured on fresh clones, idle 2-core
+# machines: one Ray group on 2 workers, 1346 s (2026-12-17, 26.5 min of CPU); two groups on 2 workers, 950 s
+# (2026-12-23, 19.7 min of CPU: each worker ran its group alone, then the rest, because xdist gives a worker
+# more work only when it has at most 2 tests left).
 RAY_GROUPS = {
     "ray-study": {"test_study.py", "test_study_transfer.py"},
     "ray-sweep": {

@@ -16,6 +16,15 @@ def _write(path, body: str):
     return path
 
 
+# The shipped experiment files that keep a budget of their own, and why (each is a decision recorded at that
+# budget, which a later move of the shared profile must not re-key).
+OWN_BUDGETS = {
+    # the MACF component ladder decided MASK's MACF defaults at 500k steps (issue 21) before the short profile's
+    # MACF budget moved to 1M (issue 23)
+    "ablation_mask_components_macf.toml": {"short": {"t_max": 500_000}},
+}
+
+
 def test_every_experiment_file_gets_the_shared_profiles_and_declares_none_itself():
     shared = profiles.load()
     assert {"paper", "short", "quick", "smoke"} <= set(shared)
@@ -23,7 +32,8 @@ def test_every_experiment_file_gets_the_shared_profiles_and_declares_none_itself
         data = tomlfile.read(f)
         if "series" not in data:
             continue
-        assert "profiles" not in data, f"{f.name}: budgets belong in studies/profiles.toml"
+        own = OWN_BUDGETS.get(f.name)
+        assert data.get("profiles") == own, f"{f.name}: budgets belong in studies/profiles.toml"
         exp = experiments.load_experiment(f)
         for name, prof in shared.items():
             assert (name in exp.profiles) == (prof.for_env(exp.env) is not None), (f.name, name)
