@@ -162,11 +162,35 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0 if result.status in ("FINISHED", "SKIPPED", "HELD") else EXIT_FAILED
 
 
+def _selection(args: argparse.Namespace):
+    """The runs that ``--series`` / ``--seeds`` select (``sweep.Selection``); ``ValueError`` for a bad seed list."""
+    from mask import sweep
+
+    seeds: tuple[int, ...] = ()
+    if args.seeds:
+        try:
+            seeds = tuple(int(x) for x in args.seeds.split(",") if x.strip())
+        except ValueError:
+            raise ValueError(
+                f"--seeds {args.seeds!r}: a comma-separated list of integers, e.g. --seeds 2,3"
+            ) from None
+        if not seeds:
+            raise ValueError(f"--seeds {args.seeds!r}: no seed in it")
+    return sweep.Selection(series=tuple(args.series or ()), seeds=seeds)
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    try:
+        selection = _selection(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if args.plan:
         from mask import planning
 
-        return planning.describe(args.files or None, args.profile, num_cpus=args.num_cpus)
+        return planning.describe(
+            args.files or None, args.profile, num_cpus=args.num_cpus, selection=selection
+        )
     from mask import sweep
 
     return sweep.reproduce(
@@ -176,6 +200,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         files=args.files or None,
         num_cpus=args.num_cpus,
         retry_failed=args.retry_failed,
+        selection=selection,
     )
 
 
@@ -394,6 +419,14 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         "wall-time estimate on --num-cpus CPUs (default: this machine's), and the evaluations to make; trains, "
         "copies and writes nothing",
     )
+    p.add_argument(
+        "--series",
+        action="append",
+        metavar="LABEL",
+        help="train only this series, by its label as --plan prints it (e.g. 'MASK (K=2)'); repeat for several. "
+        "With --seeds, a part of the runs with the files' own run keys, to split them between machines",
+    )
+    p.add_argument("--seeds", help="train only these seeds of the selected series, e.g. 2,3")
     p.add_argument(
         "files",
         nargs="*",

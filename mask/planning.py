@@ -23,7 +23,7 @@ from pathlib import Path
 
 from mask import leases, robustness, store, throughput, tracking
 from mask.experiments import ExperimentError, RunSpec, manifest
-from mask.sweep import read_files, remaining_steps
+from mask.sweep import Selection, read_files, remaining_steps
 
 STATES = ("finished", "held", "copy", "copy after", "train")
 
@@ -133,22 +133,28 @@ def evaluation_lines(
 
 
 def describe(
-    files: Sequence[str | os.PathLike] | None, profile: str, num_cpus: int | None = None, out=None
+    files: Sequence[str | os.PathLike] | None,
+    profile: str,
+    num_cpus: int | None = None,
+    out=None,
+    selection: Selection | None = None,
 ) -> int:
-    """Print the plan of ``mask reproduce --profile profile [files]``; returns the exit code (0, or 2 for a bad
-    file)."""
+    """Print the plan of ``mask reproduce --profile profile [--series ... --seeds ...] [files]``; returns the
+    exit code (0, or 2 for a bad file or selection)."""
     out = out or sys.stdout
     title = f"plan {profile}"
     empty = not _store_exists()
     paths = [Path(f) for f in files] if files else [e.path for e in manifest()]
     try:
-        specs, evaluations = read_files(paths, profile)
+        specs, evaluations = read_files(paths, profile, selection)
         decisions = decide(specs, not empty)
         cpus = num_cpus or os.cpu_count() or 1
         lines = series_lines(decisions, title)
         if decisions:
             lines.append(total_line(decisions, title, cpus, not empty))
         lines += evaluation_lines(evaluations, profile, title, not empty)
+        if selection:
+            lines.insert(0, f"[{title}] {Selection.NOTE}")
     except (ExperimentError, store.TrackingError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

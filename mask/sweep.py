@@ -585,9 +585,46 @@ def print_summary(result: SweepResult, title: str, out=None) -> None:
     out.flush()
 
 
-def read_files(files: Sequence[str | os.PathLike], profile: str) -> tuple[list[RunSpec], list[Path]]:
+@dataclass(frozen=True)
+class Selection:
+    """A part of the declared runs (``mask reproduce --series ... --seeds ...``): the runs of the named series
+    (their labels as the plan prints them, e.g. ``MASK (K=2)``) and seeds, so that one experiment's runs can be
+    split between machines or sessions with the run keys of the file itself. Empty: every run. A selection
+    trains runs only; the robustness evaluations are left to a command without one."""
+
+    NOTE = "selected runs only (--series/--seeds): the robustness evaluations are not made"
+
+    series: tuple[str, ...] = ()
+    seeds: tuple[int, ...] = ()
+
+    def __bool__(self) -> bool:
+        return bool(self.series or self.seeds)
+
+    def apply(self, specs: list[RunSpec]) -> list[RunSpec]:
+        """The specs selected; ``ExperimentError`` for a series or seed that no file declares (nothing runs)."""
+        if self.series:
+            declared = list(dict.fromkeys(s.series for s in specs))
+            missing = [x for x in self.series if x not in declared]
+            if missing:
+                raise ExperimentError(f"no series {missing} in the files; their series: {declared}")
+            specs = [s for s in specs if s.series in self.series]
+        if self.seeds:
+            declared_seeds = sorted({s.seed for s in specs})
+            missing_seeds = [x for x in self.seeds if x not in declared_seeds]
+            if missing_seeds:
+                raise ExperimentError(
+                    f"seed(s) {missing_seeds} not declared by the selected series; their seeds: {declared_seeds}"
+                )
+            specs = [s for s in specs if s.seed in self.seeds]
+        return specs
+
+
+def read_files(
+    files: Sequence[str | os.PathLike], profile: str, selection: Selection | None = None
+) -> tuple[list[RunSpec], list[Path]]:
     """(the runs of the training files, the robustness files) among ``files`` under ``profile``, every file
-    read and checked (``ExperimentError`` names the first bad one) before anything starts."""
+    read and checked (``ExperimentError`` names the first bad one) before anything starts. With a
+    ``selection``, only the runs it selects and no robustness files."""
     kinds = {Path(f): robustness.file_kind(f) for f in files}
     unknown = {str(f): k for f, k in kinds.items() if k not in ("training", robustness.KIND)}
     if unknown:
@@ -596,6 +633,8 @@ def read_files(files: Sequence[str | os.PathLike], profile: str) -> tuple[list[R
     specs = expand_files([f for f, k in kinds.items() if k == "training"], profile)
     for f in evaluations:
         robustness.plan(robustness.load(f), profile)
+    if selection:
+        return selection.apply(specs), []
     return specs, evaluations
 
 
@@ -608,15 +647,18 @@ def sweep(
     num_cpus: int | None = None,
     title: str | None = None,
     retry_failed: bool = False,
+    selection: Selection | None = None,
 ) -> int:
-    """Run the declared experiment files under ``profile``; returns the exit code (0 ok, 1 a run failed,
-    2 bad input)."""
+    """Run the declared experiment files under ``profile`` (only the runs of ``selection``, if given); returns
+    the exit code (0 ok, 1 a run failed, 2 bad input)."""
     title = title or f"{profile}"
     try:
-        specs, evaluations = read_files(files, profile)
+        specs, evaluations = read_files(files, profile, selection)
     except ExperimentError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if selection:
+        print(f"[{title}] {Selection.NOTE}", flush=True)
     code = 0
     if specs:
         try:
@@ -650,9 +692,11 @@ def reproduce(
     files: Sequence[str | os.PathLike] | None = None,
     num_cpus: int | None = None,
     retry_failed: bool = False,
+    selection: Selection | None = None,
 ) -> int:
     """``mask reproduce``: the paper's manifest (``experiments.manifest``: the experiment files, then the
-    evaluations of their trained runs) under ``profile`` (quick | short | paper | ...)."""
+    evaluations of their trained runs) under ``profile`` (quick | short | paper | ...); with a ``selection``,
+    only its runs."""
     files = list(files) if files else [e.path for e in manifest()]
     return sweep(
         files,
@@ -662,4 +706,5 @@ def reproduce(
         num_cpus=num_cpus,
         title=f"reproduce {profile}",
         retry_failed=retry_failed,
+        selection=selection,
     )

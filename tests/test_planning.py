@@ -73,3 +73,75 @@ def test_plan_covers_the_paper_manifest_and_its_evaluations(home, capsys):
 def test_plan_of_a_bad_request_is_an_error(home, capsys, args):
     assert cli.main(["reproduce", "--plan", *args]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+# ---- a part of the declared runs: --series / --seeds --------------------------------------------------------
+
+
+def _two_series_file(tmp_path):
+    return write_experiment(
+        tmp_path / "part.toml",
+        "partx",
+        [{"label": "QMIX", "algo": "qmix"}, {"label": "MASK (K={k})", "algo": "mask", "k": [1, 2]}],
+        seeds=[1, 2, 3],
+        budget=TINY,
+    )
+
+
+def test_a_selection_is_the_files_own_runs_of_the_named_series_and_seeds(home, tmp_path, capsys):
+    """--series/--seeds keep the file's run keys (a part of its runs, not new ones), in the plan and in the
+    sweep: with the selected run finished, the sweep has nothing to do and starts no Ray, although the file's
+    other runs are untrained."""
+    from mask import sweep
+
+    f = _two_series_file(tmp_path)
+    every = {(s.series, s.seed): s for s in experiments.expand(experiments.load_experiment(f), "tiny")}
+    sel = sweep.Selection(series=("MASK (K=2)", "QMIX"), seeds=(2, 3))
+    specs, evaluations = sweep.read_files([f], "tiny", sel)
+    assert evaluations == []
+    assert {(s.series, s.seed): s.run_key for s in specs} == {
+        k: every[k].run_key for k in [("QMIX", 2), ("QMIX", 3), ("MASK (K=2)", 2), ("MASK (K=2)", 3)]
+    }
+
+    argv = ["reproduce", "--plan", "--profile", "tiny", "--series", "MASK (K=2)", "--seeds", "3", str(f)]
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "[plan tiny] selected runs only (--series/--seeds): the robustness evaluations are not made" in out
+    assert "partx | MASK (K=2): 1 train (400 env steps left; seed 3)" in out
+    assert "QMIX" not in out and "MASK (K=1)" not in out
+
+    store.ensure_store()
+    exp = tracking.get_or_create_experiment("partx")
+    done = tracking.create_run(exp, "s3", {schema.TAG_RUN_KEY: every[("MASK (K=2)", 3)].run_key})
+    tracking.set_terminated(done)
+    assert cli.main(["reproduce", "--profile", "tiny", "--series", "MASK (K=2)", "--seeds", "3", str(f)]) == 0
+    assert "1 runs: 1 already finished, 0 to run" in capsys.readouterr().out
+    assert len(tracking.search_runs(exp)) == 1  # the other eight runs of the file were left alone
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (
+            ["--series", "MASK (K=3)"],
+            "no series ['MASK (K=3)'] in the files; their series: ['QMIX', 'MASK (K=1)'",
+        ),
+        (
+            ["--series", "QMIX", "--seeds", "4"],
+            "seed(s) [4] not declared by the selected series; their seeds: [1, 2, 3]",
+        ),
+        (["--seeds", "two"], "--seeds 'two': a comma-separated list of integers"),
+        (["--seeds", ","], "--seeds ',': no seed in it"),
+    ],
+)
+@pytest.mark.parametrize("plan", [True, False])
+def test_a_selection_of_nothing_declared_is_refused_and_nothing_is_written(
+    home, tmp_path, capsys, args, needle, plan
+):
+    f = _two_series_file(tmp_path)
+    argv = ["reproduce", "--profile", "tiny", *(["--plan"] if plan else []), *args, str(f)]
+    assert cli.main(argv) == 2
+    out, err = capsys.readouterr()
+    assert err.startswith("error: ") and needle in err, err
+    assert "selected runs only" not in out
+    assert not (home / "runs").exists()
