@@ -48,7 +48,9 @@ def tiny():
 # heartbeat grace periods), so the third worker's tests fill their waits. Measured on fresh clones, idle 2-core
 # machines: one Ray group on 2 workers, 1346 s (2026-12-17, 26.5 min of CPU); two groups on 2 workers, 950 s
 # (2026-12-23, 19.7 min of CPU: each worker ran its group alone, then the rest, because xdist gives a worker
-# more work only when it has at most 2 tests left); two groups on 3 workers, 807 s (2026-12-23, 17.3 min of CPU).
+# more work only when it has at most 2 tests left); two groups on 3 workers, 807 s (2026-12-23, 17.3 min
+# of CPU) and, on the same machine an hour later, 1126 s (24.1 min of CPU; every test 1.5-2x slower, nothing else
+# running): still at or over the 15-min target. What is left to cut is the training inside the study and sweep tests.
 RAY_GROUPS = {
     "ray-study": {"test_study.py", "test_study_transfer.py"},
     "ray-sweep": {
