@@ -24,9 +24,10 @@ $(VENV)/.setup-stamp: pyproject.toml
 	$(PY) -m pip install --quiet $(PIP_INDEX) -e '.[$(EXTRAS)]'
 	touch $@
 
-# One pytest worker per core plus one (PYTEST_WORKERS=0: in this process): the Ray-starting modules form two
-# groups, one worker each, and the extra worker runs the other tests while they wait (tests/conftest.py).
-PYTEST_WORKERS ?= $(shell expr $$(nproc) + 1)
+# One pytest worker per core plus one, and at least 4 (PYTEST_WORKERS=0: in this process): the Ray-starting
+# modules form three groups, one worker each, and the other workers run the other tests while they wait
+# (tests/conftest.py, RAY_GROUPS).
+PYTEST_WORKERS ?= $(shell n=$$(nproc); echo $$(( n + 1 > 4 ? n + 1 : 4 )))
 test: setup
 	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --durations=15 tests
 

@@ -40,19 +40,21 @@ def tiny():
     return dict(TINY)
 
 
-# `make test` runs the suite on one pytest-xdist worker per core plus one (--dist loadgroup). The modules below
-# start a local Ray (or a `ray start --head` cluster, or a sweep from a built wheel). They form two groups, each
-# run one module after the other on one worker, so that at most two Ray clusters share the cores at once; xdist
-# hands the largest units out first, so two workers take the two groups and the extra worker runs the other
-# tests beside them. The Ray groups wait more than they compute (Ray and server start-ups, subprocess polls,
-# heartbeat grace periods), so the third worker's tests fill their waits. Measured on fresh clones, idle 2-core
-# machines: one Ray group on 2 workers, 1346 s (2026-12-17, 26.5 min of CPU); two groups on 2 workers, 950 s
-# (2026-12-23, 19.7 min of CPU: each worker ran its group alone, then the rest, because xdist gives a worker
-# more work only when it has at most 2 tests left); two groups on 3 workers, 807 s (2026-12-23, 17.3 min
-# of CPU) and, on the same machine an hour later, 1126 s (24.1 min of CPU; every test 1.5-2x slower, nothing else
-# running): still at or over the 15-min target. What is left to cut is the training inside the study and sweep tests.
+# `make test` runs the suite on pytest-xdist workers (--dist loadgroup): one per core plus one, and at least one per
+# Ray group below plus one. The modules below start a local Ray (or a `ray start --head` cluster, or a sweep from a
+# built wheel). They form three groups, each run one module after the other on one worker, so that at most three
+# Ray clusters share the cores at once; xdist hands the largest units out first, so three workers take the groups
+# and the other worker(s) run the other tests beside them. The Ray groups wait more than they compute (Ray and
+# server start-ups, worker imports, subprocess polls, heartbeat grace periods), so the other tests fill their
+# waits. Measured on fresh clones, idle 2-core machines: one Ray group on 2 workers, 1346 s (2026-12-17, 26.5 min
+# of CPU); two groups on 2 workers, 950 s (2026-12-23, 19.7 min of CPU: each worker ran its group alone, then the
+# rest, because xdist gives a worker more work only when it has at most 2 tests left); two groups on 3 workers,
+# 807 s, 1126 s and 982 s (2026-12-23; 17.3 to 24.1 min of CPU). There the study group was the critical path
+# (about 800 s: the study move test alone 354-442 s) while the suite used 1.4 of the 2 cores, so the study
+# transfer tests are now a group of their own.
 RAY_GROUPS = {
-    "ray-study": {"test_study.py", "test_study_transfer.py"},
+    "ray-study": {"test_study.py"},
+    "ray-transfer": {"test_study_transfer.py"},
     "ray-sweep": {
         "test_sweep.py",
         "test_sweep_cluster.py",

@@ -205,11 +205,11 @@ n_startup_trials = 1
 n_startup_trials = 2
 n_warmup_steps = 0
 [fixed]
-t_max = 4000
+t_max = 2000
 test_interval = 200
 test_episodes = 2
 log_interval = 200
-checkpoint_interval = 1000
+checkpoint_interval = 500
 batch_size = 4
 buffer_size = 50
 [params.k]
@@ -220,7 +220,7 @@ choices = [4, 0]
 def test_a_trial_below_the_median_is_stopped_early_and_recorded_pruned(home, tmp_path, capsys):
     """K = 4 transmits 80% of the time from the first evaluation, K = 0 never: with two K = 4 trials done, the
     K = 0 trial's objective is below the median at its first intermediate value, so its running seeds are
-    stopped long before their 4000-step budget, and it is PRUNED in Optuna and in MLflow."""
+    stopped long before their 2000-step budget, and it is PRUNED in Optuna and in MLflow."""
     import optuna
 
     f = tmp_path / "prune.toml"
@@ -237,14 +237,14 @@ def test_a_trial_below_the_median_is_stopped_early_and_recorded_pruned(home, tmp
     # the driver's output says what the monitor saw (the sweep's progress lines of each trial)
     assert states == ["COMPLETE", "COMPLETE", "PRUNED"], (states, out[-4000:])
     pruned = ost.trials[2]
-    assert pruned.params == {"k": 0} and pruned.user_attrs["steps_saved"] > 4000
+    assert pruned.params == {"k": 0} and pruned.user_attrs["steps_saved"] > 2000
     assert "trial 2 pruned at t_env=" in out and "env steps saved" in out
     exp = store.client().get_experiment_by_name("study_tiny_prune").experiment_id
     runs = tracking.search_runs(exp, f"tags.`{schema.TAG_TRIAL}` = '2'")
     assert len(runs) == 2
     for r in runs:
         assert r.info.status == "KILLED" and r.data.tags[schema.TAG_PRUNED].startswith("pruned at t_env=")
-        assert int(r.data.tags[schema.TAG_STOPPED_AT]) < 4000 / 2
+        assert int(r.data.tags[schema.TAG_STOPPED_AT]) < 2000 / 2
     md = (home / "reports" / "study_tiny_prune.md").read_text()
     assert "1 pruned (" in md and "env steps saved" in md and "| 2 | PRUNED | pruned at" in md
 

@@ -278,10 +278,12 @@ def test_no_study_to_export(homes, capsys):
 def test_a_study_stopped_part_way_continues_in_an_empty_store_as_if_run_in_one_go(homes, capsys):
     """The same two trials (enqueued) run in one go in home a; in home b one trial runs, the study is
     exported, imported into the empty home c and continued there: the finished trial does not run again (its
-    runs are the imported ones, none is trained in c), and c's report equals a's."""
+    runs are the imported ones, none is trained in c), and c's report equals a's. One seed per trial: the
+    seed mean is test_study.py's; here each trained run costs a Ray worker's start-up on a shared machine."""
     import optuna
 
     f = homes.file
+    f.write_text(TINY.replace("seeds = [1, 2]", "seeds = [1]"))
     params = [{"lambda_repr": 0.05}, {"lambda_repr": 2.0}]
 
     def enqueue(home: Path) -> None:
@@ -303,7 +305,7 @@ def test_a_study_stopped_part_way_continues_in_an_empty_store_as_if_run_in_one_g
     b_runs = {
         r.data.tags[schema.TAG_RUN_KEY]: r for r in _runs() if r.data.tags.get(schema.TAG_ROLE) == "trial"
     }
-    assert len(b_runs) == 2
+    assert len(b_runs) == 1
     assert _main("study-export", f) == 0
     capsys.readouterr()
 
@@ -318,7 +320,7 @@ def test_a_study_stopped_part_way_continues_in_an_empty_store_as_if_run_in_one_g
     assert [t.state.name for t in trials] == ["COMPLETE", "COMPLETE"]
     assert [t.params for t in trials] == params
     children = [r for r in _runs() if r.data.tags.get(schema.TAG_ROLE) == "trial"]
-    assert len(children) == 4 and all(r.info.status == "FINISHED" for r in children)
+    assert len(children) == 2 and all(r.info.status == "FINISHED" for r in children)
     first = {r.data.tags[schema.TAG_RUN_KEY]: r for r in children if r.data.tags[schema.TAG_TRIAL] == "0"}
     assert set(first) == set(b_runs)
     assert sorted(trials[0].user_attrs["run_ids"]) == sorted(r.info.run_id for r in first.values())
