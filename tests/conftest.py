@@ -63,11 +63,16 @@ RAY_GROUPS = {
         "test_packaging.py",
     },
 }
-RAY_MODULES = {m: g for g, ms in RAY_GROUPS.items() for m in ms}
+# Modules whose module-scoped fixture builds an expensive store (test_reports.py's synthetic store and its
+# reports, 14 s alone; test_transfer.py's export and import of it, 35 s alone and 67 s in the suite): xdist
+# spreads a module's tests over the workers, and each worker then builds the fixture again (test_transfer.py's
+# three times in the 2026-12-23 measurements). As a group each is built once.
+FIXTURE_GROUPS = {"reports-store": {"test_reports.py"}, "transfer-store": {"test_transfer.py"}}
+GROUP_OF = {m: g for groups in (RAY_GROUPS, FIXTURE_GROUPS) for g, ms in groups.items() for m in ms}
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        group = RAY_MODULES.get(item.path.name)
+        group = GROUP_OF.get(item.path.name)
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
