@@ -50,7 +50,7 @@ def test_paper_profile_is_the_run_configs_defaults():
 def test_a_profile_that_declares_environments_does_not_exist_for_others(tmp_path):
     shared = profiles.load()
     assert shared["short"].for_env("hallway") is None
-    assert shared["short"].for_env("macf")["t_max"] == 500_000
+    assert shared["short"].for_env("macf")["t_max"] == 1_000_000
     f = _write(
         tmp_path / "h.toml",
         'experiment = "h"\nenv = "hallway"\nseeds = [1]\n[[series]]\nlabel = "QMIX"\nalgo = "qmix"\n',

@@ -91,7 +91,7 @@ def test_paper_experiments_expand():
     assert short == {
         ("fig2", 300_000, 10_000, 100),
         ("fig4", 300_000, 10_000, 100),
-        ("fig3", 500_000, 10_000, 10),
+        ("fig3", 1_000_000, 10_000, 10),
         ("ablation_mask_losses", 300_000, 10_000, 100),
     }
     quick = experiments.expand_files(files, "quick")
