@@ -423,7 +423,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         "--series",
         action="append",
         metavar="LABEL",
-        help="train only this series, by its label as --plan prints it (e.g. 'MASK (K=2)'); repeat for several. "
+        help="train only this series, by its label as --plan prints it (e.g. 'MASK (K=2)'); repeat for several, "
+        "in the order they should train. "
         "With --seeds, a part of the runs with the files' own run keys, to split them between machines",
     )
     p.add_argument("--seeds", help="train only these seeds of the selected series, e.g. 2,3")

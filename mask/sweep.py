@@ -589,8 +589,9 @@ def print_summary(result: SweepResult, title: str, out=None) -> None:
 class Selection:
     """A part of the declared runs (``mask reproduce --series ... --seeds ...``): the runs of the named series
     (their labels as the plan prints them, e.g. ``MASK (K=2)``) and seeds, so that one experiment's runs can be
-    split between machines or sessions with the run keys of the file itself. Empty: every run. A selection
-    trains runs only; the robustness evaluations are left to a command without one."""
+    split between machines or sessions with the run keys of the file itself. The runs train in the order the
+    series are named (the order of priority), not the files' order. Empty: every run. A selection trains runs
+    only; the robustness evaluations are left to a command without one."""
 
     NOTE = "selected runs only (--series/--seeds): the robustness evaluations are not made"
 
@@ -607,7 +608,10 @@ class Selection:
             missing = [x for x in self.series if x not in declared]
             if missing:
                 raise ExperimentError(f"no series {missing} in the files; their series: {declared}")
-            specs = [s for s in specs if s.series in self.series]
+            # in the order the series are named (a user lists them by priority; Ray starts tasks in the order
+            # they are submitted), each series' runs in the files' order
+            rank = {x: i for i, x in enumerate(dict.fromkeys(self.series))}
+            specs = sorted((s for s in specs if s.series in rank), key=lambda s: rank[s.series])
         if self.seeds:
             declared_seeds = sorted({s.seed for s in specs})
             missing_seeds = [x for x in self.seeds if x not in declared_seeds]

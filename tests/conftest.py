@@ -8,6 +8,13 @@ import pytest
 import torch
 
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+# Ray starts its workers at nice 15 (its default `worker_niceness`), which keeps a user's machine responsive while a
+# sweep trains. In the suite it starved the Ray tests: their workers waited behind the other pytest workers' tests
+# at nice 0, so the Ray groups, which are the suite's critical path, took 3 to 5 times their time alone
+# (test_study_runs_resumes_and_records_runs: 68 s alone, 321 s in the suite of 2026-12-23). The raylet reads
+# RAY_worker_niceness from its environment; the tests' Ray instances (in-process and in subprocesses) inherit it
+# from here, so their workers share the cores on equal terms. What a test checks does not depend on it.
+os.environ.setdefault("RAY_worker_niceness", "0")
 torch.set_num_threads(1)
 
 
