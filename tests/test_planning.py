@@ -103,7 +103,12 @@ def test_a_selection_is_the_files_own_runs_of_the_named_series_and_seeds(home, t
         k: every[k].run_key for k in [("QMIX", 2), ("QMIX", 3), ("MASK (K=2)", 2), ("MASK (K=2)", 3)]
     }
     # in the order the series are named (the file declares QMIX first), each series' seeds in the file's order
-    assert [(s.series, s.seed) for s in specs] == [("MASK (K=2)", 2), ("MASK (K=2)", 3), ("QMIX", 2), ("QMIX", 3)]
+    assert [(s.series, s.seed) for s in specs] == [
+        ("MASK (K=2)", 2),
+        ("MASK (K=2)", 3),
+        ("QMIX", 2),
+        ("QMIX", 3),
+    ]
 
     argv = ["reproduce", "--plan", "--profile", "tiny", "--series", "MASK (K=2)", "--seeds", "3", str(f)]
     assert cli.main(argv) == 0
