@@ -29,7 +29,7 @@ $(VENV)/.setup-stamp: pyproject.toml
 # (tests/conftest.py, RAY_GROUPS).
 PYTEST_WORKERS ?= $(shell n=$$(nproc); echo $$(( n + 1 > 4 ? n + 1 : 4 )))
 test: setup
-	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --durations=15 tests
+	$(PY) -m pytest -q -n $(PYTEST_WORKERS) --dist loadgroup --durations=40 tests
 
 # The rule set is [tool.ruff.lint] in pyproject.toml; CI (.ci/run) runs this beside `make test`.
 lint: setup

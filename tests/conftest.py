@@ -56,19 +56,16 @@ def tiny():
 # waits. Measured on fresh clones, idle 2-core machines: one Ray group on 2 workers, 1346 s (2026-12-17, 26.5 min
 # of CPU); two groups on 2 workers, 950 s (2026-12-23, 19.7 min of CPU: each worker ran its group alone, then the
 # rest, because xdist gives a worker more work only when it has at most 2 tests left); two groups on 3 workers,
-# 807 s, 1126 s and 982 s (2026-12-23; 17.3 to 24.1 min of CPU). There the study group was the critical path
-# (about 800 s: the study move test alone 354-442 s) while the suite used 1.4 of the 2 cores, so the study
-# transfer tests are now a group of their own.
+# 807 s, 1126 s and 982 s (2026-12-23; 17.3 to 24.1 min of CPU), the study group the critical path. Three groups
+# on 4 workers (the study transfer tests on their own) 1084 s and, with the Ray workers at nice 0 (above), 1126 s
+# (2026-12-24, 24 min of CPU, 1.3 of the 2 cores): then the sweep group (test_sweep.py, the cluster, concurrent,
+# packaging and CLI modules, 46 tests) was the critical path, its tests in the suite about 610 + 130 + 115 + 125 +
+# 100 s. The groups are balanced on those figures; test_cli.py starts no Ray (its `reproduce` cases fail on bad
+# input before Ray) and is not in a group.
 RAY_GROUPS = {
-    "ray-study": {"test_study.py"},
-    "ray-transfer": {"test_study_transfer.py"},
-    "ray-sweep": {
-        "test_sweep.py",
-        "test_sweep_cluster.py",
-        "test_sweep_concurrent.py",
-        "test_cli.py",
-        "test_packaging.py",
-    },
+    "ray-sweep": {"test_sweep.py"},
+    "ray-study": {"test_study.py", "test_sweep_concurrent.py"},
+    "ray-transfer": {"test_study_transfer.py", "test_sweep_cluster.py", "test_packaging.py"},
 }
 # Modules whose module-scoped fixture builds an expensive store (test_reports.py's synthetic store and its
 # reports, 14 s alone; test_transfer.py's export and import of it, 35 s alone and 67 s in the suite): xdist
