@@ -61,7 +61,12 @@ def tiny():
 # (2026-12-24, 24 min of CPU, 1.3 of the 2 cores): then the sweep group (test_sweep.py, the cluster, concurrent,
 # packaging and CLI modules, 46 tests) was the critical path, its tests in the suite about 610 + 130 + 115 + 125 +
 # 100 s. The groups are balanced on those figures; test_cli.py starts no Ray (its `reproduce` cases fail on bad
-# input before Ray) and is not in a group.
+# input before Ray) and is not in a group. Measured after it (2026-12-24, fresh clone): 1181 s, no faster. The
+# suite is bound by CPU, not by a critical path: two nice-15 training runs beside it advanced about 7 env steps/s
+# (175 alone), so it held about 96% of the 2 cores for 19.7 min (`time` reports 24.8 min of CPU because Ray's
+# daemons and workers are not its waited-for children). One Ray session (ray.init, 2 tasks importing mask.train,
+# shutdown) costs about 16 s of CPU, and the suite opens about 36; the learning tests take about 5 min of CPU.
+# Below 15 min needs about a quarter less work, not another arrangement.
 RAY_GROUPS = {
     "ray-sweep": {"test_sweep.py"},
     "ray-study": {"test_study.py", "test_sweep_concurrent.py"},
