@@ -9,11 +9,12 @@ import torch
 
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 # Ray starts its workers at nice 15 (its default `worker_niceness`), which keeps a user's machine responsive while a
-# sweep trains. In the suite it starved the Ray tests: their workers waited behind the other pytest workers' tests
-# at nice 0, so the Ray groups, which are the suite's critical path, took 3 to 5 times their time alone
-# (test_study_runs_resumes_and_records_runs: 68 s alone, 321 s in the suite of 2026-12-23). The raylet reads
+# sweep trains. In the suite that made the Ray tests wait behind the other pytest workers' tests at nice 0 (and
+# their kill/resume deadlines with them): test_study_runs_resumes_and_records_runs took 68 s alone and 321 s in the
+# suite of 2026-12-23, 104-146 s at nice 0. The suite as a whole is no faster for it (it is bound by CPU; see
+# RAY_GROUPS below): the Ray tests share the cores on equal terms instead of taking what is left. The raylet reads
 # RAY_worker_niceness from its environment; the tests' Ray instances (in-process and in subprocesses) inherit it
-# from here, so their workers share the cores on equal terms. What a test checks does not depend on it.
+# from here. What a test checks does not depend on it.
 os.environ.setdefault("RAY_worker_niceness", "0")
 torch.set_num_threads(1)
 
@@ -58,7 +59,7 @@ def tiny():
 # rest, because xdist gives a worker more work only when it has at most 2 tests left); two groups on 3 workers,
 # 807 s, 1126 s and 982 s (2026-12-23; 17.3 to 24.1 min of CPU), the study group the critical path. Three groups
 # on 4 workers (the study transfer tests on their own) 1084 s and, with the Ray workers at nice 0 (above), 1126 s
-# (2026-12-24, 24 min of CPU, 1.3 of the 2 cores): then the sweep group (test_sweep.py, the cluster, concurrent,
+# (2026-12-24): then the sweep group (test_sweep.py, the cluster, concurrent,
 # packaging and CLI modules, 46 tests) was the critical path, its tests in the suite about 610 + 130 + 115 + 125 +
 # 100 s. The groups are balanced on those figures; test_cli.py starts no Ray (its `reproduce` cases fail on bad
 # input before Ray) and is not in a group. Measured after it (2026-12-24, fresh clone): 1181 s, no faster. The
