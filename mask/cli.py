@@ -324,7 +324,7 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_ui(args: argparse.Namespace) -> int:
-    return mlflow_ui.ui(host=args.host, port=args.port)
+    return mlflow_ui.ui(host=args.host, port=args.port, workers=args.workers)
 
 
 def cmd_algorithms(args: argparse.Namespace) -> int:
@@ -352,6 +352,17 @@ def _add_max_retries(p: argparse.ArgumentParser) -> None:
         dest="max_retries",
         help=f"retries of a run whose worker died (default {DEFAULT_MAX_RETRIES})",
     )
+
+
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (argparse names the option and exits 2 otherwise)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
@@ -541,6 +552,12 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p = sub.add_parser("ui", help="the MLflow UI over the project's store, on 127.0.0.1")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=5000)
+    p.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=mlflow_ui.DEFAULT_WORKERS,
+        help=f"server processes (default {mlflow_ui.DEFAULT_WORKERS}: one user's store; MLflow's own default is 4)",
+    )
     p.set_defaults(func=cmd_ui)
 
     p = sub.add_parser("algorithms", help="list registered algorithms with their sources and deviations")

@@ -12,7 +12,28 @@ import sys
 from mask.store import artifact_root, client, ensure_store, is_remote, retry, tracking_uri
 
 
-def ui_command(host: str = "127.0.0.1", port: int = 5000, uri: str | None = None) -> list[str]:
+# One worker process: the UI of one user's SQLite store serves one browser, and each of MLflow's default 4 uvicorn
+# workers imports the whole server (seconds of CPU and about 300 MB each) on a 2-core machine that trains beside it.
+DEFAULT_WORKERS = 1
+
+# MLflow 3's server also starts a job runner (three Huey consumer processes) for its GenAI jobs (scorers, trace
+# rollups), which this project never submits; measured here, `mask ui` started and stopped with it cost 45.7 s of
+# CPU, 32.1 s without. Off unless the user sets MLFLOW_SERVER_ENABLE_JOB_EXECUTION themselves.
+SERVER_ENV_DEFAULTS = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+
+
+def server_env(environ: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of the UI server: ``environ`` (default: this process's) with ``SERVER_ENV_DEFAULTS`` for
+    what it does not set."""
+    env = dict(os.environ if environ is None else environ)
+    for k, v in SERVER_ENV_DEFAULTS.items():
+        env.setdefault(k, v)
+    return env
+
+
+def ui_command(
+    host: str = "127.0.0.1", port: int = 5000, uri: str | None = None, workers: int = DEFAULT_WORKERS
+) -> list[str]:
     uri = uri or tracking_uri()
     cmd = [
         sys.executable,
@@ -25,6 +46,8 @@ def ui_command(host: str = "127.0.0.1", port: int = 5000, uri: str | None = None
         host,
         "--port",
         str(port),
+        "--workers",
+        str(workers),
     ]
     root = artifact_root(uri)
     if root and not is_remote(uri):
@@ -61,20 +84,22 @@ def experiment_links(base: str, uri: str | None = None, limit: int = 20) -> list
     )
 
 
-def ui(host: str = "127.0.0.1", port: int = 5000) -> int:
-    """Start ``mlflow ui`` over the project's store, bound to ``host`` (loopback by default), print the URL
-    and wait until it is stopped (Ctrl-C). Returns its exit code."""
+def ui(host: str = "127.0.0.1", port: int = 5000, workers: int = DEFAULT_WORKERS) -> int:
+    """Start ``mlflow ui`` over the project's store, bound to ``host`` (loopback by default), with ``workers``
+    server processes, print the URL and wait until it is stopped (Ctrl-C). Returns its exit code."""
+    if workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {workers}")
     uri = tracking_uri()
     if is_remote(uri):
         print(f"MLFLOW_TRACKING_URI points at a server already: open {uri}")
         return 0
     ensure_store(uri)
-    cmd = ui_command(host, port, uri)
+    cmd = ui_command(host, port, uri, workers)
     print(f"MLflow UI over {uri}\n  open http://{host}:{port}  (Ctrl-C to stop)", flush=True)
     for line in experiment_links(f"http://{host}:{port}", uri):
         print(line, flush=True)
 
-    proc = subprocess.Popen(cmd, start_new_session=True)  # its own process group: the server and its workers
+    proc = subprocess.Popen(cmd, env=server_env(), start_new_session=True)  # its own process group: the server and its workers
 
     def stop(*_):  # SIGTERM (e.g. `kill`, a supervisor) stops the server's whole group, as Ctrl-C does
         with contextlib.suppress(ProcessLookupError):

@@ -108,7 +108,9 @@ def cluster(tmp_path_factory):
             ],
             stdout=open(logs / "mlflow.log", "w"),  # noqa: SIM115 - the server's log, open as long as it runs
             stderr=subprocess.STDOUT,
-            env=env,
+            # without the job runner of MLflow's GenAI jobs (three Huey consumer processes, about 14 s of CPU
+            # at start, see mask.mlflow_ui), which nothing here uses
+            env={**env, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
             start_new_session=True,
             cwd=tmp_path,
         )

@@ -247,6 +247,42 @@ def test_ui_links_open_each_experiment_on_its_runs_table(home):
     assert mlflow_ui.experiment_url("http://h:1", "7", charts=True).endswith("&compareRunsMode=CHART")
 
 
+def test_the_ui_server_runs_one_worker_and_no_job_runner_unless_asked():
+    cmd = mlflow_ui.ui_command("127.0.0.1", 5001, "sqlite:////tmp/x/runs/mlflow.db")
+    assert cmd[cmd.index("--workers") + 1] == "1" and cmd[cmd.index("--port") + 1] == "5001"
+    three = mlflow_ui.ui_command(workers=3, uri="sqlite:////tmp/x.db")
+    assert three[three.index("--workers") + 1] == "3"
+    assert mlflow_ui.server_env({"PATH": "/bin"})["MLFLOW_SERVER_ENABLE_JOB_EXECUTION"] == "false"
+    mine = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "true"}  # a user who wants MLflow's jobs keeps them
+    assert mlflow_ui.server_env(mine)["MLFLOW_SERVER_ENABLE_JOB_EXECUTION"] == "true"
+    with pytest.raises(ValueError, match="at least 1"):
+        mlflow_ui.ui(workers=0)
+
+
+def _child_pid(pid: int) -> int:
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    return int(d.name)
+            except (OSError, IndexError, ValueError):
+                continue
+    raise AssertionError(f"process {pid} has no child")
+
+
+def _session_cmdlines(sid: int) -> list[str]:
+    """The command lines of every process in session ``sid`` (reparented ones included)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if os.getsid(int(d.name)) == sid:
+                    out.append((d / "cmdline").read_bytes().replace(b"\0", b" ").decode())
+            except OSError:
+                continue
+    return out
+
+
 def test_ui_stops_its_server_on_sigterm(home):
     """`mask ui` under SIGTERM (not only Ctrl-C) stops the MLflow server and its workers: the port is free."""
     import signal
@@ -272,6 +308,11 @@ def test_ui_stops_its_server_on_sigterm(home):
         while time.time() < deadline and not listening():
             time.sleep(0.5)
         assert listening(), "the UI server should be up"
+        # the server's session (its own, start_new_session): one uvicorn process serving alone (no spawned
+        # workers: mlflow_ui.DEFAULT_WORKERS is 1) and no job runner (Huey consumers)
+        group = _session_cmdlines(_child_pid(proc.pid))
+        assert sum("uvicorn" in c for c in group) == 1, group
+        assert not any("multiprocessing" in c or "huey" in c for c in group), group
         proc.send_signal(signal.SIGTERM)
         # the server's workers shut down in seconds when idle; it took over 30 s on a loaded machine
         proc.wait(timeout=120)
