@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 
 import pytest
 import torch
@@ -25,6 +26,28 @@ def home(tmp_path, monkeypatch):
     monkeypatch.setenv("MASK_HOME", str(tmp_path))
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     return tmp_path
+
+
+@pytest.fixture(scope="session")
+def empty_store_template(tmp_path_factory):
+    """An empty MLflow SQLite store made once per test process, by MLflow's own schema migrations (the project's
+    ``ensure_store``): about 1.5 s of CPU each time, against 0.05 s to copy the file."""
+    from mask import store
+
+    db = tmp_path_factory.mktemp("store-template") / "runs" / "mlflow.db"
+    store.ensure_store(f"sqlite:///{db}")
+    return db
+
+
+@pytest.fixture
+def seeded_store(home, empty_store_template):
+    """``home`` with an empty store in it, a copy of the template above, for the tests that use a store but do not
+    test how one is made (those use ``home`` alone: tests/test_tracking.py, the CLI's on a new home). The copy
+    is the file MLflow made; only its Default experiment (never used here) names the template's artifact folder."""
+    runs = home / "runs"
+    runs.mkdir(exist_ok=True)
+    shutil.copyfile(empty_store_template, runs / "mlflow.db")
+    return home
 
 
 # A few hundred steps, tiny batches and evaluations: every algorithm-environment pair end to end in seconds.

@@ -20,6 +20,9 @@ from mask.config import ConfigError, resolve, run_key
 from mask.parts.encoder import AttentionEncoder
 from mask.train import Trainer
 
+# a store to log into, copied (tests/conftest.py: seeded_store); how a store is made is tested in test_tracking.py
+pytestmark = pytest.mark.usefixtures("seeded_store")
+
 
 def _trainer(algo: str, env: str = "hallway_group", **overrides) -> Trainer:
     k = {"hallway_group": 3, "macf": 1}[env]

@@ -106,29 +106,41 @@ def test_version_and_retry_flags(tmp_path):
     assert p.parse_args(["reproduce", "--profile", "my_own_profile"]).profile == "my_own_profile"
 
 
-def test_bogus_tracking_uri_is_one_line_and_exit_2(tmp_path):
+def test_bogus_tracking_uri_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys):
     import os
 
+    from mask import cli
+
     env = {**os.environ, "MASK_HOME": str(tmp_path / "home"), "MLFLOW_TRACKING_URI": "bogus://x"}
-    for args in (
-        ["train", "--set", "t_max=100"],
-        ["reproduce", "--profile", "quick", "fig2_hallway_group"],
-        ["figures", "--out", str(tmp_path / "home" / "reports")],
-    ):
-        out = subprocess.run(
-            [sys.executable, "-m", "mask.cli", *args],
-            capture_output=True,
-            text=True,
-            env=env,
-            timeout=120,
-            check=False,
-        )
-        assert out.returncode == 2, out.stderr
-        err = [ln for ln in out.stderr.splitlines() if ln.strip()]
-        assert len(err) == 1 and "Traceback" not in out.stderr, out.stderr
+
+    def one_line(code: int, stderr: str) -> None:
+        assert code == 2, stderr
+        err = [ln for ln in stderr.splitlines() if ln.strip()]
+        assert len(err) == 1 and "Traceback" not in stderr, stderr
         assert (
             "bogus://x" in err[0] and "MLFLOW_TRACKING_URI" in err[0] and "unsupported URI scheme" in err[0]
         )
+
+    # as a user meets it (a process of its own), then the other commands in this process (each subprocess costs
+    # about 7 s of CPU in imports); cli.main is what the `mask` command runs
+    out = subprocess.run(
+        [sys.executable, "-m", "mask.cli", "train", "--set", "t_max=100"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        check=False,
+    )
+    one_line(out.returncode, out.stderr)
+    monkeypatch.setenv("MASK_HOME", env["MASK_HOME"])
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "bogus://x")
+    for args in (
+        ["reproduce", "--profile", "quick", "fig2_hallway_group"],
+        ["figures", "--out", str(tmp_path / "home" / "reports")],
+    ):
+        capsys.readouterr()
+        code = cli.main(args)
+        one_line(code, capsys.readouterr().err)
     assert not (tmp_path / "home").exists()  # nothing written anywhere
 
 

@@ -18,6 +18,9 @@ import pytest
 
 from mask import evaluate, policy, robustness
 
+# a store to log into, copied (tests/conftest.py: seeded_store); how a store is made is tested in test_tracking.py
+pytestmark = pytest.mark.usefixtures("seeded_store")
+
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / "reports" / "short" / "runs"
 EVALUATIONS = ROOT / "reports" / "short" / "robustness_erasure" / "evaluations.csv"

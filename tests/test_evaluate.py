@@ -12,6 +12,9 @@ from mask.checkpoint import CHECKPOINT_NAME, checkpoint_dir
 from mask.config import resolve
 from mask.tracked_run import train
 
+# a store to log into, copied (tests/conftest.py: seeded_store); how a store is made is tested in test_tracking.py
+pytestmark = pytest.mark.usefixtures("seeded_store")
+
 TINY = {
     "batch_size": 2,
     "buffer_size": 20,

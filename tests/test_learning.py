@@ -14,6 +14,9 @@ from mask import envs, schema, tracking
 from mask.config import resolve
 from mask.tracked_run import train
 
+# a store to log into, copied (tests/conftest.py: seeded_store); how a store is made is tested in test_tracking.py
+pytestmark = pytest.mark.usefixtures("seeded_store")
+
 SMALL = {
     "env": "hallway",
     "seed": 1,
@@ -58,7 +61,9 @@ def test_iqn_head_mask_learns_a_3_3_corridor(home):
 @pytest.mark.slow
 def test_scalar_head_masia_learns_a_2_2_corridor(home):
     rate = _best_win_rate(
-        {"algo": "masia", "t_max": 6000, "env.lengths": [2, 2], "env.episode_limit": 8}, "learn-q"
+        # test win rate 1.0 from 3000 steps on (0.3, 0.0, 0.0, 1.0, 1.0 at 0-4000 when the budget was cut from 6000)
+        {"algo": "masia", "t_max": 5000, "env.lengths": [2, 2], "env.episode_limit": 8},
+        "learn-q",
     )
     assert rate >= 0.9
 
@@ -81,7 +86,8 @@ def test_quantile_head_riskq_learns_well_beyond_random_play(home):
     QMIX) learn the policy "walk in at once", which wins whenever both start in the same cell (about half the
     episodes). Random play wins about 7%."""
     params = {"env.lengths": [2, 2], "env.episode_limit": 8}
-    rate = _best_win_rate({"algo": "riskq", "t_max": 8000, **params}, "learn-qr")
+    # test win rates 0.48, 0.48, 0.60 at 4000-6000 steps (and 0.42, 0.60 at 7000-8000 with the former 8000)
+    rate = _best_win_rate({"algo": "riskq", "t_max": 6000, **params}, "learn-qr")
     baseline = _random_win_rate(lengths=[2, 2], episode_limit=8)
     assert baseline < 0.1
     assert rate >= max(0.4, 4 * baseline)

@@ -12,6 +12,9 @@ from mask.config import resolve
 from mask.reports.build import build_all
 from mask.tracked_run import train
 
+# a store to log into, copied (tests/conftest.py: seeded_store); how a store is made is tested in test_tracking.py
+pytestmark = pytest.mark.usefixtures("seeded_store")
+
 TINY = (
     "t_max = 200\nbatch_size = 2\nbuffer_size = 20\ntest_interval = 10_000\ntest_episodes = 2\n"
     "log_interval = 10_000\ncheckpoint_interval = 10_000\nn_quantiles = 8\nn_target_quantiles = 8\n"

@@ -404,7 +404,9 @@ def test_a_stop_request_stops_a_running_run_resumably(home):
     from mask import config
     from mask import tracked_run as train
 
-    cfg = config.resolve({"algo": "qmix", "env": "hallway_group", "seed": 1, **TINY, "t_max": 20_000})
+    # t_max: the stop lands at the first progress report (about 2 s in: 400-1000 steps here), far before the
+    # end even on a machine a few times faster; the resume then trains the rest (20k steps cost 49 s of CPU)
+    cfg = config.resolve({"algo": "qmix", "env": "hallway_group", "seed": 1, **TINY, "t_max": 8_000})
     key = config.run_key(cfg)
     stale = train.request_stop("stopme", key, "old request")
     os.utime(stale, (time.time() - 3600, time.time() - 3600))  # older than the run: ignored
@@ -422,6 +424,6 @@ def test_a_stop_request_stops_a_running_run_resumably(home):
     assert res.status == "STOPPED" and "pruned by the test" in res.reason
     run = tracking.get_run(res.run_id)
     stopped_at = int(run.data.tags[schema.TAG_STOPPED_AT])
-    assert run.info.status == "KILLED" and 0 < stopped_at < 20_000
+    assert run.info.status == "KILLED" and 0 < stopped_at < 8_000
     again = train.train(cfg, experiment="stopme")
     assert again.status == "FINISHED" and again.run_id == res.run_id

@@ -15,7 +15,9 @@ import pytest
 
 from mask import mlflow_ui, paths, schema, store, tracking
 
-N_PROCS = 8
+# Processes racing on one new store: twice the cores of the 2-core machine this runs on, so that they are
+# preempted in the middle of their transactions (8 cost 46 s of CPU, most of it each one's MLflow import).
+N_PROCS = 4
 N_STEPS = 150  # log_metrics calls per process (2 metrics each: 300 metrics per process)
 N_PARAMS = 150  # > 100: exercises the log_batch chunking
 
@@ -129,7 +131,7 @@ WORKER = (
 
 
 def test_concurrent_logging_fresh_store(home):
-    """Eight processes start at the same moment on a store that does not exist yet, each creates/gets the
+    """N_PROCS processes start at the same moment on a store that does not exist yet, each creates/gets the
     experiment, creates a run and logs N_STEPS x 2 metrics: nothing fails and nothing is lost; exactly
     one process created the schema (the file lock)."""
     db = home / "runs" / "mlflow.db"

@@ -13,6 +13,9 @@ from mask.config import resolve
 from mask.learner import lambda_returns
 from mask.tracked_run import train
 
+# a store to log into, copied (tests/conftest.py: seeded_store); how a store is made is tested in test_tracking.py
+pytestmark = pytest.mark.usefixtures("seeded_store")
+
 
 def _history(run_id: str, key: str) -> list[tuple[int, float]]:
     return [(m.step, m.value) for m in tracking.metric_history(run_id, key)]

@@ -11,6 +11,9 @@ from mask.config import ConfigError, resolve
 from mask.tracked_run import train
 from mask.train import Trainer
 
+# a store to log into, copied (tests/conftest.py: seeded_store); how a store is made is tested in test_tracking.py
+pytestmark = pytest.mark.usefixtures("seeded_store")
+
 TOY = {
     "env": "toy_adapter",
     "t_max": 300,
