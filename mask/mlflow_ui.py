@@ -11,14 +11,14 @@ import sys
 
 from mask.store import artifact_root, client, ensure_store, is_remote, retry, tracking_uri
 
-
-# One worker process: the UI of one user's SQLite store serves one browser, and each of MLflow's default 4 uvicorn
-# workers imports the whole server (seconds of CPU and about 300 MB each) on a 2-core machine that trains beside it.
+# One server process: the UI of one user's SQLite store serves one browser, and each of MLflow's default 4 uvicorn
+# workers imports the whole server, on a 2-core machine that trains beside it.
 DEFAULT_WORKERS = 1
 
 # MLflow 3's server also starts a job runner (three Huey consumer processes) for its GenAI jobs (scorers, trace
-# rollups), which this project never submits; measured here, `mask ui` started and stopped with it cost 45.7 s of
-# CPU, 32.1 s without. Off unless the user sets MLFLOW_SERVER_ENABLE_JOB_EXECUTION themselves.
+# rollups), which this project never submits. Off unless the user sets MLFLOW_SERVER_ENABLE_JOB_EXECUTION.
+# Measured here (tests/test_tracking.py's start-and-stop of `mask ui`, CPU of the whole machine): 45.7 s with
+# MLflow's defaults, 32.1 s without the job runner, 23.4 s with one server process as well.
 SERVER_ENV_DEFAULTS = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
 
 
@@ -99,7 +99,8 @@ def ui(host: str = "127.0.0.1", port: int = 5000, workers: int = DEFAULT_WORKERS
     for line in experiment_links(f"http://{host}:{port}", uri):
         print(line, flush=True)
 
-    proc = subprocess.Popen(cmd, env=server_env(), start_new_session=True)  # its own process group: the server and its workers
+    # its own process group: the server and its workers
+    proc = subprocess.Popen(cmd, env=server_env(), start_new_session=True)
 
     def stop(*_):  # SIGTERM (e.g. `kill`, a supervisor) stops the server's whole group, as Ctrl-C does
         with contextlib.suppress(ProcessLookupError):
