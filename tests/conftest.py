@@ -109,3 +109,25 @@ def pytest_collection_modifyitems(config, items):
         group = GROUP_OF.get(item.path.name)
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
+
+
+# MASK_TEST_TIMELINE=<file>: each test's xdist worker, start and end (wall clock) and the CPU of its process (not
+# of the subprocesses and Ray workers it starts), one tab-separated line per test, appended; to see which worker
+# is the critical path of `make test` and where the cores wait (e.g. `MASK_TEST_TIMELINE=/tmp/t.tsv make test`).
+TIMELINE = os.environ.get("MASK_TEST_TIMELINE")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    if not TIMELINE:
+        yield
+        return
+    import time
+
+    start, cpu = time.time(), time.process_time()
+    yield
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+    with open(TIMELINE, "a") as fh:
+        fh.write(
+            f"{worker}\t{start:.2f}\t{time.time():.2f}\t{time.process_time() - cpu:.2f}\t{item.nodeid}\n"
+        )
