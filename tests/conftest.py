@@ -90,7 +90,14 @@ def tiny():
 # (175 alone), so it held about 96% of the 2 cores for 19.7 min (`time` reports 24.8 min of CPU because Ray's
 # daemons and workers are not its waited-for children). One Ray session (ray.init, 2 tasks importing mask.train,
 # shutdown) costs about 16 s of CPU, and the suite opens about 36; the learning tests take about 5 min of CPU.
-# Below 15 min needs about a quarter less work, not another arrangement.
+# Below 15 min needs about a quarter less work, not another arrangement. Then (2026-12-24) the suite alone, one
+# test after another on one worker, measured per test by the machine's CPU (/proc/stat, beside two nice-15 runs):
+# 1922 s of CPU in 1726 s; the most: test_study.py 267, test_learning.py 207, test_sweep.py 203, test_train.py 163,
+# test_sweep_cluster.py 146, test_sweep_concurrent.py 101 s; about 1.5 s in every test that made a new store.
+# With less of that work (seeded_store above, shorter learning and stop-request runs, fewer processes where the
+# count was not what a test checks, `mask ui` without MLflow's job runner): 955 s (15.9 min) on a fresh clone
+# beside two nice-15 runs, which then advanced at about 1/6 of their speed alone, so the suite left about a
+# sixth of the cores idle: from here its waits (the critical path) matter again. MASK_TEST_TIMELINE (below).
 RAY_GROUPS = {
     "ray-sweep": {"test_sweep.py"},
     "ray-study": {"test_study.py", "test_sweep_concurrent.py"},
