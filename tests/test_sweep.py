@@ -404,9 +404,9 @@ def test_a_stop_request_stops_a_running_run_resumably(home):
     from mask import config
     from mask import tracked_run as train
 
-    # t_max: the stop lands at the first progress report, about 2 s in, while 8k steps of this config take about
-    # 20 s of training here (20k took 49 s of CPU in all), so before the end even on a machine a few times faster;
-    # the resume then trains the rest
+    # t_max: the stop lands at the first progress report, about 2 s in, while 8k steps of this config train in
+    # about 8-10 s here (the test took 48.8 s of CPU at 20k steps, 36.3 s at 8k), so before the end even on a
+    # machine a few times faster; the resume then trains the rest
     cfg = config.resolve({"algo": "qmix", "env": "hallway_group", "seed": 1, **TINY, "t_max": 8_000})
     key = config.run_key(cfg)
     stale = train.request_stop("stopme", key, "old request")
