@@ -92,10 +92,17 @@ def sqlite_path(uri: str) -> Path | None:
 def shown_uri(uri: str) -> str:
     """``uri`` as written into reports and tags: a SQLite file under ``project_home()`` as
     ``sqlite:///$MASK_HOME/<path>`` (the same text on every machine, no folder of the machine that wrote it), a
-    password in a server URL masked."""
+    password in a server URL masked. A file under ``project_home()`` as written counts too when a folder on the
+    way is a symlink elsewhere (e.g. ``runs/`` shared between checkouts): its resolved path is not under it."""
     db = sqlite_path(uri)
-    if db is not None and db.is_relative_to(project_home()):
-        return f"sqlite:///$MASK_HOME/{db.relative_to(project_home()).as_posix()}"
+    if db is not None:
+        from sqlalchemy.engine import make_url
+
+        home = project_home()
+        written = Path(os.path.abspath(Path(make_url(uri).database).expanduser()))
+        for path in (db, written):
+            if path.is_relative_to(home):
+                return f"sqlite:///$MASK_HOME/{path.relative_to(home).as_posix()}"
     return re.sub(r"//([^:/@]+):[^@]*@", r"//\1:***@", uri)
 
 

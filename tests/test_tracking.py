@@ -342,6 +342,13 @@ def test_stores_are_named_relative_to_mask_home_in_what_is_committed(home):
     assert store.shown_uri(inside) == "sqlite:///$MASK_HOME/runs/optuna/optuna.db"
     assert study._redact(inside) == "sqlite:///$MASK_HOME/runs/optuna/optuna.db"
     assert store.shown_uri("postgresql://me:secret@db/x") == "postgresql://me:***@db/x"
+    # runs/ a symlink to another checkout's (the resolved file is outside MASK_HOME): still named under it
+    elsewhere = home.parent / f"{home.name}-shared-runs"
+    (elsewhere / "optuna").mkdir(parents=True)
+    (home / "runs").symlink_to(elsewhere, target_is_directory=True)
+    assert store.shown_uri(inside) == "sqlite:///$MASK_HOME/runs/optuna/optuna.db"
+    outside = f"sqlite:///{elsewhere / 'optuna' / 'optuna.db'}"
+    assert store.shown_uri(outside) == outside
     reports = Path(__file__).resolve().parent.parent / "reports"
     for path in reports.rglob("*.md"):
         assert "sqlite:////" not in path.read_text(encoding="utf-8"), path
