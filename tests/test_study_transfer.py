@@ -338,3 +338,28 @@ def test_a_study_stopped_part_way_continues_in_an_empty_store_as_if_run_in_one_g
     name = "study_tiny_move.md"
     assert (c / "reports" / name).read_text() == (a / "reports" / name).read_text()
     assert "| 0 | COMPLETE |" in (c / "reports" / name).read_text()
+
+
+def test_what_study_export_writes_is_not_ignored_by_git():
+    """`make study-export` says to commit reports/studies/<study>/; .gitignore once ignored it (the rule
+    /reports/*/* for local reports caught it). What stays local stays ignored."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+
+    def ignored(rel: str) -> bool:
+        res = subprocess.run(["git", "-C", str(root), "check-ignore", "-q", "--no-index", rel], check=False)
+        assert res.returncode in (0, 1), res
+        return res.returncode == 0
+
+    committed = [
+        "reports/studies/alpha-long/study.json",
+        "reports/studies/alpha-long/runs/study_alpha_long-0123456789abcdef.json",
+        "reports/studies/alpha-long/runs/study_alpha_long-0123456789abcdef.policy.pt.xz",
+        "reports/short/runs/fig2-0123456789abcdef.json",
+        "reports/quick/runs/fig2-0123456789abcdef.json",
+        "reports/short/claims.md",
+        "reports/study_alpha-long.md",
+    ]
+    assert [p for p in committed if ignored(p)] == []
+    assert ignored("reports/quick/claims.md") and ignored("runs/mlflow.db")
