@@ -49,5 +49,13 @@ def project_home() -> Path:
     return Path(home).expanduser().resolve() if home else Path.cwd().resolve()
 
 
+def shown_path(path: str | os.PathLike) -> str:
+    """``path`` as written into tags and exported files: relative to ``project_home()`` when it is inside (the
+    same text on every machine that has the checkout), else absolute."""
+    p = Path(os.path.abspath(Path(path).expanduser()))
+    home = project_home()
+    return p.relative_to(home).as_posix() if p.is_relative_to(home) else str(p)
+
+
 def runs_dir() -> Path:
     return project_home() / "runs"

@@ -79,7 +79,7 @@ def parent_run(study: study_file.StudySpec, exp_id: str, storage: str) -> str:
         schema.TAG_ALGO: study.algo,
         schema.TAG_VERSIONS_PREFIX + "optuna": optuna.__version__,
         "mask.optuna.storage": _redact(storage),
-        "mask.study_file": str(study.path),
+        "mask.study_file": paths.shown_path(study.path),
     }
     if runs:
         rid = runs[0].info.run_id
@@ -301,7 +301,7 @@ def optimize(
     storage = study_file.storage_url(study)
     ostudy = _make_study(study, storage)
     ostudy.set_user_attr("optuna_version", optuna.__version__)
-    ostudy.set_user_attr("study_file", str(study.path))
+    ostudy.set_user_attr("study_file", paths.shown_path(study.path))
     stale = _recover_stale(ostudy)
     target = n_trials or study.n_trials
     remaining = max(0, target - _counted(ostudy))

@@ -98,6 +98,7 @@ def test_study_runs_resumes_and_records_runs(home, tmp_path, capsys):
     ost = optuna.load_study(study_name="tiny_lr", storage=storage)
     assert len(ost.trials) == 2 and all(t.state.name == "COMPLETE" for t in ost.trials)
     assert ost.user_attrs["optuna_version"] == optuna.__version__
+    assert ost.user_attrs["study_file"] == "tiny.toml"  # relative to MASK_HOME: no folder of this machine
     # both trials report the running mean of the seed-mean curve at each evaluation step
     assert all(sorted(t.intermediate_values) == [0, 200, 400] for t in ost.trials)
 
@@ -126,6 +127,7 @@ def test_study_runs_resumes_and_records_runs(home, tmp_path, capsys):
     assert [m.step for m in hist] == [0, 1]
     assert abs(max(m.value for m in hist) - ost.best_value) < 1e-9
     assert parents[0].data.tags["mask.best.lambda_repr"]
+    assert parents[0].data.tags["mask.study_file"] == "tiny.toml"
 
     reports = home / "reports"
     assert (reports / "study_tiny_lr_history.png").stat().st_size > 1000
