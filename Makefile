@@ -12,6 +12,8 @@ PIP_INDEX := $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX))
 PROFILE ?= paper
 STUDY  ?= lambda_repr
 STUDY_PROFILE ?= default
+# N_TRIALS=N: run the study up to N trials in all (finished ones count), e.g. a few per machine allocation.
+N_TRIALS ?=
 # MLflow usage telemetry is off unless the user opts in (MASK_MLFLOW_TELEMETRY=1, see README).
 
 .PHONY: setup test lint reproduce figures export import study study-export study-import study-ui ui ui-check bench bench-env bench-train clean
@@ -57,7 +59,7 @@ else
 endif
 
 study: setup
-	$(PY) -m mask.cli study studies/study_$(STUDY).toml --profile $(STUDY_PROFILE)
+	$(PY) -m mask.cli study studies/study_$(STUDY).toml --profile $(STUDY_PROFILE) $(if $(N_TRIALS),--n-trials $(N_TRIALS))
 
 # A study that continues on another machine: its trials and runs to reports/studies/<study>/ (commit or copy
 # them), then on the other machine `make study-import study` continues it without rerunning a finished trial.

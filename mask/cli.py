@@ -449,7 +449,12 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p = sub.add_parser("study", help="an Optuna study declared in a TOML file")
     p.add_argument("file")
     p.add_argument("--address", help="Ray cluster address")
-    p.add_argument("--n-trials", type=int, dest="n_trials", help="override the study file's n_trials")
+    p.add_argument(
+        "--n-trials",
+        type=int,
+        dest="n_trials",
+        help="the number of trials to reach in all (finished and imported ones count), instead of the study file's n_trials: e.g. a few per machine allocation",
+    )
     _add_max_retries(p)
     p.add_argument(
         "--profile",
