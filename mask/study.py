@@ -96,7 +96,7 @@ def parent_run(study: study_file.StudySpec, exp_id: str, storage: str) -> str:
             "study.n_trials": study.n_trials,
             "study.seeds": json.dumps(study.seeds),
             "study.sampler": f"TPESampler(seed={study.sampler_seed}, n_startup_trials={study.n_startup_trials}, "
-            "multivariate=True)",
+            f"multivariate=True), {SAMPLER_SCHEME}",
             "study.pruner": json.dumps(study.pruner) if study.pruner is not None else "none",
             "study.space": json.dumps(study.params, sort_keys=True),
             "study.fixed": json.dumps(study.fixed, sort_keys=True),
@@ -131,6 +131,34 @@ class _TrialFailed(Exception):
     pass
 
 
+def trial_seed(sampler_seed: int, number: int) -> int:
+    """The sampler's seed for trial ``number``: ``sampler_seed`` itself for trial 0, then a seed drawn from
+    ``numpy.random.SeedSequence([sampler_seed, number])``. A sampler seeded once per process would restart its
+    random stream in every process that continues the study (Optuna keeps no sampler state but the trials): with
+    random start-up trials, each continuation (a resume, ``--n-trials`` a few at a time, another machine after
+    ``study-import``) suggested trial 0's parameters again. Seeded per trial, trial n's suggestion depends only on
+    the seed, n and the finished trials, so a study run in parts suggests what it would in one go."""
+    import numpy as np
+
+    if number == 0:
+        return int(sampler_seed)
+    return int(np.random.SeedSequence([int(sampler_seed), int(number)]).generate_state(1)[0])
+
+
+SAMPLER_SCHEME = "per-trial seed (mask.study.trial_seed)"  # recorded on the parent run and in the report
+
+
+def trial_sampler(study: study_file.StudySpec, number: int):
+    """The TPE sampler that suggests trial ``number`` (``trial_seed``)."""
+    import optuna
+
+    return optuna.samplers.TPESampler(
+        seed=trial_seed(study.sampler_seed, number),
+        n_startup_trials=study.n_startup_trials,
+        multivariate=True,
+    )
+
+
 def _make_study(study: study_file.StudySpec, storage: str):
     """The Optuna study on its storage. An RDB storage (SQLite by default, PostgreSQL on a cluster) records a
     heartbeat of every running trial; a trial whose driver died (no heartbeat for ``3 * HEARTBEAT_S``) is failed
@@ -138,9 +166,7 @@ def _make_study(study: study_file.StudySpec, storage: str):
     re-runs it (its runs resume from their checkpoints)."""
     import optuna
 
-    sampler = optuna.samplers.TPESampler(
-        seed=study.sampler_seed, n_startup_trials=study.n_startup_trials, multivariate=True
-    )
+    sampler = trial_sampler(study, 0)  # replaced before each trial (optimize)
     if study.pruner is None or study.pruner is False:
         pruner = optuna.pruners.NopPruner()
     else:
@@ -365,9 +391,12 @@ def optimize(
             # trials finished by this call: an enqueued trial (WAITING, e.g. one an import brought) is not new to
             # the count of trials, but its run is
             before = {t.number for t in ostudy.get_trials(deepcopy=False) if t.state.is_finished()}
-            ostudy.optimize(
-                objective, n_trials=remaining, catch=(_TrialFailed,), callbacks=[after], gc_after_trial=False
-            )
+            for _ in range(remaining):
+                # the next trial's number: its sampler is seeded for it (trial_seed)
+                ostudy.sampler = trial_sampler(study, len(ostudy.get_trials(deepcopy=False)))
+                ostudy.optimize(
+                    objective, n_trials=1, catch=(_TrialFailed,), callbacks=[after], gc_after_trial=False
+                )
             new = sum(
                 1
                 for t in ostudy.get_trials(deepcopy=False)

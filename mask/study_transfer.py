@@ -53,9 +53,9 @@ inside ``study.json``. Import creates them (idempotent by run key), points each 
 the new store: the report reads the curves through them, and it equals the report the first machine would
 write (the storage it names is ``sqlite:///$MASK_HOME/...``, the same text on every machine).
 
-Sampler: Optuna keeps no sampler state but the trials; ``TPESampler(seed=sampler_seed)`` starts its random
-stream again in every process. The continued study therefore suggests what ``mask study`` resuming on the
-exporting machine would suggest; neither equals one uninterrupted process (that holds for any resume).
+Sampler: Optuna keeps no sampler state but the trials; ``mask.study`` seeds the TPE sampler anew for each
+trial from the study's ``sampler_seed`` and the trial's number (``mask.study.trial_seed``), so a study continued
+here suggests what it would have suggested on the exporting machine, and what one uninterrupted process would.
 
 Import checks everything before its first write and names the first problem in one line: a file that is not
 JSON or not ``mask.study.v1``, a study name other than the study file's (with its profile), a ``spec`` that

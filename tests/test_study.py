@@ -84,7 +84,9 @@ def test_study_runs_resumes_and_records_runs(home, tmp_path, capsys):
     import optuna
 
     f = tmp_path / "tiny.toml"
-    f.write_text(STUDY)
+    # both trials random start-up trials: a sampler seeded once per call suggested trial 0's value again
+    assert "n_startup_trials = 1\n[pruner]" in STUDY
+    f.write_text(STUDY.replace("n_startup_trials = 1\n[pruner]", "n_startup_trials = 2\n[pruner]"))
     # first one trial, then the same command continues to n_trials = 2, then there is nothing left to do
     assert study.run_study(f, n_trials=1, num_cpus=2) == 0
     assert study.run_study(f, num_cpus=2) == 0
@@ -97,6 +99,7 @@ def test_study_runs_resumes_and_records_runs(home, tmp_path, capsys):
     storage = f"sqlite:///{home}/runs/optuna/optuna.db"
     ost = optuna.load_study(study_name="tiny_lr", storage=storage)
     assert len(ost.trials) == 2 and all(t.state.name == "COMPLETE" for t in ost.trials)
+    assert ost.trials[0].params != ost.trials[1].params  # the continued call suggested a new value
     assert ost.user_attrs["optuna_version"] == optuna.__version__
     assert ost.user_attrs["study_file"] == "tiny.toml"  # relative to MASK_HOME: no folder of this machine
     # both trials report the running mean of the seed-mean curve at each evaluation step
@@ -307,6 +310,44 @@ def test_a_killed_study_resumes_and_reruns_the_interrupted_trial(home, tmp_path)
     for r in children:
         steps = [m.step for m in tracking.metric_history(r.info.run_id, schema.M_TEST_RETURN)]
         assert steps == sorted(set(steps)) and steps[-1] == 3000
+
+
+def test_a_study_run_in_parts_suggests_what_one_run_would_and_never_repeats_a_start_up_trial():
+    """The per-trial seed (study.trial_seed) with Optuna's own ask/tell: three trials asked in one process, and
+    the same three asked one per process (a new sampler each time, as each `mask study` call makes), suggest the
+    same values, all different; a sampler seeded once per process repeats trial 0's value in every process."""
+    import optuna
+
+    spec = study_file.load_study("study_alpha.toml", "long")
+    assert spec.n_startup_trials >= 3
+
+    def objective(x: float) -> float:
+        return -((x - 0.3) ** 2)
+
+    def run(parts: bool, per_trial: bool) -> list[float]:
+        st = optuna.create_study(direction="maximize")
+        for n in range(3):
+            if parts or n == 0:
+                if per_trial:
+                    st.sampler = study.trial_sampler(spec, n)
+                else:
+                    st.sampler = optuna.samplers.TPESampler(
+                        seed=spec.sampler_seed, n_startup_trials=spec.n_startup_trials, multivariate=True
+                    )
+            elif per_trial:
+                st.sampler = study.trial_sampler(spec, n)
+            tr = st.ask()
+            x = study.suggest(tr, spec.params)["risk_param"]
+            st.tell(tr, objective(x))
+        return [t.params["risk_param"] for t in st.trials]
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    one_go, in_parts = run(parts=False, per_trial=True), run(parts=True, per_trial=True)
+    assert one_go == in_parts and len(set(one_go)) == 3
+    assert study.trial_seed(spec.sampler_seed, 0) == spec.sampler_seed
+    assert in_parts[0] == run(parts=False, per_trial=False)[0]  # trial 0 as before the per-trial seed
+    old_parts = run(parts=True, per_trial=False)
+    assert len(set(old_parts)) == 1  # the bug: every continuation suggested trial 0's value
 
 
 def test_separation_rule():

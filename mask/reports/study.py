@@ -272,7 +272,9 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
         f"- objective: {study.direction} {study.objective} of `{study.metric}` (mean over seeds)",
         (
             f"- Optuna {optuna.__version__}, TPESampler(seed={study.sampler_seed}, "
-            f"n_startup_trials={study.n_startup_trials}, multivariate=True); pruner {_pruner_text(study)}; "
+            f"n_startup_trials={study.n_startup_trials}, multivariate=True) seeded per trial (trial 0: the seed; "
+            "trial n: `SeedSequence([seed, n])`, `mask.study.trial_seed`); pruner "
+            f"{_pruner_text(study)}; "
             f"storage `{storage}`"
         ),
         "- defaults of the searched parameters in MASK's config: "
