@@ -49,12 +49,21 @@ def project_home() -> Path:
     return Path(home).expanduser().resolve() if home else Path.cwd().resolve()
 
 
+def under_home(path: str | os.PathLike) -> str | None:
+    """``path`` relative to ``project_home()`` (POSIX), taken as written (made absolute, symlinks kept), else
+    resolved; None when it is outside."""
+    home = project_home()
+    for p in (Path(os.path.abspath(Path(path).expanduser())), Path(path).expanduser().resolve()):
+        if p.is_relative_to(home):
+            return p.relative_to(home).as_posix()
+    return None
+
+
 def shown_path(path: str | os.PathLike) -> str:
     """``path`` as written into tags and exported files: relative to ``project_home()`` when it is inside (the
     same text on every machine that has the checkout), else absolute."""
-    p = Path(os.path.abspath(Path(path).expanduser()))
-    home = project_home()
-    return p.relative_to(home).as_posix() if p.is_relative_to(home) else str(p)
+    rel = under_home(path)
+    return rel if rel is not None else os.path.abspath(Path(path).expanduser())
 
 
 def runs_dir() -> Path:

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import mask  # noqa: F401  (keeps MLflow telemetry off unless the user opted in)
-from mask.paths import project_home, runs_dir
+from mask.paths import runs_dir, under_home
 
 T = TypeVar("T")
 
@@ -94,15 +94,12 @@ def shown_uri(uri: str) -> str:
     ``sqlite:///$MASK_HOME/<path>`` (the same text on every machine, no folder of the machine that wrote it), a
     password in a server URL masked. A file under ``project_home()`` as written counts too when a folder on the
     way is a symlink elsewhere (e.g. ``runs/`` shared between checkouts): its resolved path is not under it."""
-    db = sqlite_path(uri)
-    if db is not None:
+    if sqlite_path(uri) is not None:
         from sqlalchemy.engine import make_url
 
-        home = project_home()
-        written = Path(os.path.abspath(Path(make_url(uri).database).expanduser()))
-        for path in (db, written):
-            if path.is_relative_to(home):
-                return f"sqlite:///$MASK_HOME/{path.relative_to(home).as_posix()}"
+        rel = under_home(make_url(uri).database)
+        if rel is not None:
+            return f"sqlite:///$MASK_HOME/{rel}"
     return re.sub(r"//([^:/@]+):[^@]*@", r"//\1:***@", uri)
 
 

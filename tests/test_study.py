@@ -313,40 +313,44 @@ def test_a_killed_study_resumes_and_reruns_the_interrupted_trial(home, tmp_path)
 
 
 def test_a_study_run_in_parts_suggests_what_one_run_would_and_never_repeats_a_start_up_trial():
-    """The per-trial seed (study.trial_seed) with Optuna's own ask/tell: three trials asked in one process, and
-    the same three asked one per process (a new sampler each time, as each `mask study` call makes), suggest the
-    same values, all different; a sampler seeded once per process repeats trial 0's value in every process."""
+    """The per-trial seed (study.trial_seed) with Optuna's own ask/tell: three trials asked of one study object,
+    and the same three asked of a new study object loaded from the same storage for each trial (as each `mask
+    study` call loads it), suggest the same values, all different; a sampler seeded once per study object repeats
+    trial 0's value in every continuation."""
     import optuna
 
     spec = study_file.load_study("study_alpha.toml", "long")
     assert spec.n_startup_trials >= 3
 
-    def objective(x: float) -> float:
-        return -((x - 0.3) ** 2)
+    def once_seeded(_n: int):
+        return optuna.samplers.TPESampler(
+            seed=spec.sampler_seed, n_startup_trials=spec.n_startup_trials, multivariate=True
+        )
 
-    def run(parts: bool, per_trial: bool) -> list[float]:
-        st = optuna.create_study(direction="maximize")
+    def per_trial(n: int):
+        return study.trial_sampler(spec, n)
+
+    def run(parts: bool, sampler_for) -> list[float]:
+        storage = optuna.storages.InMemoryStorage()
+        st = optuna.create_study(
+            study_name="s", storage=storage, direction="maximize", sampler=sampler_for(0)
+        )
         for n in range(3):
-            if parts or n == 0:
-                if per_trial:
-                    st.sampler = study.trial_sampler(spec, n)
-                else:
-                    st.sampler = optuna.samplers.TPESampler(
-                        seed=spec.sampler_seed, n_startup_trials=spec.n_startup_trials, multivariate=True
-                    )
-            elif per_trial:
-                st.sampler = study.trial_sampler(spec, n)
+            if parts and n:  # a continuation: the study loaded again, with the sampler its call makes
+                st = optuna.load_study(study_name="s", storage=storage, sampler=sampler_for(n))
+            elif sampler_for is per_trial:  # one go: mask.study.optimize seeds the sampler before each trial
+                st.sampler = sampler_for(n)
             tr = st.ask()
             x = study.suggest(tr, spec.params)["risk_param"]
-            st.tell(tr, objective(x))
+            st.tell(tr, -((x - 0.3) ** 2))
         return [t.params["risk_param"] for t in st.trials]
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    one_go, in_parts = run(parts=False, per_trial=True), run(parts=True, per_trial=True)
+    one_go, in_parts = run(False, per_trial), run(True, per_trial)
     assert one_go == in_parts and len(set(one_go)) == 3
     assert study.trial_seed(spec.sampler_seed, 0) == spec.sampler_seed
-    assert in_parts[0] == run(parts=False, per_trial=False)[0]  # trial 0 as before the per-trial seed
-    old_parts = run(parts=True, per_trial=False)
+    assert in_parts[0] == run(False, once_seeded)[0]  # trial 0 as before the per-trial seed
+    old_parts = run(True, once_seeded)
     assert len(set(old_parts)) == 1  # the bug: every continuation suggested trial 0's value
 
 
