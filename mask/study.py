@@ -209,16 +209,16 @@ def _recover_stale(ostudy) -> int:
 def _retried(ostudy) -> set[int]:
     """Numbers of the trials that were failed as stale and enqueued again: by Optuna's heartbeat, or by an
     import of a trial that was running when its study was exported (user attr ``RETRY_OF`` on the copy,
-    ``mask.study_transfer``)."""
+    ``mask.study_transfer``). A trial interrupted more than once is a chain (0 failed, retried as 1, which failed,
+    retried as 2): every link but the last is a retry, so the whole ``retry_history`` is read, not only
+    ``retried_trial_number`` (the chain's first trial)."""
     from optuna.storages import RetryHeartbeatStaleTrialCallback
 
     out = set()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the heartbeat API is marked experimental
         for t in ostudy.get_trials(deepcopy=False):
-            n = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
-            if n is not None:
-                out.add(n)
+            out.update(RetryHeartbeatStaleTrialCallback.retry_history(t))
             if isinstance(t.user_attrs.get(RETRY_OF), int):
                 out.add(t.user_attrs[RETRY_OF])
     return out

@@ -312,6 +312,67 @@ def test_a_killed_study_resumes_and_reruns_the_interrupted_trial(home, tmp_path)
         assert steps == sorted(set(steps)) and steps[-1] == 3000
 
 
+def test_a_trial_interrupted_twice_is_rerun_and_not_counted_as_done(home, tmp_path):
+    """A driver killed twice in the same trial (0 killed, its retry 1 killed): Optuna's heartbeat fails each and
+    enqueues the parameters again, so 0 and 1 are both retries, the study has no trial done and one to rerun.
+    Reading only the chain's first trial (``retried_trial_number``) counted trial 1 as a trial that failed on its
+    own: `mask study --n-trials` then stopped one trial short, and the second recovery was reported as none."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    import optuna
+
+    storage = f"sqlite:///{tmp_path}/optuna.db"
+    driver = textwrap.dedent(
+        f"""
+        import time
+        from mask import study, study_file
+        study.HEARTBEAT_S = 1
+        spec = study_file.load_study("study_alpha.toml", "long")
+        ost = study._make_study(spec, {storage!r})
+        ost.optimize(lambda t: [t.suggest_float("risk_param", 0.05, 1.0), time.sleep(120)][0], n_trials=1)
+        """
+    )
+    spec = study_file.load_study("study_alpha.toml", "long")
+
+    def kill_a_driver_mid_trial(n_trials: int) -> None:
+        proc = subprocess.Popen([sys.executable, "-c", driver], env=os.environ.copy(), start_new_session=True)
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            try:
+                trials = optuna.load_study(study_name=spec.name, storage=storage).trials
+            except KeyError:  # the study is not created yet
+                trials = []
+            if len(trials) >= n_trials and trials[n_trials - 1].state.name == "RUNNING":
+                break
+            time.sleep(0.2)
+        time.sleep(1.5)  # a heartbeat is recorded
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        time.sleep(3.5)  # the grace period is 3 heartbeats of 1 s
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study.HEARTBEAT_S, heartbeat = 1, study.HEARTBEAT_S
+    try:
+        kill_a_driver_mid_trial(1)
+        ost = study._make_study(spec, storage)
+        assert study._recover_stale(ost) == 1
+        assert study._retried(ost) == {0} and study._counted(ost) == 0
+        kill_a_driver_mid_trial(2)  # the second driver runs the enqueued trial 1, and is killed too
+        ost = study._make_study(spec, storage)
+        assert study._recover_stale(ost) == 1
+    finally:
+        study.HEARTBEAT_S = heartbeat
+    trials = ost.trials
+    assert [t.state.name for t in trials] == ["FAIL", "FAIL", "WAITING"]
+    assert trials[0].params == trials[1].params == trials[2].params
+    assert study._retried(ost) == {0, 1} and study._counted(ost) == 0
+
+
 def test_a_study_run_in_parts_suggests_what_one_run_would_and_never_repeats_a_start_up_trial():
     """The per-trial seed (study.trial_seed) with Optuna's own ask/tell: three trials asked of one study object,
     and the same three asked of a new study object loaded from the same storage for each trial (as each `mask
