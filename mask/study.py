@@ -206,22 +206,31 @@ def _recover_stale(ostudy) -> int:
         return len(_retried(ostudy) - before)
 
 
-def _retried(ostudy) -> set[int]:
-    """Numbers of the trials that were failed as stale and enqueued again: by Optuna's heartbeat, or by an
-    import of a trial that was running when its study was exported (user attr ``RETRY_OF`` on the copy,
-    ``mask.study_transfer``). A trial interrupted more than once is a chain (0 failed, retried as 1, which failed,
-    retried as 2): every link but the last is a retry, so the whole ``retry_history`` is read, not only
-    ``retried_trial_number`` (the chain's first trial)."""
+def reruns(ostudy) -> dict[int, int]:
+    """Each interrupted trial's number -> the trial that runs its parameters again: the copy Optuna's heartbeat
+    enqueued (``RetryHeartbeatStaleTrialCallback``: the last number of the copy's ``retry_history``), or the copy
+    an import enqueued for a trial that was running when its study was exported (user attr ``RETRY_OF`` on a copy
+    with no retry history of its own; a heartbeat retry of that copy inherits the attr, and is read by its
+    history). A trial interrupted more than once is a chain (0 failed, rerun as 1, which failed, rerun as 2):
+    ``{0: 1, 1: 2}``."""
     from optuna.storages import RetryHeartbeatStaleTrialCallback
 
-    out = set()
+    out: dict[int, int] = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the heartbeat API is marked experimental
         for t in ostudy.get_trials(deepcopy=False):
-            out.update(RetryHeartbeatStaleTrialCallback.retry_history(t))
-            if isinstance(t.user_attrs.get(RETRY_OF), int):
-                out.add(t.user_attrs[RETRY_OF])
+            history = RetryHeartbeatStaleTrialCallback.retry_history(t)
+            if history:
+                out[history[-1]] = t.number
+            elif isinstance(t.user_attrs.get(RETRY_OF), int):
+                out[t.user_attrs[RETRY_OF]] = t.number
     return out
+
+
+def _retried(ostudy) -> set[int]:
+    """Numbers of the trials that were interrupted and enqueued again (``reruns``): every link of a retry chain
+    but the last, not only the chain's first trial (Optuna's ``retried_trial_number``)."""
+    return set(reruns(ostudy))
 
 
 def _counted(ostudy) -> int:

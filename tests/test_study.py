@@ -304,6 +304,9 @@ def test_a_killed_study_resumes_and_reruns_the_interrupted_trial(home, tmp_path)
     trials = optuna.load_study(study_name="tiny_kill", storage=storage).trials
     assert [t.state.name for t in trials] == ["FAIL", "COMPLETE"]
     assert trials[1].params == trials[0].params
+    md = (home / "reports" / "study_tiny_kill.md").read_text()
+    assert "1 complete, 0 pruned (0 env steps saved by stopping their seeds), 0 failed, 1 interrupted" in md
+    assert "| 0 | FAIL (interrupted; run again as trial 1) |" in md and "| 1 | COMPLETE |" in md
     exp = store.client().get_experiment_by_name("study_tiny_kill").experiment_id
     children = [r for r in tracking.search_runs(exp) if r.data.tags.get(schema.TAG_ROLE) == "trial"]
     assert len(children) == 2 and all(r.info.status == "FINISHED" for r in children)  # resumed, not new runs
@@ -370,7 +373,7 @@ def test_a_trial_interrupted_twice_is_rerun_and_not_counted_as_done(home, tmp_pa
     trials = ost.trials
     assert [t.state.name for t in trials] == ["FAIL", "FAIL", "WAITING"]
     assert trials[0].params == trials[1].params == trials[2].params
-    assert study._retried(ost) == {0, 1} and study._counted(ost) == 0
+    assert study.reruns(ost) == {0: 1, 1: 2} and study._retried(ost) == {0, 1} and study._counted(ost) == 0
 
 
 def test_a_study_run_in_parts_suggests_what_one_run_would_and_never_repeats_a_start_up_trial():

@@ -172,7 +172,7 @@ def test_a_study_moves_with_every_trial_state_and_imports_once(homes, capsys):
         }
     # the interrupted trial: failed, its parameters enqueued again, counted as a retry (reruns; not counted)
     assert trials[3].params == src[3].params and trials[5].user_attrs[study.RETRY_OF] == 3
-    assert study._retried(ost) == {3} and study._counted(ost) == 3
+    assert study.reruns(ost) == {3: 5} and study._retried(ost) == {3} and study._counted(ost) == 3
     assert trials[4].system_attrs == src[4].system_attrs  # the enqueued trial keeps its fixed parameters
     # the runs: in the new store, the trials name them by their new ids, their parent is the new parent run
     runs = {r.data.tags[schema.TAG_RUN_KEY]: r for r in _runs() if schema.TAG_RUN_KEY in r.data.tags}

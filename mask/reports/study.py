@@ -222,8 +222,11 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
     import optuna
     from optuna.visualization import matplotlib as ovm
 
+    from mask.study import reruns
+
     out_dir.mkdir(parents=True, exist_ok=True)
     trials = list(ostudy.get_trials(deepcopy=False))
+    rerun_as = reruns(ostudy)
     paths: list[Path] = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # optuna's matplotlib backend is marked experimental
@@ -282,6 +285,11 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
         (
             f"- trials: {outcome.n_complete} complete, {outcome.n_pruned} pruned "
             f"({outcome.steps_saved:,} env steps saved by stopping their seeds), {outcome.n_failed} failed"
+            + (
+                f", {len(rerun_as)} interrupted (their driver stopped) and run again as another trial"
+                if rerun_as
+                else ""
+            )
         ),
         "",
         f"Separation (rule in `mask/reports/study.py`): {sep_text}.",
@@ -346,7 +354,10 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
             ls.append(f"{first} / {num(t.user_attrs[f'late:{m}'])}" if f"late:{m}" in t.user_attrs else "")
         fl = per_trial.get(t.number)
         ls.append(f"{num(fl[0])} / {num(fl[1])}" if fl else "")
-        lines.append(f"| {t.number} | {t.state.name} | {val} | {seeds} | " + " | ".join(ps + ls) + " |")
+        state = t.state.name + (
+            f" (interrupted; run again as trial {rerun_as[t.number]})" if t.number in rerun_as else ""
+        )
+        lines.append(f"| {t.number} | {state} | {val} | {seeds} | " + " | ".join(ps + ls) + " |")
     lines += ["", "Plots: " + ", ".join(f"`{p.name}`" for p in paths), ""]
     md.write_text("\n".join(lines) + "\n")
     paths.append(md)
