@@ -121,6 +121,8 @@ class StudyOutcome:
     parent_run_id: str | None = None
     new_trials: int = 0
     steps_saved: int = 0
+    # each interrupted trial -> the trial that runs its parameters again (reruns)
+    reruns: dict[int, int] = field(default_factory=dict)
     # whether the report names the best value (the objective separates the trials and the best trial moved
     # above the untrained level: mask/reports/study.py best_verdict), and why not when it does not
     best_named: bool = False
@@ -496,17 +498,18 @@ def _finish(study, ostudy, parent: str, new: int, storage: str) -> StudyOutcome:
     from optuna.trial import TrialState
 
     trials = ostudy.get_trials(deepcopy=False)
-    retried = _retried(ostudy)
+    rerun_as = reruns(ostudy)
     n_complete = sum(t.state == TrialState.COMPLETE for t in trials)
     outcome = StudyOutcome(
         study.name,
         n_complete,
         sum(t.state == TrialState.PRUNED for t in trials),
-        sum(t.state == TrialState.FAIL and t.number not in retried for t in trials),
+        sum(t.state == TrialState.FAIL and t.number not in rerun_as for t in trials),
         None,
         None,
         parent_run_id=parent,
         new_trials=new,
+        reruns=rerun_as,
     )
     outcome.steps_saved = sum(int(t.user_attrs.get("steps_saved", 0)) for t in trials)
     if n_complete:

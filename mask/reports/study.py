@@ -222,11 +222,9 @@ def write(study, ostudy, outcome, storage: str, imp_note: str, out_dir: Path) ->
     import optuna
     from optuna.visualization import matplotlib as ovm
 
-    from mask.study import reruns
-
     out_dir.mkdir(parents=True, exist_ok=True)
     trials = list(ostudy.get_trials(deepcopy=False))
-    rerun_as = reruns(ostudy)
+    rerun_as = outcome.reruns
     paths: list[Path] = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # optuna's matplotlib backend is marked experimental
