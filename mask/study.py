@@ -147,7 +147,7 @@ def trial_seed(sampler_seed: int, number: int) -> int:
     return int(np.random.SeedSequence([int(sampler_seed), int(number)]).generate_state(1)[0])
 
 
-SAMPLER_SCHEME = "per-trial seed (mask.study.trial_seed)"  # recorded on the parent run and in the report
+SAMPLER_SCHEME = "per-trial seed (mask.study.trial_seed)"  # on the parent run; the report words it out
 
 
 def trial_sampler(study: study_file.StudySpec, number: int):
